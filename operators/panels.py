@@ -1,0 +1,85 @@
+"""Panels: GPIS settings in the Object tab, the renderer in the Render tab."""
+
+import bpy
+
+from .properties import PASS_PROPERTIES
+
+
+def _inactive_unless(layout, used):
+    """A row drawn greyed out when its setting does not apply."""
+    row = layout.row()
+    row.active = used
+    return row
+
+
+class OBJECT_PT_gpis(bpy.types.Panel):
+    """Object properties > GPIS: the prior of this object's surface."""
+
+    bl_label = "GPIS"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "object"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None and context.object.type == "MESH"
+
+    def draw_header(self, context):
+        self.layout.prop(context.object.gpis, "enabled", text="")
+
+    def draw(self, context):
+        settings = context.object.gpis
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        layout.active = settings.enabled
+
+        col = layout.column()
+        col.prop(settings, "kernel")
+        col.prop(settings, "sigma")
+        col.prop(settings, "anisotropic")
+        _inactive_unless(col, not settings.anisotropic).prop(settings, "lengthscale")
+        _inactive_unless(col, settings.anisotropic).prop(settings, "lengthscales")
+        _inactive_unless(col, settings.kernel == "RATIONAL_QUADRATIC").prop(settings, "rq_alpha")
+
+        col = layout.column(heading="Mean")
+        col.prop(settings, "mean_scale", text="Scale")
+        col.prop(settings, "mean_offset", text="Offset")
+        layout.prop(settings, "color")
+
+
+class RENDER_PT_gpis(bpy.types.Panel):
+    """Render properties > GPIS: marching method, samples, passes, output."""
+
+    bl_label = "GPIS"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+
+    def draw(self, context):
+        settings = context.scene.gpis_render
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+
+        col = layout.column()
+        col.prop(settings, "method")
+        _inactive_unless(col, settings.method == "ADAPTIVE").prop(settings, "eta")
+        _inactive_unless(col, settings.method == "UNIFORM").prop(settings, "n_steps")
+        col.prop(settings, "n_max")
+
+        col = layout.column()
+        col.prop(settings, "samples")
+        col.prop(settings, "seed")
+        col.prop(settings, "sdf_resolution")
+
+        col = layout.column(heading="Passes", align=True)
+        for _, prop in PASS_PROPERTIES:
+            col.prop(settings, prop)
+
+        layout.prop(settings, "output_path")
+        layout.operator("gpis.render_passes", icon="RENDER_STILL")
+
+
+CLASSES = (OBJECT_PT_gpis, RENDER_PT_gpis)

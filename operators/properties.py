@@ -1,0 +1,193 @@
+"""Settings stored in the .blend: ``Object.gpis`` and ``Scene.gpis_render``.
+
+An object with ``gpis.enabled`` is rendered as the GPIS
+``f(x) = scale * sdf(x) + offset + g(x)``, ``g ~ GP(0, k)``, where ``sdf`` is
+the signed distance to the object's evaluated mesh in world space and ``k`` the
+chosen kernel with standard deviation ``sigma`` and lengthscale(s) ``l``.
+Anisotropic lengthscales are measured along the object's local axes (rotated
+with the object, not scaled by it).
+
+Hard limits only keep values in their mathematical domain; the render
+operator refuses zero, NaN or out-of-range values with a message naming the
+setting.
+"""
+
+import bpy
+from bpy.props import (
+    BoolProperty,
+    EnumProperty,
+    FloatProperty,
+    FloatVectorProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
+
+KERNEL_ITEMS = (
+    ("SQUARED_EXPONENTIAL", "Squared Exponential",
+     "k(r) = sigma^2 exp(-r^2 / 2 l^2): infinitely smooth surfaces"),
+    ("MATERN32", "Matérn 3/2",
+     "Once differentiable realizations: rough surfaces"),
+    ("MATERN52", "Matérn 5/2",
+     "Twice differentiable realizations"),
+    ("RATIONAL_QUADRATIC", "Rational Quadratic",
+     "k(r) = sigma^2 (1 + r^2 / 2 alpha l^2)^-alpha: a mixture of lengthscales"),
+)
+
+METHOD_ITEMS = (
+    ("ADAPTIVE", "Adaptive",
+     "Online sampling with step sizes from the probabilistic bounds (eta)"),
+    ("UNIFORM", "Uniform",
+     "Baseline: N jointly drawn points per segment, first sign change"),
+)
+
+# Blender 4.5+ asks FILE_PATH properties to declare that "//" is allowed
+# (it warns otherwise); older versions do not know the flag.
+_BLEND_RELATIVE_PATH = (
+    {"PATH_SUPPORTS_BLEND_RELATIVE"}
+    if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties
+    else set()
+)
+
+# Pass name in the core -> property name in GPISRenderSettings.
+PASS_PROPERTIES = (
+    ("Alpha", "pass_alpha"),
+    ("Depth", "pass_depth"),
+    ("Normal", "pass_normal"),
+    ("Position", "pass_position"),
+    ("Samples", "pass_samples"),
+)
+
+
+class GPISObjectSettings(bpy.types.PropertyGroup):
+    """Per-object GPIS prior: kernel and affine mean of the mesh distance."""
+
+    enabled: BoolProperty(
+        name="GPIS",
+        description="Render this mesh as a Gaussian process implicit surface",
+        default=False,
+    )
+    kernel: EnumProperty(
+        name="Kernel",
+        description="Covariance kernel of the Gaussian process g",
+        items=KERNEL_ITEMS,
+        default="SQUARED_EXPONENTIAL",
+    )
+    sigma: FloatProperty(
+        name="Sigma",
+        description="Standard deviation of g (in the units of f); larger is noisier",
+        default=0.05, min=0.0, soft_min=1e-4, soft_max=1.0, precision=4, step=0.1,
+    )
+    lengthscale: FloatProperty(
+        name="Lengthscale",
+        description="Correlation length of g in world units; smaller is finer detail",
+        default=0.1, min=0.0, soft_min=1e-3, soft_max=10.0, precision=4, step=0.1,
+        subtype="DISTANCE", unit="LENGTH",
+    )
+    anisotropic: BoolProperty(
+        name="Anisotropic",
+        description="Use one lengthscale per local axis of the object",
+        default=False,
+    )
+    lengthscales: FloatVectorProperty(
+        name="Lengthscales",
+        description="Correlation lengths along the object's local X, Y and Z axes",
+        size=3, default=(0.1, 0.1, 0.1), min=0.0, soft_min=1e-3, soft_max=10.0,
+        precision=4, step=0.1, subtype="XYZ_LENGTH", unit="LENGTH",
+    )
+    rq_alpha: FloatProperty(
+        name="Alpha",
+        description="Shape parameter of the rational quadratic kernel "
+                    "(large alpha tends to the squared exponential)",
+        default=1.0, min=0.0, soft_min=0.05, soft_max=20.0, precision=3,
+    )
+    mean_scale: FloatProperty(
+        name="Mean Scale",
+        description="a in mu = a * sdf + b: steepness of the mean across the surface",
+        default=1.0, min=0.0, soft_min=0.01, soft_max=10.0, precision=3,
+    )
+    mean_offset: FloatProperty(
+        name="Mean Offset",
+        description="b in mu = a * sdf + b: positive values shrink the surface",
+        default=0.0, soft_min=-1.0, soft_max=1.0, precision=4, step=0.1,
+    )
+    color: FloatVectorProperty(
+        name="Color",
+        description="Surface colour of the object",
+        size=3, default=(0.8, 0.8, 0.8), min=0.0, max=1.0, subtype="COLOR",
+    )
+
+
+class GPISRenderSettings(bpy.types.PropertyGroup):
+    """Per-scene settings of the GPIS pass renderer."""
+
+    method: EnumProperty(
+        name="Method",
+        description="Ray marching method",
+        items=METHOD_ITEMS,
+        default="ADAPTIVE",
+    )
+    eta: FloatProperty(
+        name="Eta",
+        description="Adaptive marching: allowed probability of stepping over a "
+                    "crossing per step (smaller is safer and slower)",
+        default=1e-3, min=0.0, max=1.0, soft_min=1e-8, soft_max=0.1, precision=6, step=0.01,
+    )
+    n_steps: IntProperty(
+        name="N",
+        description="Uniform marching: points per ray segment",
+        default=32, min=2, soft_max=256,
+    )
+    n_max: IntProperty(
+        name="Max Conditioning",
+        description="Keep at most this many previous values per ray "
+                    "(0 = keep all; a cap is approximate but bounds cost on long rays)",
+        default=0, min=0, soft_max=256,
+    )
+    samples: IntProperty(
+        name="Samples",
+        description="Samples per pixel, each on an independent realization",
+        default=16, min=1, soft_max=1024,
+    )
+    seed: IntProperty(
+        name="Seed",
+        description="Random seed: the same seed and settings give the same passes",
+        default=0, min=0,
+    )
+    pass_alpha: BoolProperty(name="Alpha", description="Fraction of samples that hit", default=True)
+    pass_depth: BoolProperty(name="Depth", description="Camera-space depth of the hits", default=True)
+    pass_normal: BoolProperty(name="Normal", description="World-space normal of the hits", default=True)
+    pass_position: BoolProperty(name="Position", description="World-space position of the hits",
+                                default=False)
+    pass_samples: BoolProperty(name="Samples", description="Gaussian process values drawn per pixel",
+                               default=False)
+    output_path: StringProperty(
+        name="Output",
+        description="Multilayer OpenEXR file written after each render "
+                    "(// is relative to the .blend; empty writes no file)",
+        default="//gpis.exr",
+        subtype="FILE_PATH",
+        options=_BLEND_RELATIVE_PATH,
+    )
+    sdf_resolution: IntProperty(
+        name="SDF Resolution",
+        description="Grid resolution of the mesh signed distance along the longest axis",
+        default=128, min=8, soft_min=32, soft_max=256, max=1024,
+    )
+
+    def enabled_passes(self):
+        """Core pass names switched on, in the fixed order of PASS_PROPERTIES."""
+        return tuple(name for name, prop in PASS_PROPERTIES if getattr(self, prop))
+
+
+CLASSES = (GPISObjectSettings, GPISRenderSettings)
+
+
+def register_properties():
+    bpy.types.Object.gpis = PointerProperty(type=GPISObjectSettings)
+    bpy.types.Scene.gpis_render = PointerProperty(type=GPISRenderSettings)
+
+
+def unregister_properties():
+    del bpy.types.Scene.gpis_render
+    del bpy.types.Object.gpis
