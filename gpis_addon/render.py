@@ -1,0 +1,305 @@
+"""Render passes of GPIS objects seen through a Blender camera.
+
+Every camera sample of every pixel is one ray, and every ray meets its own
+independent realization of each object's GP (the expected rendering of the
+method note, section 1). The hit of a ray is the nearest of the objects'
+first crossings. Per pixel, over the ``S`` camera samples finished:
+
+- ``Alpha`` (1 channel): coverage, ``hits / S``;
+- ``Depth`` (1): planar camera depth (Cycles' Depth/Z pass) averaged over
+  the samples that hit; a pixel without any hit gets ``BACKGROUND_DEPTH``
+  = 1e10, the value Cycles writes for the background (whatever the clip
+  end is);
+- ``Normal`` (3): world-space unit normal averaged over the hits (the mean
+  is not renormalised, as Cycles accumulates its Normal pass); 0 without hit;
+- ``Position`` (3): world-space hit position averaged over the hits; 0
+  without hit;
+- ``Samples`` (1): GP samples drawn for the pixel, summed over its camera
+  samples and objects.
+
+Arrays are float32 of shape (H, W, C) with row 0 at the bottom.
+
+Randomness is tied to the work, not to its order: sample ``k`` of pixel
+``(i, j)`` is at the jitter ``camera.pixel_samples(1, seed, k)`` gives it,
+and the rays of sample ``k`` are marched in fixed tiles of
+``RAYS_PER_TILE`` consecutive pixels (raster order, bottom row first); tile
+``t`` of object ``o`` is marched with the seed drawn from
+``SeedSequence(seed, spawn_key=(MARCH_STREAM, k, o, t))``. Batches group
+whole tiles, so the result does not depend on ``max_rays_per_batch``.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import validation
+from .camera import Camera
+from .field import GPIS
+from .march import march
+
+PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples")
+PASS_CHANNELS = {"Alpha": 1, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1}
+BACKGROUND_DEPTH = 1e10
+RAYS_PER_TILE = 4096
+MARCH_STREAM = 1
+DEFAULT_MEMORY_LIMIT = 4 * 2**30
+
+# Float64 values kept per pixel for each pass while rendering (the hit count
+# comes with every pass), twice: finished samples and the sample in progress.
+_ACCUMULATED = {"Alpha": 0, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1}
+# Float64 values per ray of one tile and object: origins, directions, clip
+# distances, and the march result (t, position, normal, counts, flags).
+_VALUES_PER_TILE_RAY = 24
+
+
+@dataclass
+class RenderResult:
+    """``passes`` (name -> float32 (H, W, C), row 0 = bottom), the number of
+    camera samples per pixel in them (``samples_done``), whether the render
+    stopped early (``cancelled``) and ``stats``:
+
+    ``rays`` camera rays, ``hits`` rays that hit an object, ``gp_samples``
+    GP samples drawn, ``culled`` (ray, object) pairs settled without a
+    sample, ``inconsistent_normals`` hits whose sampled normal had to be
+    fixed, ``truncated`` and ``pruned`` (ray, object) pairs that hit the
+    marcher's caps (all counted over the finished samples only),
+    ``discarded_rays`` rays of an unfinished sample dropped on cancel,
+    ``march_calls``, ``march_time`` and ``wall_time`` in seconds.
+    """
+
+    passes: dict
+    samples_done: int
+    cancelled: bool
+    stats: dict = field(default_factory=dict)
+
+
+def _checked_passes(passes):
+    if isinstance(passes, str):
+        raise ValueError(f"passes must be a sequence of pass names, got the string {passes!r}")
+    try:
+        names = list(dict.fromkeys(passes))
+    except TypeError:
+        raise ValueError(f"passes must be a sequence of pass names, got {passes!r}") from None
+    if not names:
+        raise ValueError("passes must name at least one pass")
+    unknown = [n for n in names if n not in PASSES]
+    if unknown:
+        raise ValueError(f"passes: unknown pass {unknown[0]!r}; known passes are "
+                         f"{', '.join(PASSES)}")
+    return names
+
+
+def _checked_fields(fields):
+    if isinstance(fields, GPIS):
+        fields = [fields]
+    try:
+        fields = list(fields)
+    except TypeError:
+        raise ValueError("fields must be a list of GPIS objects") from None
+    if not fields:
+        raise ValueError("fields must contain at least one GPIS")
+    for k, f in enumerate(fields):
+        if not isinstance(f, GPIS):
+            raise ValueError(f"fields[{k}] must be a GPIS, got {type(f).__name__}")
+    return fields
+
+
+def estimated_memory(camera, passes, n_objects=1):
+    """Bytes the render keeps in memory for ``camera``'s image (an estimate).
+
+    Per pixel: the float64 accumulators of the passes (twice), their float32
+    output and the float64 jitter of one sample; per tile: the rays and one
+    march result per object. The marcher's own working set is not included.
+    """
+    names = _checked_passes(passes)
+    per_pixel = (2 * 8 * (1 + sum(_ACCUMULATED[n] for n in names))
+                 + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
+    per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
+    return camera.width * camera.height * per_pixel + per_tile
+
+
+class _Accumulator:
+    """Per-pixel sums of one set of camera samples, and their counters."""
+
+    def __init__(self, n_pixels, names):
+        self.hits = np.zeros(n_pixels)
+        self.sums = {n: np.zeros((n_pixels, _ACCUMULATED[n])) for n in names
+                     if _ACCUMULATED[n]}
+        self.counts = dict.fromkeys(
+            ("rays", "hits", "gp_samples", "culled", "inconsistent_normals", "truncated",
+             "pruned"), 0)
+
+    def add(self, other):
+        self.hits += other.hits
+        for n, s in self.sums.items():
+            s += other.sums[n]
+        for k, v in other.counts.items():
+            self.counts[k] += v
+
+    def clear(self):
+        self.hits[:] = 0.0
+        for s in self.sums.values():
+            s[:] = 0.0
+        for k in self.counts:
+            self.counts[k] = 0
+
+
+def _tile_seed(seed, sample, obj, tile):
+    ss = np.random.SeedSequence(seed, spawn_key=(MARCH_STREAM, sample, obj, tile))
+    return int(ss.generate_state(1, dtype=np.uint64)[0])
+
+
+def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pixels):
+    """March one tile of one sample against every object; add to ``acc``."""
+    origins, directions, t_min, t_max = camera.rays(px, py)
+    n = origins.shape[0]
+    best_t = np.full(n, np.inf)
+    best_position = np.zeros((n, 3))
+    best_normal = np.zeros((n, 3))
+    best_inconsistent = np.zeros(n, dtype=bool)
+    gp_samples = np.zeros(n)
+    counts = acc.counts
+    march_time = 0.0
+    for k, f in enumerate(fields):
+        start = time.perf_counter()
+        r = march(f, origins, directions, t_min=t_min, t_max=t_max,
+                  seed=_tile_seed(seed, sample, k, tile), **march_args)
+        march_time += time.perf_counter() - start
+        nearer = r.t < best_t
+        best_t[nearer] = r.t[nearer]
+        best_position[nearer] = r.position[nearer]
+        best_normal[nearer] = r.normal[nearer]
+        best_inconsistent[nearer] = r.inconsistent[nearer]
+        gp_samples += r.n_samples
+        counts["culled"] += r.n_culled
+        counts["truncated"] += r.n_truncated
+        counts["pruned"] += r.n_pruned
+    hit = np.isfinite(best_t)
+    acc.hits[pixels] += hit
+    sums = acc.sums
+    if "Depth" in sums:
+        depth = np.zeros(n)
+        depth[hit] = camera.planar_depth(best_position[hit])
+        sums["Depth"][pixels, 0] += depth
+    if "Normal" in sums:
+        sums["Normal"][pixels] += best_normal
+    if "Position" in sums:
+        sums["Position"][pixels] += best_position
+    if "Samples" in sums:
+        sums["Samples"][pixels, 0] += gp_samples
+    counts["rays"] += n
+    counts["hits"] += int(np.count_nonzero(hit))
+    counts["gp_samples"] += int(gp_samples.sum())
+    counts["inconsistent_normals"] += int(np.count_nonzero(best_inconsistent & hit))
+    return march_time
+
+
+def _batches(samples, tiles, max_rays):
+    """Consecutive (sample, tile) units, grouped into lists of at most ``max_rays`` rays."""
+    batch, rays = [], 0
+    for s in range(samples):
+        for t, tile in enumerate(tiles):
+            size = tile.stop - tile.start
+            if batch and rays + size > max_rays:
+                yield batch
+                batch, rays = [], 0
+            batch.append((s, t))
+            rays += size
+    yield batch
+
+
+def _passes_from(acc, names, samples_done, height, width):
+    hits = acc.hits
+    hit = hits > 0
+    out = {}
+    for n in names:
+        if n == "Alpha":
+            value = hits[:, None] / samples_done if samples_done else np.zeros((hits.size, 1))
+        elif n == "Samples":
+            value = acc.sums[n]
+        else:
+            value = np.zeros_like(acc.sums[n])
+            value[hit] = acc.sums[n][hit] / hits[hit, None]
+            if n == "Depth":
+                value[~hit] = BACKGROUND_DEPTH
+        out[n] = np.ascontiguousarray(value.reshape(height, width, -1), dtype=np.float32)
+    return out
+
+
+def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
+                  method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
+                  max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT):
+    """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
+
+    ``samples`` camera samples per pixel (each a jittered ray); ``method``,
+    ``eta``, ``n_steps``, ``n_max`` go to ``gpis_addon.march.march`` (normals
+    are only sampled when the Normal pass is asked for). Work is done in
+    batches of whole tiles of at most ``max_rays_per_batch`` rays (at least
+    ``RAYS_PER_TILE``); after each batch ``progress(fraction_done)`` is
+    called, and if it returns ``False`` the render stops and returns the
+    passes of the camera samples finished by then (an unfinished sample is
+    dropped; ``cancelled`` is then True). A render whose estimated memory
+    (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
+    Returns a ``RenderResult``; see the module docstring for the passes and
+    for how the result is made independent of the batch size.
+    """
+    start = time.perf_counter()
+    fields = _checked_fields(fields)
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
+    names = _checked_passes(passes)
+    samples = validation.positive_int("samples", samples)
+    seed = validation.positive_int("seed", seed, minimum=0)
+    max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
+                                                 minimum=RAYS_PER_TILE)
+    if progress is not None and not callable(progress):
+        raise ValueError("progress must be a callable or None")
+    limit = validation.positive_scalar("memory_limit", memory_limit)
+    needed = estimated_memory(camera, names, len(fields))
+    if needed > limit:
+        raise ValueError(
+            f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
+            f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
+            "lower the resolution percentage or raise memory_limit")
+    march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
+                      normals="Normal" in names)
+
+    H, W = camera.height, camera.width
+    n_pixels = H * W
+    tiles = [slice(lo, min(lo + RAYS_PER_TILE, n_pixels))
+             for lo in range(0, n_pixels, RAYS_PER_TILE)]
+    total = _Accumulator(n_pixels, names)
+    current = _Accumulator(n_pixels, names)
+    samples_done = 0
+    march_time = 0.0
+    march_calls = 0
+    jitter_sample, jitter = None, None
+    cancelled = False
+    rays_done = 0
+    batches = list(_batches(samples, tiles, max_rays_per_batch))
+    for b, batch in enumerate(batches):
+        for s, t in batch:
+            if jitter_sample != s:
+                px, py = camera.pixel_samples(1, seed, first_sample=s)
+                jitter_sample, jitter = s, (px.reshape(-1), py.reshape(-1))
+            tile = tiles[t]
+            march_time += _render_tile(fields, camera, jitter[0][tile], jitter[1][tile], s, t,
+                                       seed, march_args, current, tile)
+            march_calls += len(fields)
+            rays_done += tile.stop - tile.start
+            if t == len(tiles) - 1:
+                total.add(current)
+                current.clear()
+                samples_done += 1
+        last = b == len(batches) - 1
+        if progress is not None and progress(rays_done / (samples * n_pixels)) is False \
+                and not last:
+            cancelled = True
+            break
+
+    stats = dict(total.counts)
+    stats.update(discarded_rays=current.counts["rays"], march_calls=march_calls,
+                 march_time=march_time, wall_time=time.perf_counter() - start)
+    return RenderResult(passes=_passes_from(total, names, samples_done, H, W),
+                        samples_done=samples_done, cancelled=cancelled, stats=stats)
