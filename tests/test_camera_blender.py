@@ -22,7 +22,7 @@ if "bpy" not in sys.modules and "BLENDER_USER_RESOURCES" not in os.environ:
     atexit.register(shutil.rmtree, _user_resources, ignore_errors=True)
 bpy = pytest.importorskip("bpy")
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
-from mathutils import Vector  # noqa: E402
+from mathutils import Euler, Matrix, Vector  # noqa: E402
 
 from gpis_addon.camera import Camera  # noqa: E402
 
@@ -71,6 +71,7 @@ def make_camera_object(scene, kind, fit, resolution, aspect, shift, percentage):
     data.clip_end = 50.0
     obj = bpy.data.objects.new("GPISTestCamera", data)
     scene.collection.objects.link(obj)
+    scene.camera = obj
     obj.location = (0.7, -1.1, 0.4)
     obj.rotation_euler = (1.1, -0.2, 0.6)
     obj.scale = (1.7, 0.6, 2.2)
@@ -118,3 +119,60 @@ def test_camera_matrix_is_normalised_like_blender(scene):
     cam = camera_from_blender(obj, scene)
     np.testing.assert_allclose(cam.matrix_world, np.array(obj.matrix_world.normalized()),
                                atol=1e-6)
+
+
+CYCLES_CASES = [
+    ("PERSP", "AUTO", (24, 18), (0.1, -0.05)),
+    ("PERSP", "AUTO", (18, 24), (0.0, 0.12)),
+    ("PERSP", "VERTICAL", (24, 18), (-0.08, 0.0)),
+    ("ORTHO", "HORIZONTAL", (24, 18), (0.1, 0.07)),
+]
+
+
+def render_cycles_passes(scene, tmp_path):
+    """One Cycles sample with a 0.01 px filter: the passes at (almost) pixel centres."""
+    from gpis_addon.exr import read_multilayer_exr
+
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples = 1
+    scene.cycles.filter_width = 0.01
+    scene.cycles.device = "CPU"
+    layer = scene.view_layers[0]
+    layer.use_pass_z = True
+    layer.use_pass_position = True
+    settings = scene.render.image_settings
+    settings.media_type = "MULTI_LAYER_IMAGE"
+    settings.color_depth = "32"
+    scene.render.filepath = str(tmp_path / "cycles")
+    bpy.ops.render.render(write_still=True)
+    files = sorted(tmp_path.glob("cycles*.exr"))
+    assert len(files) == 1
+    return read_multilayer_exr(files[0], layer=layer.name)
+
+
+@pytest.mark.parametrize("kind, fit, resolution, shift", CYCLES_CASES)
+def test_cycles_hits_lie_on_the_pixel_centre_rays(scene, tmp_path, kind, fit, resolution, shift):
+    obj = make_camera_object(scene, kind, fit, resolution, (1.0, 1.0), shift, 100)
+    cam = camera_from_blender(obj, scene)
+    # a large tilted plane 4 to 6 units in front of the camera fills the frame
+    bpy.ops.mesh.primitive_plane_add(size=60.0)
+    plane = bpy.context.active_object
+    tilt = Euler((0.3, -0.2, 0.0)).to_matrix().to_4x4()
+    plane.matrix_world = obj.matrix_world.normalized() @ Matrix.Translation((0, 0, -5)) @ tilt
+    passes = render_cycles_passes(scene, tmp_path)
+    H, W = cam.height, cam.width
+    position = passes["Position"].reshape(-1, 3).astype(np.float64)
+    depth = passes["Depth"].reshape(-1).astype(np.float64)
+    assert np.all(depth < 1e9), "every pixel must see the plane"
+    px, py = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    origins, directions, _, _ = cam.rays(px, py)
+    rel = position - origins
+    along = np.einsum("ij,ij->i", rel, directions)
+    off_ray = np.linalg.norm(rel - along[:, None] * directions, axis=1)
+    # size of a pixel on the view plane at the hit's depth
+    x0, _ = cam.view_plane(0.0, 0.0)
+    x1, _ = cam.view_plane(1.0, 0.0)
+    pixel = abs(x1 - x0) * (depth if kind == "PERSP" else 1.0)
+    # the 0.01 px filter moves Cycles' sample by at most 0.005 px per axis
+    assert np.max(off_ray / pixel) < 0.01
+    np.testing.assert_allclose(cam.planar_depth(position), depth, rtol=2e-6)
