@@ -1,0 +1,172 @@
+"""Stationary covariance kernels of the GP part ``g ~ GP(0, k)``.
+
+Every kernel has the form ``k(x, y) = sigma^2 phi(r)`` with the Mahalanobis
+distance ``r^2 = (x - y)^T A (x - y)`` and the precision
+``A = R diag(1 / l_i^2) R^T`` (``l`` one lengthscale or three, ``R`` an
+optional rotation whose columns are the principal axes).
+
+What the marcher and the gradient sampler need from a profile ``phi``:
+
+- ``phi(r)``: the correlation;
+- ``dphi_over_r(r) = phi'(r) / r``, finite at ``r = 0``: the gradient
+  cross-covariance is ``Cov(grad g(x), g(y)) = sigma^2 phi'(r)/r A (x - y)``;
+- ``curvature = -phi''(0)``: ``Cov(grad g(x)) = sigma^2 curvature A`` and,
+  along a unit direction ``d``, ``M(d) = sigma^2 curvature d^T A d``
+  (the method note's section 8 table).
+
+Restricted to a ray ``o + t d`` the kernel is the 1D stationary kernel
+``k_d(tau) = sigma^2 phi(|tau| sqrt(d^T A d))``.
+"""
+
+import numpy as np
+
+from . import validation
+
+_SQRT3 = np.sqrt(3.0)
+_SQRT5 = np.sqrt(5.0)
+
+
+class Kernel:
+    """Base class: ``sigma``, ``lengthscale`` (scalar or 3), optional ``rotation``."""
+
+    name = "kernel"
+    curvature = np.inf
+
+    def __init__(self, sigma, lengthscale, rotation=None):
+        self.sigma = validation.positive_scalar("sigma", sigma)
+        ls = np.asarray(lengthscale, dtype=np.float64)
+        if ls.ndim == 0:
+            ls = np.full(3, float(ls))
+        if ls.shape != (3,):
+            raise ValueError(f"lengthscale must be a number or 3 numbers, got shape {ls.shape}")
+        for value in ls:
+            validation.positive_scalar("lengthscale", value)
+        self.lengthscale = ls
+        if rotation is None:
+            rot = np.eye(3)
+        else:
+            rot = np.asarray(rotation, dtype=np.float64)
+            if rot.shape != (3, 3) or not np.all(np.isfinite(rot)):
+                raise ValueError("rotation must be a finite 3x3 matrix")
+            if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-8):
+                raise ValueError("rotation must be orthonormal")
+        self.rotation = rot
+        self.precision = rot @ np.diag(1.0 / ls**2) @ rot.T
+
+    @property
+    def variance(self):
+        return self.sigma**2
+
+    @property
+    def min_lengthscale(self):
+        return float(self.lengthscale.min())
+
+    @property
+    def is_isotropic(self):
+        return bool(np.all(self.lengthscale == self.lengthscale[0]))
+
+    def phi(self, r):
+        raise NotImplementedError
+
+    def dphi_over_r(self, r):
+        raise NotImplementedError
+
+    def __call__(self, delta):
+        """``k(delta)`` for displacements of shape (..., 3)."""
+        delta = np.asarray(delta, dtype=np.float64)
+        r2 = np.einsum("...i,ij,...j->...", delta, self.precision, delta)
+        return self.variance * self.phi(np.sqrt(np.maximum(r2, 0.0)))
+
+    def covariance_matrix(self, x, y):
+        """Dense ``k(x_i, y_j)`` for points (P, 3) and (Q, 3)."""
+        return self(np.asarray(x)[:, None, :] - np.asarray(y)[None, :, :])
+
+    def direction_scale(self, directions):
+        """``a = d^T A d`` per unit direction, so ``k_d(tau) = k(|tau| sqrt(a))``."""
+        return np.einsum("...i,ij,...j->...", directions, self.precision, directions)
+
+    def along_ray(self, tau, a):
+        """1D kernel ``k_d(tau)`` along directions with scale ``a`` (broadcast)."""
+        return self.variance * self.phi(np.abs(tau) * np.sqrt(a))
+
+    def derivative_bound(self, directions):
+        """``M(d) = sup |d^2 k / ds dt| = sigma^2 curvature d^T A d``."""
+        return self.variance * self.curvature * self.direction_scale(directions)
+
+    def gradient_covariance(self):
+        """``Cov(grad g(x)) = sigma^2 curvature A`` (3x3)."""
+        return self.variance * self.curvature * self.precision
+
+
+class SquaredExponential(Kernel):
+    """``phi(r) = exp(-r^2 / 2)``; ``M = sigma^2 / l^2``."""
+
+    name = "squared_exponential"
+    curvature = 1.0
+
+    def phi(self, r):
+        return np.exp(-0.5 * r * r)
+
+    def dphi_over_r(self, r):
+        return -np.exp(-0.5 * r * r)
+
+
+class Matern52(Kernel):
+    """``phi(r) = (1 + sqrt5 r + 5 r^2 / 3) exp(-sqrt5 r)``; ``M = 5 sigma^2 / (3 l^2)``."""
+
+    name = "matern52"
+    curvature = 5.0 / 3.0
+
+    def phi(self, r):
+        return (1.0 + _SQRT5 * r + (5.0 / 3.0) * r * r) * np.exp(-_SQRT5 * r)
+
+    def dphi_over_r(self, r):
+        return -(5.0 / 3.0) * (1.0 + _SQRT5 * r) * np.exp(-_SQRT5 * r)
+
+
+class Matern32(Kernel):
+    """``phi(r) = (1 + sqrt3 r) exp(-sqrt3 r)``; ``M = 3 sigma^2 / l^2``.
+
+    Once mean-square differentiable: gradients exist, second derivatives of
+    the paths do not.
+    """
+
+    name = "matern32"
+    curvature = 3.0
+
+    def phi(self, r):
+        return (1.0 + _SQRT3 * r) * np.exp(-_SQRT3 * r)
+
+    def dphi_over_r(self, r):
+        return -3.0 * np.exp(-_SQRT3 * r)
+
+
+class RationalQuadratic(Kernel):
+    """``phi(r) = (1 + r^2 / (2 alpha))^(-alpha)``; ``M = sigma^2 / l^2``."""
+
+    name = "rational_quadratic"
+    curvature = 1.0
+
+    def __init__(self, sigma, lengthscale, alpha=1.0, rotation=None):
+        super().__init__(sigma, lengthscale, rotation)
+        self.alpha = validation.positive_scalar("alpha", alpha)
+
+    def phi(self, r):
+        return (1.0 + r * r / (2.0 * self.alpha)) ** (-self.alpha)
+
+    def dphi_over_r(self, r):
+        return -((1.0 + r * r / (2.0 * self.alpha)) ** (-self.alpha - 1.0))
+
+
+class Exponential(Kernel):
+    """Matern 1/2: ``phi(r) = exp(-r)``. Paths are not differentiable:
+    ``M = infinity``, so the adaptive marcher refuses it (use ``uniform``)."""
+
+    name = "exponential"
+    curvature = np.inf
+
+    def phi(self, r):
+        return np.exp(-r)
+
+    def dphi_over_r(self, r):
+        raise ValueError("the exponential kernel has no gradient: its paths are not differentiable")

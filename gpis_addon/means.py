@@ -1,0 +1,141 @@
+"""Mean functions of a GPIS: ``f(x) = mu(x) + g(x)`` with ``f < 0`` inside.
+
+Every mean gives its value, its gradient and its Lipschitz constant
+``Lambda_mu = sup |mu(x) - mu(y)| / |x - y|``, which the step bounds of the
+seed's eq. (1) need. A true signed distance has ``Lambda_mu = 1``.
+
+``band_box(width)`` returns an axis-aligned box ``(lo, hi)`` that contains
+every point with ``|mu(x)| <= width`` (or ``None`` when that set is
+unbounded): the uniform marcher limits its grid to it.
+"""
+
+import numpy as np
+
+from . import validation
+
+
+class Mean:
+    """Base class. Subclasses implement ``value``, ``gradient``, ``band_box``."""
+
+    lipschitz = 1.0
+
+    def value(self, x):
+        raise NotImplementedError
+
+    def gradient(self, x):
+        raise NotImplementedError
+
+    def band_box(self, width):
+        return None
+
+    def scaled(self, scale=1.0, offset=0.0):
+        """``scale * self + offset`` as a new mean."""
+        return AffineMean(self, scale, offset)
+
+
+class SphereSDF(Mean):
+    """Signed distance to a sphere: ``mu(x) = |x - c| - r``; Lambda_mu = 1."""
+
+    def __init__(self, center, radius):
+        self.center = validation.vector3("center", center)
+        self.radius = validation.positive_scalar("radius", radius)
+        self.lipschitz = 1.0
+
+    def value(self, x):
+        return np.linalg.norm(x - self.center, axis=-1) - self.radius
+
+    def gradient(self, x):
+        d = x - self.center
+        n = np.linalg.norm(d, axis=-1, keepdims=True)
+        out = np.zeros_like(d)
+        np.divide(d, n, out=out, where=n > 0)
+        out[(n[..., 0] == 0)] = (1.0, 0.0, 0.0)
+        return out
+
+    def band_box(self, width):
+        e = self.radius + width
+        return self.center - e, self.center + e
+
+
+class PlaneSDF(Mean):
+    """Signed distance to the plane ``dot(n, x) = offset`` (n normalised).
+
+    Positive on the side the normal points to; Lambda_mu = 1.
+    """
+
+    def __init__(self, normal, offset=0.0):
+        n = validation.vector3("normal", normal)
+        length = np.linalg.norm(n)
+        if length == 0.0:
+            raise ValueError("normal must not be the zero vector")
+        self.normal = n / length
+        self.offset = validation.finite_scalar("offset", offset) / length
+        self.lipschitz = 1.0
+
+    def value(self, x):
+        return x @ self.normal - self.offset
+
+    def gradient(self, x):
+        return np.broadcast_to(self.normal, np.shape(x)).copy()
+
+
+class BoxSDF(Mean):
+    """Exact signed distance to an axis-aligned box; Lambda_mu = 1.
+
+    With ``q = |x - c| - h``: ``mu = |max(q, 0)| + min(max_i q_i, 0)``.
+    """
+
+    def __init__(self, center, half_extents):
+        self.center = validation.vector3("center", center)
+        h = validation.vector3("half_extents", half_extents)
+        if np.any(h <= 0):
+            raise ValueError(f"half_extents must be positive, got {h.tolist()}")
+        self.half_extents = h
+        self.lipschitz = 1.0
+
+    def value(self, x):
+        q = np.abs(x - self.center) - self.half_extents
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+        inside = np.minimum(q.max(axis=-1), 0.0)
+        return outside + inside
+
+    def gradient(self, x):
+        p = x - self.center
+        s = np.where(p < 0, -1.0, 1.0)
+        q = np.abs(p) - self.half_extents
+        qpos = np.maximum(q, 0.0)
+        norm = np.linalg.norm(qpos, axis=-1, keepdims=True)
+        g_out = np.zeros_like(q)
+        np.divide(qpos, norm, out=g_out, where=norm > 0)
+        g_in = np.zeros_like(q)
+        g_in[np.arange(q.shape[0]), np.argmax(q, axis=-1)] = 1.0
+        g = np.where(norm > 0, g_out, g_in)
+        return g * s
+
+    def band_box(self, width):
+        e = self.half_extents + width
+        return self.center - e, self.center + e
+
+
+class AffineMean(Mean):
+    """``mu(x) = a * inner(x) + b``; Lambda_mu = |a| * inner.lipschitz.
+
+    ``a > 0`` keeps the inside negative; ``b > 0`` shrinks the surface.
+    """
+
+    def __init__(self, inner, scale=1.0, offset=0.0):
+        if not isinstance(inner, Mean):
+            raise ValueError("inner must be a Mean")
+        self.inner = inner
+        self.scale = validation.positive_scalar("scale", scale)
+        self.offset = validation.finite_scalar("offset", offset)
+        self.lipschitz = self.scale * inner.lipschitz
+
+    def value(self, x):
+        return self.scale * self.inner.value(x) + self.offset
+
+    def gradient(self, x):
+        return self.scale * self.inner.gradient(x)
+
+    def band_box(self, width):
+        return self.inner.band_box((width + abs(self.offset)) / self.scale)

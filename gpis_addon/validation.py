@@ -1,0 +1,94 @@
+"""Argument checks shared by the public API.
+
+Every check raises ``ValueError`` whose message starts with the argument's
+name, so a script or an operator can tell the user exactly what is wrong.
+"""
+
+import numpy as np
+
+
+def positive_scalar(name, value):
+    """Return ``value`` as a float, requiring it to be finite and > 0."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+    if not np.isfinite(v) or v <= 0.0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return v
+
+
+def finite_scalar(name, value):
+    """Return ``value`` as a float, requiring it to be finite."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+def open_unit_interval(name, value):
+    """Return ``value`` as a float in the open interval (0, 1)."""
+    v = finite_scalar(name, value)
+    if not 0.0 < v < 1.0:
+        raise ValueError(f"{name} must lie strictly between 0 and 1, got {value!r}")
+    return v
+
+
+def positive_int(name, value, minimum=1):
+    """Return ``value`` as an int >= ``minimum``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def vector3(name, value):
+    """Return ``value`` as a finite float64 array of shape (3,)."""
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must have 3 components, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {a.tolist()}")
+    return a
+
+
+def points3(name, value):
+    """Return ``value`` as a finite float64 array of shape (P, 3)."""
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite")
+    return a
+
+
+def unit_directions(name, value):
+    """Return directions of shape (R, 3) normalised to unit length.
+
+    Zero-length or non-finite directions are refused: a ray needs a direction.
+    """
+    d = points3(name, value)
+    length = np.linalg.norm(d, axis=1)
+    bad = ~(length > 1e-300)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name} has zero length at ray {i}")
+    return d / length[:, None]
+
+
+def ray_interval(name, value, n_rays, default):
+    """Broadcast ``value`` (scalar or (R,)) to a float64 array of shape (R,)."""
+    if value is None:
+        value = default
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim == 0:
+        a = np.full(n_rays, float(a))
+    if a.shape != (n_rays,):
+        raise ValueError(f"{name} must be a scalar or have shape ({n_rays},), got {a.shape}")
+    if np.any(np.isnan(a)):
+        raise ValueError(f"{name} must not contain NaN")
+    return a
