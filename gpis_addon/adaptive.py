@@ -1,0 +1,172 @@
+"""Adaptive ray marching of a GPIS (method note sections 4-5).
+
+Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.bounds``):
+
+1. **Mean pre-march (culling).** While ``|mu(t)| - Q_eta sigma`` allows a
+   long-range step of at least the floor, step ``D = (|mu| - Q_eta sigma) /
+   Lambda_mu`` without drawing any GP sample: on that stretch ``f`` keeps the
+   sign of ``mu`` with probability >= 1 - eta (long-range bound). A ray that
+   reaches ``t_max`` this way is culled: a miss with zero samples.
+2. **Sampled march.** Draw ``f(t_i)`` with the online sampler, conditioned on
+   everything drawn on the ray, and step by ``max(D_long, D_local, floor)``
+   clipped to ``t_max``. The floor ``floor_fraction * l_d`` (``l_d`` the
+   lengthscale along the ray) stops the march from stalling where ``f``
+   approaches zero without crossing; inside a floor step two crossings can be
+   missed — the floor's error, measured in the tests against a dense
+   reference at the same spacing.
+3. **Refinement.** On a sign change between ``t_i`` and ``t_{i+1}``,
+   bisect with further conditioned samples until the bracket is shorter than
+   ``refine_fraction * l_d``, then interpolate linearly inside it.
+
+All rays of a batch advance together; finished rays are dropped from the
+working set every iteration. ``max_samples`` caps the GP samples of a ray:
+a ray that reaches it stops as a miss and is counted in ``truncated``.
+"""
+
+import numpy as np
+
+from . import bounds
+from .sampler import OnlineSampler
+
+
+class RayState:
+    """Per-ray outputs of a march over one batch of rays."""
+
+    def __init__(self, n):
+        self.t = np.full(n, np.inf)
+        self.n_samples = np.zeros(n, dtype=np.int64)
+        self.culled = np.zeros(n, dtype=bool)
+        self.truncated = np.zeros(n, dtype=bool)
+        self.pruned = np.zeros(n, dtype=bool)
+        self.slope = np.zeros(n)
+        self.side = np.zeros(n)
+        self.determined = 0
+
+
+def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_iterations=512):
+    """Advance ``t`` along the mean alone while the long-range bound allows steps >= floor.
+
+    ``band`` is ``Q_eta sigma`` per ray. Returns the new ``t`` and the mask of
+    rays that stay outside the band up to ``t_max`` (culled).
+    """
+    t = t.copy()
+    active = np.flatnonzero(t < t_max)
+    culled = np.zeros(t.shape, dtype=bool)
+    for _ in range(max_iterations):
+        if active.size == 0:
+            break
+        x = origins[active] + t[active, None] * directions[active]
+        step = (np.abs(mean.value(x)) - band[active]) / lipschitz
+        moving = step >= floor[active]
+        if not np.any(moving):
+            break
+        stepped = active[moving]
+        t[stepped] += step[moving]
+        past = t[stepped] >= t_max[stepped]
+        culled[stepped[past]] = True
+        keep = np.ones(active.size, dtype=bool)
+        keep[np.flatnonzero(moving)[past]] = False
+        keep &= moving
+        active = active[keep]
+    return t, culled
+
+
+def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
+                   floor_fraction=1.0 / 50.0, refine_fraction=1e-3, max_samples=100000,
+                   max_points=96, keep_state=None):
+    """March one batch of rays adaptively. Returns a ``RayState``.
+
+    ``keep_state(indices, sampler, rows)`` is called just before finished
+    hitting rays leave the working set, so that callers (normals) can read
+    their conditioning set.
+    """
+    kernel, mean = field.kernel, field.mean
+    n = origins.shape[0]
+    out = RayState(n)
+    lip = float(mean.lipschitz)
+    a = kernel.direction_scale(directions)
+    sqrt_a = np.sqrt(a)
+    sigma = kernel.sigma
+    sqrt_m = np.sqrt(kernel.derivative_bound(directions))
+    q = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip)
+    ceta = bounds.c_eta(eta)
+    band = q * sigma
+    floor = floor_fraction / sqrt_a
+    tol = refine_fraction / sqrt_a
+
+    t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
+    out.culled = culled | ~(t_min < t_max)
+    idx = np.flatnonzero(~out.culled)
+    if idx.size == 0:
+        return out
+
+    o, d = origins[idx], directions[idx]
+    sampler = OnlineSampler(kernel.phi, kernel.variance, sqrt_a[idx], n_max=n_max, max_points=max_points)
+    tmax = t_max[idx]
+    fl, tl, bd, sm = floor[idx], tol[idx], band[idx], sqrt_m[idx]
+    t_cur = t_start[idx]
+    mu_cur = mean.value(o + t_cur[:, None] * d)
+    f_cur = sampler.draw(t_cur, mu_cur, rng.standard_normal(idx.size))
+    count = np.ones(idx.size, dtype=np.int64)
+    refining = np.zeros(idx.size, dtype=bool)
+    lo_t, lo_f = t_cur.copy(), f_cur.copy()
+    hi_t, hi_f = t_cur.copy(), f_cur.copy()
+
+    while idx.size:
+        step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)
+        t_march = np.minimum(t_cur + np.maximum(step, fl), tmax)
+        t_next = np.where(refining, 0.5 * (lo_t + hi_t), t_march)
+        mu_next = mean.value(o + t_next[:, None] * d)
+        f_next = sampler.draw(t_next, mu_next, rng.standard_normal(idx.size))
+        count += 1
+
+        crossed = ~refining & (np.signbit(f_next) != np.signbit(f_cur))
+        hi_t = np.where(crossed, t_next, hi_t)
+        hi_f = np.where(crossed, f_next, hi_f)
+        lo_t = np.where(crossed, t_cur, lo_t)
+        lo_f = np.where(crossed, f_cur, lo_f)
+
+        same_as_lo = np.signbit(f_next) == np.signbit(lo_f)
+        move_lo = refining & same_as_lo
+        move_hi = refining & ~same_as_lo
+        lo_t = np.where(move_lo, t_next, lo_t)
+        lo_f = np.where(move_lo, f_next, lo_f)
+        hi_t = np.where(move_hi, t_next, hi_t)
+        hi_f = np.where(move_hi, f_next, hi_f)
+        refining |= crossed
+
+        advanced = ~refining
+        t_cur = np.where(advanced, t_next, t_cur)
+        f_cur = np.where(advanced, f_next, f_cur)
+        mu_cur = np.where(advanced, mu_next, mu_cur)
+
+        hit = refining & (hi_t - lo_t <= tl)
+        missed = advanced & (t_cur >= tmax)
+        capped = ~hit & ~missed & (count >= max_samples)
+        done = hit | missed | capped
+        if not np.any(done):
+            continue
+        rows = np.flatnonzero(done)
+        hit_rows = np.flatnonzero(hit)
+        if hit_rows.size:
+            frac = lo_f[hit_rows] / (lo_f[hit_rows] - hi_f[hit_rows])
+            g = idx[hit_rows]
+            out.t[g] = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
+            out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
+            out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
+            if keep_state is not None:
+                keep_state(g, sampler, hit_rows, out.t[g])
+        out.n_samples[idx[rows]] = count[rows]
+        out.truncated[idx[capped]] = True
+        out.pruned[idx[rows]] = sampler.pruned[rows]
+
+        keep = ~done
+        idx = idx[keep]
+        sampler.keep(keep)
+        o, d, tmax = o[keep], d[keep], tmax[keep]
+        fl, tl, bd, sm = fl[keep], tl[keep], bd[keep], sm[keep]
+        t_cur, f_cur, mu_cur = t_cur[keep], f_cur[keep], mu_cur[keep]
+        count, refining = count[keep], refining[keep]
+        lo_t, lo_f, hi_t, hi_f = lo_t[keep], lo_f[keep], hi_t[keep], hi_f[keep]
+    out.determined = sampler.determined
+    return out

@@ -1,0 +1,202 @@
+"""Public ray-marching entry point: ``march(field, origins, directions, ...)``.
+
+Each ray meets its own independent realization of the GPIS; the result is
+the first crossing of ``f = 0`` along ``o + t d`` for ``t_min <= t <= t_max``.
+``method="adaptive"`` is the bound-driven marcher with the online sampler,
+``method="uniform"`` the uniform-grid baseline; both see the same culling
+band, so they can be compared ray for ray.
+"""
+
+import time
+
+import numpy as np
+
+from . import validation
+from .adaptive import march_adaptive
+from .field import GPIS
+from .normals import conditional_gradient_sample, consistent_normals
+from .uniform import march_uniform
+
+METHODS = ("adaptive", "uniform")
+
+
+class MarchResult:
+    """Per-ray arrays and totals of one ``march`` call.
+
+    Per ray: ``t`` (hit distance, ``inf`` on a miss), ``hit``, ``position``
+    (NaN-free: zero on a miss), ``normal`` (unit, zero on a miss or when
+    normals were not asked for), ``n_samples`` (GP samples drawn),
+    ``culled`` (no sample needed), ``inconsistent`` (normal fixed, see
+    ``gpis_addon.normals``), ``truncated`` (stopped by ``max_samples``),
+    ``pruned`` (conditioning set capped).
+    """
+
+    def __init__(self, n_rays, method):
+        self.method = method
+        self.t = np.full(n_rays, np.inf)
+        self.position = np.zeros((n_rays, 3))
+        self.normal = np.zeros((n_rays, 3))
+        self.n_samples = np.zeros(n_rays, dtype=np.int64)
+        self.culled = np.zeros(n_rays, dtype=bool)
+        self.inconsistent = np.zeros(n_rays, dtype=bool)
+        self.truncated = np.zeros(n_rays, dtype=bool)
+        self.pruned = np.zeros(n_rays, dtype=bool)
+        self.determined = 0
+        self.wall_time = 0.0
+
+    @property
+    def hit(self):
+        return np.isfinite(self.t)
+
+    @property
+    def n_rays(self):
+        return self.t.shape[0]
+
+    @property
+    def n_hits(self):
+        return int(np.count_nonzero(self.hit))
+
+    @property
+    def total_samples(self):
+        return int(self.n_samples.sum())
+
+    @property
+    def n_culled(self):
+        return int(np.count_nonzero(self.culled))
+
+    @property
+    def n_inconsistent(self):
+        return int(np.count_nonzero(self.inconsistent))
+
+    @property
+    def n_truncated(self):
+        return int(np.count_nonzero(self.truncated))
+
+    @property
+    def n_pruned(self):
+        return int(np.count_nonzero(self.pruned))
+
+    def summary(self):
+        return {
+            "method": self.method,
+            "rays": self.n_rays,
+            "hits": self.n_hits,
+            "culled": self.n_culled,
+            "samples": self.total_samples,
+            "samples_per_ray": self.total_samples / max(self.n_rays, 1),
+            "inconsistent_normals": self.n_inconsistent,
+            "truncated": self.n_truncated,
+            "pruned": self.n_pruned,
+            "determined": self.determined,
+            "wall_time": self.wall_time,
+        }
+
+
+def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_steps, n_max):
+    if not isinstance(field, GPIS):
+        raise ValueError(f"field must be a GPIS, got {type(field).__name__}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    o = validation.points3("origins", origins)
+    d = validation.unit_directions("directions", directions)
+    if o.shape != d.shape:
+        raise ValueError(f"origins and directions must have the same shape, got {o.shape} and {d.shape}")
+    n = o.shape[0]
+    tmin = validation.ray_interval("t_min", t_min, n, 0.0)
+    tmax = validation.ray_interval("t_max", t_max, n, np.inf)
+    if np.any(~np.isfinite(tmin)):
+        raise ValueError("t_min must be finite")
+    eta = validation.open_unit_interval("eta", eta)
+    n_steps = validation.positive_int("n_steps", n_steps, minimum=2)
+    if n_max is not None:
+        n_max = validation.positive_int("n_max", n_max, minimum=2)
+    if method == "adaptive" and not np.isfinite(field.kernel.curvature):
+        raise ValueError(
+            f"kernel {field.kernel.name} has non-differentiable paths (M = infinity): "
+            "the adaptive bounds do not apply; use method='uniform'")
+    return o, d, tmin, tmax, eta, n_steps, n_max
+
+
+def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
+          n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=1.0 / 50.0,
+          refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
+          batch_size=8192):
+    """Find the first zero crossing of an independent GPIS realization per ray.
+
+    Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
+    (directions are normalised; zero length is refused); ``t_min``/``t_max``
+    scalars or (R,); ``method`` "adaptive" or "uniform"; ``eta`` the failure
+    probability of each step bound (0 < eta < 1; for "uniform" it sets the
+    culling band only); ``n_steps`` the baseline's points per segment;
+    ``n_max`` prunes the conditioning set (approximate, seed section 2);
+    ``seed`` makes the result deterministic; ``normals=False`` skips all
+    gradient work; ``floor_fraction`` and ``refine_fraction`` are the step
+    floor and the refinement tolerance as fractions of the lengthscale along
+    the ray; ``max_samples`` caps the samples of one ray; ``max_points``
+    caps the exact conditioning set when ``n_max`` is None (rays past it are
+    pruned and counted); rays are processed ``batch_size`` at a time.
+    """
+    o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
+        field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
+    batch_size = validation.positive_int("batch_size", batch_size)
+    if method == "uniform":
+        batch_size = min(batch_size, max(16, 2**27 // (8 * (n_steps + 1) ** 2)))
+    start = time.perf_counter()
+    result = MarchResult(o.shape[0], method)
+    for b, lo in enumerate(range(0, o.shape[0], batch_size)):
+        sl = slice(lo, min(lo + batch_size, o.shape[0]))
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), b]))
+        if method == "adaptive":
+            _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, normals,
+                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl)
+        else:
+            _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, normals,
+                                 segment_length, result, sl)
+    result.wall_time = time.perf_counter() - start
+    return result
+
+
+def _finish_hits(field, o, d, state_t, slope, gp_gradient, want_normals, result, sl):
+    hit = np.isfinite(state_t)
+    result.t[sl] = state_t
+    pos = np.zeros_like(o)
+    pos[hit] = o[hit] + state_t[hit, None] * d[hit]
+    result.position[sl] = pos
+    if want_normals and np.any(hit):
+        grad_mu = field.mean.gradient(pos[hit])
+        nrm, bad = consistent_normals(grad_mu, gp_gradient[hit], d[hit], slope[hit])
+        normal = np.zeros_like(o)
+        normal[hit] = nrm
+        result.normal[sl] = normal
+        inconsistent = np.zeros(o.shape[0], dtype=bool)
+        inconsistent[hit] = bad
+        result.inconsistent[sl] = inconsistent
+
+
+def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
+                          refine_fraction, max_samples, max_points, result, sl):
+    gp_gradient = np.zeros_like(o)
+    keep_state = None
+    if want_normals:
+        def keep_state(indices, sampler, rows, t_hit):
+            gp_gradient[indices] = conditional_gradient_sample(
+                field.kernel, d[indices], t_hit, sampler.t[rows], sampler.jinv[rows],
+                sampler.w[rows], sampler.n[rows], rng.standard_normal((rows.size, 3)))
+    state = march_adaptive(field, o, d, tmin, tmax, eta, rng, n_max=n_max,
+                           floor_fraction=floor_fraction, refine_fraction=refine_fraction,
+                           max_samples=max_samples, max_points=max_points, keep_state=keep_state)
+    result.n_samples[sl] = state.n_samples
+    result.culled[sl] = state.culled
+    result.truncated[sl] = state.truncated
+    result.pruned[sl] = state.pruned
+    result.determined += state.determined
+    _finish_hits(field, o, d, state.t, state.slope, gp_gradient, want_normals, result, sl)
+
+
+def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
+                         result, sl):
+    out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng,
+                        segment_length=segment_length, normals=want_normals)
+    result.n_samples[sl] = out["n_samples"]
+    result.culled[sl] = out["culled"]
+    _finish_hits(field, o, d, out["t"], out["slope"], out["normal_gp"], want_normals, result, sl)

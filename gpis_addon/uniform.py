@@ -1,0 +1,137 @@
+"""Uniform-grid baseline of the earlier GPIS renderers (method note section 2).
+
+Per ray, the part of ``[t_min, t_max]`` inside the box that holds the band
+``|mu| <= Q_eta sigma`` is cut into segments (one by default, or of length
+``segment_length``). Each segment gets ``N`` points ``t_k = s + (k + u) h``
+(``h`` = segment length / N, one offset ``u ~ U(0, 1)`` per ray), drawn
+jointly from ``N(mu, K)`` with a dense Cholesky factor (O(N^3)), conditioned
+on the last value of the previous segment. The hit is the first sign change,
+refined by one secant step. Culling uses the same band as ``adaptive`` so
+that both marchers are compared on the same rays.
+
+The dense factor is taken of ``K + tau sigma^2 I`` (``tau = 1e-10``): a
+nugget that adds independent noise of standard deviation ``1e-5 sigma`` to
+each value, without which fine grids are numerically singular. Should the
+factorisation still fail, the batch falls back to a symmetric eigen-
+decomposition with negative eigenvalues clipped to zero.
+"""
+
+import numpy as np
+
+from . import bounds
+from .normals import conditional_gradient_sample
+
+
+def ray_box_interval(origins, directions, lo, hi):
+    """Entry and exit distances of rays through the box ``[lo, hi]`` (slab method)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / directions
+        t1 = (lo - origins) * inv
+        t2 = (hi - origins) * inv
+    tn = np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2))
+    tf = np.where(np.isnan(t1), np.inf, np.maximum(t1, t2))
+    parallel = directions == 0.0
+    inside = (origins >= lo) & (origins <= hi)
+    tn = np.where(parallel, np.where(inside, -np.inf, np.inf), tn)
+    tf = np.where(parallel, np.where(inside, np.inf, -np.inf), tf)
+    return tn.max(axis=1), tf.min(axis=1)
+
+
+def joint_factor(cov, tau, variance):
+    """Lower factor ``F`` with ``F F^T = cov + tau variance I`` (batched)."""
+    n = cov.shape[-1]
+    jittered = cov + (tau * variance) * np.eye(n)
+    try:
+        return np.linalg.cholesky(jittered)
+    except np.linalg.LinAlgError:
+        vals, vecs = np.linalg.eigh(jittered)
+        return vecs * np.sqrt(np.maximum(vals, 0.0))[..., None, :]
+
+
+def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
+                  segment_length=None, normals=True, tau=1e-10):
+    """March one batch of rays on uniform grids. Returns a dict of per-ray arrays."""
+    kernel, mean = field.kernel, field.mean
+    n_rays = origins.shape[0]
+    sigma = kernel.sigma
+    sqrt_m = np.sqrt(kernel.derivative_bound(directions))
+    band = bounds.q_eta(eta, bounds.C1 * sqrt_m / mean.lipschitz) * sigma
+    t0, t1 = t_min.copy(), t_max.copy()
+    box = mean.band_box(float(np.max(band)))
+    if box is not None:
+        enter, leave = ray_box_interval(origins, directions, box[0], box[1])
+        t0 = np.maximum(t0, enter)
+        t1 = np.minimum(t1, leave)
+    culled = ~(t0 < t1)
+    if np.any(~culled & ~np.isfinite(t1)):
+        raise ValueError("t_max must be finite for method='uniform' when the mean's band is unbounded")
+
+    out = {
+        "t": np.full(n_rays, np.inf),
+        "n_samples": np.zeros(n_rays, dtype=np.int64),
+        "culled": culled,
+        "normal_gp": np.zeros((n_rays, 3)),
+        "slope": np.zeros(n_rays),
+        "side": np.zeros(n_rays),
+    }
+    live = np.flatnonzero(~culled)
+    if live.size == 0:
+        return out
+    span = t1[live] - t0[live]
+    seg_len = span if segment_length is None else np.minimum(span, float(segment_length))
+    n_segments = np.ceil(span / seg_len - 1e-12).astype(np.int64)
+    offset = rng.uniform(size=live.size)
+    a = kernel.direction_scale(directions[live])
+    sqrt_a = np.sqrt(a)
+
+    prev_t = np.zeros(live.size)
+    prev_res = np.zeros(live.size)
+    has_prev = False
+    pending = np.ones(live.size, dtype=bool)
+    for seg in range(int(n_segments.max())):
+        rows = np.flatnonzero(pending & (seg < n_segments))
+        if rows.size == 0:
+            break
+        g = live[rows]
+        h = seg_len[rows] / n_steps
+        start = t0[g] + seg * seg_len[rows]
+        ts = start[:, None] + (np.arange(n_steps)[None, :] + offset[rows, None]) * h[:, None]
+        ts = np.minimum(ts, t1[g][:, None])
+        if has_prev:
+            ts = np.concatenate([prev_t[rows, None], ts], axis=1)
+        lag = np.abs(ts[:, :, None] - ts[:, None, :]) * sqrt_a[rows, None, None]
+        factor = joint_factor(kernel.variance * kernel.phi(lag), tau, kernel.variance)
+        x = origins[g, None, :] + ts[..., None] * directions[g, None, :]
+        mu = mean.value(x.reshape(-1, 3)).reshape(ts.shape)
+        z = rng.standard_normal(ts.shape)
+        if has_prev:
+            z[:, 0] = prev_res[rows] / factor[:, 0, 0]
+        f = mu + np.einsum("rij,rj->ri", factor, z)
+        out["n_samples"][g] += n_steps
+
+        sign = np.signbit(f)
+        change = sign[:, 1:] != sign[:, :-1]
+        any_change = change.any(axis=1)
+        k = np.argmax(change, axis=1)
+        hit_rows = np.flatnonzero(any_change)
+        if hit_rows.size:
+            kk = k[hit_rows]
+            ta, tb = ts[hit_rows, kk], ts[hit_rows, kk + 1]
+            fa, fb = f[hit_rows, kk], f[hit_rows, kk + 1]
+            t_hit = ta + fa / (fa - fb) * (tb - ta)
+            gg = g[hit_rows]
+            out["t"][gg] = t_hit
+            out["slope"][gg] = (fb - fa) / (tb - ta)
+            out["side"][gg] = np.where(fa > 0, 1.0, -1.0)
+            if normals:
+                fac = factor[hit_rows]
+                jinv = np.linalg.inv(fac)
+                count = np.full(hit_rows.size, ts.shape[1])
+                out["normal_gp"][gg] = conditional_gradient_sample(
+                    kernel, directions[gg], t_hit, ts[hit_rows], jinv, z[hit_rows], count,
+                    rng.standard_normal((hit_rows.size, 3)))
+        pending[rows[any_change]] = False
+        prev_t[rows] = ts[:, -1]
+        prev_res[rows] = f[:, -1] - mu[:, -1]
+        has_prev = True
+    return out
