@@ -11,6 +11,7 @@ Blender's environment before anything imports ``bpy``.
 def _modules():
     """The operator modules, in registration order (one import line each)."""
     from . import properties
+    from . import render_operator
     from . import panels
     return list(locals().values())
 

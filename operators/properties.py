@@ -172,7 +172,7 @@ class GPISRenderSettings(bpy.types.PropertyGroup):
     sdf_resolution: IntProperty(
         name="SDF Resolution",
         description="Grid resolution of the mesh signed distance along the longest axis",
-        default=128, min=8, soft_min=32, soft_max=256, max=1024,
+        default=128, min=24, soft_min=32, soft_max=256, max=1024,  # 24: mesh_sdf.MIN_RESOLUTION
     )
 
     def enabled_passes(self):

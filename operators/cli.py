@@ -1,0 +1,186 @@
+"""Render the GPIS passes of a .blend file from the command line.
+
+Run from the repository root with the virtual environment's Python::
+
+    .venv/bin/python -m operators.cli render scene.blend --out frame.exr [--samples 64] ...
+
+Blender (the ``bpy`` module) starts with a private, temporary user folder;
+the extension is enabled from this source tree through a local extension
+repository, the file is opened, the options given override the scene's GPIS
+render settings, and ``bpy.ops.gpis.render_passes`` renders and writes the
+multilayer OpenEXR file.  One line is printed: size, samples, time, output.
+The exit status is 1 when the operator reports an error.
+"""
+
+import argparse
+import contextlib
+import importlib
+import os
+import shutil
+import sys
+import time
+
+from . import source_extension
+
+PASS_NAMES = ("Alpha", "Depth", "Normal", "Position", "Samples")
+
+
+def int_at_least(minimum):
+    def parse(text):
+        value = int(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
+        return value
+    return parse
+
+
+def _open_unit(text):
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1, got {text}")
+    return value
+
+
+def _passes(text):
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in PASS_NAMES]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"expected a comma-separated list of {', '.join(PASS_NAMES)}, got {text!r}")
+    return names
+
+
+def _resolution(text):
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    if width < 1 or height < 1:
+        raise argparse.ArgumentTypeError(f"expected positive sizes, got {text!r}")
+    return width, height
+
+
+def add_render_overrides(parser):
+    """Options overriding ``Scene.gpis_render`` and the render size."""
+    parser.add_argument("--samples", type=int_at_least(1), help="samples per pixel")
+    parser.add_argument("--method", choices=("adaptive", "uniform"), help="marching method")
+    parser.add_argument("--eta", type=_open_unit, help="adaptive step failure probability, in (0, 1)")
+    parser.add_argument("--n-steps", type=int_at_least(2), help="uniform: points per segment")
+    parser.add_argument("--n-max", type=int_at_least(0),
+                        help="cap of the conditioning set (0 = off)")
+    parser.add_argument("--seed", type=int_at_least(0), help="random seed")
+    parser.add_argument("--passes", type=_passes,
+                        help=f"comma-separated passes among {', '.join(PASS_NAMES)}")
+    parser.add_argument("--resolution", type=_resolution, help="render size, WIDTHxHEIGHT")
+    parser.add_argument("--percentage", type=int_at_least(1), help="resolution percentage")
+    parser.add_argument("--sdf-resolution", type=int_at_least(24),
+                        help="mesh signed distance grid resolution")
+
+
+def apply_render_overrides(scene, args):
+    settings = scene.gpis_render
+    for option, prop in (("samples", "samples"), ("eta", "eta"), ("n_steps", "n_steps"),
+                         ("n_max", "n_max"), ("seed", "seed"),
+                         ("sdf_resolution", "sdf_resolution")):
+        value = getattr(args, option)
+        if value is not None:
+            setattr(settings, prop, value)
+    if args.method is not None:
+        settings.method = args.method.upper()
+    if args.passes is not None:
+        for name, prop in extension_module("operators.properties").PASS_PROPERTIES:
+            setattr(settings, prop, name in args.passes)
+    if args.resolution is not None:
+        scene.render.resolution_x, scene.render.resolution_y = args.resolution
+    if args.percentage is not None:
+        scene.render.resolution_percentage = args.percentage
+
+
+@contextlib.contextmanager
+def blender_log_silenced(enabled=True):
+    """Send standard output (Blender's log lines and reports) to the null device."""
+    if not enabled:
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def start_blender():
+    """Import ``bpy`` with private user resources and enable the extension from source.
+
+    Returns ``(bpy, user_resources_folder)``; remove the folder when done.
+    """
+    user_resources = source_extension.use_private_user_resources()
+    import bpy
+
+    source_extension.enable_from_source()
+    return bpy, user_resources
+
+
+def extension_module(name):
+    """A submodule of the enabled extension, e.g. ``extension_module("gpis_addon.exr")``."""
+    return importlib.import_module(f"{source_extension.MODULE_NAME}.{name}")
+
+
+def render(args):
+    blend = os.path.abspath(args.blend)
+    if not os.path.isfile(blend):
+        print(f"error: {args.blend}: no such file", file=sys.stderr)
+        return 1
+    out = os.path.abspath(args.out)
+    bpy, user_resources = start_blender()
+    try:
+        with blender_log_silenced(not args.verbose):
+            bpy.ops.wm.open_mainfile(filepath=blend)
+        scene = bpy.context.scene
+        apply_render_overrides(scene, args)
+        scene.gpis_render.output_path = out
+        start = time.perf_counter()
+        try:
+            with blender_log_silenced(not args.verbose):
+                bpy.ops.gpis.render_passes()
+        except RuntimeError as exc:
+            print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
+            return 1
+        elapsed = time.perf_counter() - start
+        attributes = extension_module("gpis_addon.exr").read_exr_attributes(out)
+        settings = scene.gpis_render
+        width = scene.render.resolution_x * scene.render.resolution_percentage // 100
+        height = scene.render.resolution_y * scene.render.resolution_percentage // 100
+        print(f"{args.blend}: {width}x{height}, {attributes['gpis/samples']} samples per pixel, "
+              f"{settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
+        return 0
+    finally:
+        shutil.rmtree(user_resources, ignore_errors=True)
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="python -m operators.cli",
+                                     description="Render GPIS passes with the bpy module.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    render_parser = commands.add_parser("render", help="render a .blend file's GPIS passes")
+    render_parser.add_argument("blend", help="the .blend file")
+    render_parser.add_argument("--out", required=True, help="the multilayer OpenEXR file to write")
+    render_parser.add_argument("--verbose", action="store_true",
+                               help="show Blender's own log lines and the operator's report")
+    add_render_overrides(render_parser)
+    return parser
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    return render(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""One GPIS render as plain values: read on the main thread, run anywhere.
+
+:func:`read_job` reads and checks everything in the scene (raising
+``SceneError`` before anything is created); :meth:`RenderJob.run` touches
+no Blender data, so the modal operator runs it in a worker thread.  The
+object's prior is ``f = a * sdf + b + g`` with ``sdf`` the signed distance of
+its world-space mesh on a grid (``MeshSDF``).
+"""
+
+import threading
+from dataclasses import dataclass, field
+
+from ..gpis_addon.field import GPIS
+from ..gpis_addon.means import AffineMean
+from ..gpis_addon.mesh_sdf import MIN_RESOLUTION, MeshSDF
+from ..gpis_addon.render import render_passes
+from .scene_reading import (
+    SceneError,
+    check_memory,
+    read_camera,
+    read_gpis_objects,
+    read_output_path,
+    read_render_options,
+)
+
+MAX_SDF_RESOLUTION = 1024
+
+
+@dataclass
+class RenderJob:
+    camera: object            # gpis_addon.camera.Camera
+    objects: list             # [scene_reading.GPISObject]
+    options: object           # scene_reading.RenderOptions
+    sdf_resolution: int
+    output_path: object       # absolute path or None
+    status: str = "waiting"
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def set_status(self, text):
+        with self._lock:
+            self.status = text
+
+    def get_status(self):
+        with self._lock:
+            return self.status
+
+    def build_fields(self):
+        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
+        fields = []
+        for k, obj in enumerate(self.objects):
+            self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
+            try:
+                sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution)
+            except ValueError as exc:
+                raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
+            fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
+        return fields
+
+    def run(self, progress=None):
+        """Build the fields and render; ``progress(fraction) -> False`` stops early."""
+        fields = self.build_fields()
+        self.set_status("marching")
+        try:
+            return render_passes(fields, self.camera, progress=progress,
+                                 **self.options.as_kwargs())
+        except ValueError as exc:  # the core names the offending argument
+            raise SceneError(f"GPIS render: {exc}") from None
+
+
+def read_job(context):
+    """Read the render of ``context.scene`` through its camera; SceneError on any problem."""
+    scene = context.scene
+    depsgraph = context.evaluated_depsgraph_get()
+    settings = scene.gpis_render
+    camera = read_camera(scene, depsgraph)
+    options = read_render_options(settings)
+    sdf_resolution = int(settings.sdf_resolution)
+    if not MIN_RESOLUTION <= sdf_resolution <= MAX_SDF_RESOLUTION:
+        raise SceneError(f"GPIS render settings: SDF Resolution must be between "
+                         f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
+    output_path = read_output_path(settings)
+    objects = read_gpis_objects(scene, context.view_layer, depsgraph)
+    check_memory(camera, options, sdf_resolution, len(objects))
+    return RenderJob(camera, objects, options, sdf_resolution, output_path)

@@ -1,0 +1,213 @@
+"""``gpis.render_passes``: render the GPIS passes of the scene camera.
+
+The scene is read and checked first (nothing is created on error).  From
+the UI the core runs in a worker thread while a modal timer shows progress;
+Esc stops it after the current batch and the samples finished so far are
+kept.  In background mode, and when called from a script, it runs
+synchronously in ``execute``.  Each pass is baked into a float image named
+``GPIS <Pass>`` (replaced on the next render) and all passes are written to
+one multilayer OpenEXR file.
+"""
+
+import os
+import threading
+import time
+
+import bpy
+import numpy as np
+
+from ..gpis_addon.exr import write_multilayer_exr
+from .render_job import read_job
+from .scene_reading import SceneError
+
+IMAGE_PREFIX = "GPIS "
+# Passes holding colour-like data; the others are data (Non-Color).
+COLOR_PASSES = frozenset({"Alpha"})
+TIMER_INTERVAL = 0.1
+
+
+def image_name(pass_name):
+    return IMAGE_PREFIX + pass_name
+
+
+def rgba_pixels(array):
+    """A (H, W, 1 or 3) pass as flat float32 RGBA (grey for one channel, alpha 1)."""
+    h, w, c = array.shape
+    rgba = np.ones((h, w, 4), dtype=np.float32)
+    rgba[..., :3] = array if c == 3 else array[..., :1]
+    return rgba.ravel()
+
+
+def bake_image(pass_name, array):
+    """Write a pass into the float image ``GPIS <pass>``, reusing it when possible."""
+    h, w, _ = array.shape
+    name = image_name(pass_name)
+    image = bpy.data.images.get(name)
+    if image is not None and (tuple(image.size) != (w, h) or not image.is_float
+                              or image.source != "GENERATED"):
+        bpy.data.images.remove(image)
+        image = None
+    if image is None:
+        image = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
+    image.colorspace_settings.is_data = pass_name not in COLOR_PASSES
+    image.pixels.foreach_set(rgba_pixels(array))
+    image.update()
+    return image
+
+
+def exr_attributes(job, result):
+    options = job.options
+    attributes = {
+        "gpis/method": options.method,
+        "gpis/samples": int(result.samples_done),
+        "gpis/seed": options.seed,
+        "gpis/objects": ", ".join(obj.name for obj in job.objects),
+    }
+    if options.method == "adaptive":
+        attributes["gpis/eta"] = options.eta
+    else:
+        attributes["gpis/n_steps"] = options.n_steps
+    if options.n_max is not None:
+        attributes["gpis/n_max"] = options.n_max
+    return attributes
+
+
+class _Worker:
+    """The render in a thread; it only touches the job's plain values."""
+
+    def __init__(self, job):
+        self.job = job
+        self.fraction = 0.0
+        self.cancel_requested = False
+        self.result = None
+        self.error = None
+        self.thread = threading.Thread(target=self._run, name="GPIS render", daemon=True)
+
+    def _progress(self, fraction):
+        self.fraction = float(fraction)
+        return not self.cancel_requested
+
+    def _run(self):
+        try:
+            self.result = self.job.run(progress=self._progress)
+        except Exception as exc:  # reported on the main thread
+            self.error = exc
+
+
+class GPIS_OT_render_passes(bpy.types.Operator):
+    """Render the GPIS passes through the scene camera into images and an OpenEXR file"""
+
+    bl_idname = "gpis.render_passes"
+    bl_label = "Render GPIS Passes"
+    bl_options = {"REGISTER"}
+
+    _running = False  # one render at a time
+
+    @classmethod
+    def poll(cls, context):
+        if cls._running:
+            cls.poll_message_set("A GPIS render is already running")
+            return False
+        return context.scene is not None
+
+    def _read(self, context):
+        try:
+            return read_job(context)
+        except SceneError as exc:
+            self.report({"ERROR"}, str(exc))
+            return None
+
+    def _finish(self, context, job, result, elapsed):
+        """Write the file, then bake the images; returns the operator's result."""
+        if job.output_path is not None:
+            try:
+                os.makedirs(os.path.dirname(job.output_path), exist_ok=True)
+                write_multilayer_exr(job.output_path, result.passes,
+                                     attributes=exr_attributes(job, result))
+            except (OSError, RuntimeError, ValueError) as exc:  # OpenEXR raises RuntimeError
+                self.report({"ERROR"}, f"Could not write '{job.output_path}': {exc}")
+                return {"CANCELLED"}
+        for pass_name in job.options.passes:
+            bake_image(pass_name, result.passes[pass_name])
+        size = f"{job.camera.width} x {job.camera.height}"
+        done = f"{result.samples_done}/{job.options.samples} samples"
+        where = f" -> {job.output_path}" if job.output_path else ""
+        stopped = " (stopped early)" if result.cancelled else ""
+        level = "WARNING" if result.cancelled else "INFO"
+        self.report({level}, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}")
+        return {"FINISHED"}
+
+    def execute(self, context):
+        job = self._read(context)
+        if job is None:
+            return {"CANCELLED"}
+        start = time.perf_counter()
+        try:
+            result = job.run()
+        except SceneError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return self._finish(context, job, result, time.perf_counter() - start)
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        job = self._read(context)
+        if job is None:
+            return {"CANCELLED"}
+        self._worker = _Worker(job)
+        self._start = time.perf_counter()
+        type(self)._running = True
+        wm = context.window_manager
+        wm.progress_begin(0.0, 1.0)
+        self._timer = wm.event_timer_add(TIMER_INTERVAL, window=context.window)
+        wm.modal_handler_add(self)
+        self._worker.thread.start()
+        self._show_status(context)
+        return {"RUNNING_MODAL"}
+
+    def _show_status(self, context):
+        worker = self._worker
+        percent = 100.0 * worker.fraction
+        action = "stopping" if worker.cancel_requested else "Esc to stop"
+        text = f"GPIS: {worker.job.get_status()} {percent:.0f}% ({action})"
+        context.window_manager.progress_update(worker.fraction)
+        if context.workspace is not None:
+            context.workspace.status_text_set(text)
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        type(self)._running = False
+
+    def modal(self, context, event):
+        worker = self._worker
+        if event.type == "ESC" and event.value == "PRESS":
+            worker.cancel_requested = True
+            self._show_status(context)
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        if worker.thread.is_alive():
+            self._show_status(context)
+            return {"PASS_THROUGH"}
+        self._cleanup(context)
+        if worker.error is not None:
+            if isinstance(worker.error, SceneError):
+                self.report({"ERROR"}, str(worker.error))
+            else:
+                self.report({"ERROR"}, f"GPIS render failed: {worker.error!r}")
+            return {"CANCELLED"}
+        return self._finish(context, worker.job, worker.result, time.perf_counter() - self._start)
+
+    def cancel(self, context):
+        """Blender ends the operator (file loaded, window closed): stop the worker."""
+        self._worker.cancel_requested = True
+        self._worker.thread.join()
+        self._cleanup(context)
+
+
+CLASSES = (GPIS_OT_render_passes,)

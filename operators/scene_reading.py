@@ -1,0 +1,242 @@
+"""Read a Blender scene into plain values for the GPIS core.
+
+Everything here runs on Blender's main thread and copies what the render
+needs (camera values, world-space triangle meshes, kernel parameters,
+render options) so that the render itself can run in a worker thread
+without touching Blender data.  Every problem raises :class:`SceneError`
+with a message naming the object or setting, before anything is created.
+"""
+
+import math
+import os
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from ..gpis_addon.camera import Camera
+from ..gpis_addon.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
+from ..gpis_addon.render import estimated_memory
+from .properties import PASS_PROPERTIES
+
+KERNELS = {
+    "SQUARED_EXPONENTIAL": SquaredExponential,
+    "MATERN32": Matern32,
+    "MATERN52": Matern52,
+    "RATIONAL_QUADRATIC": RationalQuadratic,
+}
+
+CAMERA_DATA_FIELDS = ("type", "lens", "sensor_width", "sensor_height", "sensor_fit",
+                      "ortho_scale", "shift_x", "shift_y", "clip_start", "clip_end")
+RENDER_FIELDS = ("resolution_x", "resolution_y", "resolution_percentage",
+                 "pixel_aspect_x", "pixel_aspect_y")
+
+# Refuse renders whose buffers alone would need more memory than this.
+MEMORY_LIMIT_BYTES = 4 * 2**30
+# Bytes per pixel of each baked image (float32 RGBA).
+BYTES_PER_IMAGE_PIXEL = 16
+# Bytes per SDF grid node: float64 distance (and a float64 copy while built).
+BYTES_PER_SDF_NODE = 16
+
+
+class SceneError(ValueError):
+    """A problem in the scene or settings, worded for the user."""
+
+
+@dataclass(frozen=True)
+class GPISObject:
+    """One GPIS object as plain values: world-space mesh, kernel, affine mean."""
+
+    name: str
+    vertices: np.ndarray     # (V, 3) float64, world space
+    triangles: np.ndarray    # (T, 3) int64 vertex indices
+    kernel: object           # a gpis_addon.kernels.Kernel
+    mean_scale: float
+    mean_offset: float
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Keyword arguments of ``render_passes`` taken from ``Scene.gpis_render``."""
+
+    samples: int
+    passes: tuple
+    method: str
+    eta: float
+    n_steps: int
+    n_max: object            # int or None
+    seed: int
+
+    def as_kwargs(self):
+        return dict(samples=self.samples, passes=self.passes, method=self.method, eta=self.eta,
+                    n_steps=self.n_steps, n_max=self.n_max, seed=self.seed)
+
+
+def _positive(owner, label, value):
+    value = float(value)
+    if not (math.isfinite(value) and value > 0.0):
+        raise SceneError(f"{owner}: {label} must be a positive number, got {value!r}")
+    return value
+
+
+def _finite(owner, label, value):
+    value = float(value)
+    if not math.isfinite(value):
+        raise SceneError(f"{owner}: {label} must be a finite number, got {value!r}")
+    return value
+
+
+def read_camera(scene, depsgraph):
+    """The scene camera and render size as a :class:`Camera`."""
+    if scene.camera is None:
+        raise SceneError(f"Scene '{scene.name}' has no active camera")
+    if scene.camera.type != "CAMERA":
+        raise SceneError(f"The active camera '{scene.camera.name}' is not a camera object")
+    cam = scene.camera.evaluated_get(depsgraph)
+    if cam.data.type not in ("PERSP", "ORTHO"):
+        raise SceneError(f"Camera '{scene.camera.name}': panoramic cameras are not supported "
+                         "(use Perspective or Orthographic)")
+    values = {name: getattr(cam.data, name) for name in CAMERA_DATA_FIELDS}
+    values.update({name: getattr(scene.render, name) for name in RENDER_FIELDS})
+    try:
+        return Camera(matrix_world=np.array(cam.matrix_world), **values)
+    except ValueError as exc:
+        raise SceneError(f"Camera '{scene.camera.name}': {exc}") from None
+
+
+def _world_mesh(obj, depsgraph):
+    """World-space vertices (V, 3) and triangles (T, 3) of the evaluated mesh."""
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        mesh.calc_loop_triangles()
+        n_vertices = len(mesh.vertices)
+        local = np.empty(n_vertices * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", local)
+        triangles = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", triangles)
+    finally:
+        evaluated.to_mesh_clear()
+    matrix = np.array(evaluated.matrix_world, dtype=np.float64)
+    vertices = local.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    return vertices, triangles.reshape(-1, 3).astype(np.int64)
+
+
+def _check_mesh(name, vertices, triangles):
+    if len(triangles) == 0:
+        raise SceneError(f"GPIS object '{name}': the mesh has no faces")
+    if not np.all(np.isfinite(vertices)):
+        raise SceneError(f"GPIS object '{name}': the mesh has non-finite vertex coordinates")
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    extent = float(np.max(np.ptp(vertices[np.unique(triangles)], axis=0)))
+    if not extent > 0.0 or not np.max(area) > 1e-12 * extent**2:
+        raise SceneError(f"GPIS object '{name}': the mesh is degenerate (all faces have zero area)")
+
+
+def _rotation(obj):
+    """Orthonormal world rotation of the object: the polar factor ``U V^T`` of its
+    3x3 matrix ``U S V^T`` (scale and shear removed), exact in float64."""
+    u, _, vt = np.linalg.svd(np.array(obj.matrix_world, dtype=np.float64)[:3, :3])
+    return u @ vt
+
+
+def read_kernel(obj, settings):
+    """The object's kernel from its GPIS settings."""
+    owner = f"GPIS object '{obj.name}'"
+    sigma = _positive(owner, "Sigma", settings.sigma)
+    if settings.anisotropic:
+        lengthscale = tuple(_positive(owner, f"Lengthscale {axis}", value)
+                            for axis, value in zip("XYZ", settings.lengthscales))
+        rotation = _rotation(obj)
+    else:
+        lengthscale = _positive(owner, "Lengthscale", settings.lengthscale)
+        rotation = None
+    kernel_class = KERNELS[settings.kernel]
+    try:
+        if kernel_class is RationalQuadratic:
+            alpha = _positive(owner, "Alpha", settings.rq_alpha)
+            return kernel_class(sigma, lengthscale, alpha, rotation=rotation)
+        return kernel_class(sigma, lengthscale, rotation=rotation)
+    except ValueError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
+
+
+def _renderable(obj, view_layer):
+    return not obj.hide_render and view_layer.objects.get(obj.name) == obj
+
+
+def read_gpis_objects(scene, view_layer, depsgraph):
+    """Every renderable object with GPIS enabled, as :class:`GPISObject`."""
+    objects = []
+    for obj in scene.objects:
+        if not obj.gpis.enabled or not _renderable(obj, view_layer):
+            continue
+        if obj.type != "MESH":
+            raise SceneError(f"GPIS object '{obj.name}' is not a mesh "
+                             f"(it is a {obj.type.lower()} object)")
+        settings = obj.gpis
+        kernel = read_kernel(obj, settings)
+        owner = f"GPIS object '{obj.name}'"
+        mean_scale = _positive(owner, "Mean Scale", settings.mean_scale)
+        mean_offset = _finite(owner, "Mean Offset", settings.mean_offset)
+        vertices, triangles = _world_mesh(obj, depsgraph)
+        _check_mesh(obj.name, vertices, triangles)
+        objects.append(GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset))
+    if not objects:
+        raise SceneError(f"Scene '{scene.name}' has no renderable object with GPIS enabled "
+                         "(Object properties > GPIS)")
+    return objects
+
+
+def read_render_options(settings):
+    """``render_passes`` options from ``Scene.gpis_render``."""
+    owner = "GPIS render settings"
+    eta = float(settings.eta)   # the adaptive step bounds; the culling band of both methods
+    if not (math.isfinite(eta) and 0.0 < eta < 1.0):
+        raise SceneError(f"{owner}: Eta must lie strictly between 0 and 1, got {eta!r}")
+    passes = settings.enabled_passes()
+    if not passes:
+        raise SceneError(f"{owner}: no pass is selected "
+                         f"(choose from {', '.join(name for name, _ in PASS_PROPERTIES)})")
+    n_max = int(settings.n_max)
+    if n_max == 1:
+        raise SceneError(f"{owner}: Max Conditioning must be 0 (off) or at least 2, got 1")
+    return RenderOptions(samples=int(settings.samples), passes=passes,
+                         method=settings.method.lower(), eta=eta,
+                         n_steps=int(settings.n_steps), n_max=n_max or None,
+                         seed=int(settings.seed))
+
+
+def check_memory(camera, options, sdf_resolution, n_objects):
+    """Refuse renders whose buffers, images and SDF grids exceed MEMORY_LIMIT_BYTES."""
+    needed = estimated_memory(camera, options.passes, n_objects)
+    needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(options.passes)
+    needed += n_objects * (sdf_resolution + 1) ** 3 * BYTES_PER_SDF_NODE
+    if needed > MEMORY_LIMIT_BYTES:
+        raise SceneError(
+            f"The render needs about {needed / 2**30:.1f} GiB for {camera.width} x {camera.height} "
+            f"pixels and SDF resolution {sdf_resolution} (limit "
+            f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB): lower the resolution, its percentage or the "
+            "SDF resolution")
+
+
+def read_output_path(settings):
+    """Absolute output path, or None for no file; the folder must exist or be creatable."""
+    path = settings.output_path.strip()
+    if not path:
+        return None
+    if path.startswith("//") and not bpy.data.filepath:
+        raise SceneError("GPIS render settings: the output path is relative to the .blend file, "
+                         "which is not saved yet (save it or use an absolute path)")
+    path = os.path.abspath(bpy.path.abspath(path))
+    if os.path.isdir(path):
+        raise SceneError(f"GPIS render settings: the output path '{path}' is a folder")
+    parent = os.path.dirname(path)
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"GPIS render settings: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
+    if not os.access(parent, os.W_OK):
+        raise SceneError(f"GPIS render settings: cannot write into '{parent}'")
+    return path

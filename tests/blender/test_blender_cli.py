@@ -1,0 +1,63 @@
+"""The command-line renderer and benchmark, run as a user runs them."""
+
+import os
+import re
+import subprocess
+import sys
+
+import bpy
+import OpenEXR
+import pytest
+
+import blender_scenes
+from conftest import REPO_ROOT
+
+
+@pytest.fixture
+def tiny_blend(empty_file, tmp_path):
+    blender_scenes.add_camera(resolution=(12, 8))
+    blender_scenes.add_gpis_uv_sphere()
+    blender_scenes.set_render(samples=3, sdf_resolution=32, output_path="//ignored.exr")
+    path = tmp_path / "tiny.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return path
+
+
+def run_module(module, *args):
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], cwd=REPO_ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_renders_a_blend_file_and_prints_one_line(tiny_blend, tmp_path):
+    out = tmp_path / "renders" / "frame.exr"
+    done = run_module("operators.cli", "render", tiny_blend, "--out", out, "--samples", 2,
+                      "--method", "uniform", "--passes", "Alpha,Depth")
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    assert len(lines) == 1, done.stdout
+    assert re.fullmatch(r".*tiny\.blend: 12x8, 2 samples per pixel, uniform, [0-9.]+ s -> .*frame\.exr",
+                        lines[0])
+    with OpenEXR.File(str(out), header_only=True) as exr:
+        assert [p.name() for p in exr.parts] == ["ViewLayer.Alpha", "ViewLayer.Depth"]
+        assert exr.parts[0].header["gpis/samples"] == 2
+        assert exr.parts[0].header["gpis/method"] == "uniform"
+    assert not (tmp_path / "ignored.exr").exists()
+
+
+def test_cli_reports_errors_with_exit_status_1(tiny_blend, tmp_path):
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("")
+    done = run_module("operators.cli", "render", tiny_blend, "--out", blocker / "frame.exr")
+    assert done.returncode == 1
+    assert done.stdout == ""
+    assert re.search(r"^error: GPIS render settings: '.*not_a_folder' is not a folder$",
+                     done.stderr, re.M), done.stderr
+
+
+def test_bench_prints_one_row_per_method(tiny_blend):
+    done = run_module("operators.bench", "--blend", tiny_blend, "--size", 8, "--samples", 1)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    assert lines[0].endswith("8 x 8, 1 samples per pixel, passes Alpha, Depth, Normal, "
+                             "SDF resolution 32")
+    assert [line.split("|")[1].strip() for line in lines[3:]] == ["adaptive", "uniform"]

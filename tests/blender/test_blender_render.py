@@ -1,0 +1,262 @@
+"""The render operator against the core, its images and its OpenEXR file.
+
+The reference is ``render_passes`` called directly on values this test reads
+from Blender itself (camera and render settings, the mesh's own vertices and
+loop triangles, the GPIS settings), with the same seed: the operator must add
+nothing but the reading and the baking.  A march is not continuous in its
+inputs (a last-bit change can change a step count and with it which random
+numbers a ray uses), so the reference computes the world-space vertices and
+the kernel rotation with the same float64 formulas as the extension, and a
+separate test checks those against mathutils and scipy.
+"""
+
+import importlib
+
+import bpy
+import numpy as np
+import OpenEXR
+import pytest
+from scipy.spatial.transform import Rotation
+
+import blender_scenes
+
+PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples")
+RESOLUTION = (20, 14)
+SAMPLES = 2
+SEED = 7
+SDF_RESOLUTION = 40
+
+
+def core(extension, name):
+    return importlib.import_module(f"{extension}.gpis_addon.{name}")
+
+
+@pytest.fixture
+def two_objects(empty_file, tmp_path):
+    """A sphere and a rotated, anisotropic rational quadratic torus."""
+    blender_scenes.add_camera(location=(0.5, -7.0, 1.5), target=(0.3, 0.0, 0.0),
+                              resolution=RESOLUTION)
+    sphere = blender_scenes.add_gpis_uv_sphere(location=(-0.9, 0.0, 0.0), radius=0.8,
+                                               sigma=0.1, lengthscale=0.3)
+    sphere.gpis.mean_scale = 1.5
+    sphere.gpis.mean_offset = 0.05
+    torus = blender_scenes.add_gpis_torus(location=(1.2, 0.5, 0.2), rotation=(0.7, 0.3, 0.2),
+                                          scale=(1.0, 0.7, 1.2), sigma=0.08, lengthscale=0.25)
+    torus.gpis.kernel = "RATIONAL_QUADRATIC"
+    torus.gpis.rq_alpha = 1.5
+    torus.gpis.anisotropic = True
+    torus.gpis.lengthscales = (0.3, 0.2, 0.4)
+    output = tmp_path / "frame.exr"
+    blender_scenes.set_render(samples=SAMPLES, passes=PASSES, output_path=str(output), seed=SEED,
+                              sdf_resolution=SDF_RESOLUTION)
+    return (sphere, torus), output
+
+
+def world_mesh(obj):
+    """World-space vertices (float64) and loop triangles of a modifier-free mesh."""
+    mesh = obj.data
+    mesh.calc_loop_triangles()
+    co = np.array([tuple(v.co) for v in mesh.vertices], dtype=np.float32).astype(np.float64)
+    matrix = np.array(obj.matrix_world, dtype=np.float64)
+    triangles = np.array([tuple(t.vertices) for t in mesh.loop_triangles], dtype=np.int64)
+    return co @ matrix[:3, :3].T + matrix[:3, 3], triangles
+
+
+def polar_rotation(obj):
+    """The rotation factor of the object's 3x3 world matrix (scale removed)."""
+    u, _, vt = np.linalg.svd(np.array(obj.matrix_world, dtype=np.float64)[:3, :3])
+    return u @ vt
+
+
+def test_reference_values_match_blenders_own_transforms(two_objects):
+    (sphere, torus), output = two_objects
+    for obj in (sphere, torus):
+        vertices, _ = world_mesh(obj)
+        expected = np.array([tuple(obj.matrix_world @ v.co) for v in obj.data.vertices])
+        np.testing.assert_allclose(vertices, expected, atol=1e-5)
+    np.testing.assert_allclose(
+        polar_rotation(torus),
+        Rotation.from_euler(torus.rotation_mode.lower(), tuple(torus.rotation_euler)).as_matrix(),
+        atol=1e-6)
+
+
+def test_extension_reads_the_reference_values(extension, two_objects):
+    (sphere, torus), output = two_objects
+    job = importlib.import_module(extension + ".operators.render_job").read_job(bpy.context)
+    assert [o.name for o in job.objects] == ["Sphere", "Torus"]
+    for read, obj in zip(job.objects, (sphere, torus)):
+        vertices, triangles = world_mesh(obj)
+        np.testing.assert_array_equal(read.vertices, vertices)
+        np.testing.assert_array_equal(read.triangles, triangles)
+        assert read.mean_scale == pytest.approx(obj.gpis.mean_scale)
+        assert read.mean_offset == pytest.approx(obj.gpis.mean_offset)
+        assert read.kernel.sigma == pytest.approx(obj.gpis.sigma)
+    np.testing.assert_array_equal(job.objects[1].kernel.rotation, polar_rotation(torus))
+    np.testing.assert_allclose(job.objects[1].kernel.lengthscale, (0.3, 0.2, 0.4), rtol=1e-6)
+    assert job.objects[1].kernel.alpha == pytest.approx(1.5)
+    np.testing.assert_allclose(job.objects[0].kernel.lengthscale, 0.3, rtol=1e-6)
+    assert (job.camera.width, job.camera.height) == RESOLUTION
+    np.testing.assert_allclose(job.camera.matrix_world,
+                               np.array(bpy.context.scene.camera.matrix_world), atol=1e-6)
+    assert job.options.as_kwargs() == dict(samples=SAMPLES, passes=PASSES, method="adaptive",
+                                           eta=pytest.approx(1e-3), n_steps=32, n_max=None,
+                                           seed=SEED)
+    assert job.output_path == str(output)
+    assert job.sdf_resolution == SDF_RESOLUTION
+
+
+def reference_passes(extension, objects, method="adaptive"):
+    """``render_passes`` on values read here, independently of the extension's reader."""
+    camera_mod, kernels, means, mesh_sdf, field, render = (
+        core(extension, n) for n in ("camera", "kernels", "means", "mesh_sdf", "field", "render"))
+    scene = bpy.context.scene
+    cam = scene.camera
+    camera = camera_mod.Camera(
+        matrix_world=[list(row) for row in cam.matrix_world],
+        **{k: getattr(cam.data, k) for k in ("type", "lens", "sensor_width", "sensor_height",
+                                             "sensor_fit", "ortho_scale", "shift_x", "shift_y",
+                                             "clip_start", "clip_end")},
+        **{k: getattr(scene.render, k) for k in ("resolution_x", "resolution_y",
+                                                 "resolution_percentage", "pixel_aspect_x",
+                                                 "pixel_aspect_y")})
+    fields = []
+    for obj in objects:
+        vertices, triangles = world_mesh(obj)
+        g = obj.gpis
+        if g.anisotropic:
+            rotation = polar_rotation(obj)
+            lengthscale = tuple(g.lengthscales)
+        else:
+            rotation, lengthscale = None, g.lengthscale
+        if g.kernel == "RATIONAL_QUADRATIC":
+            kernel = kernels.RationalQuadratic(g.sigma, lengthscale, g.rq_alpha, rotation=rotation)
+        else:
+            kernel = kernels.SquaredExponential(g.sigma, lengthscale, rotation=rotation)
+        sdf = mesh_sdf.MeshSDF(vertices, triangles, resolution=SDF_RESOLUTION)
+        fields.append(field.GPIS(means.AffineMean(sdf, g.mean_scale, g.mean_offset), kernel))
+    return render.render_passes(fields, camera, samples=SAMPLES, passes=PASSES, method=method,
+                                eta=scene.gpis_render.eta, n_steps=scene.gpis_render.n_steps,
+                                seed=SEED)
+
+
+def image_array(name):
+    image = bpy.data.images[name]
+    w, h = image.size
+    pixels = np.empty(w * h * 4, dtype=np.float32)
+    image.pixels.foreach_get(pixels)
+    return pixels.reshape(h, w, 4)
+
+
+def baked(name, channels):
+    return image_array("GPIS " + name)[..., :channels]
+
+
+CHANNELS = {"Alpha": 1, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1}
+
+
+@pytest.mark.parametrize("method", ["ADAPTIVE", "UNIFORM"])
+def test_operator_passes_equal_the_core_on_the_same_scene(extension, two_objects, method):
+    objects, output = two_objects
+    bpy.context.scene.gpis_render.method = method
+    bpy.ops.gpis.render_passes()
+    expected = reference_passes(extension, objects, method=method.lower())
+    assert expected.samples_done == SAMPLES
+    alpha = expected.passes["Alpha"]
+    assert 0.05 < alpha.mean() < 0.95, "the scene must show both objects and background"
+    for name in PASSES:
+        got = baked(name, CHANNELS[name])
+        assert got.shape == (RESOLUTION[1], RESOLUTION[0], CHANNELS[name])
+        # The vertices differ in the last float32 bits (mathutils vs numpy).
+        np.testing.assert_allclose(got, expected.passes[name], rtol=1e-5, atol=1e-4,
+                                   err_msg=name)
+
+
+def test_images_are_float_rgba_data_and_misses_have_background_depth(extension, two_objects):
+    bpy.ops.gpis.render_passes()
+    for name in PASSES:
+        image = bpy.data.images["GPIS " + name]
+        assert image.is_float
+        assert tuple(image.size) == RESOLUTION
+        assert image.colorspace_settings.is_data == (name != "Alpha"), name
+        rgba = image_array(image.name)
+        np.testing.assert_array_equal(rgba[..., 3], 1.0)
+        if CHANNELS[name] == 1:
+            np.testing.assert_array_equal(rgba[..., 1], rgba[..., 0])
+            np.testing.assert_array_equal(rgba[..., 2], rgba[..., 0])
+    alpha, depth = baked("Alpha", 1), baked("Depth", 1)
+    background = core(extension, "render").BACKGROUND_DEPTH
+    assert np.any(alpha == 0)
+    np.testing.assert_array_equal(depth[alpha == 0], np.float32(background))
+    assert np.all(depth[alpha > 0] < 100.0)
+
+
+def test_rerender_replaces_the_images(two_objects):
+    bpy.ops.gpis.render_passes()
+    first = baked("Depth", 1).copy()
+    n_images = len(bpy.data.images)
+    scene = bpy.context.scene
+    scene.gpis_render.seed = SEED + 1
+    bpy.ops.gpis.render_passes()
+    assert len(bpy.data.images) == n_images
+    assert not np.array_equal(baked("Depth", 1), first)
+    scene.render.resolution_percentage = 50
+    bpy.ops.gpis.render_passes()
+    assert len(bpy.data.images) == n_images
+    assert tuple(bpy.data.images["GPIS Depth"].size) == (RESOLUTION[0] // 2, RESOLUTION[1] // 2)
+
+
+def test_exr_holds_the_baked_images_and_loads_as_multilayer(extension, two_objects):
+    objects, output = two_objects
+    bpy.ops.gpis.render_passes()
+    with OpenEXR.File(str(output), separate_channels=True) as exr:
+        channels = {name: np.array(c.pixels) for part in exr.parts
+                    for name, c in part.channels.items()}
+    with OpenEXR.File(str(output), header_only=True) as exr:
+        header = dict(exr.parts[0].header)
+    letters = {"Alpha": "A", "Depth": "Z", "Normal": "XYZ", "Position": "XYZ", "Samples": "X"}
+    files = {"Samples": "GPISSamples"}
+    assert set(channels) == {f"ViewLayer.{files.get(n, n)}.{c}" for n in PASSES for c in letters[n]}
+    for name in PASSES:
+        for c, letter in enumerate(letters[name]):
+            stored = channels[f"ViewLayer.{files.get(name, name)}.{letter}"]
+            # EXR rows run top to bottom, Image.pixels rows bottom to top.
+            np.testing.assert_array_equal(stored[::-1], baked(name, 3)[..., c], err_msg=name)
+    assert header["gpis/samples"] == SAMPLES
+    assert header["gpis/seed"] == SEED
+    assert header["gpis/method"] == "adaptive"
+    assert header["gpis/objects"] == "Sphere, Torus"
+    image = bpy.data.images.load(str(output))
+    assert image.channels == 0  # reading a property loads the file; a multilayer image
+    assert image.type == "MULTILAYER"  # has no single buffer, its passes are its layers
+    tree = bpy.data.node_groups.new("Read EXR", "CompositorNodeTree")
+    node = tree.nodes.new("CompositorNodeImage")
+    node.image = image
+    assert node.layer == "ViewLayer"
+    assert {o.name for o in node.outputs} == {"Alpha", "Depth", "Normal", "Position", "GPISSamples"}
+
+
+def test_no_output_path_writes_no_file(two_objects, tmp_path):
+    objects, output = two_objects
+    bpy.context.scene.gpis_render.output_path = ""
+    bpy.ops.gpis.render_passes()
+    assert "GPIS Alpha" in bpy.data.images
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_modifiers_are_applied_and_hidden_objects_skipped(extension, two_objects):
+    (sphere, torus), output = two_objects
+    reading = importlib.import_module(extension + ".operators.scene_reading")
+    subdivision = sphere.modifiers.new("Subdivision", "SUBSURF")
+    subdivision.levels = 1
+    torus.hide_render = True
+    scene = bpy.context.scene
+    objects = reading.read_gpis_objects(scene, bpy.context.view_layer,
+                                        bpy.context.evaluated_depsgraph_get())
+    assert [o.name for o in objects] == ["Sphere"]
+    # The 32 x 16 UV sphere has 32 * 14 quads and 2 * 32 triangles; one
+    # Catmull-Clark level splits a quad into 4 quads and a triangle into 3.
+    assert len(objects[0].triangles) == 2 * (4 * 32 * 14 + 3 * 2 * 32)
+    centre = np.array(sphere.matrix_world.translation)
+    radii = np.linalg.norm(objects[0].vertices - centre, axis=1)
+    assert radii.max() <= 0.8 + 1e-6
+    assert radii.min() < 0.79  # Catmull-Clark pulls the face centres inwards
