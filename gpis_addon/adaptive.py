@@ -14,9 +14,13 @@ Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.bounds``):
    approaches zero without crossing; inside a floor step two crossings can be
    missed — the floor's error, measured in the tests against a dense
    reference at the same spacing.
-3. **Refinement.** On a sign change between ``t_i`` and ``t_{i+1}``,
-   bisect with further conditioned samples until the bracket is shorter than
-   ``refine_fraction * l_d``, then interpolate linearly inside it.
+3. **Refinement.** On a sign change between ``t_i`` and ``t_{i+1}``, probe
+   the bracket with further conditioned samples at the Illinois
+   (regula-falsi) point, kept 1% away from the ends, until the probe's
+   ``|f|`` is below ``|slope| * tol`` (the root is within ~tol of it) or the
+   bracket is shorter than ``tol = refine_fraction * l_d`` (then interpolate
+   linearly inside it). If ``f`` has several crossings in the bracket one of
+   them is found, not necessarily the first: the same floor error as above.
 
 All rays of a batch advance together; finished rays are dropped from the
 working set every iteration. ``max_samples`` caps the GP samples of a ray:
@@ -111,56 +115,77 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     refining = np.zeros(idx.size, dtype=bool)
     lo_t, lo_f = t_cur.copy(), f_cur.copy()
     hi_t, hi_f = t_cur.copy(), f_cur.copy()
+    lo_g, hi_g = lo_f.copy(), hi_f.copy()
+    last_side = np.zeros(idx.size, dtype=np.int8)
 
+    alive = np.ones(idx.size, dtype=bool)
     while idx.size:
         step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)
         t_march = np.minimum(t_cur + np.maximum(step, fl), tmax)
-        t_next = np.where(refining, 0.5 * (lo_t + hi_t), t_march)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            width = hi_t - lo_t
+            probe = lo_t + np.clip(lo_g / (lo_g - hi_g), 0.01, 0.99) * width
+        t_next = np.where(refining, probe, t_march)
         mu_next = mean.value(o + t_next[:, None] * d)
-        f_next = sampler.draw(t_next, mu_next, rng.standard_normal(idx.size))
-        count += 1
+        f_next = sampler.draw(t_next, mu_next, rng.standard_normal(idx.size), alive)
+        count += alive
 
-        crossed = ~refining & (np.signbit(f_next) != np.signbit(f_cur))
+        crossed = alive & ~refining & (np.signbit(f_next) != np.signbit(f_cur))
         hi_t = np.where(crossed, t_next, hi_t)
         hi_f = np.where(crossed, f_next, hi_f)
         lo_t = np.where(crossed, t_cur, lo_t)
         lo_f = np.where(crossed, f_cur, lo_f)
+        lo_g = np.where(crossed, lo_f, lo_g)
+        hi_g = np.where(crossed, hi_f, hi_g)
+        last_side = np.where(crossed, 0, last_side)
+        probed = alive & refining
+        converged = probed & (np.abs(f_next) * width <= np.abs(hi_f - lo_f) * tl)
 
         same_as_lo = np.signbit(f_next) == np.signbit(lo_f)
-        move_lo = refining & same_as_lo
-        move_hi = refining & ~same_as_lo
+        move_lo = alive & refining & same_as_lo
+        move_hi = alive & refining & ~same_as_lo
         lo_t = np.where(move_lo, t_next, lo_t)
         lo_f = np.where(move_lo, f_next, lo_f)
         hi_t = np.where(move_hi, t_next, hi_t)
         hi_f = np.where(move_hi, f_next, hi_f)
+        hi_g = np.where(move_hi, f_next, np.where(move_lo & (last_side == 1), 0.5 * hi_g, hi_g))
+        lo_g = np.where(move_lo, f_next, np.where(move_hi & (last_side == -1), 0.5 * lo_g, lo_g))
+        last_side = np.where(move_lo, 1, np.where(move_hi, -1, last_side))
         refining |= crossed
 
-        advanced = ~refining
+        advanced = alive & ~refining
         t_cur = np.where(advanced, t_next, t_cur)
         f_cur = np.where(advanced, f_next, f_cur)
         mu_cur = np.where(advanced, mu_next, mu_cur)
 
-        hit = refining & (hi_t - lo_t <= tl)
+        hit = alive & refining & (converged | (hi_t - lo_t <= tl))
         missed = advanced & (t_cur >= tmax)
-        capped = ~hit & ~missed & (count >= max_samples)
+        capped = alive & ~hit & ~missed & (count >= max_samples)
         done = hit | missed | capped
-        if not np.any(done):
+        if np.any(done):
+            rows = np.flatnonzero(done)
+            hit_rows = np.flatnonzero(hit)
+            if hit_rows.size:
+                frac = lo_f[hit_rows] / (lo_f[hit_rows] - hi_f[hit_rows])
+                g = idx[hit_rows]
+                interpolated = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
+                out.t[g] = np.where(converged[hit_rows], t_next[hit_rows], interpolated)
+                out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
+                out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
+                if keep_state is not None:
+                    keep_state(g, sampler, hit_rows, out.t[g])
+            out.n_samples[idx[rows]] = count[rows]
+            out.truncated[idx[capped]] = True
+            out.pruned[idx[rows]] = sampler.pruned[rows]
+            alive &= ~done
+            # A finished ray samples again at its last point: the conditional
+            # variance there is zero, so it costs arithmetic but changes nothing.
+            t_cur = np.where(done, t_next, t_cur)
+            refining &= ~done
+        n_dead = idx.size - np.count_nonzero(alive)
+        if n_dead == 0 or 4 * n_dead < idx.size:
             continue
-        rows = np.flatnonzero(done)
-        hit_rows = np.flatnonzero(hit)
-        if hit_rows.size:
-            frac = lo_f[hit_rows] / (lo_f[hit_rows] - hi_f[hit_rows])
-            g = idx[hit_rows]
-            out.t[g] = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
-            out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
-            out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
-            if keep_state is not None:
-                keep_state(g, sampler, hit_rows, out.t[g])
-        out.n_samples[idx[rows]] = count[rows]
-        out.truncated[idx[capped]] = True
-        out.pruned[idx[rows]] = sampler.pruned[rows]
-
-        keep = ~done
+        keep = alive
         idx = idx[keep]
         sampler.keep(keep)
         o, d, tmax = o[keep], d[keep], tmax[keep]
@@ -168,5 +193,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
         t_cur, f_cur, mu_cur = t_cur[keep], f_cur[keep], mu_cur[keep]
         count, refining = count[keep], refining[keep]
         lo_t, lo_f, hi_t, hi_f = lo_t[keep], lo_f[keep], hi_t[keep], hi_f[keep]
+        lo_g, hi_g, last_side = lo_g[keep], hi_g[keep], last_side[keep]
+        alive = alive[keep]
     out.determined = sampler.determined
     return out

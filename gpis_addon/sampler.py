@@ -99,13 +99,20 @@ class OnlineSampler:
         var = self.variance - np.einsum("ri,ri->r", v, v)
         return mean, var, v
 
-    def draw(self, t_new, mu_new, z):
-        """Draw ``f(t_new)`` for every ray given the standard normals ``z``; returns f (R,)."""
+    def draw(self, t_new, mu_new, z, active=None):
+        """Draw ``f(t_new)`` given standard normals ``z``; returns f (R,).
+
+        Rows where ``active`` is False are computed but leave the state as is.
+        """
         if self.capacity <= self.limit and np.any(self.n >= self.capacity):
             self._grow(min(2 * self.capacity, self.limit + 1))
         mean, var, v = self.conditional(t_new, mu_new)
         add = var > self.tau * self.variance
-        self.determined += int(np.count_nonzero(~add))
+        if active is not None:
+            self.determined += int(np.count_nonzero(~add & active))
+            add &= active
+        else:
+            self.determined += int(np.count_nonzero(~add))
         s = np.sqrt(np.where(add, var, 1.0))
         f = np.where(add, mean + s * z, mean)
         rows = np.flatnonzero(add)

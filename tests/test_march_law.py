@@ -1,0 +1,137 @@
+"""First-hit distance laws of the marchers against a dense exact reference.
+
+Each case fixes a mean, a kernel and a family of identical rays (same
+origin offset and direction), so every ray's first hit is an independent
+draw from one law. The reference samples ``f`` jointly at spacing l/50 (see
+``dense_reference``); the marchers are compared with a two-sample
+Kolmogorov-Smirnov test at level ALPHA, at fixed seeds.
+"""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from gpis_addon import GPIS, Matern52, PlaneSDF, RationalQuadratic, SphereSDF, SquaredExponential, march
+from gpis_addon import bounds
+from tests.dense_reference import dense_first_hits
+
+ALPHA = 1e-3
+N_RAYS = 3000
+N_REF = 6000
+MISS = 1e9
+
+REGIMES = {
+    # (sigma, lengthscale) for an object of size 1
+    "surface": (0.01, 0.3),
+    "medium": (0.15, 0.25),
+    "volumetric": (0.1, 0.1),
+}
+KERNELS = {
+    "se": lambda s, l: SquaredExponential(s, l),
+    "matern52": lambda s, l: Matern52(s, l),
+    "rq": lambda s, l: RationalQuadratic(s, l, alpha=1.5),
+}
+
+
+def band(kernel, eta=1e-12):
+    alpha = bounds.C1 * np.sqrt(kernel.variance * kernel.curvature) / kernel.lengthscale[0]
+    return float(bounds.q_eta(eta, alpha)) * kernel.sigma
+
+
+def case(mean_name, kernel):
+    """Mean, ray origin/direction, march interval and reference interval."""
+    b = band(kernel)
+    if mean_name == "plane":
+        h0 = b + 0.05
+        mean = PlaneSDF([0.0, 0.0, 1.0], 0.0)
+        origin, direction = np.array([0.0, 0.0, h0]), np.array([0.0, 0.0, -1.0])
+        interval = (0.0, 2.0 * h0)
+        return mean, origin, direction, interval, interval, lambda t: h0 - t
+    impact = 0.5
+    mean = SphereSDF([0.0, 0.0, 0.0], 1.0)
+    origin, direction = np.array([impact, 0.0, -3.0]), np.array([0.0, 0.0, 1.0])
+    entry = 3.0 - np.sqrt(1.0 - impact**2)
+    # Past the sphere's centre plane mu <= -0.5, more than 5 sigma inside for
+    # every regime here: a first hit beyond t = 3 has negligible probability.
+    interval = (0.0, 3.0)
+    ref_interval = (entry - b - 0.05, 3.0)
+    return mean, origin, direction, interval, ref_interval, (
+        lambda t: np.sqrt(impact**2 + (t - 3.0) ** 2) - 1.0)
+
+
+def reference(kernel, mean_name, seed=11):
+    _, _, _, _, (ta, tb), mu = case(mean_name, kernel)
+    l = kernel.lengthscale[0]
+    return dense_first_hits(kernel, mu, ta, tb, l / 50.0, N_REF, seed)
+
+
+def marched(kernel, mean_name, n_rays=N_RAYS, seed=5, **kw):
+    mean, o, d, (t0, t1), _, _ = case(mean_name, kernel)
+    field = GPIS(mean, kernel)
+    res = march(field, np.tile(o, (n_rays, 1)), np.tile(d, (n_rays, 1)), t0, t1, seed=seed,
+                normals=False, **kw)
+    assert np.all(np.isfinite(res.t) | (res.t == np.inf))
+    return res
+
+
+def ks_pvalue(a, b):
+    a = np.where(np.isfinite(a), a, MISS)
+    b = np.where(np.isfinite(b), b, MISS)
+    return stats.ks_2samp(a, b).pvalue
+
+
+_REFS = {}
+
+
+def cached_reference(kname, regime, mean_name):
+    key = (kname, regime, mean_name)
+    if key not in _REFS:
+        _REFS[key] = reference(KERNELS[kname](*REGIMES[regime]), mean_name)
+    return _REFS[key]
+
+
+@pytest.mark.parametrize("eta", [1e-2, 1e-4])
+@pytest.mark.parametrize("mean_name", ["plane", "sphere"])
+@pytest.mark.parametrize("kname", list(KERNELS))
+@pytest.mark.parametrize("regime", list(REGIMES))
+def test_adaptive_matches_dense_reference(regime, kname, mean_name, eta):
+    kernel = KERNELS[kname](*REGIMES[regime])
+    ref = cached_reference(kname, regime, mean_name)
+    res = marched(kernel, mean_name, method="adaptive", eta=eta)
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}; adaptive mean {np.mean(res.t[res.hit]):.4f} vs {np.mean(ref[np.isfinite(ref)]):.4f}"
+
+
+def fine_steps(kernel, mean_name):
+    """Uniform N giving spacing <= l/20 on the band interval the baseline marches."""
+    mean, o, d, (t0, t1), _, _ = case(mean_name, kernel)
+    b = band(kernel, 1e-3)
+    box = mean.band_box(b)
+    span = t1 - t0 if box is None else min(t1, 3.0 + 1.0 + b) - max(t0, 3.0 - 1.0 - b)
+    return int(np.ceil(span / (kernel.lengthscale[0] / 20.0)))
+
+
+@pytest.mark.parametrize("mean_name,regime", [
+    ("plane", "surface"), ("plane", "medium"), ("plane", "volumetric"),
+    ("sphere", "surface"), ("sphere", "medium"),
+])
+def test_fine_uniform_matches_dense_reference(mean_name, regime):
+    kernel = KERNELS["se"](*REGIMES[regime])
+    ref = cached_reference("se", regime, mean_name)
+    n = fine_steps(kernel, mean_name)
+    res = marched(kernel, mean_name, n_rays=1500, method="uniform", n_steps=n)
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e} with N = {n}"
+
+
+def test_coarse_uniform_baseline_is_biased_on_fine_fuzz():
+    """N = 32 (the baseline's default) over a band 30 lengthscales deep."""
+    kernel = SquaredExponential(0.05, 0.02)
+    ref = reference(kernel, "plane")
+    res = marched(kernel, "plane", method="uniform", n_steps=32)
+    p = ks_pvalue(res.t, ref)
+    assert p < ALPHA
+    # Coarse grids miss thin excursions across zero: their hits come late.
+    assert np.mean(res.t[res.hit]) > np.mean(ref[np.isfinite(ref)])
+    adaptive = marched(kernel, "plane", method="adaptive", eta=1e-3)
+    assert ks_pvalue(adaptive.t, ref) > ALPHA

@@ -1,0 +1,99 @@
+"""The online sampler against analytic moments and exact factor algebra."""
+
+import numpy as np
+import pytest
+
+from gpis_addon import Matern52, RationalQuadratic, SquaredExponential
+from gpis_addon.sampler import OnlineSampler
+
+N_DRAWS = 100_000
+
+
+def gram(kernel, t, sqrt_a):
+    return kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) * sqrt_a)
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential(0.7, 0.4), Matern52(1.3, 0.25),
+                                    RationalQuadratic(0.5, 0.3, alpha=0.8)])
+def test_joint_law_equals_batch_sampling(kernel):
+    """Online draws at fixed points, in a shuffled order, have mean mu and covariance K."""
+    t = np.array([0.3, 0.0, 0.9, 0.45, 0.2, 1.4])
+    mu = np.array([0.5, -0.2, 0.1, 0.0, 1.0, -1.0])
+    sqrt_a = 1.0 / kernel.lengthscale[0]
+    rng = np.random.default_rng(42)
+    s = OnlineSampler(kernel.phi, kernel.variance, np.full(N_DRAWS, sqrt_a), capacity=2)
+    f = np.stack([s.draw(np.full(N_DRAWS, ti), np.full(N_DRAWS, mi), rng.standard_normal(N_DRAWS))
+                  for ti, mi in zip(t, mu)], axis=1)
+    assert s.determined == 0
+    K = gram(kernel, t, sqrt_a)
+    d = np.sqrt(np.diag(K))
+    # Sample mean: standard error sqrt(K_ii / n); sample covariance: standard
+    # error sqrt((K_ii K_jj + K_ij^2) / n). Five standard errors per entry.
+    assert np.all(np.abs(f.mean(axis=0) - mu) < 5 * d / np.sqrt(N_DRAWS))
+    emp = np.cov(f, rowvar=False)
+    se = np.sqrt((np.outer(d**2, d**2) + K**2) / N_DRAWS)
+    assert np.all(np.abs(emp - K) < 5 * se)
+
+
+def test_factor_and_whitened_residuals_are_exact():
+    kernel = SquaredExponential(1.0, 0.5)
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.05, 0.4, (50, 10)), axis=1)
+    rng.permuted(t, axis=1, out=t)
+    s = OnlineSampler(kernel.phi, kernel.variance, np.full(50, 2.0), capacity=2)
+    vals = np.stack([s.draw(t[:, i], np.zeros(50), rng.standard_normal(50)) for i in range(10)], axis=1)
+    for r in range(50):
+        n = s.n[r]
+        tr = s.t[r, :n]
+        J = s.jinv[r, :n, :n]
+        assert np.allclose(J @ gram(kernel, tr, 2.0) @ J.T, np.eye(n), atol=1e-6)
+        kept = np.isin(t[r], tr)
+        assert np.allclose(J @ vals[r, kept], s.w[r, :n], atol=1e-8)
+
+
+def test_near_determined_points_are_not_added():
+    kernel = SquaredExponential(1.0, 1.0)
+    s = OnlineSampler(kernel.phi, kernel.variance, np.ones(4))
+    rng = np.random.default_rng(0)
+    s.draw(np.zeros(4), np.zeros(4), rng.standard_normal(4))
+    f0 = s.draw(np.full(4, 1e-7), np.zeros(4), rng.standard_normal(4))
+    assert np.all(s.n == 1) and s.determined == 4
+    mean, var, _ = s.conditional(np.full(4, 1e-7), np.zeros(4))
+    assert np.allclose(f0, mean) and np.all(var < 1e-10)
+
+
+@pytest.mark.parametrize("n_max", [2, 5, 16])
+def test_pruning_keeps_the_exact_factor_of_the_retained_points(n_max):
+    """Eq. (3)-(4): after evictions the factor and residuals are those of the last n_max points."""
+    kernel = Matern52(0.8, 0.6)
+    rng = np.random.default_rng(7)
+    R, n = 40, 30
+    t = np.cumsum(rng.uniform(0.05, 0.3, (R, n)), axis=1)
+    mu = rng.normal(size=(R, n))
+    s = OnlineSampler(kernel.phi, kernel.variance, np.full(R, 1 / 0.6), n_max=n_max)
+    vals = np.stack([s.draw(t[:, i], mu[:, i], rng.standard_normal(R)) for i in range(n)], axis=1)
+    assert np.all(s.n == n_max) and np.all(s.pruned)
+    for r in range(R):
+        tr = s.t[r, :n_max]
+        assert np.array_equal(tr, t[r, -n_max:])
+        L = np.linalg.cholesky(gram(kernel, tr, 1 / 0.6))
+        J = s.jinv[r, :n_max, :n_max]
+        assert np.allclose(J, np.linalg.inv(L), atol=1e-8 * np.abs(J).max())
+        assert np.allclose(s.w[r, :n_max], np.linalg.solve(L, vals[r, -n_max:] - mu[r, -n_max:]), atol=1e-8)
+
+
+def test_pruned_conditionals_match_direct_conditioning_on_the_window():
+    kernel = SquaredExponential(1.0, 0.3)
+    rng = np.random.default_rng(9)
+    R = 20
+    t = np.cumsum(rng.uniform(0.05, 0.2, (R, 12)), axis=1)
+    s = OnlineSampler(kernel.phi, kernel.variance, np.full(R, 1 / 0.3), n_max=4)
+    vals = np.stack([s.draw(t[:, i], np.zeros(R), rng.standard_normal(R)) for i in range(12)], axis=1)
+    t_new = t[:, -1] + 0.1
+    mean, var, _ = s.conditional(t_new, np.zeros(R))
+    for r in range(R):
+        w = t[r, -4:]
+        K = gram(kernel, w, 1 / 0.3)
+        k = kernel.variance * kernel.phi(np.abs(w - t_new[r]) / 0.3)
+        assert np.isclose(mean[r], k @ np.linalg.solve(K, vals[r, -4:]), atol=1e-9)
+        assert np.isclose(var[r], kernel.variance - k @ np.linalg.solve(K, k), atol=1e-9)
