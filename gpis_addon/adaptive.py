@@ -2,24 +2,28 @@
 
 Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.bounds``):
 
-1. **Mean pre-march (culling).** While ``|mu(t)| - Q_eta sigma`` allows a
+1. **Culling and mean pre-march.** Rays are clipped to the mean's band
+   (``gpis_addon.culling``); then, while ``|mu(t)| - Q_eta sigma`` allows a
    long-range step of at least the floor, step ``D = (|mu| - Q_eta sigma) /
    Lambda_mu`` without drawing any GP sample: on that stretch ``f`` keeps the
    sign of ``mu`` with probability >= 1 - eta (long-range bound). A ray that
    reaches ``t_max`` this way is culled: a miss with zero samples.
 2. **Sampled march.** Draw ``f(t_i)`` with the online sampler, conditioned on
    everything drawn on the ray, and step by ``max(D_long, D_local, floor)``
-   clipped to ``t_max``. The floor ``floor_fraction * l_d`` (``l_d`` the
-   lengthscale along the ray) stops the march from stalling where ``f``
-   approaches zero without crossing; inside a floor step two crossings can be
-   missed — the floor's error, measured in the tests against a dense
-   reference at the same spacing.
+   clipped to ``t_max``. The floor ``floor_fraction * min(l_d, Q_eta sigma /
+   Lambda_mu)`` (``l_d`` the lengthscale along the ray) stops the march from
+   stalling where ``f`` approaches zero without crossing. It is small against
+   the lengthscale (the GP cannot turn within it) and against the band (the
+   mean moves by at most 1/50 of the band within it, so a floor step cannot
+   jump over the mean's own surface when sigma is small). Inside a floor step
+   two crossings can be missed: the floor's error, measured in the tests
+   against a dense reference at spacing l/50.
 3. **Refinement.** On a sign change between ``t_i`` and ``t_{i+1}``, probe
    the bracket with further conditioned samples at the Illinois
    (regula-falsi) point, kept 1% away from the ends, until the probe's
    ``|f|`` is below ``|slope| * tol`` (the root is within ~tol of it) or the
-   bracket is shorter than ``tol = refine_fraction * l_d`` (then interpolate
-   linearly inside it). If ``f`` has several crossings in the bracket one of
+   bracket is shorter than ``tol = refine_fraction * l_d``; the hit is the
+   linear interpolation inside the final bracket. If ``f`` has several crossings in the bracket one of
    them is found, not necessarily the first: the same floor error as above.
 
 All rays of a batch advance together; finished rays are dropped from the
@@ -30,6 +34,7 @@ a ray that reaches it stops as a miss and is counted in ``truncated``.
 import numpy as np
 
 from . import bounds
+from .culling import clip_to_band
 from .sampler import OnlineSampler
 
 
@@ -95,11 +100,12 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     q = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip)
     ceta = bounds.c_eta(eta)
     band = q * sigma
-    floor = floor_fraction / sqrt_a
+    floor = floor_fraction * np.minimum(1.0 / sqrt_a, band / lip)
     tol = refine_fraction / sqrt_a
 
+    t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
     t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
-    out.culled = culled | ~(t_min < t_max)
+    out.culled = culled | clipped
     idx = np.flatnonzero(~out.culled)
     if idx.size == 0:
         return out
@@ -168,8 +174,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
             if hit_rows.size:
                 frac = lo_f[hit_rows] / (lo_f[hit_rows] - hi_f[hit_rows])
                 g = idx[hit_rows]
-                interpolated = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
-                out.t[g] = np.where(converged[hit_rows], t_next[hit_rows], interpolated)
+                out.t[g] = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
                 out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
                 out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
                 if keep_state is not None:

@@ -6,7 +6,9 @@ seed's eq. (1) need. A true signed distance has ``Lambda_mu = 1``.
 
 ``band_box(width)`` returns an axis-aligned box ``(lo, hi)`` that contains
 every point with ``|mu(x)| <= width`` (or ``None`` when that set is
-unbounded): the uniform marcher limits its grid to it.
+unbounded): both marchers limit their rays to it. ``segment_range(o, d,
+t0, t1)`` optionally returns exact ``(min, max)`` of ``mu`` on each ray
+segment (or ``None``), which culls rays of unbounded means such as planes.
 """
 
 import numpy as np
@@ -26,6 +28,9 @@ class Mean:
         raise NotImplementedError
 
     def band_box(self, width):
+        return None
+
+    def segment_range(self, origins, directions, t0, t1):
         return None
 
     def scaled(self, scale=1.0, offset=0.0):
@@ -56,6 +61,14 @@ class SphereSDF(Mean):
         e = self.radius + width
         return self.center - e, self.center + e
 
+    def segment_range(self, origins, directions, t0, t1):
+        """Exact: the distance to the centre is convex along the segment."""
+        rel = origins - self.center
+        t_closest = np.clip(-np.einsum("ri,ri->r", rel, directions), t0, t1)
+        near = np.linalg.norm(rel + t_closest[:, None] * directions, axis=1)
+        ends = [np.linalg.norm(rel + t[:, None] * directions, axis=1) for t in (t0, t1)]
+        return near - self.radius, np.maximum(*ends) - self.radius
+
 
 class PlaneSDF(Mean):
     """Signed distance to the plane ``dot(n, x) = offset`` (n normalised).
@@ -77,6 +90,15 @@ class PlaneSDF(Mean):
 
     def gradient(self, x):
         return np.broadcast_to(self.normal, np.shape(x)).copy()
+
+    def segment_range(self, origins, directions, t0, t1):
+        """Exact: ``mu`` is affine along a ray."""
+        a = origins @ self.normal - self.offset
+        b = directions @ self.normal
+        with np.errstate(invalid="ignore"):
+            v0 = a + b * t0
+            v1 = np.where(b == 0.0, a, a + b * t1)
+        return np.minimum(v0, v1), np.maximum(v0, v1)
 
 
 class BoxSDF(Mean):
@@ -139,3 +161,9 @@ class AffineMean(Mean):
 
     def band_box(self, width):
         return self.inner.band_box((width + abs(self.offset)) / self.scale)
+
+    def segment_range(self, origins, directions, t0, t1):
+        inner = self.inner.segment_range(origins, directions, t0, t1)
+        if inner is None:
+            return None
+        return self.scale * inner[0] + self.offset, self.scale * inner[1] + self.offset

@@ -6,8 +6,8 @@ Per ray, the part of ``[t_min, t_max]`` inside the box that holds the band
 (``h`` = segment length / N, one offset ``u ~ U(0, 1)`` per ray), drawn
 jointly from ``N(mu, K)`` with a dense Cholesky factor (O(N^3)), conditioned
 on the last value of the previous segment. The hit is the first sign change,
-refined by one secant step. Culling uses the same band as ``adaptive`` so
-that both marchers are compared on the same rays.
+refined by one secant step. Culling and clipping use the same band as
+``adaptive`` (``gpis_addon.culling``), so both marchers see the same rays.
 
 The dense factor is taken of ``K + tau sigma^2 I`` (``tau = 1e-10``): a
 nugget that adds independent noise of standard deviation ``1e-5 sigma`` to
@@ -19,22 +19,8 @@ decomposition with negative eigenvalues clipped to zero.
 import numpy as np
 
 from . import bounds
+from .culling import clip_to_band
 from .normals import conditional_gradient_sample
-
-
-def ray_box_interval(origins, directions, lo, hi):
-    """Entry and exit distances of rays through the box ``[lo, hi]`` (slab method)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / directions
-        t1 = (lo - origins) * inv
-        t2 = (hi - origins) * inv
-    tn = np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2))
-    tf = np.where(np.isnan(t1), np.inf, np.maximum(t1, t2))
-    parallel = directions == 0.0
-    inside = (origins >= lo) & (origins <= hi)
-    tn = np.where(parallel, np.where(inside, -np.inf, np.inf), tn)
-    tf = np.where(parallel, np.where(inside, np.inf, -np.inf), tf)
-    return tn.max(axis=1), tf.min(axis=1)
 
 
 def joint_factor(cov, tau, variance):
@@ -55,14 +41,12 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
     n_rays = origins.shape[0]
     sigma = kernel.sigma
     sqrt_m = np.sqrt(kernel.derivative_bound(directions))
-    band = bounds.q_eta(eta, bounds.C1 * sqrt_m / mean.lipschitz) * sigma
-    t0, t1 = t_min.copy(), t_max.copy()
-    box = mean.band_box(float(np.max(band)))
-    if box is not None:
-        enter, leave = ray_box_interval(origins, directions, box[0], box[1])
-        t0 = np.maximum(t0, enter)
-        t1 = np.minimum(t1, leave)
-    culled = ~(t0 < t1)
+    if np.isfinite(kernel.curvature):
+        band = bounds.q_eta(eta, bounds.C1 * sqrt_m / mean.lipschitz) * sigma
+    else:
+        # Non-differentiable paths have no long-range bound: no culling.
+        band = np.full(n_rays, np.inf)
+    t0, t1, culled = clip_to_band(mean, origins, directions, t_min, t_max, band)
     if np.any(~culled & ~np.isfinite(t1)):
         raise ValueError("t_max must be finite for method='uniform' when the mean's band is unbounded")
 

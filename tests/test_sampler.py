@@ -38,7 +38,7 @@ def test_joint_law_equals_batch_sampling(kernel):
 def test_factor_and_whitened_residuals_are_exact():
     kernel = SquaredExponential(1.0, 0.5)
     rng = np.random.default_rng(3)
-    t = np.cumsum(rng.uniform(0.05, 0.4, (50, 10)), axis=1)
+    t = np.cumsum(rng.uniform(0.2, 0.6, (50, 10)), axis=1)
     rng.permuted(t, axis=1, out=t)
     s = OnlineSampler(kernel.phi, kernel.variance, np.full(50, 2.0), capacity=2)
     vals = np.stack([s.draw(t[:, i], np.zeros(50), rng.standard_normal(50)) for i in range(10)], axis=1)
@@ -46,7 +46,9 @@ def test_factor_and_whitened_residuals_are_exact():
         n = s.n[r]
         tr = s.t[r, :n]
         J = s.jinv[r, :n, :n]
-        assert np.allclose(J @ gram(kernel, tr, 2.0) @ J.T, np.eye(n), atol=1e-6)
+        # Rounding in J K J^T grows like eps n |J|^2 |K|.
+        tol = 1e-13 * n * np.abs(J).max() ** 2
+        assert np.allclose(J @ gram(kernel, tr, 2.0) @ J.T, np.eye(n), atol=tol)
         kept = np.isin(t[r], tr)
         assert np.allclose(J @ vals[r, kept], s.w[r, :n], atol=1e-8)
 

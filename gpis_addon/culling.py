@@ -1,0 +1,44 @@
+"""Rays that cannot reach a GPIS's band draw no GP sample.
+
+The band is ``|mu| <= Q_eta sigma``: outside it ``f`` keeps the sign of
+``mu`` on a whole step with probability >= 1 - eta (the long-range bound of
+eq. (1)). Each ray is clipped to the mean's band box (outside that box
+``|mu|`` exceeds the band and ``f`` stays positive), and culled when the box
+is missed or when the mean's exact range on the clipped segment stays out of
+the band.
+"""
+
+import numpy as np
+
+
+def ray_box_interval(origins, directions, lo, hi):
+    """Entry and exit distances of rays through the box ``[lo, hi]`` (slab method)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / directions
+        t1 = (lo - origins) * inv
+        t2 = (hi - origins) * inv
+    tn = np.minimum(t1, t2)
+    tf = np.maximum(t1, t2)
+    parallel = directions == 0.0
+    inside = (origins >= lo) & (origins <= hi)
+    tn = np.where(parallel, np.where(inside, -np.inf, np.inf), tn)
+    tf = np.where(parallel, np.where(inside, np.inf, -np.inf), tf)
+    return tn.max(axis=1), tf.min(axis=1)
+
+
+def clip_to_band(mean, origins, directions, t_min, t_max, band):
+    """``(t0, t1, culled)``: the part of each ray that can meet the band ``|mu| <= band``."""
+    t0, t1 = t_min.copy(), t_max.copy()
+    box = mean.band_box(float(np.max(band)))
+    if box is not None:
+        enter, leave = ray_box_interval(origins, directions, box[0], box[1])
+        t0 = np.maximum(t0, enter)
+        t1 = np.minimum(t1, leave)
+    culled = ~(t0 < t1)
+    live = np.flatnonzero(~culled)
+    if live.size:
+        rng = mean.segment_range(origins[live], directions[live], t0[live], t1[live])
+        if rng is not None:
+            lo, hi = rng
+            culled[live[(lo > band[live]) | (hi < -band[live])]] = True
+    return t0, t1, culled

@@ -1,0 +1,86 @@
+"""Bad arguments raise ValueError naming the argument."""
+
+import numpy as np
+import pytest
+
+from gpis_addon import (GPIS, BoxSDF, Exponential, Matern32, PlaneSDF, RationalQuadratic, SphereSDF,
+                        SquaredExponential, march)
+
+FIELD = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(0.1, 0.3))
+O = np.zeros((4, 3)) + [0, 0, -3]
+D = np.tile([0.0, 0, 1], (4, 1))
+
+
+@pytest.mark.parametrize("name,kwargs", [
+    ("sigma", dict(sigma=-1.0, lengthscale=1.0)),
+    ("sigma", dict(sigma=np.nan, lengthscale=1.0)),
+    ("sigma", dict(sigma=0.0, lengthscale=1.0)),
+    ("lengthscale", dict(sigma=1.0, lengthscale=-0.5)),
+    ("lengthscale", dict(sigma=1.0, lengthscale=np.nan)),
+    ("lengthscale", dict(sigma=1.0, lengthscale=[1.0, 0.0, 1.0])),
+    ("lengthscale", dict(sigma=1.0, lengthscale=[1.0, 1.0])),
+    ("rotation", dict(sigma=1.0, lengthscale=1.0, rotation=np.ones((3, 3)))),
+])
+@pytest.mark.parametrize("cls", [SquaredExponential, Matern32])
+def test_kernel_parameters(cls, name, kwargs):
+    with pytest.raises(ValueError, match=name):
+        cls(**kwargs)
+
+
+def test_rq_alpha():
+    with pytest.raises(ValueError, match="alpha"):
+        RationalQuadratic(1.0, 1.0, alpha=-2.0)
+
+
+@pytest.mark.parametrize("make,name", [
+    (lambda: SphereSDF([0, 0], 1.0), "center"),
+    (lambda: SphereSDF([0, 0, 0], -1.0), "radius"),
+    (lambda: PlaneSDF([0, 0, 0], 0.0), "normal"),
+    (lambda: PlaneSDF([0, 0, 1], np.inf), "offset"),
+    (lambda: BoxSDF([0, 0, 0], [1, -1, 1]), "half_extents"),
+])
+def test_mean_parameters(make, name):
+    with pytest.raises(ValueError, match=name):
+        make()
+
+
+@pytest.mark.parametrize("kwargs,name", [
+    (dict(eta=0.0), "eta"), (dict(eta=1.0), "eta"), (dict(eta=np.nan), "eta"), (dict(eta=-1e-3), "eta"),
+    (dict(method="grid"), "method"),
+    (dict(n_steps=1, method="uniform"), "n_steps"),
+    (dict(n_max=0), "n_max"),
+    (dict(t_min=np.zeros(3)), "t_min"),
+    (dict(t_max=np.array([1.0, np.nan, 1.0, 1.0])), "t_max"),
+])
+def test_march_options(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        march(FIELD, O, D, **kwargs)
+
+
+def test_zero_length_direction():
+    d = D.copy()
+    d[2] = 0.0
+    with pytest.raises(ValueError, match="directions"):
+        march(FIELD, O, d)
+
+
+def test_mismatched_shapes():
+    with pytest.raises(ValueError, match="origins and directions"):
+        march(FIELD, O, D[:3])
+    with pytest.raises(ValueError, match="origins"):
+        march(FIELD, np.zeros((4, 2)), D)
+
+
+def test_field_type():
+    with pytest.raises(ValueError, match="field"):
+        march("sphere", O, D)
+    with pytest.raises(ValueError, match="mean"):
+        GPIS(None, SquaredExponential(1, 1))
+
+
+def test_exponential_kernel_is_refused_by_adaptive_and_accepted_by_uniform():
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), Exponential(0.1, 0.3))
+    with pytest.raises(ValueError, match="uniform"):
+        march(field, O, D)
+    res = march(field, O, D, method="uniform", t_max=6.0, normals=False)
+    assert res.n_hits == 4

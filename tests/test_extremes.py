@@ -1,0 +1,87 @@
+"""Stiff and extreme cases: no NaN, no stray inf, no failed factorization, no exception."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from gpis_addon import GPIS, AffineMean, Matern52, PlaneSDF, SphereSDF, SquaredExponential, march
+from tests.test_march_law import ALPHA, ks_pvalue, marched, cached_reference, KERNELS, REGIMES
+
+
+def ray_bundle(n=24, seed=0):
+    """Rays at a unit sphere from outside, grazing rays and rays starting inside it."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    outside = -3.0 * d + rng.uniform(-0.5, 0.5, (n, 3))
+    side = np.cross(d, [0.3, 0.4, 0.5])
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    grazing = -3.0 * d + side * (1.0 - 1e-9)
+    inside = rng.uniform(-0.3, 0.3, (n, 3))
+    return np.concatenate([outside, grazing, inside]), np.concatenate([d, d, d])
+
+
+def check(res, n):
+    assert res.t.shape == (n,)
+    assert not np.any(np.isnan(res.t))
+    assert np.all(np.isfinite(res.t) | (res.t == np.inf))
+    assert np.all(np.isfinite(res.position)) and np.all(np.isfinite(res.normal))
+    h = res.hit
+    assert np.allclose(np.linalg.norm(res.normal[h], axis=1), 1.0)
+    assert np.all(res.n_samples >= 0)
+
+
+GRID = list(itertools.product([1e-3, 1.0, 1e3], [1e-8, 1e-3, 1.0, 1e3], [1e-12, 1e-3, 0.5]))
+
+
+@pytest.mark.parametrize("lengthscale,sigma,eta", GRID)
+def test_sphere_grid(lengthscale, sigma, eta):
+    o, d = ray_bundle()
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(sigma, lengthscale))
+    res = march(field, o, d, 0.0, 10.0, eta=eta, seed=1, max_samples=3000)
+    check(res, o.shape[0])
+    if sigma <= 1e-3 and lengthscale >= 1.0:
+        # A nearly deterministic surface: every non-grazing ray hits the sphere.
+        assert np.all(res.hit[:24]) and np.all(res.hit[48:])
+
+
+@pytest.mark.parametrize("method", ["adaptive", "uniform"])
+@pytest.mark.parametrize("lengthscale", [1e-3, 1.0, 1e3])
+def test_rays_a_million_lengthscales_long(method, lengthscale):
+    t_max = 1e6 * lengthscale
+    field = GPIS(PlaneSDF([0, 0, 1], 0.0), Matern52(0.1 * lengthscale, lengthscale))
+    o = np.array([[0, 0, 0.5 * t_max], [0, 0, 2.0 * lengthscale], [0, 0, 0.3 * lengthscale]])
+    d = np.array([[0, 0, -1.0], [1.0, 0, 0], [1.0, 0, 1e-6]])
+    res = march(field, o, d, 0.0, t_max, method=method, seed=2, max_samples=2000,
+                segment_length=50 * lengthscale)
+    check(res, 3)
+    assert res.hit[0] and abs(res.t[0] - 0.5 * t_max) < 5 * 0.1 * lengthscale + 1e-6 * t_max
+    # The parallel ray two lengthscales above the plane never reaches the band.
+    assert res.culled[1] and res.n_samples[1] == 0
+
+
+def test_large_mean_lipschitz_constant():
+    mean = AffineMean(SphereSDF([0, 0, 0], 1.0), scale=1e4, offset=0.0)
+    field = GPIS(mean, SquaredExponential(1.0, 0.1))
+    o, d = ray_bundle()
+    res = march(field, o, d, 0.0, 10.0, seed=3)
+    check(res, o.shape[0])
+    # sigma / scale = 1e-4: the surface is the sphere to within a few 1e-4.
+    out = res.hit[:24]
+    assert np.all(out) and np.all(np.abs(np.linalg.norm(res.position[:24], axis=1) - 1.0) < 1e-3)
+
+
+def test_uniform_survives_singular_fine_grids():
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(1.0, 10.0))
+    o, d = ray_bundle(8)
+    res = march(field, o, d, 0.0, 10.0, method="uniform", n_steps=400, seed=4)
+    check(res, o.shape[0])
+
+
+@pytest.mark.parametrize("eta", [1e-12])
+@pytest.mark.parametrize("regime", ["medium", "volumetric"])
+def test_law_still_matches_at_extreme_eta(regime, eta):
+    kernel = KERNELS["se"](*REGIMES[regime])
+    res = marched(kernel, "plane", method="adaptive", eta=eta)
+    assert ks_pvalue(res.t, cached_reference("se", regime, "plane")) > ALPHA

@@ -1,0 +1,16 @@
+"""The core never imports bpy."""
+
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_core_imports_with_bpy_blocked():
+    modules = sorted(p.stem for p in (ROOT / "gpis_addon").glob("*.py") if p.stem != "__init__")
+    code = ("import sys; sys.modules['bpy'] = None; sys.modules['mathutils'] = None; import gpis_addon; "
+            + "; ".join(f"import gpis_addon.{m}" for m in modules) + "; print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"

@@ -1,0 +1,88 @@
+"""Sampled normals: the zero-variance limit and the conditional gradient moments."""
+
+import numpy as np
+import pytest
+
+from gpis_addon import GPIS, Matern32, Matern52, SphereSDF, SquaredExponential, march
+from gpis_addon.normals import conditional_gradient_sample
+from gpis_addon.sampler import OnlineSampler
+
+
+def test_tiny_sigma_gives_the_mean_normal():
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(1e-9, 0.3))
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(500, 3))
+    o = 3 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    target = rng.uniform(-0.5, 0.5, size=(500, 3))
+    res = march(field, o, target - o, seed=1)
+    assert res.n_hits == 500 and res.n_inconsistent == 0
+    analytic = res.position / np.linalg.norm(res.position, axis=1, keepdims=True)
+    assert np.max(np.abs(res.normal - analytic)) < 1e-6
+    assert np.max(np.abs(np.linalg.norm(res.position, axis=1) - 1.0)) < 1e-7
+
+
+def fd_cross_covariance(kernel, delta, h=1e-5):
+    """d k(x, y) / dx at x - y = delta by central differences, (n, 3)."""
+    e = np.eye(3) * h
+    return np.stack([(kernel(delta + e[i]) - kernel(delta - e[i])) / (2 * h) for i in range(3)], axis=-1)
+
+
+def fd_gradient_covariance(kernel, h=1e-4):
+    """Cov(grad g) = -Hessian of k at 0 by central differences."""
+    e = np.eye(3) * h
+    H = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            H[i, j] = (kernel(e[i] + e[j]) - kernel(e[i] - e[j]) - kernel(-e[i] + e[j]) + kernel(-e[i] - e[j])) / (4 * h * h)
+    return -H
+
+
+ROT = np.linalg.qr(np.random.default_rng(5).normal(size=(3, 3)))[0]
+
+
+@pytest.mark.parametrize("kernel", [
+    SquaredExponential(0.4, 0.5),
+    Matern52(0.7, [0.3, 0.6, 0.9], rotation=ROT),
+    Matern32(0.5, 0.4),
+])
+def test_gradient_samples_have_the_conditional_moments(kernel):
+    d = np.array([0.3, -0.5, 0.81])
+    d /= np.linalg.norm(d)
+    t = np.array([0.0, 0.17, 0.33, 0.52, 0.61])
+    y = np.array([0.4, 0.25, 0.1, -0.05, -0.12])
+    sqrt_a = np.sqrt(kernel.direction_scale(d))
+    s = OnlineSampler(kernel.phi, kernel.variance, np.array([sqrt_a]))
+    # Drawing with z chosen so that the residuals equal y reproduces a known ray.
+    for ti, yi in zip(t, y):
+        mean, var, _ = s.conditional(np.array([ti]), np.zeros(1))
+        s.draw(np.array([ti]), np.zeros(1), (yi - mean) / np.sqrt(var))
+    t_hit = 0.57
+    n = 200_000
+    rng = np.random.default_rng(2)
+    bc = lambda a: np.broadcast_to(a, (n,) + a.shape[1:])
+    samples = conditional_gradient_sample(kernel, bc(d[None]), np.full(n, t_hit), bc(s.t), bc(s.jinv),
+                                          bc(s.w), bc(s.n), rng.standard_normal((n, 3)))
+    X = t[:, None] * d
+    K = kernel.covariance_matrix(X, X)
+    C = fd_cross_covariance(kernel, t_hit * d - X)  # (5, 3): Cov(g(x_j), grad g(x*))
+    mean = C.T @ np.linalg.solve(K, y)
+    cov = fd_gradient_covariance(kernel) - C.T @ np.linalg.solve(K, C)
+    emp_mean = samples.mean(axis=0)
+    emp_cov = np.cov(samples, rowvar=False)
+    sd = np.sqrt(np.diag(cov))
+    assert np.all(np.abs(emp_mean - mean) < 5 * sd / np.sqrt(n) + 1e-6)
+    se = np.sqrt((np.outer(sd**2, sd**2) + cov**2) / n)
+    assert np.all(np.abs(emp_cov - cov) < 5 * se + 1e-6 * np.abs(cov).max())
+
+
+def test_inconsistent_normals_are_fixed_and_counted():
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(0.5, 0.2))
+    n = 4000
+    o = np.tile([0.0, 0.0, -3.0], (n, 1))
+    d = np.tile([0.0, 0.0, 1.0], (n, 1))
+    res = march(field, o, d, seed=3)
+    hit = res.hit
+    assert np.allclose(np.linalg.norm(res.normal[hit], axis=1), 1.0)
+    # Entering hits face the ray; exiting hits (ray started inside a blob) face along it.
+    assert np.all(np.isfinite(res.normal))
+    assert res.n_inconsistent == int(res.inconsistent.sum()) and res.n_inconsistent < n // 10
