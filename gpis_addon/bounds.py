@@ -52,6 +52,10 @@ def q_eta(eta, alpha, iterations=100):
     alpha = np.asarray(alpha, dtype=np.float64)
     if np.any(~np.isfinite(alpha)) or np.any(alpha < 0):
         raise ValueError("alpha must be finite and non-negative")
+    if alpha.ndim and alpha.size > 1:
+        unique, inverse = np.unique(alpha, return_inverse=True)
+        if unique.size < alpha.size:
+            return q_eta(eta, unique, iterations)[inverse].reshape(alpha.shape)
     c = eta * np.sqrt(2.0 / np.pi)
 
     def h(log_kappa):

@@ -1,0 +1,161 @@
+"""Speed of the marchers on the canonical cases: ``python -m gpis_addon.bench``.
+
+For each case (a unit sphere, rays at impact parameter 0.5, three regimes of
+the squared-exponential kernel) it marches the same rays with ``adaptive``
+(eta = 1e-3), ``adaptive`` pruned to n_max = 16, ``uniform`` at the
+baseline's N = 32, and ``uniform`` at the smallest N of a doubling sweep
+whose first-hit law is indistinguishable from a dense exact reference (KS
+p-value > 0.01, as for adaptive): that N is "uniform at equal accuracy".
+Printed per row: GP samples per ray, conditioned samples per second, rays
+per second, wall time, KS distance and p-value against the reference, and
+the time and sample ratios of uniform-at-equal-accuracy to adaptive.
+
+Uniform runs with N > 64 march fewer rays (their cost is O(N^3) per ray);
+their per-ray rates are measured on those rays and scaled, as stated in the
+table's ``rays`` column.
+"""
+
+import argparse
+import resource
+import time
+
+import numpy as np
+from scipy import stats
+
+from . import bounds
+from .field import GPIS
+from .kernels import SquaredExponential
+from .march import march
+from .means import SphereSDF
+
+CASES = {
+    "surface (sigma 0.01, l 0.3)": (0.01, 0.3),
+    "medium (sigma 0.15, l 0.25)": (0.15, 0.25),
+    "volumetric (sigma 0.1, l 0.1)": (0.1, 0.1),
+}
+IMPACT = 0.5
+
+
+def dense_reference(kernel, n_draws, seed=17):
+    """Exact first hits on the rays of ``rays()`` by joint sampling at spacing l/50."""
+    alpha = bounds.C1 * np.sqrt(kernel.variance * kernel.curvature) / kernel.lengthscale[0]
+    band = float(bounds.q_eta(1e-12, alpha)) * kernel.sigma
+    t0 = 3.0 - np.sqrt(1.0 - IMPACT**2) - band - 0.05
+    t = np.arange(t0, 3.0, kernel.lengthscale[0] / 50.0)
+    cov = kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) / kernel.lengthscale[0])
+    vals, vecs = np.linalg.eigh(cov)
+    factor = vecs * np.sqrt(np.maximum(vals, 0.0))
+    mu = np.sqrt(IMPACT**2 + (t - 3.0) ** 2) - 1.0
+    rng = np.random.default_rng(seed)
+    out = []
+    for lo in range(0, n_draws, 2000):
+        m = min(2000, n_draws - lo)
+        f = mu[:, None] + factor @ rng.standard_normal((t.size, m))
+        change = np.signbit(f[1:]) != np.signbit(f[:-1])
+        k = np.argmax(change, axis=0)
+        cols = np.arange(m)
+        fa, fb = f[k, cols], f[k + 1, cols]
+        out.append(np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf))
+    return np.concatenate(out)
+
+
+def rays(n):
+    o = np.tile([IMPACT, 0.0, -3.0], (n, 1))
+    d = np.tile([0.0, 0.0, 1.0], (n, 1))
+    return o, d
+
+
+def ks(t, ref):
+    a = np.where(np.isfinite(t), t, 1e9)
+    b = np.where(np.isfinite(ref), ref, 1e9)
+    r = stats.ks_2samp(a, b)
+    return r.statistic, r.pvalue
+
+
+def run(field, n_rays, ref, **kw):
+    o, d = rays(n_rays)
+    start = time.perf_counter()
+    res = march(field, o, d, 0.0, 3.0, seed=7, **kw)
+    wall = time.perf_counter() - start
+    stat, p = ks(res.t, ref)
+    samples = res.total_samples
+    return {
+        "rays": n_rays,
+        "spr": samples / n_rays,
+        "sps": samples / wall,
+        "rps": n_rays / wall,
+        "wall": wall,
+        "ks": stat,
+        "p": p,
+        "truncated": res.n_truncated,
+        "pruned": res.n_pruned,
+    }
+
+
+def fmt(name, r, scale):
+    wall = r["wall"] * scale
+    return (f"| {name:<28} | {r['rays']:>6} | {r['spr']:>8.1f} | {r['sps'] / 1e6:>7.2f} | "
+            f"{r['rps'] / 1e3:>8.1f} | {wall:>8.2f} | {r['ks']:.4f} | {r['p']:.3f} |")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rays", type=int, default=65536)
+    parser.add_argument("--sweep-rays", type=int, default=4096)
+    parser.add_argument("--reference", type=int, default=20000)
+    parser.add_argument("--max-n", type=int, default=512)
+    parser.add_argument("--memory-rays", type=int, default=0,
+                        help="also march this many rays with n_max = 16 and report peak memory")
+    args = parser.parse_args(argv)
+
+    header = ("| method                       |   rays | samp/ray | Msamp/s | krays/s  | wall (s) | KS D   | KS p  |\n"
+              "|------------------------------|--------|----------|---------|----------|----------|--------|-------|")
+    summary = []
+    for case, (sigma, l) in CASES.items():
+        kernel = SquaredExponential(sigma, l)
+        field = GPIS(SphereSDF([0, 0, 0], 1.0), kernel)
+        ref = dense_reference(kernel, args.reference)
+        print(f"\n### {case}: {args.rays} rays (wall times scaled to {args.rays} rays)\n")
+        print(header)
+        ad = run(field, args.rays, ref, method="adaptive", eta=1e-3)
+        print(fmt("adaptive eta=1e-3", ad, 1.0))
+        pr = run(field, args.rays, ref, method="adaptive", eta=1e-3, n_max=16)
+        print(fmt("adaptive eta=1e-3 n_max=16", pr, 1.0))
+        u32 = run(field, args.rays, ref, method="uniform", n_steps=32)
+        print(fmt("uniform N=32", u32, 1.0))
+        matched = None
+        n = 64
+        while n <= args.max_n:
+            r = run(field, args.sweep_rays, ref, method="uniform", n_steps=n)
+            scale = args.rays / args.sweep_rays
+            print(fmt(f"uniform N={n}", r, scale))
+            if r["p"] > 0.01:
+                matched = (n, r, scale)
+                break
+            n *= 2
+        if u32["p"] > 0.01:
+            matched = (32, u32, 1.0)
+        if matched is None:
+            summary.append(f"| {case} | > {args.max_n} | - | - |")
+        else:
+            n, r, scale = matched
+            summary.append(f"| {case} | {n} | {r['spr'] / ad['spr']:.1f} | "
+                           f"{r['wall'] * scale / ad['wall']:.1f} |")
+    print("\n### Uniform at equal accuracy (KS p > 0.01) against adaptive eta=1e-3\n")
+    print("| case | uniform N | samples ratio | time ratio |\n|---|---|---|---|")
+    for line in summary:
+        print(line)
+
+    if args.memory_rays:
+        field = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(0.1, 0.1))
+        o, d = rays(args.memory_rays)
+        start = time.perf_counter()
+        res = march(field, o, d, 0.0, 3.0, seed=1, n_max=16, normals=False)
+        wall = time.perf_counter() - start
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+        print(f"\n{args.memory_rays} rays, n_max=16: {wall:.1f} s, "
+              f"{res.total_samples / wall / 1e6:.2f} M samples/s, peak RSS {peak:.2f} GiB")
+
+
+if __name__ == "__main__":
+    main()
