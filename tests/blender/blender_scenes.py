@@ -20,6 +20,7 @@ def add_camera(location=(0.0, -6.0, 0.0), target=(0.0, 0.0, 0.0), lens=50.0,
     direction = Vector(target) - Vector(location)
     camera.rotation_euler = direction.to_track_quat("-Z", "Y").to_euler()
     scene.camera = camera
+    bpy.context.view_layer.update()
     scene.render.resolution_x, scene.render.resolution_y = resolution
     scene.render.resolution_percentage = 100
     return camera
@@ -38,12 +39,15 @@ def add_gpis_uv_sphere(name="Sphere", radius=1.0, location=(0.0, 0.0, 0.0), sigm
 
 
 def add_gpis_torus(name="Torus", location=(0.0, 0.0, 0.0), rotation=(0.0, 0.0, 0.0),
-                   scale=(1.0, 1.0, 1.0), sigma=0.05, lengthscale=0.2):
-    bpy.ops.mesh.primitive_torus_add(major_radius=1.0, minor_radius=0.35, major_segments=32,
-                                     minor_segments=12, location=location, rotation=rotation)
+                   scale=(1.0, 1.0, 1.0), sigma=0.05, lengthscale=0.2, major_segments=32,
+                   minor_segments=12, minor_radius=0.35):
+    bpy.ops.mesh.primitive_torus_add(major_radius=1.0, minor_radius=minor_radius,
+                                     major_segments=major_segments, minor_segments=minor_segments,
+                                     location=location, rotation=rotation)
     obj = bpy.context.active_object
     obj.name = name
     obj.scale = scale
+    bpy.context.view_layer.update()  # matrix_world follows the new scale
     obj.gpis.enabled = True
     obj.gpis.sigma = sigma
     obj.gpis.lengthscale = lengthscale
