@@ -1,0 +1,427 @@
+"""Single realizations of a GPIS on a regular grid, exact in law.
+
+A realization of ``f = mu + g`` is drawn at the nodes
+``x_ijk = origin + h (i, j, k)`` of a grid with cubic cells of side ``h``.
+
+**Where.** The grid covers the band ``{|mu| <= w}`` with ``w = z sigma`` and
+``z = Phi^-1(1 - tolerance)``: at a point outside the band the sign of ``f``
+differs from the sign of ``mu`` with probability below ``tolerance``. The
+mean's ``band_box(w)`` gives the box; one cell of margin on every side puts the
+outermost nodes strictly outside the band.
+
+**How fine.** ``h = min(L / resolution, l_min / 4)`` with ``L`` the longest
+side of the band box and ``l_min`` the kernel's shortest lengthscale: at least
+the asked resolution, and at least four nodes per lengthscale. Linear
+interpolation between nodes (what an iso-surface extractor does) then errs at
+a cell's midpoint by a standard deviation of ``sqrt(3/2 + phi(h)/2 - 2 phi(h/2))``
+times sigma: 0.013 for the squared exponential, 0.033 for Matern 5/2, 0.073
+for Matern 3/2 (0.35 for the exponential kernel, whose paths are rough at any
+spacing).
+
+**Exact in law: circulant embedding** (Dietrich and Newsam 1997). The grid's
+covariance ``K_pq = k(h (p - q))`` is a block of the covariance of a periodic
+torus of ``m_a >= 2 n_a - 1`` nodes per axis whose covariance is the wrapped
+kernel ``c(j) = k(h j~)``, ``j~`` the representative of ``j`` in
+``[-m/2, m/2]``. A circulant is diagonalised by the discrete Fourier
+transform: ``C = F^-1 diag(lambda) F`` with ``lambda = DFT(c)``, real because
+``c`` is even. When every ``lambda >= 0``,
+``g = F^-1 diag(sqrt(lambda)) F W`` with white noise ``W`` has covariance
+``C`` and its restriction to the grid has covariance ``K``: exact.
+
+The wrapped kernel is exact for every displacement shorter than half the
+torus; its truncation at half the torus is what can make eigenvalues
+negative. The minimal torus is tried first; while eigenvalues beyond
+round-off (``ROUNDOFF`` times the largest) are negative, the torus is
+enlarged, its volume at most doubling per step, until each side is twice the
+kernel's correlation range (the distance beyond which the correlation stays
+below ``CORRELATION_CUTOFF``, at round-off level: the kernel has vanished
+before it wraps) or the memory limit is reached. Eigenvalues still negative
+then are set to zero and the result reports
+``clipped_weight = sum |lambda_-| / sum |lambda|``. Clipping adds the
+positive semi-definite matrix ``sum |lambda_-| v v^T``, which raises the
+variance of every node by the factor ``1 + w / (1 - 2 w)`` for
+``w = clipped_weight`` (the trace of ``C`` is ``sum lambda = m^3 sigma^2``).
+
+This module never imports bpy.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft
+from scipy.stats import norm
+
+from . import validation
+
+DEFAULT_RESOLUTION = 64
+NODES_PER_LENGTHSCALE = 4
+DEFAULT_TOLERANCE = 1e-6
+DEFAULT_MAX_BYTES = 4 * 2**30
+CORRELATION_CUTOFF = 1e-12
+TORUS_GROWTH = 2.0 ** (1.0 / 3.0)
+ROUNDOFF = 1e-12
+TORUS_BYTES_PER_NODE = 32
+GRID_BYTES_PER_NODE = 24
+_CHUNK_POINTS = 1 << 18
+
+
+@dataclass(frozen=True)
+class RealizationGrid:
+    """One realization ``values[i, j, k] = f(origin + spacing * (i, j, k))``.
+
+    ``torus_shape`` is the circulant torus the values were drawn on;
+    ``clipped_weight`` the relative weight of the negative eigenvalues set to
+    zero (0 up to round-off when the draw is exact in law).
+    """
+
+    values: np.ndarray
+    origin: np.ndarray
+    spacing: np.ndarray
+    band_width: float
+    torus_shape: tuple
+    clipped_weight: float
+
+    @property
+    def exact(self):
+        """True when no eigenvalue beyond round-off had to be clipped."""
+        return self.clipped_weight <= ROUNDOFF
+
+    @property
+    def variance_inflation(self):
+        """Factor by which clipping raised the variance of every node."""
+        w = self.clipped_weight
+        return 1.0 + w / (1.0 - 2.0 * w)
+
+    def node_positions(self, axis):
+        """World coordinates of the nodes along ``axis`` (0, 1 or 2)."""
+        return self.origin[axis] + self.spacing[axis] * np.arange(self.values.shape[axis])
+
+
+def _field_parts(field):
+    mean = getattr(field, "mean", None)
+    kernel = getattr(field, "kernel", None)
+    if mean is None or kernel is None or not callable(kernel):
+        raise ValueError("field must be a GPIS with a mean and a stationary kernel")
+    return mean, kernel
+
+
+def _box(name, bounds):
+    try:
+        lo, hi = bounds
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (lo, hi) of 3-vectors") from None
+    lo = validation.vector3(name, lo)
+    hi = validation.vector3(name, hi)
+    if np.any(hi < lo):
+        raise ValueError(f"{name} must have lo <= hi on every axis, got {lo.tolist()} and {hi.tolist()}")
+    return lo, hi
+
+
+def _grid_spacing(extent, kernel, resolution, spacing):
+    finest = kernel.min_lengthscale / NODES_PER_LENGTHSCALE
+    if spacing is not None:
+        if resolution is not None:
+            raise ValueError("spacing: give either resolution or spacing, not both")
+        h = validation.positive_scalar("spacing", spacing)
+        if h > finest * (1.0 + 1e-12):
+            raise ValueError(
+                f"spacing must be at most min_lengthscale / {NODES_PER_LENGTHSCALE} = {finest:g} "
+                f"to resolve the kernel, got {h:g}"
+            )
+        return h
+    if resolution is None:
+        resolution = DEFAULT_RESOLUTION
+    resolution = validation.positive_int("resolution", resolution, minimum=2)
+    longest = float(extent.max())
+    return min(longest / resolution, finest) if longest > 0.0 else finest
+
+
+def _correlation_range(kernel, spacing, limit):
+    """Nodes per axis beyond which the correlation stays below the cutoff.
+
+    For ``k = sigma^2 phi(sqrt(d^T A d))`` with decreasing ``phi``, the largest
+    correlation on the plane ``d_a = t`` is reached at
+    ``d = t A^-1 e_a / (A^-1)_aa``; the range along ``a`` is the first node
+    distance ``t`` where that value falls below ``CORRELATION_CUTOFF``, capped
+    at ``limit`` nodes.
+    """
+    cov = np.linalg.inv(kernel.precision)
+    t = spacing * np.arange(limit + 1, dtype=np.float64)
+    ranges = []
+    for a in range(3):
+        u = cov[:, a] / cov[a, a]
+        corr = np.abs(kernel(t[:, None] * u[None, :])) / kernel.variance
+        below = corr <= CORRELATION_CUTOFF
+        tail = np.flatnonzero(~below)
+        ranges.append(int(min(tail[-1] + 1 if tail.size else 0, limit)))
+    return np.array(ranges)
+
+
+def _torus_bytes(shape):
+    return TORUS_BYTES_PER_NODE * int(np.prod(np.asarray(shape, dtype=np.int64)))
+
+
+def _torus_ladder(shape, correlation_range, budget):
+    """Candidate tori, smallest first, each within ``budget`` bytes.
+
+    The first is the minimal embedding, sides ``2 n - 1``: the grid fits
+    without wrapping. The next ones have sides ``max(2 n - 1, f 2 R)`` for
+    the correlation range ``R`` and growing ``f``, each side at most
+    ``TORUS_GROWTH`` times the previous one, up to ``f = 1``, where the kernel
+    has decayed to round-off at half the torus and enlarging cannot help.
+    Sides are rounded up to fast FFT lengths.
+    """
+    minimal = 2 * np.asarray(shape, dtype=np.int64) - 1
+    target = 2 * np.asarray(correlation_range, dtype=np.int64)
+
+    def torus(f):
+        sides = np.maximum(minimal, np.ceil(f * target).astype(np.int64))
+        return tuple(scipy.fft.next_fast_len(int(s), real=True) for s in sides)
+
+    ladder = [torus(0.0)]
+    longer = target > minimal
+    if not np.any(longer):
+        return ladder
+    f = float(np.min(minimal[longer] / target[longer]))
+    while f < 1.0:
+        f = min(1.0, f * TORUS_GROWTH)
+        candidate = torus(f)
+        if _torus_bytes(candidate) > budget:
+            break
+        if candidate != ladder[-1]:
+            ladder.append(candidate)
+    return ladder
+
+
+def _wrapped_covariance(kernel, torus, spacing):
+    """``c(j) = k(h j~)`` on the torus.
+
+    Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``; the other half
+    follows from ``k(-d) = k(d)``: ``c(j) = c(-j mod m)``.
+    """
+    offsets = []
+    for m in torus:
+        j = np.arange(m)
+        offsets.append(spacing * np.where(j <= m // 2, j, j - m).astype(np.float64))
+    c = np.empty(torus, dtype=np.float64)
+    half = torus[0] // 2 + 1
+    slab = max(1, _CHUNK_POINTS // (torus[1] * torus[2]))
+    dyz = np.stack(np.meshgrid(offsets[1], offsets[2], indexing="ij"), axis=-1)
+    for start in range(0, half, slab):
+        x = offsets[0][start:min(start + slab, half)]
+        delta = np.empty((x.size, torus[1], torus[2], 3))
+        delta[..., 0] = x[:, None, None]
+        delta[..., 1:] = dyz[None]
+        c[start:start + x.size] = kernel(delta)
+    flip1 = (-np.arange(torus[1])) % torus[1]
+    flip2 = (-np.arange(torus[2])) % torus[2]
+    for j0 in range(half, torus[0]):
+        c[j0] = c[torus[0] - j0][np.ix_(flip1, flip2)]
+    return c
+
+
+def _half_spectrum_weights(m_last):
+    """Multiplicity of each rfft frequency along the last axis in the full spectrum."""
+    w = np.full(m_last // 2 + 1, 2.0)
+    w[0] = 1.0
+    if m_last % 2 == 0:
+        w[-1] = 1.0
+    return w
+
+
+def _spectrum(kernel, torus, spacing):
+    """Eigenvalues of the torus covariance (half spectrum) and their clipped weight."""
+    c = _wrapped_covariance(kernel, torus, spacing)
+    lam = scipy.fft.rfftn(c, workers=-1).real
+    del c
+    weights = _half_spectrum_weights(torus[2])
+    negative = np.minimum(lam, 0.0)
+    total = float(np.sum(np.abs(lam) * weights))
+    clipped = float(-np.sum(negative * weights))
+    significant = float(negative.min()) < -ROUNDOFF * float(lam.max())
+    return lam, (clipped / total if total > 0.0 else 0.0), significant
+
+
+class RealizationSampler:
+    """Grid, torus and spectrum of a GPIS, ready to draw realizations.
+
+    The constructor validates everything and decides the grid and the torus
+    (cheap, raises ``ValueError``); ``prepare()`` evaluates the mean on the
+    grid and the torus spectrum (the costly part, done once);
+    ``draw(rng)`` returns one :class:`RealizationGrid` per call.
+
+    Arguments: ``resolution`` cells along the longest side of the band box
+    (default ``DEFAULT_RESOLUTION``) or an explicit ``spacing``;
+    ``tolerance`` the pointwise probability of a sign change outside the grid;
+    ``bounds = (lo, hi)`` replaces the mean's band box (needed when the band
+    is unbounded, e.g. a plane); ``max_bytes`` the memory limit of the grid,
+    the torus and ``keep`` realizations held at once.
+    """
+
+    def __init__(self, field, resolution=None, spacing=None, tolerance=DEFAULT_TOLERANCE,
+                 max_bytes=DEFAULT_MAX_BYTES, bounds=None, keep=1):
+        self.mean, self.kernel = _field_parts(field)
+        tolerance = validation.open_unit_interval("tolerance", tolerance)
+        max_bytes = validation.positive_scalar("max_bytes", max_bytes)
+        keep = validation.positive_int("keep", keep)
+        self.band_width = float(norm.isf(tolerance)) * self.kernel.sigma
+        if bounds is None:
+            box = self.mean.band_box(self.band_width)
+            if box is None:
+                raise ValueError("bounds must be given: the mean's band is unbounded")
+            lo, hi = _box("field", box)
+        else:
+            lo, hi = _box("bounds", bounds)
+        h = _grid_spacing(hi - lo, self.kernel, resolution, spacing)
+        cells = np.ceil((hi - lo) / h - 1e-9).astype(np.int64) + 2
+        self.shape = tuple(int(c) + 1 for c in cells)
+        self.spacing = np.full(3, h)
+        self.origin = 0.5 * (lo + hi) - 0.5 * h * cells
+
+        grid_bytes = (GRID_BYTES_PER_NODE + 8 * (keep - 1)) * int(np.prod(self.shape, dtype=np.int64))
+        minimal = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in self.shape)
+        needed = grid_bytes + _torus_bytes(minimal)
+        if needed > max_bytes:
+            raise ValueError(
+                f"max_bytes: a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
+                f"on its {minimal[0]}x{minimal[1]}x{minimal[2]} circulant torus needs "
+                f"{needed / 2**30:.2f} GiB, more than the limit of {max_bytes / 2**30:.2f} GiB; "
+                f"lower the resolution or lengthen the lengthscale"
+            )
+        limit = int(np.cbrt((max_bytes - grid_bytes) / TORUS_BYTES_PER_NODE)) + 1
+        correlation_range = _correlation_range(self.kernel, h, limit)
+        self._ladder = _torus_ladder(self.shape, correlation_range, max_bytes - grid_bytes)
+        self.estimated_bytes = grid_bytes + _torus_bytes(self._ladder[-1])
+        self._prepared = False
+
+    def prepare(self):
+        """Evaluate the mean on the grid and factor the torus covariance (once)."""
+        if self._prepared:
+            return
+        self._mean_grid = self._evaluate_mean()
+        for torus in self._ladder:
+            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0])
+            if not significant:
+                break
+        np.maximum(lam, 0.0, out=lam)
+        self._sqrt_lam = np.sqrt(lam, out=lam)
+        self.torus_shape = torus
+        self.clipped_weight = clipped_weight
+        self._prepared = True
+
+    def _evaluate_mean(self):
+        nx, ny, nz = self.shape
+        axes = [self.origin[a] + self.spacing[a] * np.arange(n) for a, n in enumerate(self.shape)]
+        yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 2)
+        out = np.empty(self.shape)
+        slab = max(1, _CHUNK_POINTS // (ny * nz))
+        for start in range(0, nx, slab):
+            x = axes[0][start:start + slab]
+            points = np.empty((x.size, ny * nz, 3))
+            points[..., 0] = x[:, None]
+            points[..., 1:] = yz[None]
+            values = np.asarray(self.mean.value(points.reshape(-1, 3)), dtype=np.float64)
+            out[start:start + slab] = values.reshape(x.size, ny, nz)
+        if not np.all(np.isfinite(out)):
+            raise ValueError("field: the mean is not finite on the grid")
+        return out
+
+    def draw(self, rng):
+        """One realization; ``rng`` is a ``numpy.random.Generator``."""
+        self.prepare()
+        spectrum = scipy.fft.rfftn(rng.standard_normal(self.torus_shape), workers=-1)
+        spectrum *= self._sqrt_lam
+        g = scipy.fft.irfftn(spectrum, s=self.torus_shape, workers=-1, overwrite_x=True)
+        del spectrum
+        nx, ny, nz = self.shape
+        values = g[:nx, :ny, :nz] + self._mean_grid
+        return RealizationGrid(
+            values=values,
+            origin=self.origin.copy(),
+            spacing=self.spacing.copy(),
+            band_width=self.band_width,
+            torus_shape=self.torus_shape,
+            clipped_weight=self.clipped_weight,
+        )
+
+
+def sample_realizations(field, count, resolution=None, seed=0, spacing=None,
+                        tolerance=DEFAULT_TOLERANCE, max_bytes=DEFAULT_MAX_BYTES, bounds=None):
+    """``count`` independent realizations on one grid, from one seed.
+
+    Realization ``i`` is the ``i``-th draw of ``numpy.random.default_rng(seed)``,
+    so the first one equals ``sample_realization_grid(field, seed=seed, ...)``.
+    """
+    count = validation.positive_int("count", count)
+    seed = validation.positive_int("seed", seed, minimum=0)
+    sampler = RealizationSampler(field, resolution=resolution, spacing=spacing, tolerance=tolerance,
+                                 max_bytes=max_bytes, bounds=bounds, keep=count)
+    rng = np.random.default_rng(seed)
+    return [sampler.draw(rng) for _ in range(count)]
+
+
+def sample_realization_grid(field, resolution=None, seed=0, spacing=None,
+                            tolerance=DEFAULT_TOLERANCE, max_bytes=DEFAULT_MAX_BYTES, bounds=None):
+    """One realization of ``field`` on the grid covering its band (see the module doc)."""
+    return sample_realizations(field, 1, resolution=resolution, seed=seed, spacing=spacing,
+                               tolerance=tolerance, max_bytes=max_bytes, bounds=bounds)[0]
+
+
+def realization_mesh(grid):
+    """Zero level set of a realization as a triangle mesh in world space.
+
+    Marching cubes (Lewiner et al. 2003) from scikit-image, an optional
+    dependency; the values are converted to float32 there. Returns
+    ``(vertices (V, 3) float64, faces (F, 3) int)``, faces oriented with
+    outward normals (towards ``f > 0``), no zero-area faces. The mesh is
+    closed when the surface does not reach the grid's boundary; it is empty
+    when ``f`` does not change sign on the grid.
+    """
+    try:
+        from skimage import measure
+    except ImportError:
+        raise ImportError("realization_mesh needs scikit-image: pip install scikit-image") from None
+    values = grid.values
+    if not (values.min() < 0.0 < values.max()):
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    vertices, faces, _, _ = measure.marching_cubes(
+        values, level=0.0, spacing=tuple(grid.spacing), gradient_direction="descent", allow_degenerate=False
+    )
+    return grid.origin + vertices.astype(np.float64), faces.astype(np.int64)
+
+
+def _benchmark(n=128):
+    """Time and peak memory of one ``n^3`` realization and its mesh (Matern 5/2)."""
+    import resource
+    import time
+    import tracemalloc
+
+    from .field import GPIS
+    from .kernels import Matern52, SquaredExponential
+    from .means import SphereSDF
+
+    for kernel in (SquaredExponential(0.05, 0.1), Matern52(0.05, 0.1)):
+        field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), kernel)
+        tracemalloc.start()
+        start = time.perf_counter()
+        sampler = RealizationSampler(field, resolution=n - 3)
+        grid = sampler.draw(np.random.default_rng(0))
+        sampled = time.perf_counter()
+        try:
+            vertices, faces = realization_mesh(grid)
+            mesh = f"{len(vertices)} vertices, {len(faces)} faces in {time.perf_counter() - sampled:.2f} s"
+        except ImportError as error:
+            mesh = f"mesh skipped ({error})"
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        print(
+            f"{kernel.name}: grid {grid.values.shape}, torus {grid.torus_shape}, "
+            f"clipped weight {grid.clipped_weight:.1e}; realization {sampled - start:.2f} s; {mesh}; "
+            f"peak traced {peak / 2**30:.2f} GiB, peak RSS {rss / 2**30:.2f} GiB "
+            f"(estimate {sampler.estimated_bytes / 2**30:.2f} GiB)"
+        )
+
+
+if __name__ == "__main__":
+    _benchmark()
