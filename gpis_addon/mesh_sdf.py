@@ -713,6 +713,11 @@ class MeshSDF(Mean):
         """
         p = self._corners
         tmin, tmax = p.min(axis=1), p.max(axis=1)
+        none = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
+        over = np.flatnonzero((px >= self.lo[0]) & (px <= self.hi[0]) & (py >= self.lo[1]) & (py <= self.hi[1]))
+        if over.size == 0:
+            return none
+        px, py = px[over], py[over]
         if cell is None:
             cell = float(np.median((tmax - tmin)[:, :2].max(1)))
             cell = max(cell, 1e-12 * float((self.hi - self.lo).max()))
@@ -755,8 +760,8 @@ class MeshSDF(Mean):
             zs.append(np.clip(z, tmin[t, 2], tmax[t, 2]))
             signs.append(sign)
         if not lines:
-            return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
-        return np.concatenate(lines), np.concatenate(zs), np.concatenate(signs)
+            return none
+        return over[np.concatenate(lines)], np.concatenate(zs), np.concatenate(signs)
 
     def _grid_winding(self):
         """Winding number at every grid node: one upward scan per column."""
@@ -1024,15 +1029,20 @@ class MeshSDF(Mean):
     # ------------------------------------------------------------ the mean
 
     def _locate(self, x):
-        """Cell corner flat index, fractions, and the offset to the grid box."""
-        t = (np.asarray(x, dtype=np.float64) - self.origin) / self.spacing
+        """Cell corner flat index, fractions, and the offset ``x - x_G``."""
+        x = np.asarray(x, dtype=np.float64)
+        q = np.clip(x, self.box[0], self.box[1])
         upper = np.asarray(self.shape) - 1
-        tc = np.clip(t, 0.0, upper)
-        i = np.minimum(tc.astype(np.int64), upper - 1)
-        frac = tc - i
-        nx, ny, nz = self.shape
-        base = (i[:, 0] * ny + i[:, 1]) * nz + i[:, 2]
-        return base, frac, (t - tc) * self.spacing
+        t = np.clip((q - self.origin) / self.spacing, 0.0, upper)
+        i = np.minimum(t.astype(np.int64), upper - 1)
+        frac = t - i
+        base = (i[:, 0] * self.shape[1] + i[:, 1]) * self.shape[2] + i[:, 2]
+        return base, frac, x - q
+
+    @staticmethod
+    def _norm(o):
+        """Euclidean norm of rows, without overflow for huge coordinates."""
+        return np.hypot(np.hypot(o[:, 0], o[:, 1]), o[:, 2])
 
     def _corner_values(self, base):
         ny, nz = self.shape[1], self.shape[2]
@@ -1054,7 +1064,7 @@ class MeshSDF(Mean):
         val = c0 + u * (c1 - c0)
         outside = np.flatnonzero(np.any(out != 0, axis=1))
         if outside.size:
-            dist = np.linalg.norm(out[outside], axis=1)
+            dist = self._norm(out[outside])
             val[outside] = np.maximum(val[outside], self._boundary_min + dist)
         return val
 
@@ -1073,7 +1083,7 @@ class MeshSDF(Mean):
         outside = np.flatnonzero(np.any(out != 0, axis=1))
         if outside.size:
             o = out[outside]
-            dist = np.linalg.norm(o, axis=1)
+            dist = self._norm(o)
             g_in = np.where(o != 0, 0.0, grad[outside])
             inner = self.value(np.asarray(x, dtype=np.float64)[outside] - o)
             radial = self._boundary_min + dist > inner
