@@ -4,7 +4,7 @@
 ``SceneError`` before anything is created); :meth:`RenderJob.run` touches
 no Blender data, so the modal operator runs it in a worker thread.  The
 object's prior is ``f = a * sdf + b + g`` with ``sdf`` the signed distance of
-its world-space mesh on a grid (``MeshSDF``).
+its world-space mesh on a grid (``MeshSDF``), truncated at ``sdf_band``.
 """
 
 import threading
@@ -24,6 +24,18 @@ from .scene_reading import (
 )
 
 MAX_SDF_RESOLUTION = 1024
+# The SDF grid stores clamp(sdf, -B, B): beyond B the mean is B, not the true
+# distance, so B must be where the GP can no longer reach zero.  With
+# a * B + b = 6 sigma, Rice's formula puts the expected number of zero
+# crossings of g below -6 sigma at about exp(-18) / (2 pi) ~ 2.4e-9 per
+# lengthscale of ray: none in a render.
+BAND_SIGMAS = 6.0
+
+
+def sdf_band(obj):
+    """Truncation half-width B of an object's SDF grid (None: the grid's default)."""
+    band = (BAND_SIGMAS * obj.kernel.sigma - obj.mean_offset) / obj.mean_scale
+    return band if band > 0.0 else None
 
 
 @dataclass
@@ -50,7 +62,8 @@ class RenderJob:
         for k, obj in enumerate(self.objects):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
-                sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution)
+                sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
+                              band=sdf_band(obj))
             except ValueError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))

@@ -6,10 +6,11 @@ must see the mesh as Cycles does.  ``I`` equals the exact signed distance
 wherever it is linear: in a grid cell whose 8 nodes all have their closest
 mesh point inside one and the same face (plane), the interpolant *is* that
 plane's signed distance, so the zero set there is the face itself.  At such
-hits Depth and Normal are compared with Cycles to 1e-3 of the mesh size
-(the bounding-box diagonal) and 1e-3 respectively; elsewhere (cells that
-straddle an edge, where the interpolant rounds the crease) only the
-coverage is compared.
+hits, where Cycles sees that same face around the sample, Depth and Normal
+are compared with Cycles to 1e-3 of the mesh size (the bounding-box
+diagonal) and 1e-3 respectively; elsewhere (cells that straddle an edge,
+where the interpolant rounds the crease, and rays grazing such an edge on
+their way) only the coverage is compared.
 
 The GPIS render uses 1 sample per pixel, so each pixel holds one ray's hit
 at a jittered position inside the pixel.  Its Position pass gives that hit;
@@ -19,6 +20,8 @@ at 8x the resolution with 1 sample and a 0.01 px filter (pixel centres):
 Depth bilinearly, Normal at the nearest reference pixel.  Both meshes are
 flat shaded, so Cycles' Normal pass is the face normal.
 """
+
+import importlib
 
 import bpy
 import numpy as np
@@ -95,8 +98,9 @@ def closest_triangle(points, a, b, c):
     return nearest, inside[rows, nearest]
 
 
-def in_exact_cell(point, sdf, a, b, c):
-    """Whether the SDF grid cell of ``point`` interpolates one face's plane exactly."""
+def exact_cell_plane(point, sdf, a, b, c):
+    """The unit normal of the face plane that the SDF grid cell of ``point``
+    interpolates exactly, or None when the cell straddles mesh features."""
     base = np.floor((point - sdf.origin) / sdf.spacing)
     corners = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)])
     nodes = sdf.origin + sdf.spacing * (base + corners)
@@ -106,24 +110,26 @@ def in_exact_cell(point, sdf, a, b, c):
     offset = np.einsum("tk,tk->t", normal, a)
     same_plane = (np.allclose(normal[nearest], normal[nearest[0]], atol=1e-9)
                   and np.allclose(offset[nearest], offset[nearest[0]], atol=1e-9))
-    return bool(inside.all() and same_plane)
+    return normal[nearest[0]] if inside.all() and same_plane else None
+
+
+def reference_block(x, y):
+    """Rows, columns and weights of the 2x2 reference pixels around ``(x, y)``."""
+    gx, gy = x - 0.5, y - 0.5
+    i0, j0 = int(np.floor(gx)), int(np.floor(gy))
+    return slice(j0, j0 + 2), slice(i0, i0 + 2), gx - i0, gy - j0
 
 
 def bilinear(image, x, y):
-    """``image`` (H', W') at continuous reference coordinates; None if a corner is background."""
-    gx, gy = x - 0.5, y - 0.5
-    i0, j0 = int(np.floor(gx)), int(np.floor(gy))
-    block = image[j0:j0 + 2, i0:i0 + 2]
-    if i0 < 0 or j0 < 0 or block.shape != (2, 2) or np.any(block > 1e9):
-        return None
-    fx, fy = gx - i0, gy - j0
+    """``image`` (H', W') at continuous reference coordinates, bilinearly."""
+    rows, cols, fx, fy = reference_block(x, y)
+    block = image[rows, cols]
     return float(block[0, 0] * (1 - fx) * (1 - fy) + block[0, 1] * fx * (1 - fy)
                  + block[1, 0] * (1 - fx) * fy + block[1, 1] * fx * fy)
 
 
 def compare_with_cycles(extension, obj, tmp_path):
-    import importlib
-    mesh_sdf = importlib.import_module(extension + ".gpis_addon.mesh_sdf")
+    render_job = importlib.import_module(extension + ".operators.render_job")
     scene = bpy.context.scene
     camera = scene.camera
     obj.data.shade_flat()
@@ -139,13 +145,11 @@ def compare_with_cycles(extension, obj, tmp_path):
     position = vectors(gpis, "Position")
     ref_depth, ref_normal = cycles_reference(scene, tmp_path / "cycles.exr")
 
-    # The SDF grid the operator used: same mesh, same resolution.
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
-    co = np.array([tuple(v.co) for v in obj.data.vertices], dtype=np.float32).astype(np.float64)
-    vertices = co @ matrix[:3, :3].T + matrix[:3, 3]
-    obj.data.calc_loop_triangles()
-    triangles = np.array([tuple(t.vertices) for t in obj.data.loop_triangles])
-    sdf = mesh_sdf.MeshSDF(vertices, triangles, resolution=SDF_RESOLUTION)
+    # The SDF grid the operator used (its construction is deterministic).
+    job = render_job.read_job(bpy.context)
+    [field] = job.build_fields()
+    sdf = field.mean.inner
+    vertices, triangles = job.objects[0].vertices, job.objects[0].triangles
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
     size = float(np.linalg.norm(np.ptp(vertices, axis=0)))
 
@@ -169,11 +173,17 @@ def compare_with_cycles(extension, obj, tmp_path):
             x, y = u.x * W, u.y * H
             assert i - 1e-4 <= x <= i + 1 + 1e-4 and j - 1e-4 <= y <= j + 1 + 1e-4, \
                 f"pixel {(i, j)}: its hit projects to {(x, y)}"
-            if not in_exact_cell(position[j, i].astype(np.float64), sdf, a, b, c):
+            plane = exact_cell_plane(position[j, i].astype(np.float64), sdf, a, b, c)
+            if plane is None:
+                continue
+            # Cycles must see that face around the sample too: a nearer part of
+            # the mesh grazed by the ray (where the interpolant rounds an edge)
+            # is not an exact cell.
+            rows, cols, _, _ = reference_block(x * F, y * F)
+            block_normals = ref_normal[rows, cols].reshape(-1, 3)
+            if len(block_normals) != 4 or not np.allclose(block_normals, plane, atol=1e-4):
                 continue
             z = bilinear(ref_depth, x * F, y * F)
-            if z is None:
-                continue
             n_exact += 1
             assert abs(depth[j, i] - z) <= 1e-3 * size, f"pixel {(i, j)}: depth {depth[j, i]} vs {z}"
             nearest = ref_normal[min(int(y * F), H * F - 1), min(int(x * F), W * F - 1)]

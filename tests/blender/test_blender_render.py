@@ -109,6 +109,7 @@ def reference_passes(extension, objects, method="adaptive"):
     """``render_passes`` on values read here, independently of the extension's reader."""
     camera_mod, kernels, means, mesh_sdf, field, render = (
         core(extension, n) for n in ("camera", "kernels", "means", "mesh_sdf", "field", "render"))
+    render_job = importlib.import_module(extension + ".operators.render_job")
     scene = bpy.context.scene
     cam = scene.camera
     camera = camera_mod.Camera(
@@ -132,7 +133,9 @@ def reference_passes(extension, objects, method="adaptive"):
             kernel = kernels.RationalQuadratic(g.sigma, lengthscale, g.rq_alpha, rotation=rotation)
         else:
             kernel = kernels.SquaredExponential(g.sigma, lengthscale, rotation=rotation)
-        sdf = mesh_sdf.MeshSDF(vertices, triangles, resolution=SDF_RESOLUTION)
+        # The documented truncation: a * B + b = BAND_SIGMAS * sigma.
+        band = (render_job.BAND_SIGMAS * g.sigma - g.mean_offset) / g.mean_scale
+        sdf = mesh_sdf.MeshSDF(vertices, triangles, resolution=SDF_RESOLUTION, band=band)
         fields.append(field.GPIS(means.AffineMean(sdf, g.mean_scale, g.mean_offset), kernel))
     return render.render_passes(fields, camera, samples=SAMPLES, passes=PASSES, method=method,
                                 eta=scene.gpis_render.eta, n_steps=scene.gpis_render.n_steps,
