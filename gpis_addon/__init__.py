@@ -7,6 +7,7 @@ from .field import GPIS
 from .kernels import Exponential, Matern32, Matern52, RationalQuadratic, SquaredExponential
 from .march import MarchResult, march
 from .means import AffineMean, BoxSDF, Mean, PlaneSDF, SphereSDF
+from .mesh_sdf import MeshSDF
 
 __all__ = [
     "GPIS",
@@ -17,6 +18,7 @@ __all__ = [
     "Matern32",
     "Matern52",
     "Mean",
+    "MeshSDF",
     "PlaneSDF",
     "RationalQuadratic",
     "SphereSDF",
