@@ -72,8 +72,39 @@ def exr_attributes(job, result):
     return attributes
 
 
-class _Worker:
-    """The render in a thread; it only touches the job's plain values."""
+class OutputError(Exception):
+    """The OpenEXR file could not be written."""
+
+
+def store_result(job, result, elapsed):
+    """Write the OpenEXR file (if any), then bake one image per pass.
+
+    Nothing is baked when the file cannot be written (OutputError).  Returns
+    the report ``(level, message)``: a summary, a warning when stopped early.
+    """
+    if job.output_path is not None:
+        try:
+            os.makedirs(os.path.dirname(job.output_path), exist_ok=True)
+            write_multilayer_exr(job.output_path, result.passes,
+                                 attributes=exr_attributes(job, result))
+        except (OSError, RuntimeError, ValueError) as exc:  # OpenEXR raises RuntimeError
+            raise OutputError(f"Could not write '{job.output_path}': {exc}") from None
+    for pass_name in job.options.passes:
+        bake_image(pass_name, result.passes[pass_name])
+    size = f"{job.camera.width} x {job.camera.height}"
+    done = f"{result.samples_done}/{job.options.samples} samples"
+    where = f" -> {job.output_path}" if job.output_path else ""
+    stopped = " (stopped early)" if result.cancelled else ""
+    level = "WARNING" if result.cancelled else "INFO"
+    return level, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}"
+
+
+class Worker:
+    """The render in a thread; it only touches the job's plain values.
+
+    ``fraction`` follows the render's progress; setting ``cancel_requested``
+    stops it after the current batch, keeping the finished samples.
+    """
 
     def __init__(self, job):
         self.job = job
@@ -117,24 +148,13 @@ class GPIS_OT_render_passes(bpy.types.Operator):
             self.report({"ERROR"}, str(exc))
             return None
 
-    def _finish(self, context, job, result, elapsed):
-        """Write the file, then bake the images; returns the operator's result."""
-        if job.output_path is not None:
-            try:
-                os.makedirs(os.path.dirname(job.output_path), exist_ok=True)
-                write_multilayer_exr(job.output_path, result.passes,
-                                     attributes=exr_attributes(job, result))
-            except (OSError, RuntimeError, ValueError) as exc:  # OpenEXR raises RuntimeError
-                self.report({"ERROR"}, f"Could not write '{job.output_path}': {exc}")
-                return {"CANCELLED"}
-        for pass_name in job.options.passes:
-            bake_image(pass_name, result.passes[pass_name])
-        size = f"{job.camera.width} x {job.camera.height}"
-        done = f"{result.samples_done}/{job.options.samples} samples"
-        where = f" -> {job.output_path}" if job.output_path else ""
-        stopped = " (stopped early)" if result.cancelled else ""
-        level = "WARNING" if result.cancelled else "INFO"
-        self.report({level}, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}")
+    def _finish(self, job, result, elapsed):
+        try:
+            level, message = store_result(job, result, elapsed)
+        except OutputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({level}, message)
         return {"FINISHED"}
 
     def execute(self, context):
@@ -147,7 +167,7 @@ class GPIS_OT_render_passes(bpy.types.Operator):
         except SceneError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        return self._finish(context, job, result, time.perf_counter() - start)
+        return self._finish(job, result, time.perf_counter() - start)
 
     def invoke(self, context, event):
         if bpy.app.background:
@@ -155,7 +175,7 @@ class GPIS_OT_render_passes(bpy.types.Operator):
         job = self._read(context)
         if job is None:
             return {"CANCELLED"}
-        self._worker = _Worker(job)
+        self._worker = Worker(job)
         self._start = time.perf_counter()
         type(self)._running = True
         wm = context.window_manager
@@ -201,7 +221,7 @@ class GPIS_OT_render_passes(bpy.types.Operator):
             else:
                 self.report({"ERROR"}, f"GPIS render failed: {worker.error!r}")
             return {"CANCELLED"}
-        return self._finish(context, worker.job, worker.result, time.perf_counter() - self._start)
+        return self._finish(worker.job, worker.result, time.perf_counter() - self._start)
 
     def cancel(self, context):
         """Blender ends the operator (file loaded, window closed): stop the worker."""
