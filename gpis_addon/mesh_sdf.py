@@ -14,7 +14,14 @@ Everything the marcher relies on is stated for ``I``, not for ``s``: its
 Lipschitz constant ``lipschitz`` is the exact one of the interpolant, and
 ``band_box`` contains every point where ``|I| <= width``. How far ``I`` is from
 ``s`` is measured, not assumed: ``measure_error`` samples points in the band
-and records ``max |I - clamp(s, -B, B)|`` as ``interpolation_error``.
+and records ``max |I - s|`` as ``interpolation_error``. For a smooth surface
+of curvature radius ``rho`` it is about ``3 h^2 / (8 rho)`` (trilinear
+interpolation of a C^2 function errs by at most ``sum_i h^2 max|f_ii| / 8``)
+plus the kinks of the polyhedral distance at the mesh's edges.
+
+Cost: ``value`` is 8 table look-ups and 7 linear interpolations per point
+(~80 ns per point here); building takes about a second for 1e4 triangles on
+a 128^3 grid (benchmark below).
 
 Sign rules
 ----------
@@ -67,32 +74,37 @@ consistently; the curtain solid angles use the same predicate for the side
 of their plane. The result is exact up to the rounding of the crossing
 heights and solid angles; it agrees with the direct sum to ~1e-12.
 
-Exact distance search
----------------------
+Exact distance search (arbitrary points)
+----------------------------------------
 Every triangle is covered by sample points (centroids of a uniform
 subdivision) such that each point of the triangle lies within ``eps`` of one
 of its own samples. With ``d_K`` the distance from ``x`` to its K-th nearest
-sample (k-d tree), any triangle with no sample among the K nearest is at
-distance ``>= d_K - eps``; so if the best candidate distance ``d`` satisfies
-``d <= d_K - eps`` it is the global minimum. Otherwise every triangle with a
-sample within ``d + eps`` of ``x`` is examined, which is again exhaustive.
-The point-triangle distance is the Voronoi-region method (Ericson, Real-Time
-Collision Detection, 5.1.5), vectorised.
+sample (k-d tree, built on first use), any triangle with no sample among the
+K nearest is at distance ``>= d_K - eps``; so if the best candidate distance
+``d`` satisfies ``d <= d_K - eps`` it is the global minimum. Otherwise every
+triangle with a sample within ``d + eps`` of ``x`` is examined, which is
+again exhaustive (and slower far from the mesh). The point-triangle distance
+is the Voronoi-region method (Ericson, Real-Time Collision Detection, 5.1.5),
+vectorised.
 
 Grid construction
 -----------------
 Nodes are spaced ``h`` apart, ``resolution`` nodes along the longest axis of
-the box ``AABB dilated by margin``, with ``margin = B + 2 h``. Only nodes that
-can lie within ``B`` of the mesh get an exact distance: blocks of 2x2x2 nodes
-whose centre ``c`` satisfies ``|c - nearest sample| - eps - (sqrt 3 / 2) h
-<= B`` (a lower bound of the distance of every node in the block). The other
-nodes are at distance ``> B`` and take the value ``+-B``; their sign is
+the box ``AABB dilated by margin``, with ``margin = B + 2 h`` (so the whole
+band lies inside the grid and every boundary node is at distance ``> B``).
+Exact distances at the nodes within ``B`` of the mesh come from a scatter
+over triangles: triangle ``t`` visits only the nodes of a prism over it that
+provably contains every point whose nearest mesh point lies on ``t``
+(``_normal_cone_angles``, ``_band_distances``), found column by column; on
+smooth meshes each node is visited by O(1) triangles. The nodes it does not
+reach are at distance ``> B`` and take the value ``+-B``. Their sign is
 constant on each 6-connected component of such nodes (two neighbours ``h``
 apart, both at distance ``> B >= 2 h``, are not separated by the surface) and
-is the sign of the bordering exactly-computed nodes (``pseudonormal``), or
-comes from the winding number on every node (``winding``, where the sign may
-change away from the surface), obtained by one upward scan along each grid
-column.
+is the sign of the bordering band nodes (``pseudonormal``); under the
+``winding`` rule, whose sign may change away from the surface, the winding
+number is evaluated at every node, the crossing counts by one upward scan
+per grid column and the curtain term at O(nodes x boundary edges).
+Band nodes hold exactly ``clamp(exact_value(node), -B, B)``.
 """
 
 import time
@@ -128,6 +140,7 @@ _CHUNK = 1 << 13
 _WORKERS = 2
 _MAX_SAMPLES = 4_000_000
 _SCATTER_BUDGET = 1 << 18
+_EVAL_CHUNK = 1 << 14
 
 
 # --------------------------------------------------------------------------
@@ -280,12 +293,12 @@ def _curtain_solid_angles(a, b, x):
     ``den = |A||B| + A.B - B_z |A| - A_z |B|``. Shapes: a, b (3, E), x (3, P);
     returns (P, E).
     """
-    A = a[:, None, :] - x[:, :, None]
-    B = b[:, None, :] - x[:, :, None]
-    na = np.sqrt((A * A).sum(0))
-    nb = np.sqrt((B * B).sum(0))
-    det = A[0] * B[1] - A[1] * B[0]
-    den = na * nb + (A * B).sum(0) - B[2] * na - A[2] * nb
+    ax, ay, az = (a[k][None, :] - x[k][:, None] for k in range(3))
+    bx, by, bz = (b[k][None, :] - x[k][:, None] for k in range(3))
+    na = np.sqrt(ax * ax + ay * ay + az * az)
+    nb = np.sqrt(bx * bx + by * by + bz * bz)
+    det = ax * by - ay * bx
+    den = na * nb + ax * bx + ay * by + az * bz - bz * na - az * nb
     # Where den < 0 the angle is near +-2 pi and the sign of det decides it.
     doubt = np.flatnonzero((den < 0) & (np.abs(det) <= 8 * _CCW_ERRBOUND * na * nb))
     if doubt.size:
@@ -697,7 +710,7 @@ class MeshSDF(Mean):
         n_e = self._boundary_mult.size
         if n_e == 0:
             return out
-        step = max(1, (1 << 20) // n_e)
+        step = max(1, (1 << 15) // n_e)
         for s in range(0, len(x), step):
             omega = _curtain_solid_angles(self._boundary_a, self._boundary_b, x[s:s + step].T)
             out[s:s + step] = omega @ self._boundary_mult / (4 * np.pi)
@@ -1051,21 +1064,41 @@ class MeshSDF(Mean):
         return [np.take(g, base + off) for off in (0, 1, sy, sy + 1, sx, sx + 1, sx + sy, sx + sy + 1)]
 
     def value(self, x):
-        """The mean: trilinear interpolant inside the grid box, its extension outside."""
-        base, f, out = self._locate(x)
-        c000, c001, c010, c011, c100, c101, c110, c111 = self._corner_values(base)
-        u, v, w = f[:, 0], f[:, 1], f[:, 2]
+        """The mean at points (P, 3): the trilinear interpolant inside the grid
+        box, ``max(I(x_G), b + |x - x_G|)`` outside. Points must be finite."""
+        x = np.asarray(x, dtype=np.float64)
+        val = np.empty(len(x))
+        for s in range(0, len(x), _EVAL_CHUNK):
+            val[s:s + _EVAL_CHUNK] = self._value_chunk(x[s:s + _EVAL_CHUNK])
+        return val
+
+    def _value_chunk(self, x):
+        (lo0, lo1, lo2), (hi0, hi1, hi2) = self.box
+        n0, n1, n2 = self.shape
+        inv_h = 1.0 / self.spacing
+        x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+        q0, q1, q2 = np.clip(x0, lo0, hi0), np.clip(x1, lo1, hi1), np.clip(x2, lo2, hi2)
+        t0, t1, t2 = (q0 - lo0) * inv_h, (q1 - lo1) * inv_h, (q2 - lo2) * inv_h
+        i0 = np.minimum(t0.astype(np.int64), n0 - 2)
+        i1 = np.minimum(t1.astype(np.int64), n1 - 2)
+        i2 = np.minimum(t2.astype(np.int64), n2 - 2)
+        u, v, w = t0 - i0, t1 - i1, t2 - i2
+        base = (i0 * n1 + i1) * n2 + i2
+        g, sy, sx = self._flat, n2, n1 * n2
+        c000, c001 = g.take(base), g.take(base + 1)
+        c010, c011 = g.take(base + sy), g.take(base + (sy + 1))
+        c100, c101 = g.take(base + sx), g.take(base + (sx + 1))
+        c110, c111 = g.take(base + (sx + sy)), g.take(base + (sx + sy + 1))
         c00 = c000 + w * (c001 - c000)
         c01 = c010 + w * (c011 - c010)
         c10 = c100 + w * (c101 - c100)
         c11 = c110 + w * (c111 - c110)
         c0 = c00 + v * (c01 - c00)
-        c1 = c10 + v * (c11 - c10)
-        val = c0 + u * (c1 - c0)
-        outside = np.flatnonzero(np.any(out != 0, axis=1))
+        val = c0 + u * (c10 + v * (c11 - c10) - c0)
+        outside = np.flatnonzero((q0 != x0) | (q1 != x1) | (q2 != x2))
         if outside.size:
-            dist = self._norm(out[outside])
-            val[outside] = np.maximum(val[outside], self._boundary_min + dist)
+            o = x[outside] - np.column_stack([q0[outside], q1[outside], q2[outside]])
+            val[outside] = np.maximum(val[outside], self._boundary_min + self._norm(o))
         return val
 
     def gradient(self, x):
@@ -1131,8 +1164,9 @@ class MeshSDF(Mean):
     # -------------------------------------------------------- measurement
 
     def sample_band(self, n_points, seed=0):
-        """Random points within ``B`` of the mesh: a uniform surface point plus
-        a uniform offset in the ball of radius ``B``."""
+        """Random points within ``B - sqrt(3) h`` of the mesh: a uniform point of
+        the surface plus a uniform offset in the ball of that radius. Every
+        corner of their cells is within ``B``, so truncation is inactive there."""
         n_points = validation.positive_int("n_points", n_points)
         rng = np.random.default_rng(seed)
         p = self._corners
@@ -1144,19 +1178,21 @@ class MeshSDF(Mean):
         surface = p[tri, 0] + r1[:, None] * (p[tri, 1] - p[tri, 0]) + r2[:, None] * (p[tri, 2] - p[tri, 0])
         direction = rng.normal(size=(n_points, 3))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        radius = self.band * rng.random(n_points) ** (1 / 3)
+        reach = self.band - np.sqrt(3) * self.spacing
+        radius = reach * rng.random(n_points) ** (1 / 3)
         return surface + radius[:, None] * direction
 
     def measure_error(self, n_points=20000, seed=0):
-        """Measure ``max |I(x) - clamp(s(x), -B, B)|`` over ``sample_band`` points.
+        """Measure ``max |I(x) - s(x)|`` over ``sample_band(n_points, seed)``.
 
-        Stores and returns it as ``interpolation_error``. The band lies inside
-        the grid box (the margin exceeds ``B``), so this is the error of the
-        interpolation alone.
+        Stores and returns it as ``interpolation_error``: the error of
+        interpolating the exact distance, away from the truncation kink at
+        ``|s| = B`` (where clamping alone costs up to ~0.2 h). On an open mesh
+        the sample reaches the ``w = 1/2`` sheet at the holes' rims, where the
+        mean jumps by design, and the figure reflects that jump.
         """
         x = self.sample_band(n_points, seed)
-        exact = np.clip(self.exact_value(x), -self.band, self.band)
-        self.interpolation_error = float(np.max(np.abs(self.value(x) - exact)))
+        self.interpolation_error = float(np.max(np.abs(self.value(x) - self.exact_value(x))))
         return self.interpolation_error
 
 

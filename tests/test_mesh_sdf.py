@@ -334,16 +334,17 @@ def test_interpolant_on_sphere_within_curvature_bound(sphere):
     error = np.abs(sphere.value(x) - (np.linalg.norm(x, axis=1) - SPHERE_R))
     assert error.max() <= bound
     assert error.max() > 0.1 * bound
+    # Against the exact polyhedral distance, one more H: |d_S - d_P| <= H.
+    assert sphere.measure_error(5000, seed=0) <= bound + H
 
 
 def test_measure_error_reports_the_band_sample_maximum(torus_sdf):
-    assert torus_sdf.interpolation_error is None or torus_sdf.interpolation_error >= 0
     err = torus_sdf.measure_error(3000, seed=11)
     assert torus_sdf.interpolation_error == err
     x = torus_sdf.sample_band(3000, seed=11)
-    assert np.all(torus_sdf.unsigned_distance(x) <= torus_sdf.band * (1 + 1e-12))
-    exact = np.clip(torus_sdf.exact_value(x), -torus_sdf.band, torus_sdf.band)
-    assert err == np.max(np.abs(torus_sdf.value(x) - exact))
+    reach = torus_sdf.band - np.sqrt(3) * torus_sdf.spacing
+    assert np.all(torus_sdf.unsigned_distance(x) <= reach * (1 + 1e-12))
+    assert err == np.max(np.abs(torus_sdf.value(x) - torus_sdf.exact_value(x)))
     # 1-Lipschitz node values: never worse than the cell diagonal.
     assert 0 < err <= np.sqrt(3) * torus_sdf.spacing
 
