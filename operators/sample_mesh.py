@@ -1,0 +1,512 @@
+"""``gpis.sample_mesh``: bake realizations of the active GPIS object as meshes.
+
+Each realization of ``f = a * sdf + b + g`` (the field the renderer draws,
+with the scene's SDF Resolution) is drawn exactly in law on a grid covering
+the band where the surface can be (``gpis_addon.realization``), written to an
+OpenVDB file as ``density = -f`` (positive inside, as Blender's Volume to
+Mesh modifier expects: it keeps values above its threshold, here 0), and
+meshed by that modifier at the grid's own voxel size with adaptivity 0.
+
+Transforms: the field lives in world space. The OpenVDB grid carries the
+world position of its voxels and its Volume object keeps the identity
+transform; the new mesh object gets the source object's ``matrix_world``
+and the modifier expresses the vertices in that object's local space, so
+the baked surface sits where the GPIS is and moves with the same transform.
+
+From the UI the numerical work runs in a worker thread while a modal timer
+shows progress; Esc stops after the current realization and keeps the ones
+finished. In background mode, and from scripts, it runs in ``execute``.
+Bad settings are reported before anything is created; a failure while
+baking removes whatever this run created.
+"""
+
+import os
+import re
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, IntProperty, StringProperty
+
+from ..gpis_addon.field import GPIS
+from ..gpis_addon.means import AffineMean
+from ..gpis_addon.mesh_sdf import MIN_RESOLUTION, MeshSDF
+from ..gpis_addon.realization import RealizationSampler
+from . import scene_reading
+from .properties import _BLEND_RELATIVE_PATH
+from .render_job import MAX_SDF_RESOLUTION
+from .scene_reading import SceneError
+
+GRID_NAME = "density"
+MAX_COUNT = 256
+TIMER_INTERVAL = 0.1
+
+
+def openvdb_module():
+    """The OpenVDB Python module bundled with Blender (not on ``sys.path`` by default)."""
+    site = os.path.join(bpy.utils.resource_path("LOCAL"), "python", "lib",
+                        f"python{sys.version_info.major}.{sys.version_info.minor}", "site-packages")
+    if os.path.isdir(site) and site not in sys.path:
+        sys.path.append(site)
+    try:
+        import openvdb
+    except ImportError:
+        raise SceneError("This Blender build has no OpenVDB Python module; "
+                         "GPIS meshes cannot be baked") from None
+    return openvdb
+
+
+def write_vdb(openvdb, grid, path):
+    """Write ``-grid.values`` as a float grid whose voxel ``(i, j, k)`` sits at
+    ``origin + h (i, j, k)`` in world space. The background, seen beyond the
+    grid, is the most outside value, so a surface reaching the boundary is
+    closed there."""
+    inside = np.ascontiguousarray(-grid.values, dtype=np.float32)
+    background = -float(np.max(np.abs(inside))) or -1.0
+    volume = openvdb.FloatGrid(background)
+    volume.copyFromArray(inside)
+    h = float(grid.spacing[0])
+    o = [float(v) for v in grid.origin]
+    volume.transform = openvdb.createLinearTransform(
+        [[h, 0.0, 0.0, 0.0], [0.0, h, 0.0, 0.0], [0.0, 0.0, h, 0.0], [o[0], o[1], o[2], 1.0]])
+    volume.name = GRID_NAME
+    openvdb.write(path, grids=[volume])
+
+
+def read_active_gpis_object(context):
+    """The active object as a ``scene_reading.GPISObject``; SceneError on any problem."""
+    obj = context.active_object
+    if obj is None:
+        raise SceneError("No active object: select a mesh with GPIS enabled")
+    if obj.type != "MESH":
+        raise SceneError(f"The active object '{obj.name}' is not a mesh "
+                         f"(it is a {obj.type.lower()} object)")
+    settings = obj.gpis
+    if not settings.enabled:
+        raise SceneError(f"GPIS is not enabled on the active object '{obj.name}' "
+                         "(Object properties > GPIS)")
+    owner = f"GPIS object '{obj.name}'"
+    kernel = scene_reading.read_kernel(obj, settings)
+    mean_scale = scene_reading._positive(owner, "Mean Scale", settings.mean_scale)
+    mean_offset = scene_reading._finite(owner, "Mean Offset", settings.mean_offset)
+    vertices, triangles = scene_reading._world_mesh(obj, context.evaluated_depsgraph_get())
+    scene_reading._check_mesh(obj.name, vertices, triangles)
+    return scene_reading.GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset)
+
+
+@dataclass(frozen=True)
+class BakedGrid:
+    """One realization written to ``path``, with what the report needs."""
+
+    path: str
+    index: int
+    shape: tuple
+    spacing: float
+    clipped_weight: float
+    exact: bool
+
+
+@dataclass
+class BakeJob:
+    """Everything the worker needs, as plain values read on the main thread."""
+
+    source: object            # scene_reading.GPISObject
+    sdf_resolution: int
+    resolution: int
+    count: int
+    seed: int
+    directory: object         # folder of kept .vdb files, or None for a temporary one
+    openvdb: object
+    status: str = "waiting"
+    written: list = field(default_factory=list)   # paths of the .vdb files written
+    created_directory: object = None              # the folder this job created, if any
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @property
+    def keep_volume(self):
+        return self.directory is not None
+
+    @property
+    def sdf_bytes(self):
+        return (self.sdf_resolution + 1) ** 3 * scene_reading.BYTES_PER_SDF_NODE
+
+    def set_status(self, text):
+        with self._lock:
+            self.status = text
+
+    def get_status(self):
+        with self._lock:
+            return self.status
+
+    def _output_folder(self):
+        if self.directory is None:
+            self.created_directory = tempfile.mkdtemp(prefix="gpis-realization-")
+            return self.created_directory
+        if not os.path.isdir(self.directory):
+            os.makedirs(self.directory)
+            self.created_directory = self.directory
+        return self.directory
+
+    def _new_path(self, folder, index):
+        """A file name not in use, so that earlier kept volumes keep their files."""
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", self.source.name)
+        path = os.path.join(folder, f"{stem}_seed{self.seed}_{index + 1}.vdb")
+        copy = 1
+        while os.path.exists(path):
+            copy += 1
+            path = os.path.join(folder, f"{stem}_seed{self.seed}_{index + 1}_{copy}.vdb")
+        return path
+
+    def discard_files(self, keep):
+        """Remove the .vdb files and folder this job wrote, unless ``keep``."""
+        if keep:
+            return
+        for path in self.written:
+            if os.path.exists(path):
+                os.remove(path)
+        self.written.clear()
+        if self.created_directory is not None:
+            shutil.rmtree(self.created_directory, ignore_errors=True)
+            self.created_directory = None
+
+    def run(self, progress=None):
+        """Draw and write the realizations; ``progress(fraction) -> False`` stops early.
+
+        Returns the list of :class:`BakedGrid` written (shorter when stopped).
+        """
+        source = self.source
+        self.set_status(f"signed distance of '{source.name}'")
+        try:
+            sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution)
+            gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
+            sampler = RealizationSampler(gpis, resolution=self.resolution,
+                                         max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)
+        except ValueError as exc:
+            raise SceneError(f"GPIS object '{source.name}': {exc}") from None
+        steps = self.count + 1
+        if progress is not None and not progress(1.0 / (steps + 1)):
+            return []
+        self.set_status(f"circulant embedding on a {'x'.join(map(str, sampler.shape))} grid")
+        sampler.prepare()
+        folder = self._output_folder()
+        rng = np.random.default_rng(self.seed)
+        baked = []
+        for index in range(self.count):
+            if progress is not None and not progress((index + 2) / (steps + 1)):
+                break
+            self.set_status(f"realization {index + 1}/{self.count}")
+            grid = sampler.draw(rng)
+            path = self._new_path(folder, index)
+            self.written.append(path)
+            write_vdb(self.openvdb, grid, path)
+            baked.append(BakedGrid(path, index, grid.values.shape, float(grid.spacing[0]),
+                                   grid.clipped_weight, grid.exact))
+        return baked
+
+
+def read_job(context, operator):
+    """Read and check the bake; SceneError on any problem, before anything is created."""
+    resolution = int(operator.resolution)
+    if resolution < 2:
+        raise SceneError(f"GPIS sample mesh: Resolution must be at least 2, got {resolution}")
+    count = int(operator.count)
+    if not 1 <= count <= MAX_COUNT:
+        raise SceneError(f"GPIS sample mesh: Count must be between 1 and {MAX_COUNT}, got {count}")
+    sdf_resolution = int(context.scene.gpis_render.sdf_resolution)
+    if not MIN_RESOLUTION <= sdf_resolution <= MAX_SDF_RESOLUTION:
+        raise SceneError(f"GPIS render settings: SDF Resolution must be between "
+                         f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
+    source = read_active_gpis_object(context)
+    directory = volume_directory(operator.volume_directory) if operator.keep_volume else None
+    job = BakeJob(source, sdf_resolution, resolution, count, int(operator.seed), directory,
+                  openvdb_module())
+    if job.sdf_bytes >= scene_reading.MEMORY_LIMIT_BYTES:
+        raise SceneError(f"GPIS render settings: SDF Resolution {sdf_resolution} needs "
+                         f"{job.sdf_bytes / 2**30:.1f} GiB, more than the limit of "
+                         f"{scene_reading.MEMORY_LIMIT_BYTES / 2**30:.0f} GiB")
+    return job
+
+
+def volume_directory(path):
+    """Absolute folder for kept .vdb files; it must exist or be creatable."""
+    path = path.strip()
+    if not path:
+        raise SceneError("GPIS sample mesh: Volume Folder is empty")
+    if path.startswith("//") and not bpy.data.filepath:
+        raise SceneError("GPIS sample mesh: the Volume Folder is relative to the .blend file, "
+                         "which is not saved yet (save it or use an absolute path)")
+    path = os.path.abspath(bpy.path.abspath(path))
+    parent = path
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"GPIS sample mesh: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
+    if not os.access(parent, os.W_OK):
+        raise SceneError(f"GPIS sample mesh: cannot write into '{parent}'")
+    return path
+
+
+def _link_like(obj, source):
+    for collection in source.users_collection:
+        collection.objects.link(obj)
+
+
+def _mesh_from_volume(volume_object, matrix_world, name):
+    """Mesh the volume's grid with a temporary Volume to Mesh object at ``matrix_world``."""
+    helper_mesh = bpy.data.meshes.new(name + " (volume to mesh)")
+    helper = bpy.data.objects.new(helper_mesh.name, helper_mesh)
+    try:
+        bpy.context.scene.collection.objects.link(helper)
+        helper.matrix_world = matrix_world
+        modifier = helper.modifiers.new("Volume to Mesh", "VOLUME_TO_MESH")
+        modifier.object = volume_object
+        modifier.grid_name = GRID_NAME
+        modifier.threshold = 0.0
+        modifier.adaptivity = 0.0
+        modifier.resolution_mode = "GRID"
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        return bpy.data.meshes.new_from_object(helper.evaluated_get(depsgraph))
+    finally:
+        bpy.data.objects.remove(helper)
+        bpy.data.meshes.remove(helper_mesh)
+
+
+def bake_objects(job, baked):
+    """Create one mesh object per baked grid next to the source; returns them.
+
+    Runs on the main thread. On failure everything created here is removed.
+    """
+    source = bpy.data.objects.get(job.source.name)
+    if source is None:
+        raise SceneError(f"GPIS object '{job.source.name}' was removed while baking")
+    created = []
+    try:
+        for grid in baked:
+            label = f"{source.name} realization {grid.index + 1} (seed {job.seed})"
+            volume = bpy.data.volumes.new(label + " field")
+            created.append(volume)
+            volume.filepath = bpy.path.relpath(grid.path) if bpy.data.filepath else grid.path
+            volume_object = bpy.data.objects.new(volume.name, volume)
+            created.append(volume_object)
+            _link_like(volume_object, source)
+            mesh = _mesh_from_volume(volume_object, source.matrix_world, label)
+            created.append(mesh)
+            if len(mesh.polygons) == 0:
+                raise SceneError(f"GPIS object '{source.name}': realization {grid.index + 1} has no "
+                                 "surface on its grid (f does not change sign)")
+            mesh.shade_smooth()
+            obj = bpy.data.objects.new(label, mesh)
+            created.append(obj)
+            obj.matrix_world = source.matrix_world
+            _link_like(obj, source)
+            obj["gpis_seed"] = job.seed
+            obj["gpis_realization"] = grid.index + 1
+            obj["gpis_grid_spacing"] = grid.spacing
+            obj["gpis_clipped_weight"] = grid.clipped_weight
+            if not job.keep_volume:
+                bpy.data.objects.remove(volume_object)
+                bpy.data.volumes.remove(volume)
+                created.remove(volume_object)
+                created.remove(volume)
+    except BaseException:
+        for datablock in reversed(created):
+            _remove(datablock)
+        raise
+    return [d for d in created if isinstance(d, bpy.types.Object) and d.type == "MESH"]
+
+
+def _remove(datablock):
+    if isinstance(datablock, bpy.types.Object):
+        bpy.data.objects.remove(datablock)
+    elif isinstance(datablock, bpy.types.Volume):
+        bpy.data.volumes.remove(datablock)
+    elif isinstance(datablock, bpy.types.Mesh):
+        bpy.data.meshes.remove(datablock)
+
+
+def summary(job, baked, stopped):
+    """The report line: what was baked, on which grid, and whether it is exact."""
+    if not baked:
+        return "WARNING", f"GPIS: stopped before any realization of '{job.source.name}' was baked"
+    first = baked[0]
+    shape = "x".join(map(str, first.shape))
+    law = ("exact in law" if first.exact else
+           f"approximate: clipped eigenvalue weight {first.clipped_weight:.2e} "
+           f"(variance x{1 + first.clipped_weight / (1 - 2 * first.clipped_weight):.4f})")
+    done = f"{len(baked)}/{job.count}" if stopped else f"{len(baked)}"
+    text = (f"GPIS: baked {done} realization(s) of '{job.source.name}' on a {shape} grid, "
+            f"spacing {first.spacing:.4g}, {law}")
+    if stopped:
+        text += " (stopped early)"
+    return ("WARNING" if stopped or not first.exact else "INFO"), text
+
+
+class _Worker:
+    """The bake's numerical part in a thread; it only touches the job's plain values."""
+
+    def __init__(self, job):
+        self.job = job
+        self.fraction = 0.0
+        self.cancel_requested = False
+        self.result = None
+        self.error = None
+        self.thread = threading.Thread(target=self._run, name="GPIS sample mesh", daemon=True)
+
+    def _progress(self, fraction):
+        self.fraction = float(fraction)
+        return not self.cancel_requested
+
+    def _run(self):
+        try:
+            self.result = self.job.run(progress=self._progress)
+        except Exception as exc:  # reported on the main thread
+            self.error = exc
+
+
+class GPIS_OT_sample_mesh(bpy.types.Operator):
+    """Bake realizations of the active GPIS object's random surface as new mesh objects"""
+
+    bl_idname = "gpis.sample_mesh"
+    bl_label = "Bake GPIS Realizations"
+    bl_options = {"REGISTER", "UNDO"}
+
+    count: IntProperty(
+        name="Count",
+        description="Number of independent realizations, one mesh object each",
+        default=1, soft_min=1, soft_max=16,
+    )
+    resolution: IntProperty(
+        name="Resolution",
+        description="Grid cells along the longest side of the band where the surface can be "
+                    "(the grid is refined further to 4 nodes per lengthscale)",
+        default=64, soft_min=8, soft_max=256,
+    )
+    seed: IntProperty(
+        name="Seed",
+        description="Random seed: the same seed and settings give the same meshes",
+        default=0, min=0,
+    )
+    keep_volume: BoolProperty(
+        name="Keep Volume",
+        description="Also keep a Volume object holding each sampled field (density = -f) "
+                    "as an OpenVDB file in the Volume Folder",
+        default=False,
+    )
+    volume_directory: StringProperty(
+        name="Volume Folder",
+        description="Where kept OpenVDB files are written (// is relative to the .blend)",
+        default="//gpis_volumes",
+        subtype="DIR_PATH",
+        options=_BLEND_RELATIVE_PATH,
+    )
+
+    _running = False  # one bake at a time
+
+    @classmethod
+    def poll(cls, context):
+        if cls._running:
+            cls.poll_message_set("A GPIS bake is already running")
+            return False
+        return context.scene is not None
+
+    def _read(self, context):
+        try:
+            return read_job(context, self)
+        except SceneError as exc:
+            self.report({"ERROR"}, str(exc))
+            return None
+
+    def _finish(self, job, baked, stopped):
+        try:
+            bake_objects(job, baked)
+        except Exception as exc:  # reported, with the files of this run removed
+            return self._failed(job, exc)
+        job.discard_files(keep=job.keep_volume and bool(baked))
+        level, text = summary(job, baked, stopped)
+        self.report({level}, text)
+        return {"FINISHED"} if baked else {"CANCELLED"}
+
+    def _failed(self, job, error):
+        job.discard_files(keep=False)
+        if isinstance(error, SceneError):
+            self.report({"ERROR"}, str(error))
+        elif isinstance(error, MemoryError):
+            self.report({"ERROR"}, "GPIS sample mesh: out of memory; lower the Resolution")
+        else:
+            self.report({"ERROR"}, f"GPIS sample mesh failed: {error!r}")
+        return {"CANCELLED"}
+
+    def execute(self, context):
+        job = self._read(context)
+        if job is None:
+            return {"CANCELLED"}
+        try:
+            baked = job.run()
+        except Exception as exc:  # reported, with the files of this run removed
+            return self._failed(job, exc)
+        return self._finish(job, baked, stopped=False)
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        job = self._read(context)
+        if job is None:
+            return {"CANCELLED"}
+        self._worker = _Worker(job)
+        self._start = time.perf_counter()
+        type(self)._running = True
+        wm = context.window_manager
+        wm.progress_begin(0.0, 1.0)
+        self._timer = wm.event_timer_add(TIMER_INTERVAL, window=context.window)
+        wm.modal_handler_add(self)
+        self._worker.thread.start()
+        self._show_status(context)
+        return {"RUNNING_MODAL"}
+
+    def _show_status(self, context):
+        worker = self._worker
+        action = "stopping" if worker.cancel_requested else "Esc to stop"
+        text = f"GPIS: {worker.job.get_status()} {100.0 * worker.fraction:.0f}% ({action})"
+        context.window_manager.progress_update(worker.fraction)
+        if context.workspace is not None:
+            context.workspace.status_text_set(text)
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        type(self)._running = False
+
+    def modal(self, context, event):
+        worker = self._worker
+        if event.type == "ESC" and event.value == "PRESS":
+            worker.cancel_requested = True
+            self._show_status(context)
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        if worker.thread.is_alive():
+            self._show_status(context)
+            return {"PASS_THROUGH"}
+        self._cleanup(context)
+        if worker.error is not None:
+            return self._failed(worker.job, worker.error)
+        stopped = len(worker.result) < worker.job.count
+        return self._finish(worker.job, worker.result, stopped)
+
+    def cancel(self, context):
+        """Blender ends the operator (file loaded, window closed): stop the worker."""
+        self._worker.cancel_requested = True
+        self._worker.thread.join()
+        self._cleanup(context)
+        self._worker.job.discard_files(keep=False)
+
+
+CLASSES = (GPIS_OT_sample_mesh,)

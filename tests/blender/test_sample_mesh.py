@@ -1,0 +1,238 @@
+"""``gpis.sample_mesh``: baked realizations as clean, closed meshes in the right place.
+
+With sigma near zero a realization is the mean's zero set, the source mesh's
+surface (up to the signed distance grid), so every baked vertex must lie
+within one realization grid spacing of the source surface and every source
+vertex within one spacing of the baked mesh. Bad inputs are reported and
+leave the file unchanged.
+"""
+
+import glob
+import importlib
+import math
+import os
+import tempfile
+from types import SimpleNamespace
+
+import bpy
+import numpy as np
+import pytest
+from mathutils import Matrix
+from mathutils.bvhtree import BVHTree
+
+import blender_scenes
+
+
+def _counts():
+    return {name: len(getattr(bpy.data, name))
+            for name in ("objects", "meshes", "volumes", "images", "materials")}
+
+
+def _baked(source_name):
+    return sorted((obj for obj in bpy.data.objects
+                   if obj.name.startswith(f"{source_name} realization") and obj.type == "MESH"),
+                  key=lambda obj: obj.name)
+
+
+def _world_vertices(obj):
+    mesh = obj.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    matrix = np.array(obj.matrix_world, dtype=np.float64)
+    return co.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def _world_bvh(obj):
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    mesh = evaluated.to_mesh()
+    try:
+        vertices = [evaluated.matrix_world @ v.co for v in mesh.vertices]
+        polygons = [tuple(p.vertices) for p in mesh.polygons]
+    finally:
+        evaluated.to_mesh_clear()
+    return BVHTree.FromPolygons(vertices, polygons), np.array(vertices)
+
+
+def _distances(bvh, points):
+    return np.array([bvh.find_nearest(tuple(p))[3] for p in points])
+
+
+def _check_clean_and_closed(obj):
+    mesh = obj.data
+    assert len(mesh.polygons) > 100
+    assert mesh.validate(verbose=False) is False, "validate() found something to fix"
+    area = np.empty(len(mesh.polygons))
+    mesh.polygons.foreach_get("area", area)
+    assert np.all(area > 0.0), "degenerate faces"
+    edge_of_loop = np.empty(len(mesh.loops), dtype=np.int64)
+    mesh.loops.foreach_get("edge_index", edge_of_loop)
+    uses = np.bincount(edge_of_loop, minlength=len(mesh.edges))
+    assert np.all(uses == 2), "every edge is shared by exactly two faces"
+    smooth = np.empty(len(mesh.polygons), dtype=bool)
+    mesh.polygons.foreach_get("use_smooth", smooth)
+    assert smooth.all()
+
+
+def _check_on_source_surface(baked, source):
+    spacing = float(baked["gpis_grid_spacing"])
+    source_bvh, source_vertices = _world_bvh(source)
+    baked_vertices = _world_vertices(baked)
+    assert np.max(_distances(source_bvh, baked_vertices)) <= spacing
+    baked_bvh, _ = _world_bvh(baked)
+    assert np.max(_distances(baked_bvh, source_vertices)) <= spacing
+
+
+def _temporary_folders():
+    return set(glob.glob(os.path.join(tempfile.gettempdir(), "gpis-realization-*")))
+
+
+def test_small_sigma_sphere_bakes_onto_its_surface(empty_file):
+    sphere = blender_scenes.add_gpis_uv_sphere(sigma=1e-6, lengthscale=0.4, segments=48, rings=24)
+    blender_scenes.set_render(sdf_resolution=96)
+    before = len(bpy.data.objects)
+    folders = _temporary_folders()
+    assert bpy.ops.gpis.sample_mesh(resolution=32, seed=0) == {"FINISHED"}
+    assert len(bpy.data.objects) == before + 1
+    (baked,) = _baked("Sphere")
+    assert set(baked.users_collection) == set(sphere.users_collection)
+    assert baked["gpis_clipped_weight"] < 1e-12
+    _check_clean_and_closed(baked)
+    _check_on_source_surface(baked, sphere)
+    assert not bpy.data.volumes, "no volume is kept unless asked"
+    assert _temporary_folders() == folders, "the temporary OpenVDB files are removed"
+
+
+def test_transformed_source_bakes_in_its_own_frame(empty_file):
+    torus = blender_scenes.add_gpis_torus(location=(0.5, -0.3, 0.2), rotation=(0.4, 0.2, 0.9),
+                                          scale=(1.3, 0.8, 1.1), sigma=1e-6, lengthscale=0.3,
+                                          major_segments=48, minor_segments=16)
+    blender_scenes.set_render(sdf_resolution=96)
+    bpy.ops.gpis.sample_mesh(resolution=48, seed=1)
+    (baked,) = _baked("Torus")
+    assert np.allclose(np.array(baked.matrix_world), np.array(torus.matrix_world))
+    assert baked.matrix_world != Matrix.Identity(4)
+    _check_clean_and_closed(baked)
+    _check_on_source_surface(baked, torus)
+
+
+def test_random_realizations_are_closed_distinct_and_reproducible(empty_file):
+    blender_scenes.add_gpis_uv_sphere(sigma=0.05, lengthscale=0.3)
+    blender_scenes.set_render(sdf_resolution=48)
+    bpy.ops.gpis.sample_mesh(count=2, resolution=24, seed=5)
+    first, second = _baked("Sphere")
+    for obj in (first, second):
+        _check_clean_and_closed(obj)
+        assert obj["gpis_seed"] == 5
+    assert (len(first.data.vertices) != len(second.data.vertices)
+            or not np.allclose(_world_vertices(first), _world_vertices(second)))
+    bpy.ops.object.select_all(action="DESELECT")
+    bpy.context.view_layer.objects.active = bpy.data.objects["Sphere"]
+    bpy.ops.gpis.sample_mesh(count=1, resolution=24, seed=5)
+    again = [obj for obj in _baked("Sphere") if obj not in (first, second)]
+    assert len(again) == 1
+    assert np.array_equal(_world_vertices(again[0]), _world_vertices(first))
+
+
+def test_kept_volume_holds_the_field(empty_file, tmp_path):
+    blender_scenes.add_gpis_uv_sphere(sigma=0.05, lengthscale=0.3)
+    blender_scenes.set_render(sdf_resolution=48)
+    folder = tmp_path / "volumes"
+    bpy.ops.gpis.sample_mesh(resolution=16, keep_volume=True, volume_directory=str(folder))
+    (volume,) = bpy.data.volumes
+    path = bpy.path.abspath(volume.filepath)
+    assert os.path.isfile(path) and os.path.dirname(path) == str(folder)
+    volume.grids.load()
+    assert [grid.name for grid in volume.grids] == ["density"]
+    assert any(obj.data == volume for obj in bpy.data.objects if obj.type == "VOLUME")
+    bpy.ops.gpis.sample_mesh(resolution=16, keep_volume=True, volume_directory=str(folder))
+    assert len(os.listdir(folder)) == 2, "a second bake never overwrites a kept file"
+
+
+@pytest.fixture
+def gpis_sphere(empty_file, tmp_path):
+    sphere = blender_scenes.add_gpis_uv_sphere(sigma=0.05, lengthscale=0.3)
+    blender_scenes.set_render(sdf_resolution=48)
+    return sphere
+
+
+def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extension):
+    """The modal path: the numerical part in a thread, Esc between realizations."""
+    sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
+    settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
+    job = sample_mesh.read_job(bpy.context, settings)
+    worker = sample_mesh._Worker(job)
+    progress = worker._progress
+    fractions = []
+
+    def press_escape_on_the_second_realization(fraction):
+        fractions.append(fraction)
+        if len(fractions) == 3:
+            worker.cancel_requested = True
+        return progress(fraction)
+
+    worker._progress = press_escape_on_the_second_realization
+    worker.thread.start()
+    worker.thread.join()
+    assert worker.error is None
+    assert len(worker.result) == 1 and fractions == sorted(fractions)
+    (baked,) = sample_mesh.bake_objects(job, worker.result)
+    _check_clean_and_closed(baked)
+    level, text = sample_mesh.summary(job, worker.result, stopped=True)
+    assert level == "WARNING" and "1/3" in text and "stopped early" in text
+    folder = job.created_directory
+    job.discard_files(keep=False)
+    assert not os.path.exists(folder)
+
+
+def _deselect_all(sphere):
+    bpy.context.view_layer.objects.active = None
+
+
+def _activate_an_empty(sphere):
+    empty = bpy.data.objects.new("Marker", None)
+    bpy.context.scene.collection.objects.link(empty)
+    bpy.context.view_layer.objects.active = empty
+
+
+def _disable(sphere):
+    sphere.gpis.enabled = False
+
+
+def _set(name, value):
+    def apply(sphere):
+        setattr(sphere.gpis, name, value)
+    return apply
+
+
+def _shrink_to_nothing(sphere):
+    """mu = clamp(sdf, -B, B) + 0.5 >= 0.2 everywhere (B = 6 SDF cells ~ 0.3): 20 sigma."""
+    sphere.gpis.sigma = 0.01
+    sphere.gpis.mean_offset = 0.5
+
+
+CASES = {
+    "no active object": (_deselect_all, {}, r"No active object"),
+    "active empty": (_activate_an_empty, {}, r"'Marker' is not a mesh"),
+    "GPIS disabled": (_disable, {}, r"GPIS is not enabled on the active object 'Sphere'"),
+    "sigma NaN": (_set("sigma", math.nan), {}, r"'Sphere': Sigma must be a positive number"),
+    "lengthscale zero": (_set("lengthscale", 0.0), {}, r"'Sphere': Lengthscale must be a positive"),
+    "mean offset NaN": (_set("mean_offset", math.nan), {}, r"'Sphere': Mean Offset must be a finite"),
+    "zero resolution": (None, {"resolution": 0}, r"Resolution must be at least 2"),
+    "zero count": (None, {"count": 0}, r"Count must be between 1 and"),
+    "huge resolution": (None, {"resolution": 20000}, r"'Sphere': max_bytes: .* needs [0-9.]+ GiB"),
+    "relative folder, unsaved file": (None, {"keep_volume": True, "volume_directory": "//v"},
+                                      r"not saved yet"),
+    "no surface": (_shrink_to_nothing, {"resolution": 8}, r"has no surface on its grid"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_is_reported_and_changes_nothing(gpis_sphere, tmp_path, case):
+    mutate, kwargs, message = CASES[case]
+    if mutate is not None:
+        mutate(gpis_sphere)
+    before = _counts()
+    with pytest.raises(RuntimeError, match="^Error: .*" + message):
+        bpy.ops.gpis.sample_mesh(**kwargs)
+    assert _counts() == before
+    assert not _baked("Sphere")
