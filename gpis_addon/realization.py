@@ -59,9 +59,15 @@ DEFAULT_TOLERANCE = 1e-6
 DEFAULT_MAX_BYTES = 4 * 2**30
 CORRELATION_CUTOFF = 1e-12
 TORUS_GROWTH = 2.0 ** (1.0 / 3.0)
+# Negative eigenvalues smaller than this times the largest are FFT round-off.
 ROUNDOFF = 1e-12
+# Peak bytes per torus node while drawing: half spectrum of sqrt(lambda) (4),
+# white noise (8), its complex half spectrum (8), the inverse transform (8),
+# and FFT work space; measured peak 25-30 with tracemalloc.
 TORUS_BYTES_PER_NODE = 32
+# Per grid node: the mean on the grid, the realization, a slab of points.
 GRID_BYTES_PER_NODE = 24
+# Points per slab when the kernel or the mean is evaluated.
 _CHUNK_POINTS = 1 << 18
 
 
@@ -235,10 +241,9 @@ def _spectrum(kernel, torus, spacing):
     lam = scipy.fft.rfftn(c, workers=-1).real
     del c
     weights = _half_spectrum_weights(torus[2])
-    negative = np.minimum(lam, 0.0)
     total = float(np.sum(np.abs(lam) * weights))
-    clipped = float(-np.sum(negative * weights))
-    significant = float(negative.min()) < -ROUNDOFF * float(lam.max())
+    clipped = float(np.sum(np.maximum(-lam, 0.0) * weights))
+    significant = float(lam.min()) < -ROUNDOFF * float(lam.max())
     return lam, (clipped / total if total > 0.0 else 0.0), significant
 
 
