@@ -141,6 +141,7 @@ _WORKERS = 2
 _MAX_SAMPLES = 4_000_000
 _SCATTER_BUDGET = 1 << 18
 _EVAL_CHUNK = 1 << 14
+_LIPSCHITZ_SLAB = 16
 
 
 # --------------------------------------------------------------------------
@@ -491,7 +492,8 @@ class MeshSDF(Mean):
         normal = np.cross(ab, ac)
         self._normals = normal / np.linalg.norm(normal, axis=1, keepdims=True)
         self._corners = np.stack([a, b, c], axis=1)
-        self.lo, self.hi = v[np.unique(t)].min(0), v[np.unique(t)].max(0)
+        used = v[np.unique(t)]
+        self.lo, self.hi = used.min(0), used.max(0)
 
     def _prepare_pseudonormals(self):
         v, t, n = self.vertices, self.triangles, self._normals
@@ -521,7 +523,7 @@ class MeshSDF(Mean):
         forward = edges[:, 0] < edges[:, 1]
         lo_hi = np.where(forward[:, None], edges, edges[:, ::-1])
         key = lo_hi[:, 0] * len(self.vertices) + lo_hi[:, 1]
-        uniq, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
         mult = np.bincount(inverse, weights=np.where(forward, 1.0, -1.0))
         keep = mult != 0
         pairs = lo_hi[first[keep]]
@@ -907,15 +909,17 @@ class MeshSDF(Mean):
         n = self._normals
         centre = p.mean(axis=1)
         reach = (np.linalg.norm(p - centre[:, None], axis=2).max(1) + B) ** 2
-        delta = B * np.sin(self._normal_cone_angles()) + 1e-9 * B
+        # Slack for rounding in the plane tests (relative to the coordinates).
+        slack = 1e-9 * B + 64 * np.finfo(float).eps * (np.abs(self.box).max() + B)
+        delta = B * np.sin(self._normal_cone_angles()) + slack
         edge = np.roll(p, -1, axis=1) - p
         out = np.cross(edge, n[:, None, :])
         out /= np.linalg.norm(out, axis=2, keepdims=True)
         cos_in = np.clip((out * np.roll(out, 1, axis=1)).sum(2), -1.0, 1.0)
         corner = p + (delta[:, None, None] * (out + np.roll(out, 1, axis=1))
                       / np.maximum(1.0 + cos_in, 1e-300)[:, :, None])
-        prism_lo = np.minimum(corner.min(axis=1), corner.min(axis=1)) - B * np.abs(n)
-        prism_hi = corner.max(axis=1) + B * np.abs(n)
+        prism_lo = corner.min(axis=1) - (B + slack) * np.abs(n)
+        prism_hi = corner.max(axis=1) + (B + slack) * np.abs(n)
         box_lo = np.maximum(prism_lo, p.min(axis=1) - B)
         box_hi = np.minimum(prism_hi, p.max(axis=1) + B)
         lo = np.clip(np.ceil((box_lo - self.origin) / h), 0, shape - 1).astype(np.int64)
@@ -925,7 +929,7 @@ class MeshSDF(Mean):
         offset = (out * p).sum(2) + delta[:, None]
         plane = (n * p[:, 0]).sum(1)
         best = np.full(int(shape.prod()), np.inf)
-        nearest = np.full(best.size, -1, dtype=np.int64)
+        nearest = np.full(best.size, -1, dtype=np.int32)
         ends = np.cumsum(columns)
         first = 0
         while first < len(columns):
@@ -937,7 +941,7 @@ class MeshSDF(Mean):
             j = lo[tri, 1] + local % span[tri, 1]
             x, y = self._axes[0][i], self._axes[1][j]
             z_lo, z_hi, empty = self._prism_column(tri, x, y, box_lo[tri, 2], box_hi[tri, 2],
-                                                   n, plane, out, offset, B)
+                                                   n, plane, out, offset, B + slack)
             k0 = np.maximum(np.ceil((z_lo - self.origin[2]) / h), lo[tri, 2]).astype(np.int64)
             k1 = np.minimum(np.floor((z_hi - self.origin[2]) / h), hi[tri, 2]).astype(np.int64)
             height = np.where(empty, 0, np.maximum(k1 - k0 + 1, 0))
@@ -1028,15 +1032,15 @@ class MeshSDF(Mean):
         meeting at the corner.
         """
         g = self._grid
-        dx2, dy2, dz2 = np.diff(g, axis=0) ** 2, np.diff(g, axis=1) ** 2, np.diff(g, axis=2) ** 2
         best = 0.0
-        for a in (0, 1):
-            for b in (0, 1):
-                for c in (0, 1):
-                    s = (dx2[:, b:b + dy2.shape[1], c:c + dz2.shape[2]]
-                         + dy2[a:a + dx2.shape[0], :, c:c + dz2.shape[2]]
-                         + dz2[a:a + dx2.shape[0], b:b + dy2.shape[1], :])
-                    best = max(best, float(s.max()))
+        for s in range(0, g.shape[0] - 1, _LIPSCHITZ_SLAB):
+            slab = g[s:s + _LIPSCHITZ_SLAB + 1]
+            dx2, dy2, dz2 = np.diff(slab, axis=0) ** 2, np.diff(slab, axis=1) ** 2, np.diff(slab, axis=2) ** 2
+            nx, ny, nz = dx2.shape[0], dy2.shape[1], dz2.shape[2]
+            for a, b, c in np.ndindex(2, 2, 2):
+                corner = (dx2[:, b:b + ny, c:c + nz] + dy2[a:a + nx, :, c:c + nz]
+                          + dz2[a:a + nx, b:b + ny, :])
+                best = max(best, float(corner.max()))
         return float(np.sqrt(best)) / self.spacing
 
     # ------------------------------------------------------------ the mean
@@ -1200,27 +1204,36 @@ class MeshSDF(Mean):
 
 
 def benchmark():
-    """Print build time, evaluation cost, Lipschitz constant and error."""
+    """Print build time, evaluation cost, Lipschitz constant and error.
+
+    ``python -c "from gpis_addon.mesh_sdf import benchmark; benchmark()"``
+    (or run this file). Evaluation is timed on 1e6 uniform
+    random points of the grid box (the cache-unfriendly case); the error is
+    ``measure_error(20000)``.
+    """
     cases = [
         ("UV sphere", uv_sphere(1.0, 100, 51)),
         ("UV sphere", uv_sphere(1.0, 316, 159)),
         ("torus", torus(1.0, 0.35, 100, 50)),
+        ("torus", torus(1.0, 0.35, 316, 158)),
         ("open bent tube", torus(1.0, 0.35, 100, 50, u_span=1.5 * np.pi)),
     ]
     rng = np.random.default_rng(1)
-    print(f"{'mesh':<16}{'triangles':>10}{'res':>5}{'sign':>13}{'build s':>9}"
-          f"{'ns/point':>10}{'Lipschitz':>11}{'max err':>11}{'err/h':>8}")
+    print(f"{'mesh':<16}{'triangles':>10}{'grid':>14}{'sign':>13}{'build s':>9}{'cpu s':>7}"
+          f"{'ns/point':>10}{'Lipschitz':>11}{'max err':>10}{'err/h':>7}")
     for name, (v, t) in cases:
+        cpu = time.process_time()
         sdf = MeshSDF(v, t)
+        cpu = time.process_time() - cpu
         x = rng.uniform(sdf.box[0], sdf.box[1], size=(1_000_000, 3))
         sdf.value(x[:1000])
         started = time.perf_counter()
         sdf.value(x)
         ns = (time.perf_counter() - started) * 1e9 / len(x)
         err = sdf.measure_error(20000, seed=0)
-        print(f"{name:<16}{len(sdf.triangles):>10}{sdf.shape[int(np.argmax(sdf.shape))]:>5}"
-              f"{sdf.sign_rule:>13}{sdf.build_seconds:>9.2f}{ns:>10.0f}{sdf.lipschitz:>11.4f}"
-              f"{err:>11.2e}{err / sdf.spacing:>8.3f}")
+        grid = "x".join(str(n) for n in sdf.shape)
+        print(f"{name:<16}{len(sdf.triangles):>10}{grid:>14}{sdf.sign_rule:>13}{sdf.build_seconds:>9.2f}"
+              f"{cpu:>7.2f}{ns:>10.0f}{sdf.lipschitz:>11.4f}{err:>10.2e}{err / sdf.spacing:>7.3f}")
 
 
 if __name__ == "__main__":

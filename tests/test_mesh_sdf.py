@@ -307,9 +307,14 @@ def test_winding_and_pseudonormal_grids_agree_on_a_closed_mesh():
 # The grid mean
 
 
-def test_band_nodes_hold_the_exact_truncated_distance(torus_sdf, notch):
+def test_band_nodes_hold_the_exact_truncated_distance(torus_sdf, notch, hemisphere):
+    """The prism scatter of the grid and the k-d search of exact_value are
+    independent searches; they must agree at every node, including on sharp
+    (notch), open (hemisphere) and far-from-origin meshes."""
+    v, t = torus(1.0, 0.35, 32, 16)
+    shifted = MeshSDF(v + (1e4, -3e3, 500.0), t, resolution=32)
     rng = np.random.default_rng(9)
-    for sdf in (torus_sdf, notch):
+    for sdf in (torus_sdf, notch, hemisphere, shifted):
         flat = rng.choice(sdf._grid.size, 4000, replace=False)
         nodes = sdf._node_points(flat)
         expected = np.clip(sdf.exact_value(nodes), -sdf.band, sdf.band)
