@@ -444,6 +444,9 @@ class MeshSDF(Mean):
     lipschitz : exact Lipschitz constant of the mean, ``max(L_I, 1)``.
     grid_lipschitz : ``L_I``, the Lipschitz constant of the interpolant.
     is_closed, sign_rule, band, spacing (``h``), origin, shape, margin.
+    box : ``(lo, hi)`` corners of the grid box; lo, hi : the mesh's bounding box.
+    vertices, triangles : the cleaned mesh (merged vertices, no zero-area
+        triangles).
     interpolation_error : ``None`` until ``measure_error`` runs.
     build_seconds : wall time of the construction.
     """
