@@ -60,8 +60,8 @@ def build_scene(bpy):
     camera_data.clip_end = 100.0
     camera = bpy.data.objects.new("Camera", camera_data)
     scene.collection.objects.link(camera)
-    camera.location = (4.2, -5.6, 2.4)
-    direction = Vector((0.0, 0.0, 0.1)) - camera.location
+    camera.location = (1.3, -4.4, 0.7)
+    direction = Vector((0.0, 0.0, 0.0)) - camera.location
     camera.rotation_euler = direction.to_track_quat("-Z", "Y").to_euler()
     scene.camera = camera
 
