@@ -20,7 +20,7 @@ import sys
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO_ROOT)
 
-from operators import source_extension  # noqa: E402
+from operators import cli, source_extension  # noqa: E402
 
 DEFAULT_OUT = os.path.join(REPO_ROOT, "examples", "example.blend")
 
@@ -93,7 +93,8 @@ def main(argv=None):
         build_scene(bpy)
         out = os.path.abspath(args.out)
         os.makedirs(os.path.dirname(out), exist_ok=True)
-        bpy.ops.wm.save_as_mainfile(filepath=out, compress=True)
+        with cli.blender_log_silenced():
+            bpy.ops.wm.save_as_mainfile(filepath=out, compress=True)
         print(f"wrote {os.path.relpath(out)}")
     finally:
         shutil.rmtree(user_resources, ignore_errors=True)
