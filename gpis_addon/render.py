@@ -44,6 +44,10 @@ BACKGROUND_DEPTH = 1e10
 RAYS_PER_TILE = 4096
 MARCH_STREAM = 1
 DEFAULT_MEMORY_LIMIT = 4 * 2**30
+# Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
+# the others are set by the render itself.
+MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
+                 "segment_length", "batch_size")
 
 # Float64 values kept per pixel for each pass while rendering (the hit count
 # comes with every pass), twice: finished samples and the sample in progress.
@@ -88,6 +92,18 @@ def _checked_passes(passes):
         raise ValueError(f"passes: unknown pass {unknown[0]!r}; known passes are "
                          f"{', '.join(PASSES)}")
     return names
+
+
+def _checked_march_options(options):
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise ValueError(f"march_options must be a dict or None, got {type(options).__name__}")
+    unknown = [k for k in options if k not in MARCH_OPTIONS]
+    if unknown:
+        raise ValueError(f"march_options: unknown option {unknown[0]!r}; allowed are "
+                         f"{', '.join(MARCH_OPTIONS)}")
+    return dict(options)
 
 
 def _checked_fields(fields):
@@ -229,12 +245,15 @@ def _passes_from(acc, names, samples_done, height, width):
 
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
-                  max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT):
+                  max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
+                  march_options=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
     ``eta``, ``n_steps``, ``n_max`` go to ``gpis_addon.march.march`` (normals
-    are only sampled when the Normal pass is asked for). Work is done in
+    are only sampled when the Normal pass is asked for); ``march_options``
+    is a dict of further ``march`` keywords among ``MARCH_OPTIONS``
+    (``floor_fraction``, ...). Work is done in
     batches of whole tiles of at most ``max_rays_per_batch`` rays (at least
     ``RAYS_PER_TILE``); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
@@ -264,6 +283,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
             "lower the resolution percentage or raise memory_limit")
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names)
+    march_args.update(_checked_march_options(march_options))
 
     H, W = camera.height, camera.width
     n_pixels = H * W
