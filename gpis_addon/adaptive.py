@@ -82,12 +82,12 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
 
 def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
                    floor_fraction=1.0 / 50.0, refine_fraction=1e-3, max_samples=100000,
-                   max_points=96, keep_state=None):
+                   max_points=96, on_hit=None, memory=None):
     """March one batch of rays adaptively. Returns a ``RayState``.
 
-    ``keep_state(indices, sampler, rows)`` is called just before finished
-    hitting rays leave the working set, so that callers (normals) can read
-    their conditioning set.
+    ``on_hit(indices, slots, jinv, w, n, t_hit)`` receives the conditioning
+    state of the rays that just hit (for normals and memory). ``memory`` (a
+    ``RayMemory``) conditions each ray on observations before it starts.
     """
     kernel, mean = field.kernel, field.mean
     n = origins.shape[0]
@@ -111,7 +111,10 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
         return out
 
     o, d = origins[idx], directions[idx]
-    sampler = OnlineSampler(kernel.phi, kernel.variance, sqrt_a[idx], n_max=n_max, max_points=max_points)
+    sampler = OnlineSampler(kernel, directions[idx], n_max=n_max, max_points=max_points,
+                            memory=memory is not None)
+    if memory is not None:
+        sampler.observe(origins[idx], memory.subset(idx))
     tmax = t_max[idx]
     fl, tl, bd, sm = floor[idx], tol[idx], band[idx], sqrt_m[idx]
     t_cur = t_start[idx]
@@ -177,8 +180,9 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
                 out.t[g] = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
                 out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
                 out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
-                if keep_state is not None:
-                    keep_state(g, sampler, hit_rows, out.t[g])
+                if on_hit is not None:
+                    slots = {name: values[hit_rows] for name, values in sampler.slots.items()}
+                    on_hit(g, slots, sampler.jinv[hit_rows], sampler.w[hit_rows], sampler.n[hit_rows], out.t[g])
             out.n_samples[idx[rows]] = count[rows]
             out.truncated[idx[capped]] = True
             out.pruned[idx[rows]] = sampler.pruned[rows]

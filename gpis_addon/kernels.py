@@ -10,6 +10,10 @@ What the marcher and the gradient sampler need from a profile ``phi``:
 - ``phi(r)``: the correlation;
 - ``dphi_over_r(r) = phi'(r) / r``, finite at ``r = 0``: the gradient
   cross-covariance is ``Cov(grad g(x), g(y)) = sigma^2 phi'(r)/r A (x - y)``;
+- ``d2phi_q(r)``: the second derivative of the profile in ``q = r^2 / 2``,
+  ``(1/r) d/dr (phi'(r)/r)``, for gradient-gradient covariances
+  ``Cov(grad g(x), grad g(y)) = -sigma^2 [d2phi_q A delta delta^T A + (phi'/r) A]``
+  with ``delta = x - y``;
 - ``curvature = -phi''(0)``: ``Cov(grad g(x)) = sigma^2 curvature A`` and,
   along a unit direction ``d``, ``M(d) = sigma^2 curvature d^T A d``
   (the method note's section 8 table).
@@ -110,6 +114,9 @@ class SquaredExponential(Kernel):
     def dphi_over_r(self, r):
         return -np.exp(-0.5 * r * r)
 
+    def d2phi_q(self, r):
+        return np.exp(-0.5 * r * r)
+
 
 class Matern52(Kernel):
     """``phi(r) = (1 + sqrt5 r + 5 r^2 / 3) exp(-sqrt5 r)``; ``M = 5 sigma^2 / (3 l^2)``."""
@@ -122,6 +129,9 @@ class Matern52(Kernel):
 
     def dphi_over_r(self, r):
         return -(5.0 / 3.0) * (1.0 + _SQRT5 * r) * np.exp(-_SQRT5 * r)
+
+    def d2phi_q(self, r):
+        return (25.0 / 3.0) * np.exp(-_SQRT5 * r)
 
 
 class Matern32(Kernel):
@@ -140,6 +150,11 @@ class Matern32(Kernel):
     def dphi_over_r(self, r):
         return -3.0 * np.exp(-_SQRT3 * r)
 
+    def d2phi_q(self, r):
+        """Singular like 1/r at 0; multiplied by ``A delta delta^T A`` it vanishes there."""
+        with np.errstate(divide="ignore"):
+            return np.where(r > 0, 3.0 * _SQRT3 * np.exp(-_SQRT3 * r) / np.where(r > 0, r, 1.0), 0.0)
+
 
 class RationalQuadratic(Kernel):
     """``phi(r) = (1 + r^2 / (2 alpha))^(-alpha)``; ``M = sigma^2 / l^2``."""
@@ -156,6 +171,10 @@ class RationalQuadratic(Kernel):
 
     def dphi_over_r(self, r):
         return -((1.0 + r * r / (2.0 * self.alpha)) ** (-self.alpha - 1.0))
+
+    def d2phi_q(self, r):
+        a = self.alpha
+        return (a + 1.0) / a * (1.0 + r * r / (2.0 * a)) ** (-a - 2.0)
 
 
 class Exponential(Kernel):

@@ -14,6 +14,7 @@ import numpy as np
 from . import validation
 from .adaptive import march_adaptive
 from .field import GPIS
+from .memory import HitMemory, RayMemory
 from .normals import conditional_gradient_sample, consistent_normals
 from .uniform import march_uniform
 
@@ -43,6 +44,7 @@ class MarchResult:
         self.pruned = np.zeros(n_rays, dtype=bool)
         self.determined = 0
         self.wall_time = 0.0
+        self.memory = None
 
     @property
     def hit(self):
@@ -120,7 +122,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=1.0 / 50.0,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192):
+          batch_size=8192, memory=None, keep_memory=False):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -135,6 +137,9 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     the ray; ``max_samples`` caps the samples of one ray; ``max_points``
     caps the exact conditioning set when ``n_max`` is None (rays past it are
     pruned and counted); rays are processed ``batch_size`` at a time.
+    ``keep_memory=True`` stores in ``result.memory`` what secondary rays
+    need to stay on the realization (``gpis_addon.memory``); ``memory`` (a
+    ``RayMemory`` from ``secondary_memory``) conditions the rays on it.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
@@ -143,60 +148,90 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         batch_size = min(batch_size, max(16, 2**27 // (8 * (n_steps + 1) ** 2)))
     start = time.perf_counter()
     result = MarchResult(o.shape[0], method)
+    if memory is not None:
+        if not isinstance(memory, RayMemory) or memory.n_rays != o.shape[0]:
+            raise ValueError("memory must be a RayMemory with one row per ray")
+    if keep_memory:
+        result.memory = HitMemory(o.shape[0])
     for b, lo in enumerate(range(0, o.shape[0], batch_size)):
         sl = slice(lo, min(lo + batch_size, o.shape[0]))
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), b]))
+        mem = memory.subset(sl) if memory is not None else None
+        want_normals = normals or keep_memory
         if method == "adaptive":
-            _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, normals,
-                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl)
+            _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, want_normals,
+                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem)
         else:
-            _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, normals,
-                                 segment_length, result, sl)
+            _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
+                                 segment_length, result, sl, mem)
+    if keep_memory and not normals:
+        result.normal[:] = 0.0
+        result.inconsistent[:] = False
     result.wall_time = time.perf_counter() - start
     return result
 
 
-def _finish_hits(field, o, d, state_t, slope, gp_gradient, want_normals, result, sl):
-    hit = np.isfinite(state_t)
-    result.t[sl] = state_t
-    pos = np.zeros_like(o)
-    pos[hit] = o[hit] + state_t[hit, None] * d[hit]
-    result.position[sl] = pos
-    if want_normals and np.any(hit):
-        grad_mu = field.mean.gradient(pos[hit])
-        nrm, bad = consistent_normals(grad_mu, gp_gradient[hit], d[hit], slope[hit])
+class _HitRecorder:
+    """Collects, per batch, what hits need: sampled GP gradients and memory."""
+
+    def __init__(self, field, o, d, rng, want_normals, memory_out, offset):
+        self.field, self.o, self.d, self.rng = field, o, d, rng
+        self.want_normals = want_normals
+        self.memory_out = memory_out
+        self.offset = offset
+        self.gp_gradient = np.zeros_like(o)
+
+    def __call__(self, indices, slots, jinv, w, n, t_hit):
+        if self.want_normals:
+            self.gp_gradient[indices] = conditional_gradient_sample(
+                self.field.kernel, self.d[indices], t_hit, slots, jinv, w, n,
+                self.rng.standard_normal((indices.size, 3)))
+        if self.memory_out is not None:
+            self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)
+
+    def finish(self, state_t, slope, result, sl):
+        o, d = self.o, self.d
+        hit = np.isfinite(state_t)
+        result.t[sl] = state_t
+        pos = np.zeros_like(o)
+        pos[hit] = o[hit] + state_t[hit, None] * d[hit]
+        result.position[sl] = pos
+        if not (self.want_normals and np.any(hit)):
+            return
+        grad_mu = self.field.mean.gradient(pos[hit])
+        nrm, bad, grad = consistent_normals(grad_mu, self.gp_gradient[hit], d[hit], slope[hit])
         normal = np.zeros_like(o)
         normal[hit] = nrm
         result.normal[sl] = normal
         inconsistent = np.zeros(o.shape[0], dtype=bool)
         inconsistent[hit] = bad
         result.inconsistent[sl] = inconsistent
+        if self.memory_out is not None:
+            rows = self.offset + np.flatnonzero(hit)
+            self.memory_out.hit_residual[rows] = -self.field.mean.value(pos[hit])
+            self.memory_out.gp_gradient[rows] = grad - grad_mu
 
 
 def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
-                          refine_fraction, max_samples, max_points, result, sl):
-    gp_gradient = np.zeros_like(o)
-    keep_state = None
-    if want_normals:
-        def keep_state(indices, sampler, rows, t_hit):
-            gp_gradient[indices] = conditional_gradient_sample(
-                field.kernel, d[indices], t_hit, sampler.t[rows], sampler.jinv[rows],
-                sampler.w[rows], sampler.n[rows], rng.standard_normal((rows.size, 3)))
+                          refine_fraction, max_samples, max_points, result, sl, memory):
+    recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     state = march_adaptive(field, o, d, tmin, tmax, eta, rng, n_max=n_max,
                            floor_fraction=floor_fraction, refine_fraction=refine_fraction,
-                           max_samples=max_samples, max_points=max_points, keep_state=keep_state)
+                           max_samples=max_samples, max_points=max_points, on_hit=recorder,
+                           memory=memory)
     result.n_samples[sl] = state.n_samples
     result.culled[sl] = state.culled
     result.truncated[sl] = state.truncated
     result.pruned[sl] = state.pruned
     result.determined += state.determined
-    _finish_hits(field, o, d, state.t, state.slope, gp_gradient, want_normals, result, sl)
+    recorder.finish(state.t, state.slope, result, sl)
 
 
 def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
-                         result, sl):
-    out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng,
-                        segment_length=segment_length, normals=want_normals)
+                         result, sl, memory):
+    recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
+    out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
+                        on_hit=recorder, memory=memory)
     result.n_samples[sl] = out["n_samples"]
     result.culled[sl] = out["culled"]
-    _finish_hits(field, o, d, out["t"], out["slope"], out["normal_gp"], want_normals, result, sl)
+    recorder.finish(out["t"], out["slope"], result, sl)

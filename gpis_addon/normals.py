@@ -7,17 +7,13 @@ with the values ``g(x_j)`` drawn on the ray, ``x_j = o + t_j d``:
                             = gamma_j A d,   gamma_j = sigma^2 (phi'(r)/r)(r_j) (t* - t_j)
     Cov(grad g(x*))         = Sigma_0 = sigma^2 c_0 A     (c_0 = -phi''(0))
 
-With ``J = L^{-1}`` and the whitened residuals ``w`` of the ray, and
-``p = J gamma``, the conditional law is
+With ``J = L^{-1}`` and the whitened residuals ``w`` of the ray, the
+cross-covariances ``C`` (one 3-vector per conditioning slot; memory slots
+off the ray and derivative observations included, see
+``slot_cross_covariance``) and ``P = J C``, the conditional law is
 
-    E[grad g | ray]   = (p . w) A d
-    Cov[grad g | ray] = Sigma_0 - |p|^2 (A d)(A d)^T,
-
-a rank-one reduction along ``A d``. Writing ``B = Sigma_0^{1/2}`` and
-``u = B^{-1} A d / |B^{-1} A d|``, the covariance is
-``B (I - beta u u^T) B`` with ``beta = |p|^2 d^T A d / (sigma^2 c_0)`` in
-[0, 1], whose square root is ``B (I - (1 - sqrt(1 - beta)) u u^T)``: the
-sample needs no factorisation and stays finite when ``beta`` rounds to 1.
+    E[grad g | ray]   = P^T w
+    Cov[grad g | ray] = Sigma_0 - P^T P.
 
 The normal is ``n = grad f / |grad f|`` with ``grad f = grad mu + grad g``.
 The bracket tells the sign of the along-ray slope: ``sign(grad f . d)``
@@ -30,40 +26,53 @@ the ray is counted.
 import numpy as np
 
 
-def _sqrt_psd(matrix):
-    vals, vecs = np.linalg.eigh(matrix)
-    return (vecs * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+def slot_cross_covariance(kernel, directions, t_hit, slots, n):
+    """``Cov(grad g(x*), observation_j)`` for every slot (R, C, 3), zero in the padding.
 
-
-def conditional_gradient_sample(kernel, directions, t_hit, t_points, jinv, w, n, z):
-    """Sample ``grad g(x*)`` given the ray's conditioning sets (batched).
-
-    ``t_points`` (R, C), ``jinv`` (R, C, C), ``w`` (R, C), ``n`` (R,) as
-    stored by ``OnlineSampler``; ``z`` (R, 3) standard normals.
+    Value slot at ``x_j``: ``sigma^2 (phi'/r) A delta``; derivative slot
+    ``u_j . grad g(x_j)``: ``-sigma^2 [d2phi_q A delta (delta^T A u_j) +
+    (phi'/r) A u_j]``, with ``delta = x* - x_j = (t* - t_j) d - e_j``.
     """
-    a = kernel.direction_scale(directions)
-    lag = t_hit[:, None] - t_points
-    r = np.abs(lag) * np.sqrt(a)[:, None]
-    gamma = kernel.variance * kernel.dphi_over_r(r) * lag
-    gamma[np.arange(t_points.shape[1])[None, :] >= n[:, None]] = 0.0
-    p = np.einsum("rij,rj->ri", jinv, gamma)
-    ad = directions @ kernel.precision.T
-    mean = np.einsum("ri,ri->r", p, w)[:, None] * ad
+    A = kernel.precision
+    lag = t_hit[:, None] - slots["t"]
+    delta = lag[..., None] * directions[:, None, :]
+    if "e" in slots:
+        delta = delta - slots["e"]
+    a_delta = delta @ A.T
+    r = np.sqrt(np.maximum(np.einsum("rci,rci->rc", delta, a_delta), 0.0))
+    first = kernel.variance * kernel.dphi_over_r(r)
+    cross = first[..., None] * a_delta
+    if "deriv" in slots and np.any(slots["deriv"]):
+        rows, cols = np.nonzero(slots["deriv"])
+        u = slots["u"][rows, cols]
+        ad = a_delta[rows, cols]
+        second = kernel.variance * kernel.d2phi_q(r[rows, cols])
+        cross[rows, cols] = -(second * np.einsum("ri,ri->r", ad, u))[:, None] * ad - first[rows, cols, None] * (u @ A.T)
+    cross[np.arange(slots["t"].shape[1])[None, :] >= n[:, None]] = 0.0
+    return cross
 
-    c0 = kernel.curvature
-    b = kernel.sigma * np.sqrt(c0) * _sqrt_psd(kernel.precision)
-    binv_ad = directions @ _sqrt_psd(kernel.precision).T / (kernel.sigma * np.sqrt(c0))
-    u = binv_ad / np.linalg.norm(binv_ad, axis=1, keepdims=True)
-    beta = np.clip(np.einsum("ri,ri->r", p, p) * a / (kernel.variance * c0), 0.0, 1.0)
-    shrink = 1.0 - np.sqrt(1.0 - beta)
-    white = z - (shrink * np.einsum("ri,ri->r", u, z))[:, None] * u
-    return mean + white @ b.T
+
+def conditional_gradient_sample(kernel, directions, t_hit, slots, jinv, w, n, z):
+    """Sample ``grad g(x*)`` given each ray's conditioning slots (batched).
+
+    ``slots`` as kept by ``OnlineSampler`` (at least ``t``), ``jinv``
+    (R, C, C), ``w`` (R, C), ``n`` (R,); ``z`` (R, 3) standard normals.
+    With ``P = J C``: mean ``P^T w``, covariance ``Sigma_0 - P^T P``, drawn as
+    ``mean + V sqrt(max(lambda, 0)) z`` from its eigen-decomposition, so a
+    covariance that rounds to singular still gives a finite sample.
+    """
+    cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
+    p = np.einsum("rij,rjk->rik", jinv, cross)
+    mean = np.einsum("rik,ri->rk", p, w)
+    cov = kernel.gradient_covariance()[None] - np.einsum("rik,ril->rkl", p, p)
+    vals, vecs = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+    return mean + np.einsum("rkl,rl->rk", vecs, np.sqrt(np.maximum(vals, 0.0)) * z)
 
 
 def consistent_normals(mean_gradient, gp_gradient, directions, slope):
     """Unit normals from ``grad f``, fixing samples whose along-ray slope has the wrong sign.
 
-    Returns ``(normals, inconsistent)``.
+    Returns ``(normals, inconsistent, grad_f)`` with ``grad_f`` after the fix.
     """
     grad = mean_gradient + gp_gradient
     along = np.einsum("ri,ri->r", grad, directions)
@@ -76,4 +85,4 @@ def consistent_normals(mean_gradient, gp_gradient, directions, slope):
     length[degenerate] = 1.0
     normals = grad / length
     normals[degenerate] = np.where(slope[degenerate] > 0.0, 1.0, -1.0)[:, None] * directions[degenerate]
-    return normals, inconsistent
+    return normals, inconsistent, grad

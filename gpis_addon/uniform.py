@@ -20,7 +20,7 @@ import numpy as np
 
 from . import bounds
 from .culling import clip_to_band
-from .normals import conditional_gradient_sample
+from .sampler import OnlineSampler
 
 
 def joint_factor(cov, tau, variance):
@@ -35,8 +35,15 @@ def joint_factor(cov, tau, variance):
 
 
 def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
-                  segment_length=None, normals=True, tau=1e-10):
-    """March one batch of rays on uniform grids. Returns a dict of per-ray arrays."""
+                  segment_length=None, on_hit=None, memory=None, tau=1e-10):
+    """March one batch of rays on uniform grids. Returns a dict of per-ray arrays.
+
+    ``on_hit(indices, slots, jinv, w, n, t_hit)`` receives the conditioning
+    state of the segment each hit was found in. With ``memory`` (a
+    ``RayMemory``) the first segment is conditioned on the observations: it
+    is drawn point by point with the online sampler, which has the law of
+    the joint conditional draw.
+    """
     kernel, mean = field.kernel, field.mean
     n_rays = origins.shape[0]
     sigma = kernel.sigma
@@ -54,7 +61,6 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
         "t": np.full(n_rays, np.inf),
         "n_samples": np.zeros(n_rays, dtype=np.int64),
         "culled": culled,
-        "normal_gp": np.zeros((n_rays, 3)),
         "slope": np.zeros(n_rays),
         "side": np.zeros(n_rays),
     }
@@ -83,14 +89,29 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
         ts = np.minimum(ts, t1[g][:, None])
         if has_prev:
             ts = np.concatenate([prev_t[rows, None], ts], axis=1)
-        lag = np.abs(ts[:, :, None] - ts[:, None, :]) * sqrt_a[rows, None, None]
-        factor = joint_factor(kernel.variance * kernel.phi(lag), tau, kernel.variance)
         x = origins[g, None, :] + ts[..., None] * directions[g, None, :]
         mu = mean.value(x.reshape(-1, 3)).reshape(ts.shape)
         z = rng.standard_normal(ts.shape)
-        if has_prev:
-            z[:, 0] = prev_res[rows] / factor[:, 0, 0]
-        f = mu + np.einsum("rij,rj->ri", factor, z)
+        if memory is not None and seg == 0:
+            sampler = OnlineSampler(kernel, directions[g], max_points=n_steps + memory.size + 1,
+                                    tau=tau, memory=True)
+            sampler.observe(origins[g], memory.subset(g))
+            f = np.stack([sampler.draw(ts[:, k], mu[:, k], z[:, k]) for k in range(n_steps)], axis=1)
+
+            def state(hit_rows):
+                slots = {name: values[hit_rows] for name, values in sampler.slots.items()}
+                return slots, sampler.jinv[hit_rows], sampler.w[hit_rows], sampler.n[hit_rows]
+        else:
+            lag = np.abs(ts[:, :, None] - ts[:, None, :]) * sqrt_a[rows, None, None]
+            factor = joint_factor(kernel.variance * kernel.phi(lag), tau, kernel.variance)
+            if has_prev:
+                z[:, 0] = prev_res[rows] / factor[:, 0, 0]
+            f = mu + np.einsum("rij,rj->ri", factor, z)
+
+            def state(hit_rows):
+                slots = {"t": ts[hit_rows], "y": (f - mu)[hit_rows]}
+                return (slots, np.linalg.inv(factor[hit_rows]), z[hit_rows],
+                        np.full(hit_rows.size, ts.shape[1]))
         out["n_samples"][g] += n_steps
 
         sign = np.signbit(f)
@@ -107,13 +128,8 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
             out["t"][gg] = t_hit
             out["slope"][gg] = (fb - fa) / (tb - ta)
             out["side"][gg] = np.where(fa > 0, 1.0, -1.0)
-            if normals:
-                fac = factor[hit_rows]
-                jinv = np.linalg.inv(fac)
-                count = np.full(hit_rows.size, ts.shape[1])
-                out["normal_gp"][gg] = conditional_gradient_sample(
-                    kernel, directions[gg], t_hit, ts[hit_rows], jinv, z[hit_rows], count,
-                    rng.standard_normal((hit_rows.size, 3)))
+            if on_hit is not None:
+                on_hit(gg, *state(hit_rows), t_hit)
         pending[rows[any_change]] = False
         prev_t[rows] = ts[:, -1]
         prev_res[rows] = f[:, -1] - mu[:, -1]

@@ -51,7 +51,7 @@ def test_gradient_samples_have_the_conditional_moments(kernel):
     t = np.array([0.0, 0.17, 0.33, 0.52, 0.61])
     y = np.array([0.4, 0.25, 0.1, -0.05, -0.12])
     sqrt_a = np.sqrt(kernel.direction_scale(d))
-    s = OnlineSampler(kernel.phi, kernel.variance, np.array([sqrt_a]))
+    s = OnlineSampler(kernel, d[None])
     # Drawing with z chosen so that the residuals equal y reproduces a known ray.
     for ti, yi in zip(t, y):
         mean, var, _ = s.conditional(np.array([ti]), np.zeros(1))
@@ -60,7 +60,7 @@ def test_gradient_samples_have_the_conditional_moments(kernel):
     n = 200_000
     rng = np.random.default_rng(2)
     bc = lambda a: np.broadcast_to(a, (n,) + a.shape[1:])
-    samples = conditional_gradient_sample(kernel, bc(d[None]), np.full(n, t_hit), bc(s.t), bc(s.jinv),
+    samples = conditional_gradient_sample(kernel, bc(d[None]), np.full(n, t_hit), {"t": bc(s.t)}, bc(s.jinv),
                                           bc(s.w), bc(s.n), rng.standard_normal((n, 3)))
     X = t[:, None] * d
     K = kernel.covariance_matrix(X, X)

@@ -9,6 +9,11 @@ from gpis_addon.sampler import OnlineSampler
 N_DRAWS = 100_000
 
 
+def along_z(n):
+    """Unit directions: for an isotropic kernel sqrt(d^T A d) = 1 / lengthscale."""
+    return np.tile([0.0, 0.0, 1.0], (n, 1))
+
+
 def gram(kernel, t, sqrt_a):
     return kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) * sqrt_a)
 
@@ -21,7 +26,7 @@ def test_joint_law_equals_batch_sampling(kernel):
     mu = np.array([0.5, -0.2, 0.1, 0.0, 1.0, -1.0])
     sqrt_a = 1.0 / kernel.lengthscale[0]
     rng = np.random.default_rng(42)
-    s = OnlineSampler(kernel.phi, kernel.variance, np.full(N_DRAWS, sqrt_a), capacity=2)
+    s = OnlineSampler(kernel, along_z(N_DRAWS), capacity=2)
     f = np.stack([s.draw(np.full(N_DRAWS, ti), np.full(N_DRAWS, mi), rng.standard_normal(N_DRAWS))
                   for ti, mi in zip(t, mu)], axis=1)
     assert s.determined == 0
@@ -40,7 +45,7 @@ def test_factor_and_whitened_residuals_are_exact():
     rng = np.random.default_rng(3)
     t = np.cumsum(rng.uniform(0.2, 0.6, (50, 10)), axis=1)
     rng.permuted(t, axis=1, out=t)
-    s = OnlineSampler(kernel.phi, kernel.variance, np.full(50, 2.0), capacity=2)
+    s = OnlineSampler(kernel, along_z(50), capacity=2)
     vals = np.stack([s.draw(t[:, i], np.zeros(50), rng.standard_normal(50)) for i in range(10)], axis=1)
     for r in range(50):
         n = s.n[r]
@@ -55,7 +60,7 @@ def test_factor_and_whitened_residuals_are_exact():
 
 def test_near_determined_points_are_not_added():
     kernel = SquaredExponential(1.0, 1.0)
-    s = OnlineSampler(kernel.phi, kernel.variance, np.ones(4))
+    s = OnlineSampler(kernel, along_z(4))
     rng = np.random.default_rng(0)
     s.draw(np.zeros(4), np.zeros(4), rng.standard_normal(4))
     f0 = s.draw(np.full(4, 1e-7), np.zeros(4), rng.standard_normal(4))
@@ -72,7 +77,7 @@ def test_pruning_keeps_the_exact_factor_of_the_retained_points(n_max):
     R, n = 40, 30
     t = np.cumsum(rng.uniform(0.05, 0.3, (R, n)), axis=1)
     mu = rng.normal(size=(R, n))
-    s = OnlineSampler(kernel.phi, kernel.variance, np.full(R, 1 / 0.6), n_max=n_max)
+    s = OnlineSampler(kernel, along_z(R), n_max=n_max)
     vals = np.stack([s.draw(t[:, i], mu[:, i], rng.standard_normal(R)) for i in range(n)], axis=1)
     assert np.all(s.n == n_max) and np.all(s.pruned)
     for r in range(R):
@@ -89,7 +94,7 @@ def test_pruned_conditionals_match_direct_conditioning_on_the_window():
     rng = np.random.default_rng(9)
     R = 20
     t = np.cumsum(rng.uniform(0.05, 0.2, (R, 12)), axis=1)
-    s = OnlineSampler(kernel.phi, kernel.variance, np.full(R, 1 / 0.3), n_max=4)
+    s = OnlineSampler(kernel, along_z(R), n_max=4)
     vals = np.stack([s.draw(t[:, i], np.zeros(R), rng.standard_normal(R)) for i in range(12)], axis=1)
     t_new = t[:, -1] + 0.1
     mean, var, _ = s.conditional(t_new, np.zeros(R))
