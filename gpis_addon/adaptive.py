@@ -13,11 +13,13 @@ Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.bounds``):
    clipped to ``t_max``. The floor ``floor_fraction * min(l_d, Q_eta sigma /
    Lambda_mu)`` (``l_d`` the lengthscale along the ray) stops the march from
    stalling where ``f`` approaches zero without crossing. It is small against
-   the lengthscale (the GP cannot turn within it) and against the band (the
-   mean moves by at most 1/50 of the band within it, so a floor step cannot
-   jump over the mean's own surface when sigma is small). Inside a floor step
-   two crossings can be missed: the floor's error, measured in the tests
-   against a dense reference at spacing l/50.
+   the lengthscale (the GP hardly turns within it) and against the band (the
+   mean moves by at most a tenth of the band within it, so a floor step
+   cannot jump over the mean's own surface when sigma is small). Inside a
+   floor step two crossings can be missed: the floor's error. With the
+   default fraction 0.1, first-hit laws match a dense reference at spacing
+   l/50 in every regime of ``tests/test_march_law.py``; 0.02 costs 25-35%
+   more samples with no measurable change there.
 3. **Refinement.** On a sign change between ``t_i`` and ``t_{i+1}``, probe
    the bracket with further conditioned samples at the Illinois
    (regula-falsi) point, kept 1% away from the ends, until the probe's
@@ -81,7 +83,7 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
 
 
 def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
-                   floor_fraction=1.0 / 50.0, refine_fraction=1e-3, max_samples=100000,
+                   floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
                    max_points=96, on_hit=None, memory=None):
     """March one batch of rays adaptively. Returns a ``RayState``.
 

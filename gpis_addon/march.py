@@ -120,7 +120,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 
 
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
-          n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=1.0 / 50.0,
+          n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
           batch_size=8192, memory=None, keep_memory=False):
     """Find the first zero crossing of an independent GPIS realization per ray.

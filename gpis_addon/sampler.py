@@ -124,14 +124,15 @@ class OnlineSampler:
         if 2 * need <= self.capacity and self.capacity > 8:
             self._resize(max(8, need))
 
-    def covariance_to(self, t_new):
-        """Covariances of the values at ``t_new`` with the stored slots, zero in the padding (R, C)."""
-        cap = self.capacity
-        tau = self.slots["t"] - t_new[:, None]
+    def covariance_to(self, t_new, m=None):
+        """Covariances of the values at ``t_new`` with the first ``m`` slots (default all),
+        zero in the padding (R, m)."""
+        cap = self.capacity if m is None else m
+        tau = self.slots["t"][:, :cap] - t_new[:, None]
         if not self.memory:
             k = self.variance * self.phi(np.abs(tau) * self.sqrt_a[:, None])
         else:
-            sl = self.slots
+            sl = {name: values[:, :cap] for name, values in self.slots.items()}
             r = np.sqrt(np.maximum(self.a[:, None] * tau * tau + 2.0 * tau * sl["b"] + sl["c"], 0.0))
             k = self.variance * self.phi(r)
             if np.any(sl["deriv"]):
@@ -143,10 +144,17 @@ class OnlineSampler:
         return k
 
     def conditional(self, t_new, mu_new):
-        """Conditional mean, variance and ``v = J k`` of the values at ``t_new``."""
-        v = np.einsum("rij,rj->ri", self.jinv, self.covariance_to(t_new))
-        mean = mu_new + np.einsum("ri,ri->r", v, self.w)
-        var = self.variance - np.einsum("ri,ri->r", v, v)
+        """Conditional mean, variance and ``v = J k`` of the values at ``t_new``.
+
+        Only the leading ``m = max(n)`` block of ``J`` is touched: past it the
+        covariances are zero and ``v`` vanishes.
+        """
+        m = int(self.n.max(initial=0))
+        v = np.zeros(self.w.shape)
+        if m:
+            v[:, :m] = np.einsum("rij,rj->ri", self.jinv[:, :m, :m], self.covariance_to(t_new, m))
+        mean = mu_new + np.einsum("ri,ri->r", v[:, :m], self.w[:, :m])
+        var = self.variance - np.einsum("ri,ri->r", v[:, :m], v[:, :m])
         return mean, var, v
 
     def _append(self, add, v, s, z, fields):
@@ -154,7 +162,10 @@ class OnlineSampler:
         rows = np.flatnonzero(add)
         if rows.size == 0:
             return
-        u = np.einsum("ri,rij->rj", v, self.jinv)[rows]
+        m = int(self.n.max(initial=0))
+        u = np.zeros((rows.size, self.capacity))
+        if m:
+            u[:, :m] = np.einsum("ri,rij->rj", v[:, :m], self.jinv[:, :m, :m])[rows]
         new_row = -u / s[rows, None]
         idx = self.n[rows]
         new_row[np.arange(rows.size), idx] = 1.0 / s[rows]
