@@ -183,8 +183,10 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
                 out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
                 out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
                 if on_hit is not None:
-                    slots = {name: values[hit_rows] for name, values in sampler.slots.items()}
-                    on_hit(g, slots, sampler.jinv[hit_rows], sampler.w[hit_rows], sampler.n[hit_rows], out.t[g])
+                    m = max(int(sampler.n[hit_rows].max()), 1)
+                    slots = {name: values[hit_rows, :m] for name, values in sampler.slots.items()}
+                    on_hit(g, slots, sampler.jinv[hit_rows, :m, :m], sampler.w[hit_rows, :m],
+                           sampler.n[hit_rows], out.t[g])
             out.n_samples[idx[rows]] = count[rows]
             out.truncated[idx[capped]] = True
             out.pruned[idx[rows]] = sampler.pruned[rows]

@@ -59,12 +59,25 @@ def conditional_gradient_sample(kernel, directions, t_hit, slots, jinv, w, n, z)
     (R, C, C), ``w`` (R, C), ``n`` (R,); ``z`` (R, 3) standard normals.
     With ``P = J C``: mean ``P^T w``, covariance ``Sigma_0 - P^T P``, drawn as
     ``mean + V sqrt(max(lambda, 0)) z`` from its eigen-decomposition, so a
-    covariance that rounds to singular still gives a finite sample.
+    covariance that rounds to singular still gives a finite sample. When
+    every slot is a value on the ray itself, ``C_j = gamma_j A d`` and
+    ``P = (J gamma) (A d)^T``: one mat-vec instead of three.
     """
-    cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
-    p = np.einsum("rij,rjk->rik", jinv, cross)
-    mean = np.einsum("rik,ri->rk", p, w)
-    cov = kernel.gradient_covariance()[None] - np.einsum("rik,ril->rkl", p, p)
+    if "e" not in slots:
+        ad = directions @ kernel.precision.T
+        lag = t_hit[:, None] - slots["t"]
+        r = np.abs(lag) * np.sqrt(kernel.direction_scale(directions))[:, None]
+        gamma = kernel.variance * kernel.dphi_over_r(r) * lag
+        gamma[np.arange(lag.shape[1])[None, :] >= n[:, None]] = 0.0
+        pg = np.einsum("rij,rj->ri", jinv, gamma)
+        mean = np.einsum("ri,ri->r", pg, w)[:, None] * ad
+        reduction = np.einsum("ri,ri->r", pg, pg)[:, None, None] * (ad[:, :, None] * ad[:, None, :])
+    else:
+        cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
+        p = np.einsum("rij,rjk->rik", jinv, cross)
+        mean = np.einsum("rik,ri->rk", p, w)
+        reduction = np.einsum("rik,ril->rkl", p, p)
+    cov = kernel.gradient_covariance()[None] - reduction
     vals, vecs = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
     return mean + np.einsum("rkl,rl->rk", vecs, np.sqrt(np.maximum(vals, 0.0)) * z)
 
