@@ -190,10 +190,9 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
             out.n_samples[idx[rows]] = count[rows]
             out.truncated[idx[capped]] = True
             out.pruned[idx[rows]] = sampler.pruned[rows]
+            # Finished rays stay in the arrays until the next compaction: their
+            # draws cost arithmetic but leave the sampler untouched (``alive``).
             alive &= ~done
-            # A finished ray samples again at its last point: the conditional
-            # variance there is zero, so it costs arithmetic but changes nothing.
-            t_cur = np.where(done, t_next, t_cur)
             refining &= ~done
         n_dead = idx.size - np.count_nonzero(alive)
         if n_dead == 0 or 4 * n_dead < idx.size:
