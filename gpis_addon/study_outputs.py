@@ -1,0 +1,153 @@
+"""Outputs of the error-against-run-time study: CSV tables, plot, summary.
+
+The tables are written with the csv module; the plot needs matplotlib
+(imported when asked for: ``PlotUnavailable`` says when it is missing).
+"""
+
+import csv
+import os
+
+import numpy as np
+
+from .study_statistics import MIN_BATCHES, SAMPLE_AVERAGED, curves_of
+
+
+class PlotUnavailable(RuntimeError):
+    """matplotlib is not installed: no plot (the tables are still written)."""
+
+
+def table_columns(result):
+    columns = ["method", "setting", "eta", "n_steps", "samples", "wall_time_s", "gp_samples"]
+    for name in result.passes:
+        key = name.lower()
+        columns += [f"{key}_mse_raw", f"{key}_mse_se", f"{key}_mse"]
+        if name not in SAMPLE_AVERAGED:
+            columns.append(f"{key}_pixels")
+    return columns
+
+
+RATIO_COLUMNS = ("pass_name", "mse", "budget_s", "best_adaptive", "adaptive_mse",
+                 "best_uniform", "uniform_mse", "uniform_over_adaptive")
+
+
+def _cell(value):
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return value
+
+
+def write_csv(rows, columns, path):
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        for row in rows:
+            writer.writerow([_cell(row.get(c)) for c in columns])
+
+
+def _figure(result):
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise PlotUnavailable("matplotlib is not installed, so no plot was made "
+                              "(install matplotlib for it); the CSV tables were written") from None
+    fig = Figure(figsize=(4.2 * len(result.passes), 3.6), dpi=100)
+    FigureCanvasAgg(fig)
+    for p, name in enumerate(result.passes):
+        ax = fig.add_subplot(1, len(result.passes), p + 1)
+        curves = curves_of(result.rows, name)
+        for method, style in (("adaptive", "-o"), ("uniform", "--s")):
+            for label, (times, mses) in curves[method].items():
+                ax.plot(times, mses, style, markersize=3, label=label)
+        for budget in sorted({r["budget_s"] for r in result.ratios
+                              if r["pass_name"] == name and r["mse"] == "corrected"}):
+            ax.axvline(budget, color="0.7", linewidth=0.8, linestyle=":")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("wall time (s)")
+        ax.set_ylabel(f"{name} MSE (reference noise removed)")
+        ax.grid(True, which="both", linewidth=0.3)
+        if p == 0 and ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
+    if result.title:
+        fig.suptitle(result.title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def plot_rgba(result):
+    """The plot as float32 RGBA (H, W, 4), row 0 at the top; PlotUnavailable without matplotlib."""
+    fig = _figure(result)
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba(), dtype=np.float32) / 255.0
+
+
+def write_plot(result, path):
+    _figure(result).savefig(path)
+
+
+def summary_text(result):
+    """Markdown: reference, crop check, the table and the equal-time ratios."""
+    lines = [f"# {result.title or 'Error against run time'}", ""]
+    ref = result.reference
+    if ref:
+        noise = ", ".join(f"{n} {v:.3g}" for n, v in ref["noise"].items())
+        lines.append(f"Reference: {ref['samples']} samples per pixel in {ref['batches']} batches, "
+                     f"adaptive eta={ref['eta']:g}, floor {ref['floor_fraction']:g} l, "
+                     f"{ref['wall_time']:.1f} s, {ref['gp_samples']} GP samples "
+                     f"({ref['truncated']} truncated, {ref['pruned']} pruned); mean per-pixel "
+                     f"noise variance: {noise}.")
+    else:
+        lines.append("No reference: the study was stopped before it had "
+                     f"{MIN_BATCHES} batches.")
+    crop = result.crop
+    if crop:
+        lines.append("")
+        lines.append(f"Crop check: {crop['width']} x {crop['height']} pixels at ({crop['x0']}, "
+                     f"{crop['y0']}), dense uniform N={crop['n_steps']} at spacing "
+                     f"{crop['spacing']:.3g}, {crop['samples']} samples per pixel, "
+                     f"{crop['wall_time']:.1f} s.")
+        for name, c in crop["passes"].items():
+            if c["raw"] is None:
+                lines.append(f"- {name}: no common pixel")
+                continue
+            lines.append(f"- {name}: crop MSE {c['raw']:.3g} +- {c['se']:.2g} over {c['pixels']} "
+                         f"pixels, expected noise {c['noise']:.3g}, excess {c['excess']:.3g}")
+    columns = table_columns(result)
+    lines += ["", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for row in result.rows:
+        lines.append("| " + " | ".join(str(_cell(row.get(c))) for c in columns) + " |")
+    lines += ["", "Equal-time MSE ratio (best uniform / best adaptive):", ""]
+    if result.ratios:
+        lines += ["| " + " | ".join(RATIO_COLUMNS) + " |", "|" + "---|" * len(RATIO_COLUMNS)]
+        for r in result.ratios:
+            lines.append("| " + " | ".join(str(_cell(r[c])) for c in RATIO_COLUMNS) + " |")
+    else:
+        lines.append("none: no time budget is covered by both methods")
+    if result.cancelled:
+        lines += ["", "The study was stopped early: the table holds the rows measured."]
+    lines.append(f"\nStudy wall time {result.wall_time:.1f} s.")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(result, folder):
+    """Write the tables, the summary and (with matplotlib) the plot into ``folder``.
+
+    Returns ``{"csv", "ratios", "summary", "plot"}`` paths (``plot`` None
+    without matplotlib) and ``"note"``, the reason when there is no plot.
+    """
+    os.makedirs(folder, exist_ok=True)
+    paths = dict(csv=os.path.join(folder, "study.csv"), ratios=os.path.join(folder, "ratios.csv"),
+                 summary=os.path.join(folder, "summary.md"), plot=None, note="")
+    write_csv(result.rows, table_columns(result), paths["csv"])
+    write_csv(result.ratios, RATIO_COLUMNS, paths["ratios"])
+    with open(paths["summary"], "w") as f:
+        f.write(summary_text(result))
+    try:
+        write_plot(result, os.path.join(folder, "study.png"))
+        paths["plot"] = os.path.join(folder, "study.png")
+    except PlotUnavailable as exc:
+        paths["note"] = str(exc)
+    return paths
