@@ -14,6 +14,7 @@ def _modules():
     from . import render_operator
     from . import sample_mesh
     from . import panels
+    from . import study_operator
     return list(locals().values())
 
 
