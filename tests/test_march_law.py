@@ -111,15 +111,16 @@ def fine_steps(kernel, mean_name):
     return int(np.ceil(span / (kernel.lengthscale[0] / 20.0)))
 
 
-@pytest.mark.parametrize("mean_name,regime", [
-    ("plane", "surface"), ("plane", "medium"), ("plane", "volumetric"),
-    ("sphere", "surface"), ("sphere", "medium"),
-])
-def test_fine_uniform_matches_dense_reference(mean_name, regime):
-    kernel = KERNELS["se"](*REGIMES[regime])
-    ref = cached_reference("se", regime, mean_name)
+@pytest.mark.parametrize("mean_name", ["plane", "sphere"])
+@pytest.mark.parametrize("kname", list(KERNELS))
+@pytest.mark.parametrize("regime", list(REGIMES))
+def test_fine_uniform_matches_dense_reference(regime, kname, mean_name):
+    kernel = KERNELS[kname](*REGIMES[regime])
+    ref = cached_reference(kname, regime, mean_name)
     n = fine_steps(kernel, mean_name)
-    res = marched(kernel, mean_name, n_rays=1500, method="uniform", n_steps=n)
+    # The dense factor costs O(N^3) per ray: fewer rays where N is large.
+    n_rays = 1500 if n <= 150 else 800
+    res = marched(kernel, mean_name, n_rays=n_rays, method="uniform", n_steps=n)
     p = ks_pvalue(res.t, ref)
     assert p > ALPHA, f"KS p-value {p:.2e} with N = {n}"
 
