@@ -51,6 +51,8 @@ among the curves that cover the budget, and the ratio reported is
 times lower adaptive's MSE is). It is computed on the raw and on the
 corrected MSE (corrected points <= 0 are left out of the curve). Default
 budgets: ``n_budgets`` log-spaced times across the span both methods cover.
+Rows record wall time and the CPU time of the process; the ratios are given
+on both clocks, ``clock`` chooses the one of the plot and the headline.
 
 Outputs (``gpis_addon.study_outputs.write_outputs``): ``study.csv`` (one
 row per setting and sample count), ``ratios.csv``, ``summary.md`` and, when
@@ -84,6 +86,7 @@ from .study_statistics import (
 )
 
 STUDY_STREAM = 2  # SeedSequence spawn-key tag of the study's render seeds
+CLOCKS = ("wall", "cpu")
 _REFERENCE, _DENSE, _SETTING = 0, 1, 2
 
 
@@ -138,7 +141,9 @@ class StudyOptions:
     empty, not both); ``uniform_eta`` the culling band of the uniform
     settings (the renderer's default); ``n_max`` goes to every march;
     ``crop_size = 0`` skips the dense cross-check; ``budgets`` (seconds) or
-    ``n_budgets`` log-spaced defaults.
+    ``n_budgets`` log-spaced defaults; ``clock`` the time of the curves and
+    ratios: "wall" (elapsed) or "cpu" (CPU time of the study's process,
+    which other programs sharing the machine do not inflate).
     """
 
     sample_counts: tuple = (1, 2, 4, 8, 16)
@@ -157,6 +162,7 @@ class StudyOptions:
     dense_spacing: float = 1.0 / 16.0
     budgets: object = None
     n_budgets: int = 4
+    clock: str = "wall"
     seed: int = 0
 
     def __post_init__(self):
@@ -198,6 +204,8 @@ class StudyOptions:
                 raise ValueError("budgets must hold at least one time, or be None")
             put("budgets", tuple(sorted(budgets)))
         put("n_budgets", validation.positive_int("n_budgets", self.n_budgets))
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         put("seed", validation.positive_int("seed", self.seed, minimum=0))
 
     @property
@@ -216,7 +224,7 @@ class StudyOptions:
 class StudyResult:
     """``rows`` (dicts, the CSV table), ``ratios`` (dicts), ``reference`` and
     ``crop`` (dicts; ``crop`` None when skipped or stopped), ``passes``
-    measured, ``cancelled`` and ``wall_time``.
+    measured, ``clock`` of the ratios, ``cancelled`` and ``wall_time``.
     """
 
     passes: tuple
@@ -227,6 +235,7 @@ class StudyResult:
     cancelled: bool = False
     wall_time: float = 0.0
     title: str = ""
+    clock: str = "wall"
 
 
 # ------------------------------------------------------------------- cameras
@@ -298,6 +307,7 @@ class _Merged:
         self.weights = {}
         self.sums = {}
         self.wall_time = 0.0
+        self.cpu_time = 0.0
         self.gp_samples = 0
         self.samples = 0
 
@@ -319,6 +329,7 @@ class _Merged:
                 self.weights[name] = w
                 self.sums[name] = w[..., None] * x
         self.wall_time += result.stats["wall_time"]
+        self.cpu_time += result.stats["cpu_time"]
         self.gp_samples += result.stats["gp_samples"]
         self.samples += result.samples_done
 
@@ -402,6 +413,7 @@ class _Run:
         if self.stopped:
             return None
         rays = float(samples * camera.width * camera.height)
+        cpu_start = time.process_time()
 
         def inner(fraction):
             if self.progress is not None and \
@@ -412,6 +424,7 @@ class _Run:
         result = render.render_passes(self.fields, camera, samples=samples, passes=passes,
                                       seed=seed, progress=inner, **self.render_kwargs,
                                       **kwargs)
+        result.stats["cpu_time"] = time.process_time() - cpu_start
         self.rays_done += rays
         return None if result.cancelled else result
 
@@ -467,7 +480,7 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
         total += options.crop_size**2 * options.dense_batches * options.dense_batch_samples
     run = _Run(fields, progress, report, total,
                {} if passes != ("Combined",) else dict(shading=shading))
-    result = StudyResult(passes=passes, title=title)
+    result = StudyResult(passes=passes, title=title, clock=options.clock)
 
     reference_batches = _Batches(passes)
     reference_march = dict(method="adaptive", eta=options.reference_eta, n_max=options.n_max,
@@ -558,7 +571,7 @@ def _row(setting, merged, errors):
                eta=setting.value if setting.method == "adaptive" else "",
                n_steps=int(setting.value) if setting.method == "uniform" else "",
                samples=merged.samples, wall_time_s=merged.wall_time,
-               gp_samples=merged.gp_samples)
+               cpu_time_s=merged.cpu_time, gp_samples=merged.gp_samples)
     for name, e in errors.items():
         key = name.lower()
         row[f"{key}_mse_raw"] = e["raw"]
@@ -570,14 +583,16 @@ def _row(setting, merged, errors):
 
 
 def _ratios(rows, passes, options):
+    """Ratios on the options' clock first, then on the other one."""
     out = []
-    for name in passes:
-        for kind in ("corrected", "raw"):
-            curves = curves_of(rows, name, kind)
-            budgets = options.budgets or default_budgets(curves["adaptive"], curves["uniform"],
-                                                         options.n_budgets)
-            for r in equal_time_ratios(curves["adaptive"], curves["uniform"], budgets):
-                out.append(dict(pass_name=name, mse=kind, **r))
+    for clock in sorted(CLOCKS, key=lambda c: c != options.clock):
+        for name in passes:
+            for kind in ("corrected", "raw"):
+                curves = curves_of(rows, name, kind, clock)
+                budgets = options.budgets or default_budgets(
+                    curves["adaptive"], curves["uniform"], options.n_budgets)
+                for r in equal_time_ratios(curves["adaptive"], curves["uniform"], budgets):
+                    out.append(dict(pass_name=name, mse=kind, clock=clock, **r))
     return out
 
 
@@ -638,6 +653,8 @@ def build_parser():
                    help="side of the dense uniform check's crop (0: no check)")
     p.add_argument("--budgets", type=_numbers(float), default=None,
                    help="time budgets in seconds (default: log-spaced over the common span)")
+    p.add_argument("--clock", choices=CLOCKS, default=d.clock,
+                   help="time of the curves and ratios: elapsed or CPU time")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -651,7 +668,7 @@ def main(argv=None):
             reference_batches=args.reference_batches,
             reference_batch_samples=args.reference_batch_samples,
             reference_eta=args.reference_eta, reference_floor_fraction=args.reference_floor,
-            crop_size=args.crop, budgets=args.budgets, seed=args.seed)
+            crop_size=args.crop, budgets=args.budgets, clock=args.clock, seed=args.seed)
         fields, camera = SCENES[args.scene][1](validation.positive_int("size", args.size))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -16,8 +16,15 @@ class PlotUnavailable(RuntimeError):
     """matplotlib is not installed: no plot (the tables are still written)."""
 
 
+def headline_ratios(result, pass_name):
+    """The ratios of corrected MSE on the study's clock for ``pass_name``."""
+    return [r for r in result.ratios if r["pass_name"] == pass_name and r["mse"] == "corrected"
+            and r["clock"] == result.clock]
+
+
 def table_columns(result):
-    columns = ["method", "setting", "eta", "n_steps", "samples", "wall_time_s", "gp_samples"]
+    columns = ["method", "setting", "eta", "n_steps", "samples", "wall_time_s", "cpu_time_s",
+               "gp_samples"]
     for name in result.passes:
         key = name.lower()
         columns += [f"{key}_mse_raw", f"{key}_mse_se", f"{key}_mse"]
@@ -26,7 +33,7 @@ def table_columns(result):
     return columns
 
 
-RATIO_COLUMNS = ("pass_name", "mse", "budget_s", "best_adaptive", "adaptive_mse",
+RATIO_COLUMNS = ("pass_name", "mse", "clock", "budget_s", "best_adaptive", "adaptive_mse",
                  "best_uniform", "uniform_mse", "uniform_over_adaptive")
 
 
@@ -57,16 +64,15 @@ def _figure(result):
     FigureCanvasAgg(fig)
     for p, name in enumerate(result.passes):
         ax = fig.add_subplot(1, len(result.passes), p + 1)
-        curves = curves_of(result.rows, name)
+        curves = curves_of(result.rows, name, clock=result.clock)
         for method, style in (("adaptive", "-o"), ("uniform", "--s")):
             for label, (times, mses) in curves[method].items():
                 ax.plot(times, mses, style, markersize=3, label=label)
-        for budget in sorted({r["budget_s"] for r in result.ratios
-                              if r["pass_name"] == name and r["mse"] == "corrected"}):
+        for budget in sorted({r["budget_s"] for r in headline_ratios(result, name)}):
             ax.axvline(budget, color="0.7", linewidth=0.8, linestyle=":")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("wall time (s)")
+        ax.set_xlabel(f"{result.clock} time (s)")
         ax.set_ylabel(f"{name} MSE (reference noise removed)")
         ax.grid(True, which="both", linewidth=0.3)
         if p == 0 and ax.get_legend_handles_labels()[0]:

@@ -119,11 +119,12 @@ def equal_time_ratios(adaptive, uniform, budgets):
     return out
 
 
-def curves_of(rows, pass_name, kind="corrected"):
+def curves_of(rows, pass_name, kind="corrected", clock="wall"):
     """Per method, ``{setting label: (times, mses)}`` from the table's rows.
 
-    ``kind`` "corrected" or "raw"; rows whose MSE is missing or <= 0 are left
-    out, and so are settings with no row left.
+    ``kind`` "corrected" or "raw", ``clock`` "wall" or "cpu" (the rows'
+    ``wall_time_s`` or ``cpu_time_s``); rows whose MSE is missing or <= 0 are
+    left out, and so are settings with no row left.
     """
     key = pass_name.lower() + ("_mse" if kind == "corrected" else "_mse_raw")
     curves = {m: {} for m in METHODS}
@@ -132,6 +133,6 @@ def curves_of(rows, pass_name, kind="corrected"):
         if value is None or not value > 0:
             continue
         times, mses = curves[row["method"]].setdefault(row["setting"], ([], []))
-        times.append(row["wall_time_s"])
+        times.append(row[f"{clock}_time_s"])
         mses.append(value)
     return curves

@@ -23,7 +23,7 @@ from types import SimpleNamespace
 
 import bpy
 import numpy as np
-from bpy.props import FloatProperty, IntProperty, StringProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..gpis_addon import study, study_outputs
 from ..gpis_addon.mesh_sdf import MIN_RESOLUTION
@@ -106,7 +106,7 @@ def read_study_job(context, props):
             reference_batches=int(props.reference_batches),
             reference_batch_samples=int(props.reference_batch_samples),
             reference_eta=float(props.reference_eta), crop_size=int(props.crop_size),
-            seed=int(props.seed))
+            clock=props.clock.lower(), seed=int(props.seed))
         camera = study.resized_camera(read_camera(scene, depsgraph), int(props.resolution))
     except SceneError:
         raise
@@ -143,16 +143,17 @@ def bake_plot(rgba):
 def report_property(outcome):
     """The custom property stored on the scene: outputs and equal-time ratios.
 
-    Per pass measured, the ratios of the corrected MSE: ``budget_s``,
+    Per pass measured, the ratios of the corrected MSE on the study's clock
+    (``clock``): ``budget_s``,
     ``uniform_over_adaptive``, ``best_adaptive``, ``best_uniform`` (lists in
     budget order, empty when no budget is covered by both methods).
     """
     result, paths = outcome.result, outcome.paths
     value = dict(csv=paths["csv"], ratios_csv=paths["ratios"], summary=paths["summary"],
                  plot=paths["plot"] or "", rows=len(result.rows), cancelled=result.cancelled,
-                 passes=list(result.passes))
+                 passes=list(result.passes), clock=result.clock)
     for name in result.passes:
-        ratios = [r for r in result.ratios if r["pass_name"] == name and r["mse"] == "corrected"]
+        ratios = study_outputs.headline_ratios(result, name)
         value[name] = {key: [r[key] for r in ratios] for key in
                        ("budget_s", "uniform_over_adaptive", "best_adaptive", "best_uniform")}
     return value
@@ -164,8 +165,7 @@ def store_report(scene, outcome, elapsed):
     if outcome.plot is not None:
         bake_plot(outcome.plot)
     result = outcome.result
-    headline = [r for r in result.ratios if r["mse"] == "corrected"
-                and r["pass_name"] == result.passes[0]]
+    headline = study_outputs.headline_ratios(result, result.passes[0])
     if headline:
         ratio = ", ".join(f"{r['uniform_over_adaptive']:.3g}x at {r['budget_s']:.3g} s"
                           for r in headline)
@@ -212,6 +212,11 @@ class GPIS_OT_error_report(GPIS_OT_render_passes):
     crop_size: IntProperty(
         name="Crop Size", description="Side of the dense uniform check of the reference "
         "(0: no check)", default=16, min=0)
+    clock: EnumProperty(
+        name="Clock", description="Time of the curves and the equal-time ratios",
+        items=(("WALL", "Wall", "Elapsed time"),
+               ("CPU", "CPU", "CPU time of Blender's process (not inflated by other programs)")),
+        default="WALL")
     seed: IntProperty(name="Seed", description="Random seed of the study", default=0, min=0)
 
     @classmethod

@@ -144,6 +144,19 @@ def test_no_overlap_gives_no_budget_and_no_ratio():
     assert study_statistics.default_budgets(adaptive, {}, 4) == ()
 
 
+def test_curves_follow_the_chosen_clock_and_drop_non_positive_mse():
+    rows = [dict(method="adaptive", setting="a", wall_time_s=2.0, cpu_time_s=1.0, alpha_mse=0.5,
+                 alpha_mse_raw=0.6),
+            dict(method="adaptive", setting="a", wall_time_s=4.0, cpu_time_s=3.0, alpha_mse=-0.1,
+                 alpha_mse_raw=0.1),
+            dict(method="uniform", setting="u", wall_time_s=1.0, cpu_time_s=0.5, alpha_mse=None,
+                 alpha_mse_raw=0.2)]
+    assert study_statistics.curves_of(rows, "Alpha", clock="cpu") == {
+        "adaptive": {"a": ([1.0], [0.5])}, "uniform": {}}
+    assert study_statistics.curves_of(rows, "Alpha", "raw") == {
+        "adaptive": {"a": ([2.0, 4.0], [0.6, 0.1])}, "uniform": {"u": ([1.0], [0.2])}}
+
+
 def test_default_budgets_span_the_common_times():
     adaptive = {"a": ([1.0, 8.0], [1.0, 0.1]), "b": ([2.0, 40.0], [1.0, 0.1])}
     uniform = {"u": ([0.5, 16.0], [1.0, 0.1])}
@@ -204,7 +217,7 @@ def _fake(alpha, depth, samples, wall=1.0, gp=10):
     return RenderResult(passes={"Alpha": np.array(alpha, np.float32).reshape(1, -1, 1),
                                 "Depth": np.array(depth, np.float32).reshape(1, -1, 1)},
                         samples_done=samples, cancelled=False,
-                        stats=dict(wall_time=wall, gp_samples=gp))
+                        stats=dict(wall_time=wall, cpu_time=wall / 2, gp_samples=gp))
 
 
 def test_chunks_merge_like_one_render():
@@ -215,7 +228,8 @@ def test_chunks_merge_like_one_render():
     np.testing.assert_allclose(merged.value("Alpha")[0, :, 0], [4.0 / 5.0, 2.0 / 5.0])
     np.testing.assert_allclose(merged.value("Depth")[0, :, 0], [(2.0 + 3 * 6.0) / 4.0, 4.0])
     np.testing.assert_array_equal(merged.weights["Depth"][0], [4.0, 2.0])
-    assert (merged.samples, merged.wall_time, merged.gp_samples) == (5, 2.0, 10)
+    assert (merged.samples, merged.wall_time, merged.cpu_time, merged.gp_samples) == \
+        (5, 2.0, 1.0, 10)
 
 
 # ----------------------------------------------------------------- arguments
@@ -232,6 +246,7 @@ def test_chunks_merge_like_one_render():
     (dict(budgets=(1.0, -2.0)), r"budgets\[1\]"),
     (dict(n_max=1), "n_max"),
     (dict(seed=-1), "seed"),
+    (dict(clock="gpu"), "clock must be one of wall, cpu"),
 ])
 def test_bad_options_are_named(kw, message):
     with pytest.raises(ValueError, match=message):
@@ -260,8 +275,8 @@ def test_small_study_measures_every_setting_and_count(small_study):
         (s.label, n) for n in options.sample_counts for s in options.settings]
     for label in {r["setting"] for r in result.rows}:
         rows = [r for r in result.rows if r["setting"] == label]
-        assert all(b["wall_time_s"] > a["wall_time_s"] and b["gp_samples"] > a["gp_samples"]
-                   for a, b in zip(rows, rows[1:]))
+        assert all(b[key] > a[key] for a, b in zip(rows, rows[1:])
+                   for key in ("wall_time_s", "cpu_time_s", "gp_samples"))
     ref = result.reference
     for r in result.rows:
         assert r["alpha_mse"] == pytest.approx(r["alpha_mse_raw"] - ref["noise"]["Alpha"])
@@ -270,6 +285,15 @@ def test_small_study_measures_every_setting_and_count(small_study):
     assert result.crop is not None and set(result.crop["passes"]) == {"Alpha", "Depth"}
     assert seen == sorted(seen) and seen[-1] == pytest.approx(1.0)
     assert {r["pass_name"] for r in result.ratios} <= {"Alpha", "Depth"}
+    for clock in study.CLOCKS:
+        curves = study_statistics.curves_of(result.rows, "Alpha", "corrected", clock)
+        budgets = study_statistics.default_budgets(curves["adaptive"], curves["uniform"], 4)
+        expected = study_statistics.equal_time_ratios(curves["adaptive"], curves["uniform"],
+                                                      budgets)
+        got = [r for r in result.ratios
+               if (r["clock"], r["pass_name"], r["mse"]) == (clock, "Alpha", "corrected")]
+        assert [r["uniform_over_adaptive"] for r in got] == \
+            [r["uniform_over_adaptive"] for r in expected]
 
 
 def test_mse_falls_with_the_sample_count_for_every_setting(small_study):

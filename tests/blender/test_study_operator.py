@@ -51,7 +51,7 @@ def test_error_report_writes_tables_stores_ratios_and_bakes_the_plot(extension, 
     assert stored["passes"] == ["Alpha", "Depth"] and stored["rows"] == 18
     with open(out / "ratios.csv") as f:
         corrected = [r for r in csv.DictReader(f) if r["mse"] == "corrected"
-                     and r["pass_name"] == "Alpha"]
+                     and r["pass_name"] == "Alpha" and r["clock"] == "wall"]
     assert corrected
     assert stored["Alpha"]["uniform_over_adaptive"] == pytest.approx(
         [float(r["uniform_over_adaptive"]) for r in corrected], rel=1e-5)
@@ -77,7 +77,7 @@ def test_a_stopped_study_keeps_its_rows(extension, empty_file, tmp_path):
     module = study_operator(extension)
     worker_module = importlib.import_module(extension + ".operators.render_operator")
     props = types.SimpleNamespace(output_dir=str(tmp_path),
-                                  **dict(SMALL, seed=0, reference_eta=1e-6))
+                                  **dict(SMALL, seed=0, reference_eta=1e-6, clock="WALL"))
     job = module.read_study_job(bpy.context, props)
     worker = worker_module.Worker(job)
     worker.cancel_requested = True
