@@ -69,7 +69,7 @@ def conditional_gradient_sample(kernel, directions, t_hit, slots, jinv, w, n, z)
         r = np.abs(lag) * np.sqrt(kernel.direction_scale(directions))[:, None]
         gamma = kernel.variance * kernel.dphi_over_r(r) * lag
         gamma[np.arange(lag.shape[1])[None, :] >= n[:, None]] = 0.0
-        pg = np.einsum("rij,rj->ri", jinv, gamma)
+        pg = np.matmul(jinv, gamma[..., None])[..., 0]
         mean = np.einsum("ri,ri->r", pg, w)[:, None] * ad
         reduction = np.einsum("ri,ri->r", pg, pg)[:, None, None] * (ad[:, :, None] * ad[:, None, :])
     else:

@@ -152,7 +152,7 @@ class OnlineSampler:
         m = int(self.n.max(initial=0))
         v = np.zeros(self.w.shape)
         if m:
-            v[:, :m] = np.einsum("rij,rj->ri", self.jinv[:, :m, :m], self.covariance_to(t_new, m))
+            v[:, :m] = np.matmul(self.jinv[:, :m, :m], self.covariance_to(t_new, m)[..., None])[..., 0]
         mean = mu_new + np.einsum("ri,ri->r", v[:, :m], self.w[:, :m])
         var = self.variance - np.einsum("ri,ri->r", v[:, :m], v[:, :m])
         return mean, var, v
@@ -165,7 +165,7 @@ class OnlineSampler:
         m = int(self.n.max(initial=0))
         u = np.zeros((rows.size, self.capacity))
         if m:
-            u[:, :m] = np.einsum("ri,rij->rj", v[:, :m], self.jinv[:, :m, :m])[rows]
+            u[:, :m] = np.matmul(v[:, None, :m], self.jinv[:, :m, :m])[rows, 0, :]
         new_row = -u / s[rows, None]
         idx = self.n[rows]
         new_row[np.arange(rows.size), idx] = 1.0 / s[rows]
