@@ -15,7 +15,14 @@ first crossings. Per pixel, over the ``S`` camera samples finished:
 - ``Position`` (3): world-space hit position averaged over the hits; 0
   without hit;
 - ``Samples`` (1): GP samples drawn for the pixel, summed over its camera
-  samples and objects.
+  samples and objects (with Combined: over its secondary rays too);
+- ``Combined`` (4): the shaded image under the scene's lights
+  (``gpis_addon.integrator``), premultiplied linear RGBA: RGB is the mean
+  radiance over the ``S`` samples (a miss adds 0, as Cycles' Combined with
+  a transparent film), A the coverage;
+- ``CombinedError`` (3): the standard error of that RGB mean estimated
+  from the samples, ``sqrt(s^2 / S)`` with ``s^2`` the unbiased sample
+  variance of the ``S`` per-sample radiances (0 while ``S < 2``).
 
 Arrays are float32 of shape (H, W, C) with row 0 at the bottom.
 
@@ -24,8 +31,10 @@ Randomness is tied to the work, not to its order: sample ``k`` of pixel
 and the rays of sample ``k`` are marched in fixed tiles of
 ``RAYS_PER_TILE`` consecutive pixels (raster order, bottom row first); tile
 ``t`` of object ``o`` is marched with the seed drawn from
-``SeedSequence(seed, spawn_key=(MARCH_STREAM, k, o, t))``. Batches group
-whole tiles, so the result does not depend on ``max_rays_per_batch``.
+``SeedSequence(seed, spawn_key=(MARCH_STREAM, k, o, t))``; the shading of
+that tile uses the streams of ``gpis_addon.integrator`` keyed by the same
+``(seed, k, t)``. Batches group whole tiles, so the result does not depend
+on ``max_rays_per_batch``.
 """
 
 import time
@@ -36,10 +45,13 @@ import numpy as np
 from . import validation
 from .camera import Camera
 from .field import GPIS
+from .integrator import Shading, shade_rays
 from .march import march
 
-PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples")
-PASS_CHANNELS = {"Alpha": 1, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1}
+PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples", "Combined", "CombinedError")
+PASS_CHANNELS = {"Alpha": 1, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1,
+                 "Combined": 4, "CombinedError": 3}
+SHADED_PASSES = ("Combined", "CombinedError")
 BACKGROUND_DEPTH = 1e10
 RAYS_PER_TILE = 4096
 MARCH_STREAM = 1
@@ -51,10 +63,15 @@ MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points
 
 # Float64 values kept per pixel for each pass while rendering (the hit count
 # comes with every pass), twice: finished samples and the sample in progress.
-_ACCUMULATED = {"Alpha": 0, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1}
+# CombinedError keeps the sum of squares and needs the Combined sum too.
+_ACCUMULATED = {"Alpha": 0, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1,
+                "Combined": 3, "CombinedError": 3}
 # Float64 values per ray of one tile and object: origins, directions, clip
 # distances, and the march result (t, position, normal, counts, flags).
 _VALUES_PER_TILE_RAY = 24
+# Float64 values per ray of one tile kept by the path tracer (path state,
+# shadow rays of one light, and a memory of up to 34 observations).
+_VALUES_PER_SHADED_RAY = 200
 
 
 @dataclass
@@ -69,7 +86,11 @@ class RenderResult:
     fixed, ``truncated`` and ``pruned`` (ray, object) pairs that hit the
     marcher's caps (all counted over the finished samples only),
     ``discarded_rays`` rays of an unfinished sample dropped on cancel,
-    ``march_calls``, ``march_time`` and ``wall_time`` in seconds.
+    ``march_calls``, ``march_time`` and ``wall_time`` in seconds. With a
+    shaded pass, ``gp_samples`` includes the secondary rays and
+    ``march_time`` the shading, and the counters of
+    ``gpis_addon.integrator.COUNT_KEYS`` and ``depth_keys`` are added
+    (``march_calls`` counts the camera rays' marches only).
     """
 
     passes: dict
@@ -106,6 +127,24 @@ def _checked_march_options(options):
     return dict(options)
 
 
+def _checked_shading(shading, names, fields):
+    """The ``Shading`` of a render with a shaded pass, None otherwise."""
+    if not any(n in SHADED_PASSES for n in names):
+        return None
+    if not isinstance(shading, Shading):
+        raise ValueError("shading must be a gpis_addon.integrator.Shading for the Combined and "
+                         f"CombinedError passes, got {type(shading).__name__}")
+    if len(shading.materials) != len(fields):
+        raise ValueError(f"shading must have one material per field: {len(shading.materials)} "
+                         f"materials for {len(fields)} fields")
+    if not np.isfinite(shading.ray_length):
+        for k, f in enumerate(fields):
+            if f.mean.band_box(1.0) is None:
+                raise ValueError(f"shading: ray_length must be finite, fields[{k}] has an "
+                                 f"unbounded mean ({type(f.mean).__name__})")
+    return shading
+
+
 def _checked_fields(fields):
     if isinstance(fields, GPIS):
         fields = [fields]
@@ -129,22 +168,31 @@ def estimated_memory(camera, passes, n_objects=1):
     march result per object. The marcher's own working set is not included.
     """
     names = _checked_passes(passes)
-    per_pixel = (2 * 8 * (1 + sum(_ACCUMULATED[n] for n in names))
+    per_pixel = (2 * 8 * (1 + sum(_ACCUMULATED[n] for n in _accumulated(names)))
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
     per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
+    if any(n in SHADED_PASSES for n in names):
+        per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE
     return camera.width * camera.height * per_pixel + per_tile
+
+
+def _accumulated(names):
+    """The passes whose sums are kept: CombinedError needs Combined's as well."""
+    if "CombinedError" in names and "Combined" not in names:
+        return list(names) + ["Combined"]
+    return list(names)
 
 
 class _Accumulator:
     """Per-pixel sums of one set of camera samples, and their counters."""
 
-    def __init__(self, n_pixels, names):
+    def __init__(self, n_pixels, names, extra_counts=()):
         self.hits = np.zeros(n_pixels)
-        self.sums = {n: np.zeros((n_pixels, _ACCUMULATED[n])) for n in names
+        self.sums = {n: np.zeros((n_pixels, _ACCUMULATED[n])) for n in _accumulated(names)
                      if _ACCUMULATED[n]}
         self.counts = dict.fromkeys(
             ("rays", "hits", "gp_samples", "culled", "inconsistent_normals", "truncated",
-             "pruned"), 0)
+             "pruned") + tuple(extra_counts), 0)
 
     def add(self, other):
         self.hits += other.hits
@@ -166,8 +214,10 @@ def _tile_seed(seed, sample, obj, tile):
     return int(ss.generate_state(1, dtype=np.uint64)[0])
 
 
-def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pixels):
-    """March one tile of one sample against every object; add to ``acc``."""
+def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pixels,
+                 shading=None):
+    """March one tile of one sample against every object (and shade it when
+    ``shading`` is given); add to ``acc``."""
     origins, directions, t_min, t_max = camera.rays(px, py)
     n = origins.shape[0]
     best_t = np.full(n, np.inf)
@@ -177,11 +227,14 @@ def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pi
     gp_samples = np.zeros(n)
     counts = acc.counts
     march_time = 0.0
+    primary = []
     for k, f in enumerate(fields):
         start = time.perf_counter()
         r = march(f, origins, directions, t_min=t_min, t_max=t_max,
-                  seed=_tile_seed(seed, sample, k, tile), **march_args)
+                  seed=_tile_seed(seed, sample, k, tile),
+                  keep_memory=shading is not None and shading.needs_memory, **march_args)
         march_time += time.perf_counter() - start
+        primary.append(r)
         nearer = r.t < best_t
         best_t[nearer] = r.t[nearer]
         best_position[nearer] = r.position[nearer]
@@ -194,6 +247,18 @@ def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pi
     hit = np.isfinite(best_t)
     acc.hits[pixels] += hit
     sums = acc.sums
+    if shading is not None:
+        start = time.perf_counter()
+        secondary_args = {k: v for k, v in march_args.items() if k != "normals"}
+        radiance, secondary, shading_counts = shade_rays(
+            fields, shading, origins, directions, primary, (seed, sample, tile), secondary_args)
+        march_time += time.perf_counter() - start
+        gp_samples += secondary
+        sums["Combined"][pixels] += radiance
+        if "CombinedError" in sums:
+            sums["CombinedError"][pixels] += radiance * radiance
+        for key, value in shading_counts.items():
+            counts[key] += value
     if "Depth" in sums:
         depth = np.zeros(n)
         depth[hit] = camera.planar_depth(best_position[hit])
@@ -234,6 +299,17 @@ def _passes_from(acc, names, samples_done, height, width):
             value = hits[:, None] / samples_done if samples_done else np.zeros((hits.size, 1))
         elif n == "Samples":
             value = acc.sums[n]
+        elif n == "Combined":
+            value = np.zeros((hits.size, 4))
+            if samples_done:
+                value[:, :3] = acc.sums[n] / samples_done
+                value[:, 3] = hits / samples_done
+        elif n == "CombinedError":
+            value = np.zeros((hits.size, 3))
+            if samples_done >= 2:
+                mean = acc.sums["Combined"] / samples_done
+                var = (acc.sums[n] - samples_done * mean * mean) / (samples_done - 1)
+                value = np.sqrt(np.maximum(var, 0.0) / samples_done)
         else:
             value = np.zeros_like(acc.sums[n])
             value[hit] = acc.sums[n][hit] / hits[hit, None]
@@ -246,14 +322,16 @@ def _passes_from(acc, names, samples_done, height, width):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None):
+                  march_options=None, shading=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
     ``eta``, ``n_steps``, ``n_max`` go to ``gpis_addon.march.march`` (normals
     are only sampled when the Normal pass is asked for); ``march_options``
     is a dict of further ``march`` keywords among ``MARCH_OPTIONS``
-    (``floor_fraction``, ...). Work is done in
+    (``floor_fraction``, ...). The Combined and CombinedError passes need
+    ``shading`` (a ``gpis_addon.integrator.Shading`` with one material per
+    field): lights, world, bounces and memory model. Work is done in
     batches of whole tiles of at most ``max_rays_per_batch`` rays (at least
     ``RAYS_PER_TILE``); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
@@ -281,16 +359,18 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
             f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
             "lower the resolution percentage or raise memory_limit")
+    shading = _checked_shading(shading, names, fields)
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
-                      normals="Normal" in names)
+                      normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
+    extra_counts = shading.count_keys if shading is not None else ()
 
     H, W = camera.height, camera.width
     n_pixels = H * W
     tiles = [slice(lo, min(lo + RAYS_PER_TILE, n_pixels))
              for lo in range(0, n_pixels, RAYS_PER_TILE)]
-    total = _Accumulator(n_pixels, names)
-    current = _Accumulator(n_pixels, names)
+    total = _Accumulator(n_pixels, names, extra_counts)
+    current = _Accumulator(n_pixels, names, extra_counts)
     samples_done = 0
     march_time = 0.0
     march_calls = 0
@@ -305,7 +385,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                 jitter_sample, jitter = s, (px.reshape(-1), py.reshape(-1))
             tile = tiles[t]
             march_time += _render_tile(fields, camera, jitter[0][tile], jitter[1][tile], s, t,
-                                       seed, march_args, current, tile)
+                                       seed, march_args, current, tile, shading)
             march_calls += len(fields)
             rays_done += tile.stop - tile.start
             if t == len(tiles) - 1:

@@ -1,0 +1,399 @@
+"""Expected rendering of GPIS objects under lights: a wavefront path tracer.
+
+A camera ray's radiance is estimated on one realization per ray segment:
+the camera ray meets an independent realization of each object (the
+expected rendering of the method note, section 1); every ray that leaves
+a hit (a shadow ray, a bounce) continues on the realization it leaves
+through the chosen memory model (``gpis_addon.memory``, method note
+section 7) and meets independent realizations of the other objects.
+
+At each hit (vertex ``k = 0, 1, ...``) with throughput ``beta``, material
+colour ``c`` and mirror fraction ``m`` (``gpis_addon.materials``), with the
+shading normal ``n`` the sampled normal turned towards the incoming ray:
+
+1. **Direct light** (the diffuse part): for every light, one sample
+   ``(w, W)`` (``gpis_addon.lights``) and, where ``W > 0`` and
+   ``w . n > 0``, a shadow ray through every GPIS object up to the light;
+   unblocked, it adds ``beta (1 - m) c / pi W (w . n)``.
+2. **Continuation**: with probability ``m`` the mirror direction about
+   ``n``, otherwise a cosine-distributed direction about ``n``; either way
+   ``beta <- beta c`` (the BSDF times the cosine over the density). A
+   continuation ray that leaves every object adds ``beta L_world`` (the
+   constant world radiance: the diffuse part of the world light is
+   gathered here, not by shadow rays); a mirror ray also adds the
+   radiance of every light of finite size it hits before the next object
+   (lights are only reached this way after a mirror choice, and only by
+   shadow rays after a diffuse one, so no light path is counted twice).
+3. From vertex ``russian_roulette_depth`` on, a path survives with
+   probability ``q = min(1, max(beta))`` and ``beta <- beta / q``.
+
+``max_bounces`` is the number of bounces after the camera hit, as in
+Cycles: 0 is direct light only. The continuation ray of the last vertex is
+marched without normals, only to gather the world and lights (an
+*environment ray*); it is not traced when there is nothing to gather.
+
+All rays of one stage (the shadow rays of a vertex depth, the
+continuation rays) are marched together, with one ``march`` call per
+object. Only what the scene needs is computed, and what is skipped is
+counted (``COUNT_KEYS``): no shadow ray where a light cannot contribute
+(below the horizon, outside a spot's cone, behind an area light, a pure
+mirror), no shadow ray through later objects once an earlier one blocks
+it, no mirror or light-hit code in a scene without mirror materials, no
+path at all when the scene has nothing that emits.
+
+Randomness is tied to the work: stage ``(vertex depth, purpose, object)``
+of tile ``t`` of camera sample ``s`` uses the seed drawn from
+``SeedSequence(seed, spawn_key=(SHADING_STREAM, s, t, depth, purpose,
+object))``, so a render does not depend on how tiles are batched.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import validation
+from .lights import Light
+from .march import march
+from .materials import Material
+from .memory import MEMORY_MODELS, START_OFFSET, secondary_memory
+from .memory import RayMemory
+from .sampling import cosine_hemisphere, reflect
+
+SHADING_STREAM = 2
+_SHADOW, _CONTINUATION, _CHOICES = 0, 1, 2
+
+COUNT_KEYS = (
+    "shadow_rays",            # shadow rays marched (each through the objects it needed)
+    "shadow_rays_blocked",    # shadow rays that met an object before the light
+    "shadow_rays_skipped",    # light samples that cannot contribute: no ray
+    "shadow_marches_saved",   # (shadow ray, object) pairs skipped: an earlier object blocked it
+    "shadow_samples",         # GP samples of shadow rays
+    "bounce_rays",            # continuation rays marched with normals (the path goes on)
+    "bounce_samples",
+    "environment_rays",       # continuation rays of the last vertex (gather only)
+    "environment_samples",
+    "environment_rays_skipped",  # last vertices with nothing to gather: no ray
+    "mirror_vertices",        # vertices that continued as a mirror
+    "roulette_terminated",    # paths stopped by Russian roulette
+    "paths_skipped",          # camera hits not shaded: the scene emits nothing
+    "secondary_march_calls",
+)
+
+
+def depth_keys(max_bounces):
+    """Per-depth counters: ``shadow<k>_rays/_samples`` for the shadow rays of
+    vertex ``k`` and ``bounce<k>_rays/_samples`` for the rays that leave
+    vertex ``k - 1`` (bounce ``k``), ``k = 0 .. max_bounces``."""
+    keys = []
+    for k in range(max_bounces + 1):
+        keys += [f"shadow{k}_rays", f"shadow{k}_samples"]
+        if k:
+            keys += [f"bounce{k}_rays", f"bounce{k}_samples"]
+    return tuple(keys)
+
+
+@dataclass(frozen=True, eq=False)
+class Shading:
+    """What the Combined pass needs besides the fields and the camera.
+
+    ``materials``: one ``Material`` per field (same order); ``lights``: a
+    sequence of ``gpis_addon.lights`` lights; ``world``: the constant
+    radiance of the environment (linear RGB, Cycles' world Background
+    colour times strength); ``max_bounces`` >= 0; ``memory_model`` one of
+    ``gpis_addon.memory.MEMORY_MODELS``; ``russian_roulette_depth`` >= 1;
+    ``ray_length`` the longest distance a shadow or continuation ray is
+    marched. The default ``inf`` relies on each mean's band box to end the
+    rays (every mesh and sphere mean has one); a mean without one, such as
+    ``PlaneSDF``, needs a finite ``ray_length``.
+    """
+
+    materials: tuple
+    lights: tuple = ()
+    world: tuple = (0.0, 0.0, 0.0)
+    max_bounces: int = 4
+    memory_model: str = "renewal+"
+    russian_roulette_depth: int = 3
+    ray_length: float = np.inf
+
+    def __post_init__(self):
+        try:
+            materials = tuple(self.materials)
+            lights = tuple(self.lights)
+        except TypeError:
+            raise ValueError("materials and lights must be sequences") from None
+        if not materials:
+            raise ValueError("materials must hold one Material per field")
+        for k, m in enumerate(materials):
+            if not isinstance(m, Material):
+                raise ValueError(f"materials[{k}] must be a Material, got {type(m).__name__}")
+        for k, light in enumerate(lights):
+            if not isinstance(light, Light):
+                raise ValueError(f"lights[{k}] must be a gpis_addon light, got {type(light).__name__}")
+        world = validation.vector3("world", self.world)
+        if np.any(world < 0.0):
+            raise ValueError(f"world must not be negative, got {world.tolist()}")
+        if self.memory_model not in MEMORY_MODELS:
+            raise ValueError(f"memory_model must be one of {MEMORY_MODELS}, got {self.memory_model!r}")
+        object.__setattr__(self, "materials", materials)
+        object.__setattr__(self, "lights", lights)
+        object.__setattr__(self, "world", world)
+        object.__setattr__(self, "max_bounces",
+                           validation.positive_int("max_bounces", self.max_bounces, minimum=0))
+        try:
+            length = float(self.ray_length)
+        except (TypeError, ValueError):
+            length = np.nan
+        if not length > 0.0:
+            raise ValueError(f"ray_length must be a positive number or inf, got {self.ray_length!r}")
+        object.__setattr__(self, "ray_length", length)
+        object.__setattr__(self, "russian_roulette_depth",
+                           validation.positive_int("russian_roulette_depth",
+                                                   self.russian_roulette_depth))
+
+    @property
+    def count_keys(self):
+        return COUNT_KEYS + depth_keys(self.max_bounces)
+
+    @property
+    def needs_memory(self):
+        return self.memory_model != "none"
+
+
+def _seed(key, depth, purpose, obj):
+    seed, sample, tile = key
+    ss = np.random.SeedSequence(seed, spawn_key=(SHADING_STREAM, sample, tile, depth, purpose, obj))
+    return int(ss.generate_state(1, dtype=np.uint64)[0])
+
+
+class _Hits:
+    """Nearest hit over the objects of rays marched together."""
+
+    def __init__(self, results):
+        n = results[0].n_rays
+        self.results = results
+        self.obj = np.full(n, -1)
+        self.t = np.full(n, np.inf)
+        for k, r in enumerate(results):
+            nearer = r.t < self.t
+            self.obj[nearer] = k
+            self.t[nearer] = r.t[nearer]
+        self.position = np.zeros((n, 3))
+        self.normal = np.zeros((n, 3))
+        for k, r in enumerate(results):
+            sel = self.obj == k
+            self.position[sel] = r.position[sel]
+            self.normal[sel] = r.normal[sel]
+
+
+class _Source:
+    """Where secondary rays start: the object and the row of its last march
+    result for each ray (``obj`` -1: nowhere, an independent start)."""
+
+    def __init__(self, results, obj, row):
+        self.results, self.obj, self.row = results, obj, row
+
+
+def _padded_memory(source, k, directions, model):
+    """``RayMemory`` for all rays of a march on object ``k``: the rays that
+    start on ``k`` carry its realization, the others nothing (count 0)."""
+    own = np.flatnonzero(source.obj == k)
+    if own.size == 0:
+        return None
+    mem = secondary_memory(source.results[k], source.row[own], directions[own], model)
+    n, p = directions.shape[0], mem.size
+    points = np.zeros((n, p, 3))
+    values = np.zeros((n, p))
+    deriv = np.zeros((n, p), dtype=bool)
+    dirs = np.zeros((n, p, 3))
+    count = np.zeros(n, dtype=np.int64)
+    points[own], values[own], deriv[own] = mem.points, mem.values, mem.is_derivative
+    dirs[own], count[own] = mem.directions, mem.count
+    return RayMemory(points, values, deriv, dirs, count)
+
+
+class _Tracer:
+    """One tile's paths; ``run`` fills ``radiance``, ``samples`` and ``counts``."""
+
+    def __init__(self, fields, shading, key, march_args):
+        self.fields = fields
+        self.shading = shading
+        self.key = key
+        self.march_args = march_args
+        self.colors = np.array([m.color for m in shading.materials])
+        self.mirror = np.array([m.mirror for m in shading.materials])
+        self.offsets = np.array([START_OFFSET * f.kernel.min_lengthscale for f in fields])
+        self.world = shading.world
+        self.world_emits = bool(np.any(self.world > 0.0))
+        self.has_mirror = any(m.has_mirror for m in shading.materials)
+        self.has_diffuse = any(m.has_diffuse for m in shading.materials)
+        self.lights = [light for light in shading.lights if light.emits]
+        self.hittable = [light for light in self.lights if not light.delta]
+        self.counts = dict.fromkeys(shading.count_keys, 0)
+
+    def _march(self, origins, directions, t_max, source, depth, purpose, normals, keep_memory,
+               shadow=False):
+        """March rays against every object; returns the results and the GP samples per ray.
+
+        For ``shadow`` rays the objects are marched in turn, a ray already
+        blocked is not marched again, and the blocked mask is returned
+        instead of the results.
+        """
+        n = origins.shape[0]
+        t_min = np.where(source.obj >= 0, self.offsets[np.maximum(source.obj, 0)], 0.0)
+        model = self.shading.memory_model
+        samples = np.zeros(n, dtype=np.int64)
+        results = []
+        blocked = np.zeros(n, dtype=bool)
+        for k, f in enumerate(self.fields):
+            rows = np.flatnonzero(~blocked) if shadow else np.arange(n)
+            if shadow:
+                self.counts["shadow_marches_saved"] += n - rows.size
+                if rows.size == 0:
+                    continue
+            sub = _Source(source.results, source.obj[rows], source.row[rows])
+            memory = (_padded_memory(sub, k, directions[rows], model)
+                      if self.shading.needs_memory else None)
+            r = march(f, origins[rows], directions[rows], t_min=t_min[rows], t_max=t_max[rows],
+                      seed=_seed(self.key, depth, purpose, k), normals=normals,
+                      keep_memory=keep_memory, memory=memory, **self.march_args)
+            self.counts["secondary_march_calls"] += 1
+            samples[rows] += r.n_samples
+            if shadow:
+                blocked[rows[r.hit]] = True
+            results.append(r)
+        return (blocked if shadow else results), samples
+
+    def _add_samples(self, path_ray, samples):
+        self.samples += np.bincount(path_ray, weights=samples, minlength=self.samples.size).astype(np.int64)
+
+    def _direct_light(self, depth, path_ray, beta, obj, pos, n_s, source, u):
+        """Shadow rays of the lights at the vertices; adds their contributions."""
+        c = self.counts
+        diffuse = (1.0 - self.mirror[obj])[:, None] * self.colors[obj] / np.pi
+        groups = []
+        for j, light in enumerate(self.lights):
+            w, dist, weight = light.sample(pos, u[:, 2 * j:2 * j + 2])
+            cos = np.einsum("ij,ij->i", w, n_s)
+            contribution = beta * diffuse * weight * np.maximum(cos, 0.0)[:, None]
+            useful = np.flatnonzero(np.any(contribution > 0.0, axis=1))
+            c["shadow_rays_skipped"] += pos.shape[0] - useful.size
+            groups.append((useful, w[useful], dist[useful], contribution[useful]))
+        rows = np.concatenate([g[0] for g in groups])
+        if rows.size == 0:
+            return
+        directions = np.concatenate([g[1] for g in groups])
+        t_max = np.minimum(np.concatenate([g[2] for g in groups]), self.shading.ray_length)
+        contribution = np.concatenate([g[3] for g in groups])
+        src = _Source(source.results, source.obj[rows], source.row[rows])
+        blocked, samples = self._march(pos[rows], directions, t_max, src, depth, _SHADOW,
+                                       normals=False, keep_memory=False, shadow=True)
+        free = ~blocked
+        c["shadow_rays_blocked"] += int(np.count_nonzero(blocked))
+        np.add.at(self.radiance, path_ray[rows[free]], contribution[free])
+        self._add_samples(path_ray[rows], samples)
+        c["shadow_rays"] += rows.size
+        c["shadow_samples"] += int(samples.sum())
+        c[f"shadow{depth}_rays"] += rows.size
+        c[f"shadow{depth}_samples"] += int(samples.sum())
+
+    def _gather_light_hits(self, origins, directions, t_next, beta, path_ray):
+        """Radiance of finite lights seen by mirror rays before their next hit
+        (a sun only by rays that escape)."""
+        for light in self.hittable:
+            t, radiance = light.hit(origins, directions)
+            seen = (t < t_next) | np.isinf(t_next)
+            if np.any(seen):
+                np.add.at(self.radiance, path_ray[seen], beta[seen] * radiance[seen])
+
+    def run(self, origins, directions, primary):
+        n = origins.shape[0]
+        self.radiance = np.zeros((n, 3))
+        self.samples = np.zeros(n, dtype=np.int64)
+        hits = _Hits(primary)
+        path_ray = np.flatnonzero(hits.obj >= 0)
+        if not (self.lights or self.world_emits):
+            self.counts["paths_skipped"] += path_ray.size
+            return
+        beta = np.ones((path_ray.size, 3))
+        d_in = directions[path_ray]
+        obj = hits.obj[path_ray]
+        pos, nrm = hits.position[path_ray], hits.normal[path_ray]
+        source = _Source(primary, obj, path_ray)
+        shadows = bool(self.lights) and self.has_diffuse
+        max_bounces = self.shading.max_bounces
+        for depth in range(max_bounces + 1):
+            if path_ray.size == 0:
+                break
+            flip = np.einsum("ij,ij->i", nrm, d_in) > 0.0
+            n_s = np.where(flip[:, None], -nrm, nrm)
+            rng = np.random.default_rng(_seed(self.key, depth, _CHOICES, 0))
+            u = rng.random((path_ray.size, 2 * len(self.lights) + 4))
+            if shadows:
+                self._direct_light(depth, path_ray, beta, obj, pos, n_s, source, u)
+            last = depth == max_bounces
+            mirror_lobe = (u[:, -4] < self.mirror[obj]) if self.has_mirror else \
+                np.zeros(path_ray.size, dtype=bool)
+            if last:
+                # Only the world (any lobe) and finite lights (mirror) can still be seen.
+                gather = self.world_emits | (mirror_lobe & bool(self.hittable))
+            else:
+                gather = np.ones(path_ray.size, dtype=bool)
+            beta = beta * self.colors[obj]
+            alive = gather & np.any(beta > 0.0, axis=1)
+            if not last and depth + 1 >= self.shading.russian_roulette_depth:
+                q = np.minimum(beta.max(axis=1), 1.0)
+                survive = u[:, -3] < q
+                self.counts["roulette_terminated"] += int(np.count_nonzero(alive & ~survive))
+                alive &= survive
+                beta = beta / np.where(alive, q, 1.0)[:, None]
+            if last:
+                self.counts["environment_rays_skipped"] += int(np.count_nonzero(~alive))
+            keep = np.flatnonzero(alive)
+            if keep.size == 0:
+                break
+            new_d = cosine_hemisphere(n_s[keep], u[keep, -2:])
+            lobe = mirror_lobe[keep]
+            if self.has_mirror and np.any(lobe):
+                new_d[lobe] = reflect(d_in[keep][lobe], n_s[keep][lobe])
+                self.counts["mirror_vertices"] += int(np.count_nonzero(lobe))
+            path_ray, beta, obj, pos = path_ray[keep], beta[keep], obj[keep], pos[keep]
+            src = _Source(source.results, source.obj[keep], source.row[keep])
+            results, samples = self._march(pos, new_d, np.full(keep.size, self.shading.ray_length),
+                                           src, depth, _CONTINUATION, normals=not last,
+                                           keep_memory=not last and self.shading.needs_memory)
+            self._add_samples(path_ray, samples)
+            kind = "environment" if last else "bounce"
+            self.counts[f"{kind}_rays"] += keep.size
+            self.counts[f"{kind}_samples"] += int(samples.sum())
+            if not last:
+                self.counts[f"bounce{depth + 1}_rays"] += keep.size
+                self.counts[f"bounce{depth + 1}_samples"] += int(samples.sum())
+            nxt = _Hits(results)
+            escaped = nxt.obj < 0
+            if self.world_emits and np.any(escaped):
+                np.add.at(self.radiance, path_ray[escaped], beta[escaped] * self.world)
+            if self.hittable and np.any(lobe):
+                self._gather_light_hits(pos[lobe], new_d[lobe], nxt.t[lobe], beta[lobe], path_ray[lobe])
+            if last:
+                break
+            hit = np.flatnonzero(~escaped)
+            path_ray, beta = path_ray[hit], beta[hit]
+            d_in, obj = new_d[hit], nxt.obj[hit]
+            pos, nrm = nxt.position[hit], nxt.normal[hit]
+            source = _Source(results, obj, hit)
+
+
+def shade_rays(fields, shading, origins, directions, primary, key, march_args):
+    """Radiance (R, 3) of camera rays whose primary marches are ``primary``.
+
+    ``primary`` holds one ``MarchResult`` per field for the rays
+    ``origins``/``directions`` (marched with normals, and with
+    ``keep_memory=True`` unless the memory model is ``none``); ``key`` is
+    ``(seed, sample, tile)`` (see the module docstring); ``march_args`` go
+    to every secondary ``march`` (method, eta, ...). Returns ``(radiance,
+    samples, counts)``: the GP samples of the secondary rays of each camera
+    ray (R,) and the counters of ``shading.count_keys``.
+    """
+    tracer = _Tracer(fields, shading, key, march_args)
+    tracer.run(origins, directions, primary)
+    return tracer.radiance, tracer.samples, tracer.counts
