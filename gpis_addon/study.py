@@ -18,23 +18,29 @@ given, otherwise ``Alpha`` and ``Depth``:
   noise can be estimated there); ``depth_pixels`` counts them.
 
 Reference. ``reference_batches = K`` independent renders (different seeds)
-of ``reference_batch_samples`` samples each, adaptive with
-``reference_eta`` and step floor ``reference_floor_fraction``. The
-reference is their weighted mean ``x = sum_b w_b x_b / sum_b w_b`` (weights:
-samples for Alpha, hits for Depth) and its per-pixel variance the
+of ``reference_batch_samples`` samples each with a conservative marcher:
+by default adaptive with ``reference_eta``, step floor
+``reference_floor_fraction`` and exact conditioning. The reference is
+their weighted mean ``x = sum_b w_b x_b / sum_b w_b`` (weights: samples for
+Alpha and Combined, hits for Depth) and its per-pixel variance the
 linearised estimate ``v = K'/(K'-1) sum_b w_b^2 (x_b - x)^2 / (sum_b w_b)^2``
 over the ``K'`` batches with ``w_b > 0`` (for Alpha: the batch variance over
 ``K``). A render independent of the reference has
 ``E MSE(render, ref) = MSE(render, truth) + mean(v)``, so every row reports
 the raw MSE and the corrected ``raw - mean(v)`` (an unbiased estimate of
-the error against the truth; it can come out negative when the render's
-error is below the reference's noise). The reference is cross-checked on a
-crop of the image (where the reference's variance in the first pass is
-largest) against a dense uniform run (``dense_n_steps`` jointly drawn
-points per segment of ``dense_n_steps * dense_spacing`` lengthscales),
-itself rendered in batches: the crop MSE between the two is reported with
-the expected noise ``mean(v_ref + v_dense)`` and their difference, the
-squared bias between the two.
+the error against the truth if the reference is unbiased; it can come out
+negative when the render's error is below the reference's noise).
+
+The reference is checked on a crop of the image (where its variance in the
+first pass is largest) against the other conservative marcher, by default
+a dense uniform run (``dense_n_steps`` jointly drawn points per segment of
+``dense_n_steps * dense_spacing`` lengthscales, culling band at
+``reference_eta``), itself rendered in batches: the crop MSE between the
+two is reported with the expected noise ``mean(v_ref + v_check)``, their
+difference (the squared bias between the two marchers) and its z-score.
+A large z says the two conservative marchers disagree, and then the MSE of
+the rows measures the distance to the reference, not to the truth;
+``reference_method="uniform"`` swaps the roles.
 
 Sample counts. A setting's rows at ``sample_counts = (1, 2, 4, ...)`` are
 nested: the samples are rendered in chunks (1, 1, 2, 4, ...) with their own
@@ -87,6 +93,7 @@ from .study_statistics import (
 
 STUDY_STREAM = 2  # SeedSequence spawn-key tag of the study's render seeds
 CLOCKS = ("wall", "cpu")
+REFERENCE_METHODS = ("adaptive", "uniform")
 _REFERENCE, _DENSE, _SETTING = 0, 1, 2
 
 
@@ -141,7 +148,9 @@ class StudyOptions:
     empty, not both); ``uniform_eta`` the culling band of the uniform
     settings (the renderer's default); ``n_max`` goes to every march;
     ``crop_size = 0`` skips the dense cross-check; ``budgets`` (seconds) or
-    ``n_budgets`` log-spaced defaults; ``clock`` the time of the curves and
+    ``n_budgets`` log-spaced defaults; ``reference_method`` "adaptive" (the
+    conservative adaptive reference, checked on the crop by the dense
+    uniform run) or "uniform" (the roles swapped); ``clock`` the time of the curves and
     ratios: "wall" (elapsed) or "cpu" (CPU time of the study's process,
     which other programs sharing the machine do not inflate).
     """
@@ -155,6 +164,7 @@ class StudyOptions:
     reference_batch_samples: int = 16
     reference_eta: float = 1e-6
     reference_floor_fraction: float = 1.0 / 200.0
+    reference_method: str = "adaptive"
     crop_size: int = 16
     dense_batches: int = 4
     dense_batch_samples: int = 8
@@ -204,6 +214,9 @@ class StudyOptions:
                 raise ValueError("budgets must hold at least one time, or be None")
             put("budgets", tuple(sorted(budgets)))
         put("n_budgets", validation.positive_int("n_budgets", self.n_budgets))
+        if self.reference_method not in REFERENCE_METHODS:
+            raise ValueError(f"reference_method must be one of {', '.join(REFERENCE_METHODS)}, "
+                             f"got {self.reference_method!r}")
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         put("seed", validation.positive_int("seed", self.seed, minimum=0))
@@ -212,6 +225,26 @@ class StudyOptions:
     def settings(self):
         return ([Setting("adaptive", eta) for eta in self.etas]
                 + [Setting("uniform", n) for n in self.n_steps])
+
+    def conservative_marchers(self, fields):
+        """``(label, render keywords)`` of the reference and of the crop's check.
+
+        Conservative adaptive: ``reference_eta``, step floor
+        ``reference_floor_fraction``, exact conditioning. Dense uniform:
+        ``dense_n_steps`` points per segment at ``dense_spacing`` times the
+        smallest lengthscale, culling band at ``reference_eta``.
+        """
+        adaptive = (f"adaptive eta={self.reference_eta:g}, floor "
+                    f"{self.reference_floor_fraction:g} l",
+                    dict(method="adaptive", eta=self.reference_eta, n_max=None,
+                         march_options=dict(floor_fraction=self.reference_floor_fraction)))
+        spacing = self.dense_spacing * min(f.kernel.min_lengthscale for f in fields)
+        uniform = (f"dense uniform N={self.dense_n_steps}, spacing {spacing:.3g} "
+                   f"({self.dense_spacing:g} l)",
+                   dict(method="uniform", eta=self.reference_eta, n_steps=self.dense_n_steps,
+                        n_max=None, march_options=dict(segment_length=self.dense_n_steps
+                                                       * spacing)))
+        return (adaptive, uniform) if self.reference_method == "adaptive" else (uniform, adaptive)
 
     def march_kwargs(self, setting):
         if setting.method == "adaptive":
@@ -483,8 +516,7 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
     result = StudyResult(passes=passes, title=title, clock=options.clock)
 
     reference_batches = _Batches(passes)
-    reference_march = dict(method="adaptive", eta=options.reference_eta, n_max=options.n_max,
-                           march_options=dict(floor_fraction=options.reference_floor_fraction))
+    (reference_label, reference_march), check = options.conservative_marchers(fields)
     for b in range(options.reference_batches):
         run.say(f"reference batch {b + 1}/{options.reference_batches}")
         r = run.render(camera, options.reference_batch_samples, rendered,
@@ -496,9 +528,9 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
         return _finished(result, start, cancelled=True)
     reference = reference_batches.combine()
     result.reference = dict(
-        batches=len(reference_batches), samples=len(reference_batches)
-        * options.reference_batch_samples, eta=options.reference_eta,
-        floor_fraction=options.reference_floor_fraction, wall_time=reference_batches.wall_time,
+        marcher=reference_label, batches=len(reference_batches),
+        samples=len(reference_batches) * options.reference_batch_samples,
+        wall_time=reference_batches.wall_time,
         gp_samples=reference_batches.stat("gp_samples"),
         truncated=reference_batches.stat("truncated"), pruned=reference_batches.stat("pruned"),
         noise={name: float(v.mean()) for name, (_, v, _) in reference.items()},
@@ -506,7 +538,7 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
                   for name, (_, v, _) in reference.items()})
 
     if crop and not run.stopped:
-        result.crop = _crop_check(run, fields, camera, options, passes, rendered, reference)
+        result.crop = _crop_check(run, camera, options, passes, rendered, reference, check)
 
     merged = {s.label: _Merged(passes) for s in settings}
     for c, (count, chunk) in enumerate(_chunks(options.sample_counts)):
@@ -532,27 +564,29 @@ def _finished(result, start, cancelled):
     return result
 
 
-def _crop_check(run, fields, camera, options, passes, rendered, reference):
-    """The reference against a dense uniform run on a crop (None if stopped)."""
+def _crop_check(run, camera, options, passes, rendered, reference, check):
+    """The reference against the other conservative marcher on a crop (None if stopped).
+
+    Per pass: the crop MSE between the two, its standard error, the expected
+    noise ``mean(v_ref + v_check)``, the excess (MSE - noise: the squared bias
+    between the two) and ``z`` = excess / standard error.
+    """
+    label, check_march = check
     x0, y0, w, h = _crop_window(reference[passes[0]][1], options.crop_size)
     sub = crop_camera(camera, x0, y0, w, h)
-    spacing = options.dense_spacing * min(f.kernel.min_lengthscale for f in fields)
-    dense_march = dict(method="uniform", eta=options.reference_eta,
-                       n_steps=options.dense_n_steps, n_max=None,
-                       march_options=dict(segment_length=options.dense_n_steps * spacing))
     batches = _Batches(passes)
     for b in range(options.dense_batches):
-        run.say(f"dense uniform crop batch {b + 1}/{options.dense_batches}")
+        run.say(f"crop check batch {b + 1}/{options.dense_batches}")
         r = run.render(sub, options.dense_batch_samples, rendered,
-                       _seed(options.seed, _DENSE, b), **dense_march)
+                       _seed(options.seed, _DENSE, b), **check_march)
         if r is None:
             return None
         batches.add(r)
     dense = batches.combine()
     window = (slice(y0, y0 + h), slice(x0, x0 + w))
-    out = dict(x0=x0, y0=y0, width=w, height=h, samples=len(batches) * options.dense_batch_samples,
-               n_steps=options.dense_n_steps, spacing=spacing, wall_time=batches.wall_time,
-               passes={})
+    out = dict(marcher=label, x0=x0, y0=y0, width=w, height=h,
+               samples=len(batches) * options.dense_batch_samples,
+               wall_time=batches.wall_time, passes={})
     for name in passes:
         ref, ref_var, ref_batches = (a[window] for a in reference[name])
         value, var, dense_batches = dense[name]
@@ -561,8 +595,9 @@ def _crop_check(run, fields, camera, options, passes, rendered, reference):
         mse, se, n = squared_error_mse(value, ref, mask)
         both = ref_var + var
         noise = None if n == 0 else float(both.mean() if mask is None else both[mask].mean())
-        out["passes"][name] = dict(raw=mse, se=se, pixels=n, noise=noise,
-                                   excess=None if mse is None else mse - noise)
+        excess = None if mse is None else mse - noise
+        out["passes"][name] = dict(raw=mse, se=se, pixels=n, noise=noise, excess=excess,
+                                   z=None if mse is None or not se > 0 else excess / se)
     return out
 
 
@@ -649,8 +684,10 @@ def build_parser():
     p.add_argument("--reference-eta", type=float, default=d.reference_eta)
     p.add_argument("--reference-floor", type=float, default=d.reference_floor_fraction,
                    help="step floor of the reference, as a fraction of the lengthscale")
+    p.add_argument("--reference-method", choices=REFERENCE_METHODS, default=d.reference_method,
+                   help="conservative marcher of the reference (the other checks it on a crop)")
     p.add_argument("--crop", type=int, default=d.crop_size,
-                   help="side of the dense uniform check's crop (0: no check)")
+                   help="side of the crop of the reference check (0: no check)")
     p.add_argument("--budgets", type=_numbers(float), default=None,
                    help="time budgets in seconds (default: log-spaced over the common span)")
     p.add_argument("--clock", choices=CLOCKS, default=d.clock,
@@ -668,6 +705,7 @@ def main(argv=None):
             reference_batches=args.reference_batches,
             reference_batch_samples=args.reference_batch_samples,
             reference_eta=args.reference_eta, reference_floor_fraction=args.reference_floor,
+            reference_method=args.reference_method,
             crop_size=args.crop, budgets=args.budgets, clock=args.clock, seed=args.seed)
         fields, camera = SCENES[args.scene][1](validation.positive_int("size", args.size))
     except ValueError as exc:

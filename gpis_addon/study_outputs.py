@@ -101,8 +101,7 @@ def summary_text(result):
     if ref:
         noise = ", ".join(f"{n} {v:.3g}" for n, v in ref["noise"].items())
         lines.append(f"Reference: {ref['samples']} samples per pixel in {ref['batches']} batches, "
-                     f"adaptive eta={ref['eta']:g}, floor {ref['floor_fraction']:g} l, "
-                     f"{ref['wall_time']:.1f} s, {ref['gp_samples']} GP samples "
+                     f"{ref['marcher']}, {ref['wall_time']:.1f} s, {ref['gp_samples']} GP samples "
                      f"({ref['truncated']} truncated, {ref['pruned']} pruned); mean per-pixel "
                      f"noise variance: {noise}.")
     else:
@@ -112,15 +111,15 @@ def summary_text(result):
     if crop:
         lines.append("")
         lines.append(f"Crop check: {crop['width']} x {crop['height']} pixels at ({crop['x0']}, "
-                     f"{crop['y0']}), dense uniform N={crop['n_steps']} at spacing "
-                     f"{crop['spacing']:.3g}, {crop['samples']} samples per pixel, "
+                     f"{crop['y0']}), {crop['marcher']}, {crop['samples']} samples per pixel, "
                      f"{crop['wall_time']:.1f} s.")
         for name, c in crop["passes"].items():
             if c["raw"] is None:
                 lines.append(f"- {name}: no common pixel")
                 continue
+            z = "" if c["z"] is None else f" (z = {c['z']:.1f})"
             lines.append(f"- {name}: crop MSE {c['raw']:.3g} +- {c['se']:.2g} over {c['pixels']} "
-                         f"pixels, expected noise {c['noise']:.3g}, excess {c['excess']:.3g}")
+                         f"pixels, expected noise {c['noise']:.3g}, excess {c['excess']:.3g}{z}")
     columns = table_columns(result)
     lines += ["", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in result.rows:

@@ -106,7 +106,8 @@ def read_study_job(context, props):
             reference_batches=int(props.reference_batches),
             reference_batch_samples=int(props.reference_batch_samples),
             reference_eta=float(props.reference_eta), crop_size=int(props.crop_size),
-            clock=props.clock.lower(), seed=int(props.seed))
+            reference_method=props.reference_method.lower(), clock=props.clock.lower(),
+            seed=int(props.seed))
         camera = study.resized_camera(read_camera(scene, depsgraph), int(props.resolution))
     except SceneError:
         raise
@@ -209,6 +210,12 @@ class GPIS_OT_error_report(GPIS_OT_render_passes):
     reference_eta: FloatProperty(
         name="Reference Eta", description="Eta of the reference's adaptive marcher",
         default=1e-6, min=0.0, max=1.0, precision=8)
+    reference_method: EnumProperty(
+        name="Reference Marcher", description="Conservative marcher of the reference; the "
+        "other one checks it on a crop",
+        items=(("ADAPTIVE", "Adaptive", "Adaptive at Reference Eta with a fine step floor"),
+               ("UNIFORM", "Dense Uniform", "Uniform with points at 1/16 of the lengthscale")),
+        default="ADAPTIVE")
     crop_size: IntProperty(
         name="Crop Size", description="Side of the dense uniform check of the reference "
         "(0: no check)", default=16, min=0)

@@ -247,6 +247,7 @@ def test_chunks_merge_like_one_render():
     (dict(n_max=1), "n_max"),
     (dict(seed=-1), "seed"),
     (dict(clock="gpu"), "clock must be one of wall, cpu"),
+    (dict(reference_method="exact"), "reference_method must be one of adaptive, uniform"),
 ])
 def test_bad_options_are_named(kw, message):
     with pytest.raises(ValueError, match=message):
@@ -294,6 +295,31 @@ def test_small_study_measures_every_setting_and_count(small_study):
                if (r["clock"], r["pass_name"], r["mse"]) == (clock, "Alpha", "corrected")]
         assert [r["uniform_over_adaptive"] for r in got] == \
             [r["uniform_over_adaptive"] for r in expected]
+
+
+def test_crop_check_compares_the_reference_with_the_other_marcher(small_study):
+    result, _ = small_study
+    assert result.reference["marcher"] == "adaptive eta=1e-06, floor 0.02 l"
+    crop = result.crop
+    assert crop["marcher"].startswith("dense uniform N=64")
+    assert (crop["width"], crop["height"], crop["samples"]) == (6, 6, 8)
+    alpha = crop["passes"]["Alpha"]
+    assert alpha["excess"] == pytest.approx(alpha["raw"] - alpha["noise"])
+    assert alpha["z"] == pytest.approx(alpha["excess"] / alpha["se"])
+    # On these short rays (about ten lengthscales in the band) both marchers follow
+    # the GPIS law: the crop shows no bias beyond the noise.
+    assert all(abs(c["z"]) < K_SIGMA for c in crop["passes"].values())
+
+
+def test_uniform_reference_swaps_the_roles():
+    fields, camera = small_scene(8)
+    options = study.StudyOptions(**dict(SMALL_OPTIONS, reference_method="uniform",
+                                        reference_batch_samples=4, sample_counts=(1,),
+                                        etas=(1e-2,), n_steps=(8,), crop_size=4))
+    result = study.run_study(fields, camera, options)
+    assert result.reference["marcher"].startswith("dense uniform N=64, spacing")
+    assert result.crop["marcher"] == "adaptive eta=1e-06, floor 0.02 l"
+    assert len(result.rows) == 2
 
 
 def test_mse_falls_with_the_sample_count_for_every_setting(small_study):

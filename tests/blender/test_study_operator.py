@@ -77,7 +77,8 @@ def test_a_stopped_study_keeps_its_rows(extension, empty_file, tmp_path):
     module = study_operator(extension)
     worker_module = importlib.import_module(extension + ".operators.render_operator")
     props = types.SimpleNamespace(output_dir=str(tmp_path),
-                                  **dict(SMALL, seed=0, reference_eta=1e-6, clock="WALL"))
+                                  **dict(SMALL, seed=0, reference_eta=1e-6, clock="WALL",
+                                         reference_method="ADAPTIVE"))
     job = module.read_study_job(bpy.context, props)
     worker = worker_module.Worker(job)
     worker.cancel_requested = True
