@@ -669,8 +669,10 @@ def _numbers(kind):
 
 def build_parser():
     d = StudyOptions()
-    p = argparse.ArgumentParser(prog="python -m gpis_addon.study",
-                                description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m gpis_addon.study",
+        description="MSE against run time of the adaptive and uniform marchers on a built-in "
+                    "scene: tables, plot and equal-time ratios.")
     p.add_argument("--scene", choices=sorted(SCENES), default="volumetric",
                    help="; ".join(f"{k}: {v[0]}" for k, v in SCENES.items()))
     p.add_argument("--size", type=int, default=64, help="image width and height in pixels")
@@ -686,6 +688,10 @@ def build_parser():
                    help="step floor of the reference, as a fraction of the lengthscale")
     p.add_argument("--reference-method", choices=REFERENCE_METHODS, default=d.reference_method,
                    help="conservative marcher of the reference (the other checks it on a crop)")
+    p.add_argument("--dense-n-steps", type=int, default=d.dense_n_steps,
+                   help="points per segment of the dense uniform marcher")
+    p.add_argument("--dense-spacing", type=float, default=d.dense_spacing,
+                   help="its point spacing, as a fraction of the smallest lengthscale")
     p.add_argument("--crop", type=int, default=d.crop_size,
                    help="side of the crop of the reference check (0: no check)")
     p.add_argument("--budgets", type=_numbers(float), default=None,
@@ -705,7 +711,8 @@ def main(argv=None):
             reference_batches=args.reference_batches,
             reference_batch_samples=args.reference_batch_samples,
             reference_eta=args.reference_eta, reference_floor_fraction=args.reference_floor,
-            reference_method=args.reference_method,
+            reference_method=args.reference_method, dense_n_steps=args.dense_n_steps,
+            dense_spacing=args.dense_spacing,
             crop_size=args.crop, budgets=args.budgets, clock=args.clock, seed=args.seed)
         fields, camera = SCENES[args.scene][1](validation.positive_int("size", args.size))
     except ValueError as exc:
