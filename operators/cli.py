@@ -22,7 +22,7 @@ import time
 
 from . import source_extension
 
-PASS_NAMES = ("Alpha", "Depth", "Normal", "Position", "Samples")
+PASS_NAMES = ("Alpha", "Depth", "Normal", "Position", "Samples", "Combined", "CombinedError")
 
 
 def int_at_least(minimum):

@@ -47,6 +47,8 @@ class OBJECT_PT_gpis(bpy.types.Panel):
         col.prop(settings, "mean_scale", text="Scale")
         col.prop(settings, "mean_offset", text="Offset")
         layout.prop(settings, "color")
+        layout.prop(settings, "surface")
+        _inactive_unless(layout, settings.surface == "MIX").prop(settings, "mirror_mix")
 
 
 class RENDER_PT_gpis(bpy.types.Panel):
@@ -77,6 +79,14 @@ class RENDER_PT_gpis(bpy.types.Panel):
         col = layout.column(heading="Passes", align=True)
         for _, prop in PASS_PROPERTIES:
             col.prop(settings, prop)
+
+        shaded = settings.pass_combined or settings.pass_combined_error
+        col = layout.column()
+        col.active = shaded
+        col.prop(settings, "max_bounces")
+        col.prop(settings, "memory_model")
+        col.label(text="Combined: GPIS objects under the scene's lights and world;", icon="INFO")
+        col.label(text="meshes without GPIS are ignored (not seen, cast no shadow)")
 
         layout.prop(settings, "output_path")
         layout.operator("gpis.render_passes", icon="RENDER_STILL")

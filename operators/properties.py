@@ -49,6 +49,25 @@ _BLEND_RELATIVE_PATH = (
     else set()
 )
 
+SURFACE_ITEMS = (
+    ("DIFFUSE", "Diffuse", "Lambertian reflection of the colour"),
+    ("MIRROR", "Mirror", "Perfect mirror about the sampled normals, tinted by the colour: "
+                         "the realizations' random normals make the highlight"),
+    ("MIX", "Mix", "Diffuse and mirror mixed by the Mirror Mix factor"),
+)
+
+MEMORY_ITEMS = (
+    ("NONE", "None", "Shadow rays and bounces meet an independent realization "
+                     "(a surface then shadows itself about half the time)"),
+    ("RENEWAL", "Renewal", "Secondary rays are conditioned on f = 0 where they start"),
+    ("RENEWAL_PLUS", "Renewal+", "Conditioned on f = 0 and on the slope of the sampled "
+                                 "gradient along the new ray"),
+    ("GLOBAL", "Global", "Conditioned on the values drawn on the previous ray segment too"),
+)
+# MEMORY_ITEMS identifier -> gpis_addon.memory model name.
+MEMORY_MODELS = {"NONE": "none", "RENEWAL": "renewal", "RENEWAL_PLUS": "renewal+",
+                 "GLOBAL": "global"}
+
 # Pass name in the core -> property name in GPISRenderSettings.
 PASS_PROPERTIES = (
     ("Alpha", "pass_alpha"),
@@ -56,6 +75,8 @@ PASS_PROPERTIES = (
     ("Normal", "pass_normal"),
     ("Position", "pass_position"),
     ("Samples", "pass_samples"),
+    ("Combined", "pass_combined"),
+    ("CombinedError", "pass_combined_error"),
 )
 
 
@@ -116,6 +137,18 @@ class GPISObjectSettings(bpy.types.PropertyGroup):
         description="Surface colour of the object",
         size=3, default=(0.8, 0.8, 0.8), min=0.0, max=1.0, subtype="COLOR",
     )
+    surface: EnumProperty(
+        name="Surface",
+        description="Material of the object in the Combined pass",
+        items=SURFACE_ITEMS,
+        default="DIFFUSE",
+    )
+    mirror_mix: FloatProperty(
+        name="Mirror Mix",
+        description="Fraction of mirror reflection (0 diffuse, 1 mirror), like Cycles' Mix "
+                    "Shader of a Diffuse and a sharp Glossy BSDF",
+        default=0.5, min=0.0, max=1.0, subtype="FACTOR",
+    )
 
 
 class GPISRenderSettings(bpy.types.PropertyGroup):
@@ -161,6 +194,26 @@ class GPISRenderSettings(bpy.types.PropertyGroup):
                                 default=False)
     pass_samples: BoolProperty(name="Samples", description="Gaussian process values drawn per pixel",
                                default=False)
+    pass_combined: BoolProperty(
+        name="Combined",
+        description="Shaded image under the scene's lights and world (premultiplied RGBA)",
+        default=False)
+    pass_combined_error: BoolProperty(
+        name="Combined Error",
+        description="Standard error of the Combined pass per pixel, estimated from its samples",
+        default=False)
+    max_bounces: IntProperty(
+        name="Max Bounces",
+        description="Combined pass: light bounces between GPIS objects after the camera hit "
+                    "(0 = direct light only)",
+        default=4, min=0, soft_max=16, max=128,
+    )
+    memory_model: EnumProperty(
+        name="Memory",
+        description="Combined pass: how shadow rays and bounces see the realization they leave",
+        items=MEMORY_ITEMS,
+        default="RENEWAL_PLUS",
+    )
     output_path: StringProperty(
         name="Output",
         description="Multilayer OpenEXR file written after each render "

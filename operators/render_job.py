@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.means import AffineMean
 from ..gpis_addon.mesh_sdf import MIN_RESOLUTION, MeshSDF
-from ..gpis_addon.render import render_passes
+from ..gpis_addon.render import SHADED_PASSES, render_passes
+from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
     check_memory,
@@ -45,6 +46,7 @@ class RenderJob:
     options: object           # scene_reading.RenderOptions
     sdf_resolution: int
     output_path: object       # absolute path or None
+    shading: object = None    # gpis_addon.integrator.Shading when a Combined pass is rendered
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -74,7 +76,7 @@ class RenderJob:
         fields = self.build_fields()
         self.set_status("marching")
         try:
-            return render_passes(fields, self.camera, progress=progress,
+            return render_passes(fields, self.camera, progress=progress, shading=self.shading,
                                  **self.options.as_kwargs())
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
@@ -94,4 +96,7 @@ def read_job(context):
     output_path = read_output_path(settings)
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
     check_memory(camera, options, sdf_resolution, len(objects))
-    return RenderJob(camera, objects, options, sdf_resolution, output_path)
+    shading = None
+    if any(name in SHADED_PASSES for name in options.passes):
+        shading = read_shading(scene, context.view_layer, depsgraph, objects)
+    return RenderJob(camera, objects, options, sdf_resolution, output_path, shading)

@@ -22,7 +22,7 @@ from .scene_reading import SceneError
 
 IMAGE_PREFIX = "GPIS "
 # Passes holding colour-like data; the others are data (Non-Color).
-COLOR_PASSES = frozenset({"Alpha"})
+COLOR_PASSES = frozenset({"Alpha", "Combined"})
 TIMER_INTERVAL = 0.1
 
 
@@ -31,8 +31,11 @@ def image_name(pass_name):
 
 
 def rgba_pixels(array):
-    """A (H, W, 1 or 3) pass as flat float32 RGBA (grey for one channel, alpha 1)."""
+    """A (H, W, 1, 3 or 4) pass as flat float32 RGBA (grey for one channel, alpha 1
+    unless the pass has its own, as Combined)."""
     h, w, c = array.shape
+    if c == 4:
+        return np.ascontiguousarray(array, dtype=np.float32).ravel()
     rgba = np.ones((h, w, 4), dtype=np.float32)
     rgba[..., :3] = array if c == 3 else array[..., :1]
     return rgba.ravel()
@@ -50,6 +53,8 @@ def bake_image(pass_name, array):
     if image is None:
         image = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
     image.colorspace_settings.is_data = pass_name not in COLOR_PASSES
+    if array.shape[2] == 4:
+        image.alpha_mode = "PREMUL"
     image.pixels.foreach_set(rgba_pixels(array))
     image.update()
     return image
@@ -69,6 +74,10 @@ def exr_attributes(job, result):
         attributes["gpis/n_steps"] = options.n_steps
     if options.n_max is not None:
         attributes["gpis/n_max"] = options.n_max
+    if job.shading is not None:
+        attributes["gpis/max_bounces"] = job.shading.max_bounces
+        attributes["gpis/memory_model"] = job.shading.memory_model
+        attributes["gpis/lights"] = len(job.shading.lights)
     return attributes
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..gpis_addon.camera import Camera
 from ..gpis_addon.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
+from ..gpis_addon.materials import Material
 from ..gpis_addon.render import estimated_memory
 from .properties import PASS_PROPERTIES
 
@@ -53,6 +54,7 @@ class GPISObject:
     kernel: object           # a gpis_addon.kernels.Kernel
     mean_scale: float
     mean_offset: float
+    material: object = None  # a gpis_addon.materials.Material (the Combined pass)
 
 
 @dataclass(frozen=True)
@@ -162,6 +164,15 @@ def read_kernel(obj, settings):
         raise SceneError(f"{owner}: {exc}") from None
 
 
+def read_material(obj, settings):
+    """The object's material for the Combined pass: its colour and mirror fraction."""
+    mirror = {"DIFFUSE": 0.0, "MIRROR": 1.0}.get(settings.surface, settings.mirror_mix)
+    try:
+        return Material(tuple(settings.color), float(mirror))
+    except ValueError as exc:
+        raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
+
+
 def _renderable(obj, view_layer):
     return not obj.hide_render and view_layer.objects.get(obj.name) == obj
 
@@ -182,7 +193,8 @@ def read_gpis_objects(scene, view_layer, depsgraph):
         mean_offset = _finite(owner, "Mean Offset", settings.mean_offset)
         vertices, triangles = _world_mesh(obj, depsgraph)
         _check_mesh(obj.name, vertices, triangles)
-        objects.append(GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset))
+        objects.append(GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset,
+                                  read_material(obj, settings)))
     if not objects:
         raise SceneError(f"Scene '{scene.name}' has no renderable object with GPIS enabled "
                          "(Object properties > GPIS)")

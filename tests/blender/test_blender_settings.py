@@ -88,6 +88,9 @@ class _RecordingLayout:
     def operator(self, idname, **_):
         self._record.append((None, idname))
 
+    def label(self, **_):
+        pass
+
     def column(self, **_):
         return _RecordingLayout(self._record)
 
