@@ -264,7 +264,8 @@ class _Tracer:
         return (blocked if shadow else results), samples
 
     def _add_samples(self, path_ray, samples):
-        self.samples += np.bincount(path_ray, weights=samples, minlength=self.samples.size).astype(np.int64)
+        per_ray = np.bincount(path_ray, weights=samples, minlength=self.samples.size)
+        self.samples += per_ray.astype(np.int64)
 
     def _direct_light(self, depth, path_ray, beta, obj, pos, n_s, source, u):
         """Shadow rays of the lights at the vertices; adds their contributions."""
@@ -373,7 +374,8 @@ class _Tracer:
             if self.world_emits and np.any(escaped):
                 np.add.at(self.radiance, path_ray[escaped], beta[escaped] * self.world)
             if self.hittable and np.any(lobe):
-                self._gather_light_hits(pos[lobe], new_d[lobe], nxt.t[lobe], beta[lobe], path_ray[lobe])
+                self._gather_light_hits(pos[lobe], new_d[lobe], nxt.t[lobe], beta[lobe],
+                                        path_ray[lobe])
             if last:
                 break
             hit = np.flatnonzero(~escaped)

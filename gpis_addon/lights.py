@@ -194,7 +194,8 @@ class PointLight(Light):
         w = np.where(ok[:, None], to_p / np.where(ok, dist, 1.0)[:, None], axis)
         cos_l = _dot(w, axis)
         area = np.pi * self.radius**2
-        scale = np.where(ok, area * np.maximum(cos_l, 0.0) * mask / np.where(ok, dist * dist, 1.0), 0.0)
+        falloff = area * np.maximum(cos_l, 0.0) * mask / np.where(ok, dist * dist, 1.0)
+        scale = np.where(ok, falloff, 0.0)
         return w, np.where(ok, dist, np.inf), self.radiance * scale[:, None]
 
     def hit(self, origins, directions):

@@ -3,12 +3,16 @@
 Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.bench [--blend examples/example.blend] [--size 512]
-        [--samples 16] [--methods adaptive,uniform]
+        [--samples 16] [--methods adaptive,uniform] [--combined [--bounces 4]]
 
 The scene is rendered at ``size x size`` pixels (100 %) with the Alpha,
 Depth and Normal passes, once per method, through the same code the render
 operator runs (``render_job.read_job``, ``RenderJob.build_fields``,
-``render_passes``), and one table row is printed per method.
+``render_passes``), and one table row is printed per method. With
+``--combined`` the passes are Alpha, Combined and CombinedError under the
+scene's lights with up to ``--bounces`` bounces, and a second table gives,
+per method and bounce, the rays marched and their GP samples per ray, and
+the work the path tracer skipped.
 """
 
 import argparse
@@ -21,6 +25,9 @@ from . import cli
 
 DEFAULT_BLEND = os.path.join("examples", "example.blend")
 PASSES = ("Alpha", "Depth", "Normal")
+COMBINED_PASSES = ("Alpha", "Combined", "CombinedError")
+SKIPPED = ("shadow_rays_skipped", "environment_rays_skipped", "roulette_terminated",
+           "shadow_marches_saved")
 
 
 def _row(cells, widths):
@@ -43,9 +50,12 @@ def run(args):
         scene.render.resolution_percentage = 100
         settings = scene.gpis_render
         settings.samples = args.samples
+        passes = COMBINED_PASSES if args.combined else PASSES
         for name, prop in cli.extension_module("operators.properties").PASS_PROPERTIES:
-            setattr(settings, prop, name in PASSES)
+            setattr(settings, prop, name in passes)
         settings.output_path = ""
+        settings.max_bounces = args.bounces
+        shaded = {}
 
         header = ("method", "setting", "read s", "SDF s", "march s", "total s",
                   "GP samples/ray", "hit rays")
@@ -57,9 +67,12 @@ def run(args):
             read_done = time.perf_counter()
             fields = job.build_fields()
             sdf_done = time.perf_counter()
-            result = render.render_passes(fields, job.camera, **job.options.as_kwargs())
+            result = render.render_passes(fields, job.camera, shading=job.shading,
+                                          **job.options.as_kwargs())
             march_done = time.perf_counter()
             stats = result.stats
+            if job.shading is not None:
+                shaded[method] = (stats, job.shading)
             setting = (f"eta={job.options.eta:g}" if method == "adaptive"
                        else f"N={job.options.n_steps}")
             rows.append((method, setting, f"{read_done - start:.2f}",
@@ -69,14 +82,48 @@ def run(args):
                          f"{stats['hits'] / max(stats['rays'], 1):.1%}"))
         widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
         print(f"{args.blend}: {args.size} x {args.size}, {args.samples} samples per pixel, "
-              f"passes {', '.join(PASSES)}, SDF resolution {settings.sdf_resolution}")
-        print(_row(header, widths))
-        print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
-        for r in rows:
-            print(_row(r, widths))
+              f"passes {', '.join(passes)}, SDF resolution {settings.sdf_resolution}")
+        _print_table(header, rows)
+        if shaded:
+            _print_shading(shaded)
         return 0
     finally:
         shutil.rmtree(user_resources, ignore_errors=True)
+
+
+def _print_table(header, rows):
+    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
+    print(_row(header, widths))
+    print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    for r in rows:
+        print(_row(r, widths))
+
+
+def _print_shading(shaded):
+    """Rays and GP samples per ray of every stage of the path tracer, and the work skipped."""
+    stats, shading = next(iter(shaded.values()))
+    print(f"\nCombined: {len(shading.lights)} light(s), max bounces {shading.max_bounces}, "
+          f"memory {shading.memory_model}; bounce k = rays leaving hit k - 1, "
+          "shadow k = shadow rays of hit k")
+    header = ("method", "stage", "rays", "GP samples/ray")
+    rows = []
+    for method, (stats, shading) in shaded.items():
+        secondary = sum(stats[k] for k in ("shadow_samples", "bounce_samples",
+                                           "environment_samples"))
+        primary = stats["gp_samples"] - secondary
+        rows.append((method, "camera", stats["rays"], f"{primary / max(stats['rays'], 1):.1f}"))
+        for k in range(shading.max_bounces + 1):
+            for kind in ("bounce", "shadow"):
+                key = f"{kind}{k}"
+                if f"{key}_rays" in stats and stats[f"{key}_rays"]:
+                    rows.append((method, f"{kind} {k}", stats[f"{key}_rays"],
+                                 f"{stats[key + '_samples'] / stats[key + '_rays']:.1f}"))
+        if stats["environment_rays"]:
+            rows.append((method, "environment", stats["environment_rays"],
+                         f"{stats['environment_samples'] / stats['environment_rays']:.1f}"))
+    _print_table(header, rows)
+    for method, (stats, _) in shaded.items():
+        print(f"{method}: skipped " + ", ".join(f"{k} {stats[k]}" for k in SKIPPED))
 
 
 def _methods(text):
@@ -93,6 +140,10 @@ def main(argv=None):
     parser.add_argument("--samples", type=cli.int_at_least(1), default=16, help="samples per pixel")
     parser.add_argument("--methods", type=_methods, default=["adaptive", "uniform"],
                         help="comma-separated methods to time")
+    parser.add_argument("--combined", action="store_true",
+                        help="time the Combined pass under the scene's lights")
+    parser.add_argument("--bounces", type=cli.int_at_least(0), default=4,
+                        help="max bounces of the Combined pass")
     return run(parser.parse_args(argv))
 
 
