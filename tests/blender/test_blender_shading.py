@@ -319,8 +319,7 @@ def test_operator_writes_the_combined_pass_and_its_image(extension, empty_file, 
     combined = np.stack([channels[f"ViewLayer.Combined.{c}"] for c in "RGBA"], axis=-1)
     assert {f"ViewLayer.CombinedError.{c}" for c in "RGB"} <= set(channels)
     np.testing.assert_array_equal(combined[..., 3], channels["ViewLayer.Alpha.A"])
-    with OpenEXR.File(str(output)) as exr:
-        header = exr.parts[0].header
+    header = core(extension, "exr").read_exr_attributes(str(output))
     assert header["gpis/max_bounces"] == 2 and header["gpis/memory_model"] == "renewal+"
     image = bpy.data.images["GPIS Combined"]
     assert image.alpha_mode == "PREMUL" and not image.colorspace_settings.is_data
