@@ -53,10 +53,9 @@ import numpy as np
 
 from . import validation
 from .lights import Light
-from .march import march
+from .march import MarchResult, march
 from .materials import Material
-from .memory import MEMORY_MODELS, START_OFFSET, secondary_memory
-from .memory import RayMemory
+from .memory import MEMORY_MODELS, START_OFFSET, HitMemory, RayMemory, secondary_memory
 from .sampling import cosine_hemisphere, reflect
 
 SHADING_STREAM = 2
@@ -383,6 +382,21 @@ class _Tracer:
             d_in, obj = new_d[hit], nxt.obj[hit]
             pos, nrm = nxt.position[hit], nxt.normal[hit]
             source = _Source(results, obj, hit)
+
+
+def joined_results(results):
+    """One ``MarchResult`` holding the rays of ``results`` in order (memory included)."""
+    joined = MarchResult(sum(r.n_rays for r in results), results[0].method)
+    for name, value in vars(joined).items():
+        if isinstance(value, np.ndarray):
+            setattr(joined, name, np.concatenate([getattr(r, name) for r in results]))
+    joined.determined = sum(r.determined for r in results)
+    joined.wall_time = sum(r.wall_time for r in results)
+    if all(r.memory is not None for r in results):
+        joined.memory = HitMemory(0)
+        for name in vars(joined.memory):
+            setattr(joined.memory, name, np.concatenate([getattr(r.memory, name) for r in results]))
+    return joined
 
 
 def shade_rays(fields, shading, origins, directions, primary, key, march_args):

@@ -31,9 +31,12 @@ Randomness is tied to the work, not to its order: sample ``k`` of pixel
 and the rays of sample ``k`` are marched in fixed tiles of
 ``RAYS_PER_TILE`` consecutive pixels (raster order, bottom row first); tile
 ``t`` of object ``o`` is marched with the seed drawn from
-``SeedSequence(seed, spawn_key=(MARCH_STREAM, k, o, t))``; the shading of
-that tile uses the streams of ``gpis_addon.integrator`` keyed by the same
-``(seed, k, t)``. Batches group whole tiles, so the result does not depend
+``SeedSequence(seed, spawn_key=(MARCH_STREAM, k, o, t))``. With a shaded
+pass, runs of ``SHADING_TILES`` consecutive tiles (aligned on multiples of
+it) are shaded together, so that the secondary rays of a bounce are
+marched in batches of thousands; the run starting at tile ``t`` uses the
+streams of ``gpis_addon.integrator`` keyed by ``(seed, k, t)``. Batches
+group whole tiles (whole runs when shading), so the result does not depend
 on ``max_rays_per_batch``.
 """
 
@@ -45,7 +48,7 @@ import numpy as np
 from . import validation
 from .camera import Camera
 from .field import GPIS
-from .integrator import Shading, shade_rays
+from .integrator import Shading, joined_results, shade_rays
 from .march import march
 
 PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples", "Combined", "CombinedError")
@@ -55,6 +58,8 @@ SHADED_PASSES = ("Combined", "CombinedError")
 BACKGROUND_DEPTH = 1e10
 RAYS_PER_TILE = 4096
 MARCH_STREAM = 1
+# Tiles shaded together (a batch of a shaded render holds at least one run).
+SHADING_TILES = 8
 DEFAULT_MEMORY_LIMIT = 4 * 2**30
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
@@ -69,8 +74,8 @@ _ACCUMULATED = {"Alpha": 0, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1
 # Float64 values per ray of one tile and object: origins, directions, clip
 # distances, and the march result (t, position, normal, counts, flags).
 _VALUES_PER_TILE_RAY = 24
-# Float64 values per ray of one tile kept by the path tracer (path state,
-# shadow rays of one light, and a memory of up to 34 observations).
+# Float64 values per ray and object of a shaded run: the kept memory of the
+# hit (gpis_addon.memory.HitMemory, 164 values) and the path state.
 _VALUES_PER_SHADED_RAY = 200
 
 
@@ -165,14 +170,16 @@ def estimated_memory(camera, passes, n_objects=1):
 
     Per pixel: the float64 accumulators of the passes (twice), their float32
     output and the float64 jitter of one sample; per tile: the rays and one
-    march result per object. The marcher's own working set is not included.
+    march result per object, and with a shaded pass the path state and the
+    kept memories of a run of tiles. The marcher's own working set is not
+    included.
     """
     names = _checked_passes(passes)
     per_pixel = (2 * 8 * (1 + sum(_ACCUMULATED[n] for n in _accumulated(names)))
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
     per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
     if any(n in SHADED_PASSES for n in names):
-        per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE
+        per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE * SHADING_TILES * n_objects
     return camera.width * camera.height * per_pixel + per_tile
 
 
@@ -216,8 +223,9 @@ def _tile_seed(seed, sample, obj, tile):
 
 def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pixels,
                  shading=None):
-    """March one tile of one sample against every object (and shade it when
-    ``shading`` is given); add to ``acc``."""
+    """March the tiles from ``tile`` on that ``pixels`` covers, of one sample,
+    against every object (one march per tile and object), shade them
+    together when ``shading`` is given, and add to ``acc``."""
     origins, directions, t_min, t_max = camera.rays(px, py)
     n = origins.shape[0]
     best_t = np.full(n, np.inf)
@@ -230,9 +238,12 @@ def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pi
     primary = []
     for k, f in enumerate(fields):
         start = time.perf_counter()
-        r = march(f, origins, directions, t_min=t_min, t_max=t_max,
-                  seed=_tile_seed(seed, sample, k, tile),
-                  keep_memory=shading is not None and shading.needs_memory, **march_args)
+        parts = [march(f, origins[lo:lo + RAYS_PER_TILE], directions[lo:lo + RAYS_PER_TILE],
+                       t_min=t_min[lo:lo + RAYS_PER_TILE], t_max=t_max[lo:lo + RAYS_PER_TILE],
+                       seed=_tile_seed(seed, sample, k, tile + j),
+                       keep_memory=shading is not None and shading.needs_memory, **march_args)
+                 for j, lo in enumerate(range(0, n, RAYS_PER_TILE))]
+        r = parts[0] if len(parts) == 1 else joined_results(parts)
         march_time += time.perf_counter() - start
         primary.append(r)
         nearer = r.t < best_t
@@ -333,7 +344,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     ``shading`` (a ``gpis_addon.integrator.Shading`` with one material per
     field): lights, world, bounces and memory model. Work is done in
     batches of whole tiles of at most ``max_rays_per_batch`` rays (at least
-    ``RAYS_PER_TILE``); after each batch ``progress(fraction_done)`` is
+    ``RAYS_PER_TILE``, or one run of ``SHADING_TILES`` tiles with a shaded
+    pass); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
     passes of the camera samples finished by then (an unfinished sample is
     dropped; ``cancelled`` is then True). A render whose estimated memory
@@ -367,8 +379,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
 
     H, W = camera.height, camera.width
     n_pixels = H * W
-    tiles = [slice(lo, min(lo + RAYS_PER_TILE, n_pixels))
-             for lo in range(0, n_pixels, RAYS_PER_TILE)]
+    tile_size = RAYS_PER_TILE * (SHADING_TILES if shading is not None else 1)
+    tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
     total = _Accumulator(n_pixels, names, extra_counts)
     current = _Accumulator(n_pixels, names, extra_counts)
     samples_done = 0
@@ -384,9 +396,10 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                 px, py = camera.pixel_samples(1, seed, first_sample=s)
                 jitter_sample, jitter = s, (px.reshape(-1), py.reshape(-1))
             tile = tiles[t]
-            march_time += _render_tile(fields, camera, jitter[0][tile], jitter[1][tile], s, t,
+            first = t * tile_size // RAYS_PER_TILE
+            march_time += _render_tile(fields, camera, jitter[0][tile], jitter[1][tile], s, first,
                                        seed, march_args, current, tile, shading)
-            march_calls += len(fields)
+            march_calls += len(fields) * -(-(tile.stop - tile.start) // RAYS_PER_TILE)
             rays_done += tile.stop - tile.start
             if t == len(tiles) - 1:
                 total.add(current)

@@ -23,7 +23,7 @@ from gpis_addon.kernels import Matern32, SquaredExponential
 from gpis_addon.lights import AreaLight, PointLight, SpotLight, SunLight
 from gpis_addon.materials import Material
 from gpis_addon.means import PlaneSDF, SphereSDF
-from gpis_addon.render import render_passes
+from gpis_addon.render import RAYS_PER_TILE, SHADING_TILES, render_passes
 
 SIGMA = 1e-5
 LENGTHSCALE = 0.3
@@ -149,7 +149,7 @@ def test_same_seed_same_image_any_batch_size_and_no_nan():
               AreaLight(area_matrix(-2.0, up=True), 80.0, shape="DISK", size=0.5)]
     shading = Shading(materials=[Material((0.7, 0.7, 0.7), mirror=0.4)], lights=lights,
                       world=(0.05, 0.05, 0.05), max_bounces=3)
-    camera = camera_at(z=2.5, width=70, height=64)   # 4480 rays: two tiles
+    camera = camera_at(z=2.5, width=70, height=64)   # 4480 rays: two tiles, one run
     a = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=4096)
     b = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=65536)
     c = render(field, shading, camera, samples=2, seed=6)
@@ -161,6 +161,22 @@ def test_same_seed_same_image_any_batch_size_and_no_nan():
     # Grazing rays at the silhouette, and hits whose sampled normal was fixed.
     assert a.stats["inconsistent_normals"] > 0 and a.stats["mirror_vertices"] > 0
     assert a.stats["shadow_rays"] > 0 and a.stats["bounce3_rays"] > 0
+
+
+def test_runs_of_shaded_tiles_do_not_depend_on_the_batch_size():
+    """Two runs of SHADING_TILES tiles, the second partial; the camera rays of a
+    run are marched tile by tile exactly as in a render without shading."""
+    camera = camera_at(width=184, height=180)
+    assert RAYS_PER_TILE * SHADING_TILES < 184 * 180 < 2 * RAYS_PER_TILE * SHADING_TILES
+    shading = Shading(materials=[Material()], lights=[SunLight([0, 0, 1], 1.0)],
+                      world=(0.2, 0.2, 0.2), max_bounces=1)
+    field = sphere(sigma=0.02)
+    a = render(field, shading, camera, samples=1, seed=5, max_rays_per_batch=RAYS_PER_TILE)
+    b = render(field, shading, camera, samples=1, seed=5, max_rays_per_batch=65536)
+    np.testing.assert_array_equal(a.passes["Combined"], b.passes["Combined"])
+    plain = render_passes([field], camera, samples=1, passes=("Alpha", "Normal"), seed=5)
+    np.testing.assert_array_equal(plain.passes["Alpha"][..., 0], a.passes["Combined"][..., 3])
+    assert a.stats["bounce1_rays"] > 2 * RAYS_PER_TILE
 
 
 def test_combined_error_is_the_standard_error_of_the_pixel_mean():
