@@ -24,7 +24,8 @@ shading normal ``n`` the sampled normal turned towards the incoming ray:
    radiance of every light of finite size it hits before the next object
    (lights are only reached this way after a mirror choice, and only by
    shadow rays after a diffuse one, so no light path is counted twice).
-3. From vertex ``russian_roulette_depth`` on, a path survives with
+3. Russian roulette: once a path has made ``russian_roulette_depth`` hits
+   (the camera hit is the first), it continues from each further hit with
    probability ``q = min(1, max(beta))`` and ``beta <- beta / q``.
 
 ``max_bounces`` is the number of bounces after the camera hit, as in
