@@ -1,7 +1,10 @@
 """``gpis.error_report``: the error-against-run-time study of the scene.
 
 The scene camera and GPIS objects are read as for ``gpis.render_passes``
-(``scene_reading``, ``RenderJob.build_fields``); the study itself is
+(``scene_reading``, ``RenderJob.build_fields``), and with *Passes* Auto or
+Combined also the lights and world (``scene_lighting``): the study then
+measures the Combined pass when the renderer has it and the scene emits
+light, otherwise Alpha and Depth. The study itself is
 ``gpis_addon.study.run_study`` on a copy of the camera resized to
 ``resolution`` pixels along its longer side. It runs like the render: in a
 worker thread with progress in the status bar from the UI (Esc stops it and
@@ -25,11 +28,12 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..gpis_addon import study, study_outputs
+from ..gpis_addon import render, study, study_outputs
 from ..gpis_addon.mesh_sdf import MIN_RESOLUTION
 from .render_job import MAX_SDF_RESOLUTION, RenderJob
 from .properties import _BLEND_RELATIVE_PATH
 from .render_operator import GPIS_OT_render_passes
+from .scene_lighting import read_shading
 from .scene_reading import SceneError, check_memory, read_camera, read_gpis_objects
 
 REPORT_PROPERTY = "gpis_error_report"
@@ -55,7 +59,7 @@ class StudyJob(RenderJob):
     def run(self, progress=None):
         fields = self.build_fields()
         result = study.run_study(fields, self.camera, self.study_options, progress=progress,
-                                 report=self.set_status, title=self.title)
+                                 report=self.set_status, title=self.title, shading=self.shading)
         self.set_status("writing the tables")
         try:
             paths = study_outputs.write_outputs(result, self.output_dir)
@@ -94,6 +98,33 @@ def read_output_dir(text):
     return path
 
 
+def read_study_shading(scene, view_layer, depsgraph, objects, mode):
+    """The ``Shading`` the study renders the Combined pass with, or None for Alpha and Depth.
+
+    ``mode`` "AUTO" (Combined when the renderer has it and the scene emits
+    light), "COMBINED" (a SceneError when it cannot be) or "ALPHA_DEPTH".
+    """
+    if mode == "ALPHA_DEPTH":
+        return None
+    if "Combined" not in render.PASSES:
+        if mode == "COMBINED":
+            raise SceneError(f"{OWNER}: this renderer has no Combined pass")
+        return None
+    try:
+        shading = read_shading(scene, view_layer, depsgraph, objects)
+    except SceneError as exc:
+        if mode == "AUTO":
+            raise SceneError(f"{exc} (or set the error report's Passes to Alpha and Depth)") \
+                from None
+        raise
+    if any(light.emits for light in shading.lights) or np.any(shading.world > 0.0):
+        return shading
+    if mode == "COMBINED":
+        raise SceneError(f"{OWNER}: the scene emits no light, so its Combined pass is black "
+                         "(add a light or a world colour, or study Alpha and Depth)")
+    return None
+
+
 def read_study_job(context, props):
     """Read the scene and the operator's settings; SceneError before anything changes."""
     scene = context.scene
@@ -119,11 +150,12 @@ def read_study_job(context, props):
         raise SceneError(f"GPIS render settings: SDF Resolution must be between "
                          f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
-    check_memory(camera, SimpleNamespace(passes=study.study_passes(False)), sdf_resolution,
-                 len(objects))
+    shading = read_study_shading(scene, context.view_layer, depsgraph, objects, props.passes)
+    check_memory(camera, SimpleNamespace(passes=study.study_passes(shading is not None)),
+                 sdf_resolution, len(objects))
     title = (f"{os.path.basename(bpy.data.filepath) or scene.name}: "
              f"{', '.join(o.name for o in objects)}, {camera.width} x {camera.height}")
-    return StudyJob(camera, objects, None, sdf_resolution, None, study_options=options,
+    return StudyJob(camera, objects, None, sdf_resolution, None, shading, study_options=options,
                     output_dir=output_dir, title=title)
 
 
@@ -224,6 +256,13 @@ class GPIS_OT_error_report(GPIS_OT_render_passes):
         items=(("WALL", "Wall", "Elapsed time"),
                ("CPU", "CPU", "CPU time of Blender's process (not inflated by other programs)")),
         default="WALL")
+    passes: EnumProperty(
+        name="Passes", description="Passes whose error is measured",
+        items=(("AUTO", "Auto", "Combined when the scene emits light, otherwise Alpha and Depth"),
+               ("COMBINED", "Combined", "The shaded image (lights, world and bounces of the "
+                "GPIS render settings)"),
+               ("ALPHA_DEPTH", "Alpha and Depth", "Coverage and depth, no shading")),
+        default="AUTO")
     seed: IntProperty(name="Seed", description="Random seed of the study", default=0, min=0)
 
     @classmethod

@@ -68,6 +68,31 @@ def test_error_report_writes_tables_stores_ratios_and_bakes_the_plot(extension, 
         assert image is None and stored["plot"] == ""
 
 
+def _add_sun():
+    sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
+    bpy.context.scene.collection.objects.link(sun)
+    sun.data.energy = 3.0
+    bpy.context.scene.gpis_render.max_bounces = 0
+    return sun
+
+
+def test_with_a_light_the_combined_pass_is_measured(extension, empty_file, tmp_path):
+    _scene()
+    _add_sun()
+    small = dict(SMALL, sample_counts="1,2", n_steps="8", crop_size=3)
+    assert bpy.ops.gpis.error_report(output_dir=str(tmp_path / "auto"), **small) == {"FINISHED"}
+    with open(tmp_path / "auto" / "study.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert "combined_mse" in rows[0] and "alpha_mse" not in rows[0]
+    assert all(float(r["combined_mse_raw"]) > 0 for r in rows)
+    assert bpy.context.scene[study_operator(extension).REPORT_PROPERTY]["passes"] == ["Combined"]
+    # Alpha and Depth on request, whatever the lights.
+    assert bpy.ops.gpis.error_report(output_dir=str(tmp_path / "plain"), passes="ALPHA_DEPTH",
+                                     **small) == {"FINISHED"}
+    with open(tmp_path / "plain" / "study.csv") as f:
+        assert "alpha_mse" in next(csv.DictReader(f))
+
+
 def study_operator(extension):
     return importlib.import_module(extension + ".operators.study_operator")
 
@@ -78,7 +103,7 @@ def test_a_stopped_study_keeps_its_rows(extension, empty_file, tmp_path):
     worker_module = importlib.import_module(extension + ".operators.render_operator")
     props = types.SimpleNamespace(output_dir=str(tmp_path),
                                   **dict(SMALL, seed=0, reference_eta=1e-6, clock="WALL",
-                                         reference_method="ADAPTIVE"))
+                                         reference_method="ADAPTIVE", passes="AUTO"))
     job = module.read_study_job(bpy.context, props)
     worker = worker_module.Worker(job)
     worker.cancel_requested = True
@@ -107,6 +132,10 @@ def _no_camera(tmp_path):
     return {}
 
 
+def _combined_without_light(tmp_path):
+    return dict(passes="COMBINED")
+
+
 def _no_gpis_object(tmp_path):
     bpy.data.objects["Sphere"].gpis.enabled = False
     return {}
@@ -123,6 +152,7 @@ def _no_gpis_object(tmp_path):
     (_output_is_a_file, "is a file"),
     (_no_camera, "has no active camera"),
     (_no_gpis_object, "no renderable object with GPIS enabled"),
+    (_combined_without_light, "the scene emits no light, so its Combined pass is black"),
 ])
 def test_bad_inputs_are_named_and_change_nothing(extension, empty_file, tmp_path, change,
                                                  message):
