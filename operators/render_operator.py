@@ -134,37 +134,16 @@ class Worker:
             self.error = exc
 
 
-class GPIS_OT_render_passes(bpy.types.Operator):
-    """Render the GPIS passes through the scene camera into images and an OpenEXR file"""
+class JobOperator:
+    """What every GPIS job operator shares: validation first, then a worker thread
+    under a modal timer in the UI, or ``execute`` in background mode.
 
-    bl_idname = "gpis.render_passes"
-    bl_label = "Render GPIS Passes"
-    bl_options = {"REGISTER"}
+    Not an operator itself: Blender loses track of a registered operator
+    class once a subclass of it is registered too, so operators combine this
+    mixin with ``bpy.types.Operator`` and define ``_read`` and ``_finish``.
+    """
 
-    _running = False  # one render at a time
-
-    @classmethod
-    def poll(cls, context):
-        if cls._running:
-            cls.poll_message_set("A GPIS render is already running")
-            return False
-        return context.scene is not None
-
-    def _read(self, context):
-        try:
-            return read_job(context)
-        except SceneError as exc:
-            self.report({"ERROR"}, str(exc))
-            return None
-
-    def _finish(self, job, result, elapsed):
-        try:
-            level, message = store_result(job, result, elapsed)
-        except OutputError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({level}, message)
-        return {"FINISHED"}
+    _running = False  # one job of each kind at a time
 
     def execute(self, context):
         job = self._read(context)
@@ -237,6 +216,39 @@ class GPIS_OT_render_passes(bpy.types.Operator):
         self._worker.cancel_requested = True
         self._worker.thread.join()
         self._cleanup(context)
+
+
+class GPIS_OT_render_passes(JobOperator, bpy.types.Operator):
+    """Render the GPIS passes through the scene camera into images and an OpenEXR file"""
+
+    bl_idname = "gpis.render_passes"
+    bl_label = "Render GPIS Passes"
+    bl_options = {"REGISTER"}
+
+    _running = False
+
+    @classmethod
+    def poll(cls, context):
+        if cls._running:
+            cls.poll_message_set("A GPIS render is already running")
+            return False
+        return context.scene is not None
+
+    def _read(self, context):
+        try:
+            return read_job(context)
+        except SceneError as exc:
+            self.report({"ERROR"}, str(exc))
+            return None
+
+    def _finish(self, job, result, elapsed):
+        try:
+            level, message = store_result(job, result, elapsed)
+        except OutputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({level}, message)
+        return {"FINISHED"}
 
 
 CLASSES = (GPIS_OT_render_passes,)

@@ -32,7 +32,7 @@ from ..gpis_addon import render, study, study_outputs
 from ..gpis_addon.mesh_sdf import MIN_RESOLUTION
 from .render_job import MAX_SDF_RESOLUTION, RenderJob
 from .properties import _BLEND_RELATIVE_PATH
-from .render_operator import GPIS_OT_render_passes
+from .render_operator import GPIS_OT_render_passes, JobOperator
 from .scene_lighting import read_shading
 from .scene_reading import SceneError, check_memory, read_camera, read_gpis_objects
 
@@ -212,7 +212,7 @@ def store_report(scene, outcome, elapsed):
                    f"{summary} -> {outcome.paths['csv']}{plot}")
 
 
-class GPIS_OT_error_report(GPIS_OT_render_passes):
+class GPIS_OT_error_report(JobOperator, bpy.types.Operator):
     """Measure the MSE of adaptive and uniform marching against run time on the scene"""
 
     bl_idname = "gpis.error_report"
