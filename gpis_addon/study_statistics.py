@@ -50,7 +50,7 @@ def weighted_mean_and_variance(values, weights):
     safe = np.where(total > 0, total, 1.0)
     mean = np.einsum("khw,khwc->hwc", w, x) / safe[..., None]
     mean[total <= 0] = 0.0
-    spread = np.einsum("khw,khw->khw", w, w)[..., None] * (x - mean[None]) ** 2
+    spread = (w * w)[..., None] * (x - mean[None]) ** 2
     spread = np.where((w > 0)[..., None], spread, 0.0).sum(axis=0).mean(axis=-1)
     batches = np.count_nonzero(w > 0, axis=0)
     factor = np.where(batches >= 2, batches / np.maximum(batches - 1, 1), 0.0)
