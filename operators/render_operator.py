@@ -109,10 +109,10 @@ def store_result(job, result, elapsed):
 
 
 class Worker:
-    """The render in a thread; it only touches the job's plain values.
+    """A job's numerical part in a thread; it only touches the job's plain values.
 
-    ``fraction`` follows the render's progress; setting ``cancel_requested``
-    stops it after the current batch, keeping the finished samples.
+    ``fraction`` follows the job's progress; setting ``cancel_requested``
+    stops it after the current batch, keeping what is finished.
     """
 
     def __init__(self, job):
@@ -121,7 +121,7 @@ class Worker:
         self.cancel_requested = False
         self.result = None
         self.error = None
-        self.thread = threading.Thread(target=self._run, name="GPIS render", daemon=True)
+        self.thread = threading.Thread(target=self._run, name="GPIS job", daemon=True)
 
     def _progress(self, fraction):
         self.fraction = float(fraction)
@@ -140,10 +140,22 @@ class JobOperator:
 
     Not an operator itself: Blender loses track of a registered operator
     class once a subclass of it is registered too, so operators combine this
-    mixin with ``bpy.types.Operator`` and define ``_read`` and ``_finish``.
+    mixin with ``bpy.types.Operator`` and define ``_read(context)`` (the checked
+    job, or None after reporting) and ``_finish(job, result, elapsed)``; they
+    may refine ``_failed(job, error)`` and ``_on_cancel(job)``.
     """
 
     _running = False  # one job of each kind at a time
+
+    def _failed(self, job, error):
+        if isinstance(error, SceneError):
+            self.report({"ERROR"}, str(error))
+        else:
+            self.report({"ERROR"}, f"{self.bl_label} failed: {error!r}")
+        return {"CANCELLED"}
+
+    def _on_cancel(self, job):
+        """Blender ended the operator before the job finished."""
 
     def execute(self, context):
         job = self._read(context)
@@ -152,9 +164,8 @@ class JobOperator:
         start = time.perf_counter()
         try:
             result = job.run()
-        except SceneError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        except Exception as exc:  # reported like a worker's error
+            return self._failed(job, exc)
         return self._finish(job, result, time.perf_counter() - start)
 
     def invoke(self, context, event):
@@ -204,11 +215,7 @@ class JobOperator:
             return {"PASS_THROUGH"}
         self._cleanup(context)
         if worker.error is not None:
-            if isinstance(worker.error, SceneError):
-                self.report({"ERROR"}, str(worker.error))
-            else:
-                self.report({"ERROR"}, f"GPIS render failed: {worker.error!r}")
-            return {"CANCELLED"}
+            return self._failed(worker.job, worker.error)
         return self._finish(worker.job, worker.result, time.perf_counter() - self._start)
 
     def cancel(self, context):
@@ -216,6 +223,7 @@ class JobOperator:
         self._worker.cancel_requested = True
         self._worker.thread.join()
         self._cleanup(context)
+        self._on_cancel(self._worker.job)
 
 
 class GPIS_OT_render_passes(JobOperator, bpy.types.Operator):

@@ -26,7 +26,6 @@ import shutil
 import sys
 import tempfile
 import threading
-import time
 from dataclasses import dataclass, field
 
 import bpy
@@ -40,11 +39,11 @@ from ..gpis_addon.realization import RealizationSampler
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
 from .render_job import MAX_SDF_RESOLUTION
+from .render_operator import JobOperator
 from .scene_reading import SceneError
 
 GRID_NAME = "density"
 MAX_COUNT = 256
-TIMER_INTERVAL = 0.1
 
 
 def openvdb_module():
@@ -346,29 +345,7 @@ def summary(job, baked, stopped):
     return ("WARNING" if stopped or not first.exact else "INFO"), text
 
 
-class _Worker:
-    """The bake's numerical part in a thread; it only touches the job's plain values."""
-
-    def __init__(self, job):
-        self.job = job
-        self.fraction = 0.0
-        self.cancel_requested = False
-        self.result = None
-        self.error = None
-        self.thread = threading.Thread(target=self._run, name="GPIS sample mesh", daemon=True)
-
-    def _progress(self, fraction):
-        self.fraction = float(fraction)
-        return not self.cancel_requested
-
-    def _run(self):
-        try:
-            self.result = self.job.run(progress=self._progress)
-        except Exception as exc:  # reported on the main thread
-            self.error = exc
-
-
-class GPIS_OT_sample_mesh(bpy.types.Operator):
+class GPIS_OT_sample_mesh(JobOperator, bpy.types.Operator):
     """Bake realizations of the active GPIS object's random surface as new mesh objects"""
 
     bl_idname = "gpis.sample_mesh"
@@ -421,7 +398,8 @@ class GPIS_OT_sample_mesh(bpy.types.Operator):
             self.report({"ERROR"}, str(exc))
             return None
 
-    def _finish(self, job, baked, stopped):
+    def _finish(self, job, baked, elapsed):
+        stopped = len(baked) < job.count
         try:
             bake_objects(job, baked)
         except Exception as exc:  # reported, with the files of this run removed
@@ -433,80 +411,13 @@ class GPIS_OT_sample_mesh(bpy.types.Operator):
 
     def _failed(self, job, error):
         job.discard_files(keep=False)
-        if isinstance(error, SceneError):
-            self.report({"ERROR"}, str(error))
-        elif isinstance(error, MemoryError):
+        if isinstance(error, MemoryError):
             self.report({"ERROR"}, "GPIS sample mesh: out of memory; lower the Resolution")
-        else:
-            self.report({"ERROR"}, f"GPIS sample mesh failed: {error!r}")
-        return {"CANCELLED"}
-
-    def execute(self, context):
-        job = self._read(context)
-        if job is None:
             return {"CANCELLED"}
-        try:
-            baked = job.run()
-        except Exception as exc:  # reported, with the files of this run removed
-            return self._failed(job, exc)
-        return self._finish(job, baked, stopped=False)
+        return super()._failed(job, error)
 
-    def invoke(self, context, event):
-        if bpy.app.background:
-            return self.execute(context)
-        job = self._read(context)
-        if job is None:
-            return {"CANCELLED"}
-        self._worker = _Worker(job)
-        self._start = time.perf_counter()
-        type(self)._running = True
-        wm = context.window_manager
-        wm.progress_begin(0.0, 1.0)
-        self._timer = wm.event_timer_add(TIMER_INTERVAL, window=context.window)
-        wm.modal_handler_add(self)
-        self._worker.thread.start()
-        self._show_status(context)
-        return {"RUNNING_MODAL"}
-
-    def _show_status(self, context):
-        worker = self._worker
-        action = "stopping" if worker.cancel_requested else "Esc to stop"
-        text = f"GPIS: {worker.job.get_status()} {100.0 * worker.fraction:.0f}% ({action})"
-        context.window_manager.progress_update(worker.fraction)
-        if context.workspace is not None:
-            context.workspace.status_text_set(text)
-
-    def _cleanup(self, context):
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
-        type(self)._running = False
-
-    def modal(self, context, event):
-        worker = self._worker
-        if event.type == "ESC" and event.value == "PRESS":
-            worker.cancel_requested = True
-            self._show_status(context)
-            return {"RUNNING_MODAL"}
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        if worker.thread.is_alive():
-            self._show_status(context)
-            return {"PASS_THROUGH"}
-        self._cleanup(context)
-        if worker.error is not None:
-            return self._failed(worker.job, worker.error)
-        stopped = len(worker.result) < worker.job.count
-        return self._finish(worker.job, worker.result, stopped)
-
-    def cancel(self, context):
-        """Blender ends the operator (file loaded, window closed): stop the worker."""
-        self._worker.cancel_requested = True
-        self._worker.thread.join()
-        self._cleanup(context)
-        self._worker.job.discard_files(keep=False)
+    def _on_cancel(self, job):
+        job.discard_files(keep=False)
 
 
 CLASSES = (GPIS_OT_sample_mesh,)

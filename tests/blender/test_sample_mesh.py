@@ -160,7 +160,7 @@ def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extensio
     sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
     settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
     job = sample_mesh.read_job(bpy.context, settings)
-    worker = sample_mesh._Worker(job)
+    worker = importlib.import_module(extension + ".operators.render_operator").Worker(job)
     progress = worker._progress
     fractions = []
 
