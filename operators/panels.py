@@ -49,6 +49,7 @@ class OBJECT_PT_gpis(bpy.types.Panel):
         layout.prop(settings, "color")
         layout.prop(settings, "surface")
         _inactive_unless(layout, settings.surface == "MIX").prop(settings, "mirror_mix")
+        layout.operator("gpis.sample_mesh", icon="MESH_ICOSPHERE")
 
 
 class RENDER_PT_gpis(bpy.types.Panel):

@@ -124,6 +124,7 @@ def test_panels_draw_every_setting(empty_file, extension, kernel, method):
     assert panels.OBJECT_PT_gpis.poll(context)
     drawn = _drawn(panels.OBJECT_PT_gpis, context)
     assert {name for data, name in drawn if data == obj.gpis} == _property_names(obj.gpis)
+    assert (None, "gpis.sample_mesh") in drawn
 
     drawn = _drawn(panels.RENDER_PT_gpis, context)
     assert {name for data, name in drawn if data == scene.gpis_render} == \
