@@ -9,7 +9,8 @@ light, otherwise Alpha and Depth. The study itself is
 ``resolution`` pixels along its longer side. It runs like the render: in a
 worker thread with progress in the status bar from the UI (Esc stops it and
 keeps the rows measured), synchronously in background mode and from
-scripts; the operator class reuses ``GPIS_OT_render_passes``' modal loop.
+scripts; it shares the render operator's worker and modal loop
+(``render_operator.JobOperator``).
 The panel *Render properties > GPIS > Error Report* runs it with the
 default settings and lists the last ratios.
 
