@@ -57,7 +57,7 @@ def run(args):
         settings.max_bounces = args.bounces
         shaded = {}
 
-        header = ("method", "setting", "read s", "SDF s", "march s", "total s",
+        header = ("method", "setting", "read s", "SDF s", "march s", "march CPU s", "total s",
                   "GP samples/ray", "hit rays")
         rows = []
         for method in args.methods:
@@ -67,9 +67,11 @@ def run(args):
             read_done = time.perf_counter()
             fields = job.build_fields()
             sdf_done = time.perf_counter()
+            cpu_start = time.process_time()
             result = render.render_passes(fields, job.camera, shading=job.shading,
                                           **job.options.as_kwargs())
             march_done = time.perf_counter()
+            march_cpu = time.process_time() - cpu_start
             stats = result.stats
             if job.shading is not None:
                 shaded[method] = (stats, job.shading)
@@ -77,6 +79,7 @@ def run(args):
                        else f"N={job.options.n_steps}")
             rows.append((method, setting, f"{read_done - start:.2f}",
                          f"{sdf_done - read_done:.2f}", f"{march_done - sdf_done:.1f}",
+                         f"{march_cpu:.1f}",
                          f"{march_done - start:.1f}",
                          f"{stats['gp_samples'] / max(stats['rays'], 1):.1f}",
                          f"{stats['hits'] / max(stats['rays'], 1):.1%}"))
