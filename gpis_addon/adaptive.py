@@ -87,7 +87,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
                    max_points=96, on_hit=None, memory=None):
     """March one batch of rays adaptively. Returns a ``RayState``.
 
-    ``on_hit(indices, slots, jinv, w, n, t_hit)`` receives the conditioning
+    ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of the rays that just hit (for normals and memory). ``memory`` (a
     ``RayMemory``) conditions each ray on observations before it starts.
     """
@@ -185,7 +185,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
                 if on_hit is not None:
                     m = max(int(sampler.n[hit_rows].max()), 1)
                     slots = {name: values[hit_rows, :m] for name, values in sampler.slots.items()}
-                    on_hit(g, slots, sampler.jinv[hit_rows, :m, :m], sampler.w[hit_rows, :m],
+                    on_hit(g, slots, sampler.chol[hit_rows, :m, :m], sampler.w[hit_rows, :m],
                            sampler.n[hit_rows], out.t[g])
             out.n_samples[idx[rows]] = count[rows]
             out.truncated[idx[capped]] = True

@@ -181,10 +181,10 @@ class _HitRecorder:
         self.offset = offset
         self.gp_gradient = np.zeros_like(o)
 
-    def __call__(self, indices, slots, jinv, w, n, t_hit):
+    def __call__(self, indices, slots, chol, w, n, t_hit):
         if self.want_normals:
             self.gp_gradient[indices] = conditional_gradient_sample(
-                self.field.kernel, self.d[indices], t_hit, slots, jinv, w, n,
+                self.field.kernel, self.d[indices], t_hit, slots, chol, w, n,
                 self.rng.standard_normal((indices.size, 3)))
         if self.memory_out is not None:
             self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)

@@ -7,10 +7,10 @@ with the values ``g(x_j)`` drawn on the ray, ``x_j = o + t_j d``:
                             = gamma_j A d,   gamma_j = sigma^2 (phi'(r)/r)(r_j) (t* - t_j)
     Cov(grad g(x*))         = Sigma_0 = sigma^2 c_0 A     (c_0 = -phi''(0))
 
-With ``J = L^{-1}`` and the whitened residuals ``w`` of the ray, the
+With the ray's Cholesky factor ``L`` and whitened residuals ``w``, the
 cross-covariances ``C`` (one 3-vector per conditioning slot; memory slots
 off the ray and derivative observations included, see
-``slot_cross_covariance``) and ``P = J C``, the conditional law is
+``slot_cross_covariance``) and ``P = L^{-1} C``, the conditional law is
 
     E[grad g | ray]   = P^T w
     Cov[grad g | ray] = Sigma_0 - P^T P.
@@ -24,6 +24,8 @@ the ray is counted.
 """
 
 import numpy as np
+
+from .sampler import solve_lower
 
 
 def slot_cross_covariance(kernel, directions, t_hit, slots, n):
@@ -52,16 +54,16 @@ def slot_cross_covariance(kernel, directions, t_hit, slots, n):
     return cross
 
 
-def conditional_gradient_sample(kernel, directions, t_hit, slots, jinv, w, n, z):
+def conditional_gradient_sample(kernel, directions, t_hit, slots, chol, w, n, z):
     """Sample ``grad g(x*)`` given each ray's conditioning slots (batched).
 
-    ``slots`` as kept by ``OnlineSampler`` (at least ``t``), ``jinv``
-    (R, C, C), ``w`` (R, C), ``n`` (R,); ``z`` (R, 3) standard normals.
-    With ``P = J C``: mean ``P^T w``, covariance ``Sigma_0 - P^T P``, drawn as
+    ``slots`` as kept by ``OnlineSampler`` (at least ``t``), ``chol`` (the factor ``L``,
+    (R, C, C)), ``w`` (R, C), ``n`` (R,); ``z`` (R, 3) standard normals.
+    With ``P = L^{-1} C``: mean ``P^T w``, covariance ``Sigma_0 - P^T P``, drawn as
     ``mean + V sqrt(max(lambda, 0)) z`` from its eigen-decomposition, so a
     covariance that rounds to singular still gives a finite sample. When
     every slot is a value on the ray itself, ``C_j = gamma_j A d`` and
-    ``P = (J gamma) (A d)^T``: one mat-vec instead of three.
+    ``P = (L^{-1} gamma) (A d)^T``: one triangular solve instead of three.
     """
     if "e" not in slots:
         ad = directions @ kernel.precision.T
@@ -69,12 +71,12 @@ def conditional_gradient_sample(kernel, directions, t_hit, slots, jinv, w, n, z)
         r = np.abs(lag) * np.sqrt(kernel.direction_scale(directions))[:, None]
         gamma = kernel.variance * kernel.dphi_over_r(r) * lag
         gamma[np.arange(lag.shape[1])[None, :] >= n[:, None]] = 0.0
-        pg = np.matmul(jinv, gamma[..., None])[..., 0]
+        pg = solve_lower(chol, gamma, gamma.shape[1])
         mean = np.einsum("ri,ri->r", pg, w)[:, None] * ad
         reduction = np.einsum("ri,ri->r", pg, pg)[:, None, None] * (ad[:, :, None] * ad[:, None, :])
     else:
         cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
-        p = np.einsum("rij,rjk->rik", jinv, cross)
+        p = solve_lower(chol, cross, cross.shape[1])
         mean = np.einsum("rik,ri->rk", p, w)
         reduction = np.einsum("rik,ril->rkl", p, p)
     cov = kernel.gradient_covariance()[None] - reduction

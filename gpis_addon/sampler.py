@@ -1,24 +1,31 @@
 """Online GP sampler along many rays at once (method note section 3).
 
 For each ray we keep the conditioning points ``t_1..t_n`` drawn so far, the
-*inverse* Cholesky factor ``J = L^{-1}`` of ``K = k_d(t_i - t_j)`` and the
-whitened residuals ``w = J (f - mu)``. A new value at ``t`` is drawn as
+Cholesky factor ``L`` of ``K = k_d(t_i - t_j)`` and the whitened residuals
+``w = L^{-1} (f - mu)``. A new value at ``t`` is drawn as
 
-    v    = J k(X, t)                       (batched mat-vec, O(n^2))
+    v    = L^{-1} k(X, t)                  (batched forward substitution, O(n^2))
     mean = mu(t) + v . w,   var = k(0) - v . v
     f(t) = mean + sqrt(var) z,              z ~ N(0, 1)
 
-and the factor grows by one row: with ``s = sqrt(var)`` the new factor
-``[[L, 0], [v^T, s]]`` has inverse ``[[J, 0], [-(v^T J) / s, 1 / s]]``, and
-``w <- [w, z]``. This is exact: the values have the joint law of a batch draw.
-Keeping ``J`` instead of ``L`` turns the triangular solve into a mat-vec.
+and the factor grows by one row ``[v^T, sqrt(var)]``, ``w <- [w, z]``. This is
+exact: the values have the joint law of a batch draw. The triangular solve
+is backward stable; keeping ``L^{-1}`` instead (a mat-vec per sample) squares
+the condition number and, on long grazing rays with many close points,
+measurably biased the first-hit law.
 
-**Near-determined points.** If ``var < tau * k(0)`` (default ``tau = 1e-10``)
-the value is, to working precision, a function of the points already drawn:
-it is set to its conditional mean and *not* added to the conditioning set,
-so the factor never sees a nearly singular pivot. The approximation changes
-each such value by a Gaussian of standard deviation below
-``sqrt(tau) * sigma`` (1e-5 sigma by default).
+**Nugget and near-determined points.** Every value carries an independent
+Gaussian nugget of variance ``nugget * sigma^2`` (default 1e-10, a standard
+deviation of 1e-5 sigma): the factor is that of ``K + nugget sigma^2 I``,
+whose condition number stays below ``n / nugget``. Without it the smooth
+kernels (squared exponential above all) make ``K`` so ill-conditioned along
+densely sampled rays that rounding inflated the conditional variances and
+measurably biased the first-hit law of long grazing rays (a fixed sequence
+of 167 points on a grazing ray: P(f < 0 somewhere) 0.83 against 0.58 exact;
+with the nugget 0.57). If ``var < tau * k(0)`` (default ``tau = 1e-8``) the
+value is set to its conditional mean and *not* added to the conditioning
+set: it is determined by the others to a standard deviation below
+``sqrt(tau) * sigma`` (1e-4 sigma).
 
 **Pruning** (seed section 2, eq. (3)-(4), approximate). With ``n_max`` set,
 adding a point beyond ``n_max`` evicts the oldest one. Writing
@@ -30,9 +37,7 @@ Cholesky factor of ``I + p p^T`` is explicit: with ``s_0 = 1``,
     C_ii = sqrt(s_i / s_{i-1}),   C_ij = p_i p_j / sqrt(s_{j-1} s_j)  (i > j)
 
 and ``C x = b`` is solved by ``x_i = (b_i - p_i T_i / s_{i-1}) / C_ii`` with the
-running sum ``T_i = sum_{j<i} p_j b_j``. Hence ``J' = C^{-1} L3^{-1}`` and
-``w' = C^{-1} (p w_1 + w_3)`` cost O(n^2) and a few array operations, where
-``L3^{-1}`` is the trailing block of ``J`` and ``p = -J[1:, 0] / J[0, 0]``.
+running sum ``T_i = sum_{j<i} p_j b_j``; ``w' = C^{-1} (p w_1 + w_3)``.
 
 **Memory** (method note section 7). Rays that leave a hit start conditioned
 on observations of the realization they leave (``gpis_addon.memory``): values
@@ -49,6 +54,19 @@ e_k`` (``e_k`` orthogonal to ``d``), its covariance with a value at
 import numpy as np
 
 SLOT_FIELDS = ("t", "y")
+
+
+def solve_lower(chol, b, m):
+    """``x = L^{-1} b`` for the leading ``m`` rows, by forward substitution (batched).
+
+    ``chol`` (R, C, C) lower triangular, ``b`` (R, >=m) or (R, >=m, k); the
+    result has ``b``'s shape and is zero past row ``m``.
+    """
+    x = np.zeros(b.shape)
+    for j in range(m):
+        acc = b[:, j] - (np.einsum("ri,ri...->r...", chol[:, j, :j], x[:, :j]) if j else 0.0)
+        x[:, j] = acc / (chol[:, j, j] if b.ndim == 2 else chol[:, j, j, None])
+    return x
 MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
 
 
@@ -65,8 +83,8 @@ class OnlineSampler:
     docstring).
     """
 
-    def __init__(self, kernel, directions, n_max=None, max_points=96, tau=1e-10, capacity=8,
-                 memory=False):
+    def __init__(self, kernel, directions, n_max=None, max_points=96, tau=1e-8, capacity=8,
+                 memory=False, nugget=1e-10):
         self.kernel = kernel
         self.phi = kernel.phi
         self.variance = float(kernel.variance)
@@ -74,6 +92,7 @@ class OnlineSampler:
         self.a = kernel.direction_scale(self.directions)
         self.sqrt_a = np.sqrt(self.a)
         self.tau = float(tau)
+        self.nugget = float(nugget)
         self.limit = int(n_max) if n_max is not None else int(max_points)
         self.memory = bool(memory)
         r = self.sqrt_a.shape[0]
@@ -82,7 +101,7 @@ class OnlineSampler:
         self.slots = {name: np.zeros((r, cap, 3) if name in ("e", "u") else (r, cap),
                                      dtype=bool if name == "deriv" else np.float64)
                       for name in fields}
-        self.jinv = np.broadcast_to(np.eye(cap), (r, cap, cap)).copy()
+        self.chol = np.broadcast_to(np.eye(cap), (r, cap, cap)).copy()
         self.w = np.zeros((r, cap))
         self.n = np.zeros(r, dtype=np.int64)
         self.pruned = np.zeros(r, dtype=bool)
@@ -103,17 +122,17 @@ class OnlineSampler:
             new = np.zeros((r, new_cap) + old.shape[2:], dtype=old.dtype)
             new[:, :keep] = old[:, :keep]
             self.slots[name] = new
-        j = np.broadcast_to(np.eye(new_cap), (r, new_cap, new_cap)).copy()
-        j[:, :keep, :keep] = self.jinv[:, :keep, :keep]
+        chol = np.broadcast_to(np.eye(new_cap), (r, new_cap, new_cap)).copy()
+        chol[:, :keep, :keep] = self.chol[:, :keep, :keep]
         w = np.zeros((r, new_cap))
         w[:, :keep] = self.w[:, :keep]
-        self.jinv, self.w = j, w
+        self.chol, self.w = chol, w
 
     def keep(self, mask):
         """Drop the rays where ``mask`` is False (finished rays); shrink the capacity if it can."""
         for name in self.slots:
             self.slots[name] = self.slots[name][mask]
-        self.jinv = self.jinv[mask]
+        self.chol = self.chol[mask]
         self.w = self.w[mask]
         self.n = self.n[mask]
         self.pruned = self.pruned[mask]
@@ -144,32 +163,29 @@ class OnlineSampler:
         return k
 
     def conditional(self, t_new, mu_new):
-        """Conditional mean, variance and ``v = J k`` of the values at ``t_new``.
+        """Conditional mean, variance and ``v = L^{-1} k`` of the values at ``t_new``.
 
-        Only the leading ``m = max(n)`` block of ``J`` is touched: past it the
+        Only the leading ``m = max(n)`` rows are solved: past them the
         covariances are zero and ``v`` vanishes.
         """
         m = int(self.n.max(initial=0))
-        v = np.zeros(self.w.shape)
+        k = np.zeros(self.w.shape)
         if m:
-            v[:, :m] = np.matmul(self.jinv[:, :m, :m], self.covariance_to(t_new, m)[..., None])[..., 0]
+            k[:, :m] = self.covariance_to(t_new, m)
+        v = solve_lower(self.chol, k, m)
         mean = mu_new + np.einsum("ri,ri->r", v[:, :m], self.w[:, :m])
-        var = self.variance - np.einsum("ri,ri->r", v[:, :m], v[:, :m])
+        var = self.variance * (1.0 + self.nugget) - np.einsum("ri,ri->r", v[:, :m], v[:, :m])
         return mean, var, v
 
     def _append(self, add, v, s, z, fields):
-        """Grow the factor by one row on the rows ``add`` (see module docstring)."""
+        """Grow the factor by the row ``[v^T, s]`` on the rows ``add`` (see module docstring)."""
         rows = np.flatnonzero(add)
         if rows.size == 0:
             return
-        m = int(self.n.max(initial=0))
-        u = np.zeros((rows.size, self.capacity))
-        if m:
-            u[:, :m] = np.matmul(v[:, None, :m], self.jinv[:, :m, :m])[rows, 0, :]
-        new_row = -u / s[rows, None]
         idx = self.n[rows]
-        new_row[np.arange(rows.size), idx] = 1.0 / s[rows]
-        self.jinv[rows, idx, :] = new_row
+        new_row = v[rows].copy()
+        new_row[np.arange(rows.size), idx] = s[rows]
+        self.chol[rows, idx, :] = new_row
         self.w[rows, idx] = z[rows]
         for name, values in fields.items():
             self.slots[name][rows, idx] = values[rows]
@@ -230,11 +246,11 @@ class OnlineSampler:
             c = np.einsum("ri,ij,rj->r", e, A, e)
             p = np.einsum("ri,ri->r", u, ad)
             q = np.einsum("ri,ij,rj->r", u, A, e)
-            prior = np.where(is_deriv, self.variance * kern.curvature * np.einsum("ri,ij,rj->r", u, A, u),
-                             self.variance)
+            prior = (1.0 + self.nugget) * np.where(
+                is_deriv, self.variance * kern.curvature * np.einsum("ri,ij,rj->r", u, A, u), self.variance)
             self._ensure_room()
             kv = self._covariance_of_observation(x, is_deriv, u, origins, present)
-            v = np.einsum("rij,rj->ri", self.jinv, kv)
+            v = solve_lower(self.chol, kv, int(self.n.max(initial=0)))
             var = prior - np.einsum("ri,ri->r", v, v)
             add = present & (var > self.tau * prior)
             s = np.sqrt(np.where(add, var, 1.0))
@@ -263,27 +279,24 @@ class OnlineSampler:
         return k
     def _evict_oldest(self, rows):
         """Remove the first conditioning point of ``rows`` (eq. (3)-(4))."""
-        j = self.jinv[rows]
-        p = -j[:, 1:, 0] / j[:, 0, 0][:, None]
-        j3 = j[:, 1:, 1:]
+        chol = self.chol[rows]
+        cap = self.capacity
+        l3 = chol[:, 1:, 1:]
+        p = solve_lower(l3, chol[:, 1:, 0], cap - 1)
         s = 1.0 + np.cumsum(p * p, axis=1)
         s_prev = np.concatenate([np.ones((rows.size, 1)), s[:, :-1]], axis=1)
         diag = np.sqrt(s / s_prev)
-
-        def solve_c(b):
-            pb = p[..., None] * b if b.ndim == 3 else p * b
-            run = np.cumsum(pb, axis=1) - pb
-            if b.ndim == 3:
-                return (b - p[..., None] * run / s_prev[..., None]) / diag[..., None]
-            return (b - p * run / s_prev) / diag
-
-        cap = self.capacity
-        new_j = np.broadcast_to(np.eye(cap), (rows.size, cap, cap)).copy()
-        new_j[:, :-1, :-1] = solve_c(j3)
+        c = np.tril(p[:, :, None] * (p / np.sqrt(s_prev * s))[:, None, :], -1)
+        c[:, np.arange(cap - 1), np.arange(cap - 1)] = diag
+        new_chol = np.broadcast_to(np.eye(cap), (rows.size, cap, cap)).copy()
+        new_chol[:, :-1, :-1] = np.matmul(l3, c)
         w = self.w[rows]
+        b = p * w[:, :1] + w[:, 1:]
+        pb = p * b
+        run = np.cumsum(pb, axis=1) - pb
         new_w = np.zeros_like(w)
-        new_w[:, :-1] = solve_c(p * w[:, :1] + w[:, 1:])
-        self.jinv[rows] = new_j
+        new_w[:, :-1] = (b - p * run / s_prev) / diag
+        self.chol[rows] = new_chol
         self.w[rows] = new_w
         for name, values in self.slots.items():
             shifted = values[rows]

@@ -38,7 +38,7 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
                   segment_length=None, on_hit=None, memory=None, tau=1e-10):
     """March one batch of rays on uniform grids. Returns a dict of per-ray arrays.
 
-    ``on_hit(indices, slots, jinv, w, n, t_hit)`` receives the conditioning
+    ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of the segment each hit was found in. With ``memory`` (a
     ``RayMemory``) the first segment is conditioned on the observations: it
     is drawn point by point with the online sampler, which has the law of
@@ -100,7 +100,7 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
 
             def state(hit_rows):
                 slots = {name: values[hit_rows] for name, values in sampler.slots.items()}
-                return slots, sampler.jinv[hit_rows], sampler.w[hit_rows], sampler.n[hit_rows]
+                return slots, sampler.chol[hit_rows], sampler.w[hit_rows], sampler.n[hit_rows]
         else:
             lag = np.abs(ts[:, :, None] - ts[:, None, :]) * sqrt_a[rows, None, None]
             factor = joint_factor(kernel.variance * kernel.phi(lag), tau, kernel.variance)
@@ -110,7 +110,7 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
 
             def state(hit_rows):
                 slots = {"t": ts[hit_rows], "y": (f - mu)[hit_rows]}
-                return (slots, np.linalg.inv(factor[hit_rows]), z[hit_rows],
+                return (slots, factor[hit_rows], z[hit_rows],
                         np.full(hit_rows.size, ts.shape[1]))
         out["n_samples"][g] += n_steps
 

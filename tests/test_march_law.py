@@ -136,3 +136,19 @@ def test_coarse_uniform_baseline_is_biased_on_fine_fuzz():
     assert np.mean(res.t[res.hit]) > np.mean(ref[np.isfinite(ref)])
     adaptive = marched(kernel, "plane", method="adaptive", eta=1e-3)
     assert ks_pvalue(adaptive.t, ref) > ALPHA
+
+
+@pytest.mark.parametrize("kname", ["se", "matern52"])
+def test_adaptive_on_long_grazing_rays_matches_dense_reference(kname):
+    """Rays passing 0.1 outside a unit sphere through a volumetric band: many
+    conditioned values on one ray, the stiffest case for the sampler."""
+    kernel = KERNELS[kname](0.1, 0.1)
+    impact = 1.1
+    mu = lambda t: np.sqrt(impact**2 + (t - 3.0) ** 2) - 1.0
+    ref = dense_first_hits(kernel, mu, 1.0, 5.0, kernel.lengthscale[0] / 50.0, N_REF, seed=3)
+    field = GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), kernel)
+    o = np.tile([impact, 0.0, -3.0], (N_RAYS, 1))
+    d = np.tile([0.0, 0.0, 1.0], (N_RAYS, 1))
+    res = march(field, o, d, 0.0, 6.0, seed=1, normals=False)
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}: hit probability {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"

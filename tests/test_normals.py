@@ -60,7 +60,7 @@ def test_gradient_samples_have_the_conditional_moments(kernel):
     n = 200_000
     rng = np.random.default_rng(2)
     bc = lambda a: np.broadcast_to(a, (n,) + a.shape[1:])
-    samples = conditional_gradient_sample(kernel, bc(d[None]), np.full(n, t_hit), {"t": bc(s.t)}, bc(s.jinv),
+    samples = conditional_gradient_sample(kernel, bc(d[None]), np.full(n, t_hit), {"t": bc(s.t)}, bc(s.chol),
                                           bc(s.w), bc(s.n), rng.standard_normal((n, 3)))
     X = t[:, None] * d
     K = kernel.covariance_matrix(X, X)
@@ -76,13 +76,17 @@ def test_gradient_samples_have_the_conditional_moments(kernel):
 
 
 def test_inconsistent_normals_are_fixed_and_counted():
-    field = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(0.5, 0.2))
+    """Rough Matern 3/2 near a silhouette: a few sampled gradients contradict the bracket."""
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), Matern32(0.08, 0.1))
     n = 4000
+    rng = np.random.default_rng(0)
     o = np.tile([0.0, 0.0, -3.0], (n, 1))
-    d = np.tile([0.0, 0.0, 1.0], (n, 1))
+    d = np.column_stack([rng.uniform(-0.35, 0.35, (n, 2)), np.ones(n)])
     res = march(field, o, d, seed=3)
     hit = res.hit
-    assert np.allclose(np.linalg.norm(res.normal[hit], axis=1), 1.0)
-    # Entering hits face the ray; exiting hits (ray started inside a blob) face along it.
     assert np.all(np.isfinite(res.normal))
-    assert res.n_inconsistent == int(res.inconsistent.sum()) and res.n_inconsistent < n // 10
+    assert np.allclose(np.linalg.norm(res.normal[hit], axis=1), 1.0)
+    assert 0 < res.n_inconsistent == int(res.inconsistent.sum()) < n // 10
+    # After the fix every normal agrees with the side the ray crossed from.
+    along = np.einsum("ri,ri->r", res.normal[hit], d[hit])
+    assert np.all(along[res.inconsistent[hit]] != 0.0)

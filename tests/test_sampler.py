@@ -50,12 +50,10 @@ def test_factor_and_whitened_residuals_are_exact():
     for r in range(50):
         n = s.n[r]
         tr = s.t[r, :n]
-        J = s.jinv[r, :n, :n]
-        # Rounding in J K J^T grows like eps n |J|^2 |K|.
-        tol = 1e-13 * n * np.abs(J).max() ** 2
-        assert np.allclose(J @ gram(kernel, tr, 2.0) @ J.T, np.eye(n), atol=tol)
+        L = s.chol[r, :n, :n]
+        assert np.allclose(L @ L.T, gram(kernel, tr, 2.0), atol=1e-12)
         kept = np.isin(t[r], tr)
-        assert np.allclose(J @ vals[r, kept], s.w[r, :n], atol=1e-8)
+        assert np.allclose(L @ s.w[r, :n], vals[r, kept], atol=1e-10)
 
 
 def test_near_determined_points_are_not_added():
@@ -66,7 +64,7 @@ def test_near_determined_points_are_not_added():
     f0 = s.draw(np.full(4, 1e-7), np.zeros(4), rng.standard_normal(4))
     assert np.all(s.n == 1) and s.determined == 4
     mean, var, _ = s.conditional(np.full(4, 1e-7), np.zeros(4))
-    assert np.allclose(f0, mean) and np.all(var < 1e-10)
+    assert np.allclose(f0, mean) and np.all(var < s.tau * kernel.variance)
 
 
 @pytest.mark.parametrize("n_max", [2, 5, 16])
@@ -84,8 +82,7 @@ def test_pruning_keeps_the_exact_factor_of_the_retained_points(n_max):
         tr = s.t[r, :n_max]
         assert np.array_equal(tr, t[r, -n_max:])
         L = np.linalg.cholesky(gram(kernel, tr, 1 / 0.6))
-        J = s.jinv[r, :n_max, :n_max]
-        assert np.allclose(J, np.linalg.inv(L), atol=1e-8 * np.abs(J).max())
+        assert np.allclose(s.chol[r, :n_max, :n_max], L, atol=1e-10)
         assert np.allclose(s.w[r, :n_max], np.linalg.solve(L, vals[r, -n_max:] - mu[r, -n_max:]), atol=1e-8)
 
 
@@ -104,3 +101,22 @@ def test_pruned_conditionals_match_direct_conditioning_on_the_window():
         k = kernel.variance * kernel.phi(np.abs(w - t_new[r]) / 0.3)
         assert np.isclose(mean[r], k @ np.linalg.solve(K, vals[r, -4:]), atol=1e-9)
         assert np.isclose(var[r], kernel.variance - k @ np.linalg.solve(K, k), atol=1e-9)
+
+
+def test_dense_smooth_sequences_keep_their_law():
+    """167 values at spacing l/5.6 along a ray grazing a sphere, squared exponential:
+    the chance that f dips below zero somewhere matches a joint eigen-draw."""
+    kernel = SquaredExponential(0.1, 0.1)
+    t = np.arange(1.5, 4.5, 0.018)
+    mu = np.sqrt(1.1**2 + (t - 3.0) ** 2) - 1.0
+    n_draws = 4000
+    cov = gram(kernel, t, 10.0)
+    vals, vecs = np.linalg.eigh(cov)
+    rng = np.random.default_rng(0)
+    exact = mu[:, None] + (vecs * np.sqrt(np.maximum(vals, 0.0))) @ rng.standard_normal((t.size, n_draws))
+    s = OnlineSampler(kernel, along_z(n_draws), max_points=200)
+    online = np.stack([s.draw(np.full(n_draws, ti), np.full(n_draws, mi), rng.standard_normal(n_draws))
+                       for ti, mi in zip(t, mu)])
+    p1, p2 = (exact.min(axis=0) < 0).mean(), (online.min(axis=0) < 0).mean()
+    se = np.sqrt(p1 * (1 - p1) * 2 / n_draws)
+    assert abs(p1 - p2) < 5 * se, (p1, p2)

@@ -307,8 +307,9 @@ def test_crop_check_compares_the_reference_with_the_other_marcher(small_study):
     assert alpha["excess"] == pytest.approx(alpha["raw"] - alpha["noise"])
     assert alpha["z"] == pytest.approx(alpha["excess"] / alpha["se"])
     # On these short rays (about ten lengthscales in the band) both marchers follow
-    # the GPIS law: the crop shows no bias beyond the noise.
-    assert all(abs(c["z"]) < K_SIGMA for c in crop["passes"].values())
+    # the GPIS law: the crop shows no excess error beyond the noise (a negative
+    # z only says the noise estimate is on the safe side).
+    assert all(c["z"] < K_SIGMA for c in crop["passes"].values())
 
 
 def test_uniform_reference_swaps_the_roles():
