@@ -14,8 +14,10 @@ def along_z(n):
     return np.tile([0.0, 0.0, 1.0], (n, 1))
 
 
-def gram(kernel, t, sqrt_a):
-    return kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) * sqrt_a)
+def gram(kernel, t, sqrt_a, nugget=0.0):
+    """``K`` of the values at ``t``, plus the sampler's nugget on the diagonal if given."""
+    K = kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) * sqrt_a)
+    return K + nugget * kernel.variance * np.eye(t.size)
 
 
 @pytest.mark.parametrize("kernel", [SquaredExponential(0.7, 0.4), Matern52(1.3, 0.25),
@@ -51,7 +53,7 @@ def test_factor_and_whitened_residuals_are_exact():
         n = s.n[r]
         tr = s.t[r, :n]
         L = s.chol[r, :n, :n]
-        assert np.allclose(L @ L.T, gram(kernel, tr, 2.0), atol=1e-12)
+        assert np.allclose(L @ L.T, gram(kernel, tr, 2.0, s.nugget), atol=1e-12)
         kept = np.isin(t[r], tr)
         assert np.allclose(L @ s.w[r, :n], vals[r, kept], atol=1e-10)
 
@@ -81,7 +83,7 @@ def test_pruning_keeps_the_exact_factor_of_the_retained_points(n_max):
     for r in range(R):
         tr = s.t[r, :n_max]
         assert np.array_equal(tr, t[r, -n_max:])
-        L = np.linalg.cholesky(gram(kernel, tr, 1 / 0.6))
+        L = np.linalg.cholesky(gram(kernel, tr, 1 / 0.6, s.nugget))
         assert np.allclose(s.chol[r, :n_max, :n_max], L, atol=1e-10)
         assert np.allclose(s.w[r, :n_max], np.linalg.solve(L, vals[r, -n_max:] - mu[r, -n_max:]), atol=1e-8)
 
@@ -97,10 +99,10 @@ def test_pruned_conditionals_match_direct_conditioning_on_the_window():
     mean, var, _ = s.conditional(t_new, np.zeros(R))
     for r in range(R):
         w = t[r, -4:]
-        K = gram(kernel, w, 1 / 0.3)
+        K = gram(kernel, w, 1 / 0.3, s.nugget)
         k = kernel.variance * kernel.phi(np.abs(w - t_new[r]) / 0.3)
         assert np.isclose(mean[r], k @ np.linalg.solve(K, vals[r, -4:]), atol=1e-9)
-        assert np.isclose(var[r], kernel.variance - k @ np.linalg.solve(K, k), atol=1e-9)
+        assert np.isclose(var[r], kernel.variance * (1 + s.nugget) - k @ np.linalg.solve(K, k), atol=1e-9)
 
 
 def test_dense_smooth_sequences_keep_their_law():
