@@ -150,7 +150,8 @@ def _checked_shading(shading, names, fields):
     return shading
 
 
-def _checked_fields(fields):
+def checked_fields(fields):
+    """``fields`` as a non-empty list of ``GPIS`` (one is accepted alone); ValueError otherwise."""
     if isinstance(fields, GPIS):
         fields = [fields]
     try:
@@ -354,7 +355,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     for how the result is made independent of the batch size.
     """
     start = time.perf_counter()
-    fields = _checked_fields(fields)
+    fields = checked_fields(fields)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
     names = _checked_passes(passes)

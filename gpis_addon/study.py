@@ -470,14 +470,7 @@ def _chunks(sample_counts):
 
 
 def _checked_fields_and_camera(fields, camera):
-    if isinstance(fields, GPIS):
-        fields = [fields]
-    try:
-        fields = list(fields)
-    except TypeError:
-        raise ValueError("fields must be a list of GPIS objects") from None
-    if not fields or not all(isinstance(f, GPIS) for f in fields):
-        raise ValueError("fields must be a non-empty list of GPIS objects")
+    fields = render.checked_fields(fields)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
     return fields
