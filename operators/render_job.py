@@ -39,16 +39,11 @@ def sdf_band(obj):
     return band if band > 0.0 else None
 
 
-@dataclass
-class RenderJob:
-    camera: object            # gpis_addon.camera.Camera
-    objects: list             # [scene_reading.GPISObject]
-    options: object           # scene_reading.RenderOptions
-    sdf_resolution: int
-    output_path: object       # absolute path or None
-    shading: object = None    # gpis_addon.integrator.Shading when a Combined pass is rendered
-    status: str = "waiting"
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+class StatusText:
+    """The job's status line, written by the worker thread and read by the UI.
+
+    Dataclass jobs mixing it in declare ``status: str`` and a ``_lock`` field.
+    """
 
     def set_status(self, text):
         with self._lock:
@@ -57,6 +52,18 @@ class RenderJob:
     def get_status(self):
         with self._lock:
             return self.status
+
+
+@dataclass
+class RenderJob(StatusText):
+    camera: object            # gpis_addon.camera.Camera
+    objects: list             # [scene_reading.GPISObject]
+    options: object           # scene_reading.RenderOptions
+    sdf_resolution: int
+    output_path: object       # absolute path or None
+    shading: object = None    # gpis_addon.integrator.Shading when a Combined pass is rendered
+    status: str = "waiting"
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def build_fields(self):
         """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""

@@ -38,7 +38,7 @@ from ..gpis_addon.mesh_sdf import MIN_RESOLUTION, MeshSDF
 from ..gpis_addon.realization import RealizationSampler
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
-from .render_job import MAX_SDF_RESOLUTION
+from .render_job import MAX_SDF_RESOLUTION, StatusText
 from .render_operator import JobOperator
 from .scene_reading import SceneError
 
@@ -111,7 +111,7 @@ class BakedGrid:
 
 
 @dataclass
-class BakeJob:
+class BakeJob(StatusText):
     """Everything the worker needs, as plain values read on the main thread."""
 
     source: object            # scene_reading.GPISObject
@@ -133,14 +133,6 @@ class BakeJob:
     @property
     def sdf_bytes(self):
         return (self.sdf_resolution + 1) ** 3 * scene_reading.BYTES_PER_SDF_NODE
-
-    def set_status(self, text):
-        with self._lock:
-            self.status = text
-
-    def get_status(self):
-        with self._lock:
-            return self.status
 
     def _output_folder(self):
         if self.directory is None:
