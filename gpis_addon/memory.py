@@ -132,11 +132,9 @@ def secondary_memory(result, indices, new_directions, model="renewal+"):
     extra = points.shape[1] - (MAX_POINTS if model == "global" else 0)
     if model == "global":
         # Move the hit observations right after each ray's stored values.
-        order = np.concatenate([np.arange(MAX_POINTS)[None, :] + 0 * count[:, None],
-                                MAX_POINTS + np.arange(extra)[None, :] + 0 * count[:, None]], axis=1)
         valid = np.concatenate([np.arange(MAX_POINTS)[None, :] < count[:, None],
                                 np.ones((n, extra), dtype=bool)], axis=1)
-        order = np.take_along_axis(order, np.argsort(~valid, axis=1, kind="stable"), axis=1)
+        order = np.argsort(~valid, axis=1, kind="stable")
         rows = np.arange(n)[:, None]
         points, values = points[rows, order], values[rows, order]
         deriv, dirs = deriv[rows, order], dirs[rows, order]

@@ -267,8 +267,7 @@ class OnlineSampler:
         pts = origins[:, None, :] + sl["t"][..., None] * self.directions[:, None, :] + sl["e"]
         delta = pts - x[:, None, :]
         r = np.sqrt(np.maximum(np.einsum("rci,ij,rcj->rc", delta, A, delta), 0.0))
-        value_value = self.variance * kern.phi(r)
-        k = value_value.copy()
+        k = self.variance * kern.phi(r)
         if np.any(is_deriv):
             # Cov(u . grad g(x), g(x_j)) = sigma^2 phi'(r)/r u^T A (x - x_j).
             uad = np.einsum("ri,ij,rcj->rc", u, A, -delta)
