@@ -56,10 +56,10 @@ PASS_CHANNELS = {"Alpha": 1, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 
                  "Combined": 4, "CombinedError": 3}
 SHADED_PASSES = ("Combined", "CombinedError")
 BACKGROUND_DEPTH = 1e10
-RAYS_PER_TILE = 4096
+RAYS_PER_TILE = 8192
 MARCH_STREAM = 1
 # Tiles shaded together (a batch of a shaded render holds at least one run).
-SHADING_TILES = 8
+SHADING_TILES = 4
 DEFAULT_MEMORY_LIMIT = 4 * 2**30
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.

@@ -226,13 +226,13 @@ def test_two_objects_give_the_nearest_hit(near_first):
 
 
 def test_batch_size_does_not_change_the_result():
-    cam = camera_at(width=80, height=60)
+    cam = camera_at(width=120, height=80)
     assert cam.width * cam.height > RAYS_PER_TILE
     fields = [sphere_field((0.2, 0.1, 0.0), 1.0, sigma=0.05)]
     kw = dict(samples=2, seed=5, passes=ALL_PASSES)
     a = render_passes(fields, cam, max_rays_per_batch=RAYS_PER_TILE, **kw)
     b = render_passes(fields, cam, max_rays_per_batch=65536, **kw)
-    c = render_passes(fields, cam, max_rays_per_batch=6000, **kw)
+    c = render_passes(fields, cam, max_rays_per_batch=12000, **kw)
     again = render_passes(fields, cam, max_rays_per_batch=65536, **kw)
     for other in (b, c, again):
         for name in ALL_PASSES:
@@ -246,7 +246,7 @@ def test_batch_size_does_not_change_the_result():
 
 
 def test_progress_is_reported_and_cancel_keeps_finished_samples():
-    cam = camera_at(width=80, height=60)
+    cam = camera_at(width=120, height=80)
     n = cam.width * cam.height
     fields = [sphere_field((0.2, 0.1, 0.0), 1.0, sigma=0.05)]
     calls = []
@@ -276,7 +276,7 @@ def test_progress_is_reported_and_cancel_keeps_finished_samples():
 
 
 def test_cancel_before_any_sample_gives_empty_passes():
-    cam = camera_at(width=80, height=60)
+    cam = camera_at(width=120, height=80)
     fields = [sphere_field((0.0, 0.0, 0.0), 1.0)]
     res = render_passes(fields, cam, samples=2, passes=ALL_PASSES, progress=lambda f: False,
                         max_rays_per_batch=RAYS_PER_TILE)

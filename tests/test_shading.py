@@ -149,8 +149,8 @@ def test_same_seed_same_image_any_batch_size_and_no_nan():
               AreaLight(area_matrix(-2.0, up=True), 80.0, shape="DISK", size=0.5)]
     shading = Shading(materials=[Material((0.7, 0.7, 0.7), mirror=0.4)], lights=lights,
                       world=(0.05, 0.05, 0.05), max_bounces=3)
-    camera = camera_at(z=2.5, width=70, height=64)   # 4480 rays: two tiles, one run
-    a = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=4096)
+    camera = camera_at(z=2.5, width=70, height=64)   # 4480 rays: one tile per sample; batches of one sample or both
+    a = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=RAYS_PER_TILE)
     b = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=65536)
     c = render(field, shading, camera, samples=2, seed=6)
     for name in ("Combined", "CombinedError"):
@@ -177,7 +177,7 @@ def test_runs_of_shaded_tiles_do_not_depend_on_the_batch_size():
     np.testing.assert_array_equal(a.passes["Combined"], b.passes["Combined"])
     plain = render_passes([field], camera, samples=1, passes=("Alpha", "Normal"), seed=5)
     np.testing.assert_array_equal(plain.passes["Alpha"][..., 0], a.passes["Combined"][..., 3])
-    assert a.stats["bounce1_rays"] > 2 * RAYS_PER_TILE
+    assert a.stats["bounce1_rays"] > RAYS_PER_TILE
 
 
 def test_combined_error_is_the_standard_error_of_the_pixel_mean():

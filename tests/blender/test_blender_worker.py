@@ -12,7 +12,7 @@ import numpy as np
 
 import blender_scenes
 
-# 128 x 128 pixels are 4 tiles of 4096 rays, and one batch holds 16 tiles:
+# 128 x 128 pixels are 2 tiles of 8192 rays, and one batch holds 8 tiles:
 # 4 samples per batch.
 RESOLUTION = (128, 128)
 SAMPLES = 8
