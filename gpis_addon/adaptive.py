@@ -88,8 +88,9 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     """March one batch of rays adaptively. Returns a ``RayState``.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
-    state of the rays that just hit (for normals and memory). ``memory`` (a
-    ``RayMemory``) conditions each ray on observations before it starts.
+    state of hit rays (for normals and memory), in groups, just before their
+    rows leave the working set. ``memory`` (a ``RayMemory``) conditions each
+    ray on observations before it starts.
     """
     kernel, mean = field.kernel, field.mean
     n = origins.shape[0]
@@ -130,6 +131,16 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     last_side = np.zeros(idx.size, dtype=np.int8)
 
     alive = np.ones(idx.size, dtype=bool)
+    # Hit rays keep their rows (untouched) until the next compaction, so their
+    # conditioning states are handed to ``on_hit`` together, just before it.
+    pending = []
+
+    def report_hits(rows, g):
+        if on_hit is not None:
+            m = max(int(sampler.n[rows].max()), 1)
+            slots = {name: values[rows, :m] for name, values in sampler.slots.items()}
+            on_hit(g, slots, sampler.chol[rows, :m, :m], sampler.w[rows, :m], sampler.n[rows], out.t[g])
+
     while idx.size:
         step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)
         t_march = np.minimum(t_cur + np.maximum(step, fl), tmax)
@@ -182,11 +193,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
                 out.t[g] = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
                 out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
                 out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
-                if on_hit is not None:
-                    m = max(int(sampler.n[hit_rows].max()), 1)
-                    slots = {name: values[hit_rows, :m] for name, values in sampler.slots.items()}
-                    on_hit(g, slots, sampler.chol[hit_rows, :m, :m], sampler.w[hit_rows, :m],
-                           sampler.n[hit_rows], out.t[g])
+                pending.append(hit_rows)
             out.n_samples[idx[rows]] = count[rows]
             out.truncated[idx[capped]] = True
             out.pruned[idx[rows]] = sampler.pruned[rows]
@@ -197,6 +204,9 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
         n_dead = idx.size - np.count_nonzero(alive)
         if n_dead == 0 or 4 * n_dead < idx.size:
             continue
+        if pending:
+            report_hits(np.concatenate(pending), idx[np.concatenate(pending)])
+            pending = []
         keep = alive
         idx = idx[keep]
         sampler.keep(keep)
