@@ -76,14 +76,24 @@ def interpolate_log_curve(times, mses, budget):
     return float(np.exp(np.interp(math.log(budget), np.log(t), np.log(m))))
 
 
-def best_at(curves, budget):
-    """``(label, mse)`` of the lowest interpolated curve at ``budget``, or None.
+def within_budget(times, mses, budget):
+    """MSE a setting reaches within ``budget``: interpolated on its curve
+    (``interpolate_log_curve``), its last MSE when the curve ends before the
+    budget (the run fits in it), None when even its first row takes longer."""
+    if budget > times[-1]:
+        interpolate_log_curve(times, mses, times[-1])  # checks the curve
+        return float(mses[-1])
+    return interpolate_log_curve(times, mses, budget)
 
-    ``curves`` maps labels to ``(times, mses)``.
+
+def best_at(curves, budget):
+    """``(label, mse)`` of the setting with the lowest MSE within ``budget``, or None.
+
+    ``curves`` maps labels to ``(times, mses)``; see ``within_budget``.
     """
     best = None
     for label, (times, mses) in curves.items():
-        value = interpolate_log_curve(times, mses, budget)
+        value = within_budget(times, mses, budget)
         if value is not None and (best is None or value < best[1]):
             best = (label, value)
     return best
@@ -105,7 +115,7 @@ def default_budgets(adaptive, uniform, n):
 def equal_time_ratios(adaptive, uniform, budgets):
     """Best adaptive and best uniform curve at each budget, and their MSE ratio.
 
-    Returns one dict per budget where both methods have a curve covering it:
+    Returns one dict per budget where both methods have a setting that fits in it:
     ``budget_s``, ``best_adaptive``, ``adaptive_mse``, ``best_uniform``,
     ``uniform_mse``, ``uniform_over_adaptive``.
     """

@@ -136,11 +136,23 @@ def test_best_setting_switches_where_curves_cross_and_ignores_curves_not_coverin
     assert ratios[1]["adaptive_mse"] == pytest.approx(mse_fine_3)
 
 
-def test_no_overlap_gives_no_budget_and_no_ratio():
+def test_a_setting_that_ends_before_the_budget_counts_with_its_last_mse():
+    adaptive = {"a": ([1.0, 4.0], [0.1, 0.01])}
+    uniform = {"short": ([0.5, 2.0], [0.2, 0.005]), "long": ([1.0, 8.0], [1.0, 0.5])}
+    ratios = study_statistics.equal_time_ratios(adaptive, uniform, [1.0, 3.0])
+    assert [r["best_uniform"] for r in ratios] == ["short", "short"]
+    assert ratios[1]["uniform_mse"] == pytest.approx(0.005)
+    a_at_3 = math.exp(np.interp(math.log(3.0), np.log([1.0, 4.0]), np.log([0.1, 0.01])))
+    assert ratios[1]["uniform_over_adaptive"] == pytest.approx(0.005 / a_at_3)
+
+
+def test_no_overlap_gives_no_budget_and_no_ratio_before_both_start():
     adaptive = {"a": ([1.0, 2.0], [1.0, 0.5])}
     uniform = {"u": ([3.0, 4.0], [1.0, 0.5])}
     assert study_statistics.default_budgets(adaptive, uniform, 4) == ()
-    assert study_statistics.equal_time_ratios(adaptive, uniform, [2.5, 1.5, 3.5]) == []
+    ratios = study_statistics.equal_time_ratios(adaptive, uniform, [2.5, 1.5, 3.5])
+    assert [r["budget_s"] for r in ratios] == [3.5]
+    assert ratios[0]["adaptive_mse"] == 0.5
     assert study_statistics.default_budgets(adaptive, {}, 4) == ()
 
 
