@@ -637,6 +637,10 @@ def _scene_volumetric(size):
     return [GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), SquaredExponential(0.1, 0.05))], _camera(size)
 
 
+def _scene_fine(size):
+    return [GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), SquaredExponential(0.1, 0.02))], _camera(size)
+
+
 def _scene_surface(size):
     return [GPIS(SphereSDF([-0.45, 0.0, 0.0], 0.5), SquaredExponential(0.02, 0.3)),
             GPIS(SphereSDF([0.55, 0.1, -0.3], 0.4), SquaredExponential(0.05, 0.15))], _camera(size)
@@ -645,6 +649,8 @@ def _scene_surface(size):
 SCENES = {
     "volumetric": ("a unit sphere, SE kernel sigma 0.1, lengthscale 0.05 (1/20 of the radius)",
                    _scene_volumetric),
+    "fine": ("a unit sphere, SE kernel sigma 0.1, lengthscale 0.02 (1/50 of the radius)",
+             _scene_fine),
     "surface": ("two spheres (radius 0.5, sigma 0.02, l 0.3; radius 0.4, sigma 0.05, l 0.15)",
                 _scene_surface),
 }
