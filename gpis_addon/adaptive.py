@@ -135,8 +135,9 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     # conditioning states are handed to ``on_hit`` together, just before it.
     pending = []
 
-    def report_hits(rows, g):
+    def report_hits(rows):
         if on_hit is not None:
+            g = idx[rows]
             m = max(int(sampler.n[rows].max()), 1)
             slots = {name: values[rows, :m] for name, values in sampler.slots.items()}
             on_hit(g, slots, sampler.chol[rows, :m, :m], sampler.w[rows, :m], sampler.n[rows], out.t[g])
@@ -205,7 +206,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
         if n_dead == 0 or 4 * n_dead < idx.size:
             continue
         if pending:
-            report_hits(np.concatenate(pending), idx[np.concatenate(pending)])
+            report_hits(np.concatenate(pending))
             pending = []
         keep = alive
         idx = idx[keep]

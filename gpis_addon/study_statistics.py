@@ -57,12 +57,7 @@ def weighted_mean_and_variance(values, weights):
     return mean, factor * spread / safe**2, batches
 
 
-def interpolate_log_curve(times, mses, budget):
-    """MSE of a curve at ``budget``: log-MSE linear in log-time, no extrapolation.
-
-    ``times`` strictly increasing, ``mses`` > 0; None outside
-    ``[times[0], times[-1]]``.
-    """
+def _checked_curve(times, mses):
     t = np.asarray(times, dtype=np.float64)
     m = np.asarray(mses, dtype=np.float64)
     if t.ndim != 1 or t.shape != m.shape or t.size == 0:
@@ -71,6 +66,16 @@ def interpolate_log_curve(times, mses, budget):
         raise ValueError("times must be positive, finite and strictly increasing")
     if np.any(~np.isfinite(m)) or np.any(m <= 0):
         raise ValueError("mses must be positive and finite")
+    return t, m
+
+
+def interpolate_log_curve(times, mses, budget):
+    """MSE of a curve at ``budget``: log-MSE linear in log-time, no extrapolation.
+
+    ``times`` strictly increasing, ``mses`` > 0; None outside
+    ``[times[0], times[-1]]``.
+    """
+    t, m = _checked_curve(times, mses)
     if not t[0] <= budget <= t[-1]:
         return None
     return float(np.exp(np.interp(math.log(budget), np.log(t), np.log(m))))
@@ -80,10 +85,10 @@ def within_budget(times, mses, budget):
     """MSE a setting reaches within ``budget``: interpolated on its curve
     (``interpolate_log_curve``), its last MSE when the curve ends before the
     budget (the run fits in it), None when even its first row takes longer."""
-    if budget > times[-1]:
-        interpolate_log_curve(times, mses, times[-1])  # checks the curve
-        return float(mses[-1])
-    return interpolate_log_curve(times, mses, budget)
+    t, m = _checked_curve(times, mses)
+    if budget > t[-1]:
+        return float(m[-1])
+    return interpolate_log_curve(t, m, budget)
 
 
 def best_at(curves, budget):

@@ -149,7 +149,8 @@ def test_same_seed_same_image_any_batch_size_and_no_nan():
               AreaLight(area_matrix(-2.0, up=True), 80.0, shape="DISK", size=0.5)]
     shading = Shading(materials=[Material((0.7, 0.7, 0.7), mirror=0.4)], lights=lights,
                       world=(0.05, 0.05, 0.05), max_bounces=3)
-    camera = camera_at(z=2.5, width=70, height=64)   # 4480 rays: one tile per sample; batches of one sample or both
+    # 4480 rays: one tile per sample, batches of one sample or of both
+    camera = camera_at(z=2.5, width=70, height=64)
     a = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=RAYS_PER_TILE)
     b = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=65536)
     c = render(field, shading, camera, samples=2, seed=6)
