@@ -228,17 +228,8 @@ def volume_directory(path):
     path = path.strip()
     if not path:
         raise SceneError("GPIS sample mesh: Volume Folder is empty")
-    if path.startswith("//") and not bpy.data.filepath:
-        raise SceneError("GPIS sample mesh: the Volume Folder is relative to the .blend file, "
-                         "which is not saved yet (save it or use an absolute path)")
-    path = os.path.abspath(bpy.path.abspath(path))
-    parent = path
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"GPIS sample mesh: '{parent}' is not a folder")
-        parent = os.path.dirname(parent)
-    if not os.access(parent, os.W_OK):
-        raise SceneError(f"GPIS sample mesh: cannot write into '{parent}'")
+    path = scene_reading.absolute_path("GPIS sample mesh", path, "the Volume Folder")
+    scene_reading.require_creatable("GPIS sample mesh", path)
     return path
 
 

@@ -233,22 +233,34 @@ def check_memory(camera, options, sdf_resolution, n_objects):
             "SDF resolution")
 
 
+def absolute_path(owner, text, what):
+    """``text`` made absolute as Blender does ("//" is the .blend file's folder);
+    a relative path in an unsaved file is refused, naming ``what``."""
+    if text.startswith("//") and not bpy.data.filepath:
+        raise SceneError(f"{owner}: {what} is relative to the .blend file, which is not saved "
+                         "yet (save it or use an absolute path)")
+    return os.path.abspath(bpy.path.abspath(text))
+
+
+def require_creatable(owner, folder):
+    """``folder`` must exist or be creatable: its nearest existing ancestor is a writable folder."""
+    parent = folder
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"{owner}: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
+    if not os.access(parent, os.W_OK):
+        raise SceneError(f"{owner}: cannot write into '{parent}'")
+
+
 def read_output_path(settings):
     """Absolute output path, or None for no file; the folder must exist or be creatable."""
     path = settings.output_path.strip()
     if not path:
         return None
-    if path.startswith("//") and not bpy.data.filepath:
-        raise SceneError("GPIS render settings: the output path is relative to the .blend file, "
-                         "which is not saved yet (save it or use an absolute path)")
-    path = os.path.abspath(bpy.path.abspath(path))
+    owner = "GPIS render settings"
+    path = absolute_path(owner, path, "the output path")
     if os.path.isdir(path):
-        raise SceneError(f"GPIS render settings: the output path '{path}' is a folder")
-    parent = os.path.dirname(path)
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"GPIS render settings: '{parent}' is not a folder")
-        parent = os.path.dirname(parent)
-    if not os.access(parent, os.W_OK):
-        raise SceneError(f"GPIS render settings: cannot write into '{parent}'")
+        raise SceneError(f"{owner}: the output path '{path}' is a folder")
+    require_creatable(owner, os.path.dirname(path))
     return path

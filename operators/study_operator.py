@@ -35,7 +35,8 @@ from .render_job import MAX_SDF_RESOLUTION, RenderJob
 from .properties import _BLEND_RELATIVE_PATH
 from .render_operator import GPIS_OT_render_passes, JobOperator
 from .scene_lighting import read_shading
-from .scene_reading import SceneError, check_memory, read_camera, read_gpis_objects
+from .scene_reading import (SceneError, absolute_path, check_memory, read_camera,
+                            read_gpis_objects, require_creatable)
 
 REPORT_PROPERTY = "gpis_error_report"
 PLOT_IMAGE = "GPIS Error Report"
@@ -83,19 +84,10 @@ def read_output_dir(text):
     text = text.strip()
     if not text:
         raise SceneError(f"{OWNER}: the output folder is empty")
-    if text.startswith("//") and not bpy.data.filepath:
-        raise SceneError(f"{OWNER}: the output folder is relative to the .blend file, which is "
-                         "not saved yet (save it or use an absolute path)")
-    path = os.path.abspath(bpy.path.abspath(text))
+    path = absolute_path(OWNER, text, "the output folder")
     if os.path.exists(path) and not os.path.isdir(path):
         raise SceneError(f"{OWNER}: the output folder '{path}' is a file")
-    parent = path
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"{OWNER}: '{parent}' is not a folder")
-        parent = os.path.dirname(parent)
-    if not os.access(parent, os.W_OK):
-        raise SceneError(f"{OWNER}: cannot write into '{parent}'")
+    require_creatable(OWNER, path)
     return path
 
 
