@@ -37,15 +37,18 @@ it) are shaded together, so that the secondary rays of a bounce are
 marched in batches of thousands; the run starting at tile ``t`` uses the
 streams of ``gpis_addon.integrator`` keyed by ``(seed, k, t)``. Batches
 group whole tiles (whole runs when shading), so the result does not depend
-on ``max_rays_per_batch``.
+on ``max_rays_per_batch``, nor on the number of worker processes (their
+results are added in the same order).
 """
 
+import functools
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import validation
+from . import workers as workers_module
 from .camera import Camera
 from .field import GPIS
 from .integrator import Shading, joined_results, shade_rays
@@ -91,7 +94,8 @@ class RenderResult:
     fixed, ``truncated`` and ``pruned`` (ray, object) pairs that hit the
     marcher's caps (all counted over the finished samples only),
     ``discarded_rays`` rays of an unfinished sample dropped on cancel,
-    ``march_calls``, ``march_time`` and ``wall_time`` in seconds. With a
+    ``march_calls``, ``march_time`` (summed over the worker processes) and
+    ``wall_time`` in seconds, ``workers`` the processes used. With a
     shaded pass, ``gp_samples`` includes the secondary rays and
     ``march_time`` the shading, and the counters of
     ``gpis_addon.integrator.COUNT_KEYS`` and ``depth_keys`` are added
@@ -166,14 +170,14 @@ def checked_fields(fields):
     return fields
 
 
-def estimated_memory(camera, passes, n_objects=1):
+def estimated_memory(camera, passes, n_objects=1, workers=1):
     """Bytes the render keeps in memory for ``camera``'s image (an estimate).
 
     Per pixel: the float64 accumulators of the passes (twice), their float32
-    output and the float64 jitter of one sample; per tile: the rays and one
-    march result per object, and with a shaded pass the path state and the
-    kept memories of a run of tiles. The marcher's own working set is not
-    included.
+    output and the float64 jitter of one sample; per tile and worker
+    process: the rays and one march result per object, and with a shaded
+    pass the path state and the kept memories of a run of tiles. The
+    marcher's own working set is not included.
     """
     names = _checked_passes(passes)
     per_pixel = (2 * 8 * (1 + sum(_ACCUMULATED[n] for n in _accumulated(names)))
@@ -181,7 +185,8 @@ def estimated_memory(camera, passes, n_objects=1):
     per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
     if any(n in SHADED_PASSES for n in names):
         per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE * SHADING_TILES * n_objects
-    return camera.width * camera.height * per_pixel + per_tile
+    workers = validation.positive_int("workers", workers)
+    return camera.width * camera.height * per_pixel + per_tile * workers
 
 
 def _accumulated(names):
@@ -209,6 +214,13 @@ class _Accumulator:
         for k, v in other.counts.items():
             self.counts[k] += v
 
+    def add_tile(self, pixels, tile_sums):
+        self.hits[pixels] += tile_sums.hits
+        for n, s in self.sums.items():
+            s[pixels] += tile_sums.sums[n]
+        for k, v in tile_sums.counts.items():
+            self.counts[k] += v
+
     def clear(self):
         self.hits[:] = 0.0
         for s in self.sums.values():
@@ -222,11 +234,24 @@ def _tile_seed(seed, sample, obj, tile):
     return int(ss.generate_state(1, dtype=np.uint64)[0])
 
 
-def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pixels,
-                 shading=None):
-    """March the tiles from ``tile`` on that ``pixels`` covers, of one sample,
-    against every object (one march per tile and object), shade them
-    together when ``shading`` is given, and add to ``acc``."""
+@dataclass
+class _TileSums:
+    """What one run of tiles of one sample adds to its pixels: ``hits`` and
+    ``sums`` (pass name -> (n, C)) over the run's pixels, the counters and
+    the seconds spent marching and shading."""
+
+    hits: np.ndarray
+    sums: dict
+    counts: dict
+    march_time: float
+
+
+def _render_tile(fields, camera, names, seed, march_args, shading, piece):
+    """March the tiles of ``piece = (px, py, sample, tile)`` (jittered pixel
+    positions of consecutive tiles from ``tile`` on, of one sample) against
+    every object (one march per tile and object), shade them together when
+    ``shading`` is given, and return their ``_TileSums``."""
+    px, py, sample, tile = piece
     origins, directions, t_min, t_max = camera.rays(px, py)
     n = origins.shape[0]
     best_t = np.full(n, np.inf)
@@ -234,7 +259,7 @@ def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pi
     best_normal = np.zeros((n, 3))
     best_inconsistent = np.zeros(n, dtype=bool)
     gp_samples = np.zeros(n)
-    counts = acc.counts
+    counts = dict.fromkeys(("culled", "truncated", "pruned"), 0)
     march_time = 0.0
     primary = []
     for k, f in enumerate(fields):
@@ -257,8 +282,7 @@ def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pi
         counts["truncated"] += r.n_truncated
         counts["pruned"] += r.n_pruned
     hit = np.isfinite(best_t)
-    acc.hits[pixels] += hit
-    sums = acc.sums
+    sums = {}
     if shading is not None:
         start = time.perf_counter()
         secondary_args = {k: v for k, v in march_args.items() if k != "normals"}
@@ -266,26 +290,37 @@ def _render_tile(fields, camera, px, py, sample, tile, seed, march_args, acc, pi
             fields, shading, origins, directions, primary, (seed, sample, tile), secondary_args)
         march_time += time.perf_counter() - start
         gp_samples += secondary
-        sums["Combined"][pixels] += radiance
-        if "CombinedError" in sums:
-            sums["CombinedError"][pixels] += radiance * radiance
-        for key, value in shading_counts.items():
-            counts[key] += value
-    if "Depth" in sums:
+        sums["Combined"] = radiance
+        if "CombinedError" in names:
+            sums["CombinedError"] = radiance * radiance
+        counts.update(shading_counts)
+    if "Depth" in names:
         depth = np.zeros(n)
         depth[hit] = camera.planar_depth(best_position[hit])
-        sums["Depth"][pixels, 0] += depth
-    if "Normal" in sums:
-        sums["Normal"][pixels] += best_normal
-    if "Position" in sums:
-        sums["Position"][pixels] += best_position
-    if "Samples" in sums:
-        sums["Samples"][pixels, 0] += gp_samples
-    counts["rays"] += n
-    counts["hits"] += int(np.count_nonzero(hit))
-    counts["gp_samples"] += int(gp_samples.sum())
-    counts["inconsistent_normals"] += int(np.count_nonzero(best_inconsistent & hit))
-    return march_time
+        sums["Depth"] = depth[:, None]
+    if "Normal" in names:
+        sums["Normal"] = best_normal
+    if "Position" in names:
+        sums["Position"] = best_position
+    if "Samples" in names:
+        sums["Samples"] = gp_samples[:, None]
+    counts["rays"] = n
+    counts["hits"] = int(np.count_nonzero(hit))
+    counts["gp_samples"] = int(gp_samples.sum())
+    counts["inconsistent_normals"] = int(np.count_nonzero(best_inconsistent & hit))
+    return _TileSums(hit.astype(np.float64), sums, counts, march_time)
+
+
+def _pieces(camera, seed, units, tiles, tile_size):
+    """The ``_render_tile`` pieces of ``units`` ((sample, tile) pairs, in order):
+    the jitter of each sample is drawn once, when its first unit comes."""
+    jitter_sample = None
+    for s, t in units:
+        if jitter_sample != s:
+            px, py = camera.pixel_samples(1, seed, first_sample=s)
+            jitter_sample, px, py = s, px.reshape(-1), py.reshape(-1)
+        tile = tiles[t]
+        yield px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE
 
 
 def _batches(samples, tiles, max_rays):
@@ -334,7 +369,7 @@ def _passes_from(acc, names, samples_done, height, width):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None):
+                  march_options=None, shading=None, workers=1):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -351,7 +386,9 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     passes of the camera samples finished by then (an unfinished sample is
     dropped; ``cancelled`` is then True). A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
-    Returns a ``RenderResult``; see the module docstring for the passes and
+    ``workers`` processes march the runs of tiles side by side
+    (``gpis_addon.workers``; one on Windows and macOS); the passes do not
+    depend on it. Returns a ``RenderResult``; see the module docstring for the passes and
     for how the result is made independent of the batch size.
     """
     start = time.perf_counter()
@@ -366,7 +403,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     if progress is not None and not callable(progress):
         raise ValueError("progress must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
-    needed = estimated_memory(camera, names, len(fields))
+    workers = workers_module.effective_workers(workers)
+    needed = estimated_memory(camera, names, len(fields), workers)
     if needed > limit:
         raise ValueError(
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
@@ -387,33 +425,37 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     samples_done = 0
     march_time = 0.0
     march_calls = 0
-    jitter_sample, jitter = None, None
     cancelled = False
     rays_done = 0
     batches = list(_batches(samples, tiles, max_rays_per_batch))
-    for b, batch in enumerate(batches):
-        for s, t in batch:
-            if jitter_sample != s:
-                px, py = camera.pixel_samples(1, seed, first_sample=s)
-                jitter_sample, jitter = s, (px.reshape(-1), py.reshape(-1))
+    units = [unit for batch in batches for unit in batch]
+    batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
+    task = functools.partial(_render_tile, fields, camera, names, seed, march_args, shading)
+    results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
+                                         workers)
+    try:
+        for u, ((s, t), tile_sums) in enumerate(zip(units, results)):
             tile = tiles[t]
-            first = t * tile_size // RAYS_PER_TILE
-            march_time += _render_tile(fields, camera, jitter[0][tile], jitter[1][tile], s, first,
-                                       seed, march_args, current, tile, shading)
+            current.add_tile(tile, tile_sums)
+            march_time += tile_sums.march_time
             march_calls += len(fields) * -(-(tile.stop - tile.start) // RAYS_PER_TILE)
             rays_done += tile.stop - tile.start
             if t == len(tiles) - 1:
                 total.add(current)
                 current.clear()
                 samples_done += 1
-        last = b == len(batches) - 1
-        if progress is not None and progress(rays_done / (samples * n_pixels)) is False \
-                and not last:
-            cancelled = True
-            break
+            if u in batch_ends and progress is not None and u < len(units) - 1 \
+                    and progress(rays_done / (samples * n_pixels)) is False:
+                cancelled = True
+                break
+        else:
+            if progress is not None:
+                progress(1.0)
+    finally:
+        results.close()
 
     stats = dict(total.counts)
     stats.update(discarded_rays=current.counts["rays"], march_calls=march_calls,
-                 march_time=march_time, wall_time=time.perf_counter() - start)
+                 march_time=march_time, workers=workers, wall_time=time.perf_counter() - start)
     return RenderResult(passes=_passes_from(total, names, samples_done, H, W),
                         samples_done=samples_done, cancelled=cancelled, stats=stats)

@@ -4,6 +4,7 @@ Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.bench [--blend examples/example.blend] [--size 512]
         [--samples 16] [--methods adaptive,uniform] [--combined [--bounces 4]]
+        [--workers N]
 
 The scene is rendered at ``size x size`` pixels (100 %) with the Alpha,
 Depth and Normal passes, once per method, through the same code the render
@@ -12,7 +13,9 @@ operator runs (``render_job.read_job``, ``RenderJob.build_fields``,
 ``--combined`` the passes are Alpha, Combined and CombinedError under the
 scene's lights with up to ``--bounces`` bounces, and a second table gives,
 per method and bounce, the rays marched and their GP samples per ray, and
-the work the path tracer skipped.
+the work the path tracer skipped. The render uses as many worker processes
+as the scene's Performance > Threads gives (all cores when it is Auto), or
+``--workers``; "march CPU s" adds up the CPU time of all of them.
 """
 
 import argparse
@@ -28,6 +31,12 @@ PASSES = ("Alpha", "Depth", "Normal")
 COMBINED_PASSES = ("Alpha", "Combined", "CombinedError")
 SKIPPED = ("shadow_rays_skipped", "environment_rays_skipped", "roulette_terminated",
            "shadow_marches_saved")
+
+
+def _cpu_seconds():
+    """CPU seconds of this process and of its finished children (the render's workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def _row(cells, widths):
@@ -55,10 +64,13 @@ def run(args):
             setattr(settings, prop, name in passes)
         settings.output_path = ""
         settings.max_bounces = args.bounces
+        if args.workers is not None:
+            scene.render.threads_mode = "FIXED"
+            scene.render.threads = args.workers
         shaded = {}
 
-        header = ("method", "setting", "read s", "SDF s", "march s", "march CPU s", "total s",
-                  "GP samples/ray", "hit rays")
+        header = ("method", "setting", "workers", "read s", "SDF s", "march s", "march CPU s",
+                  "total s", "GP samples/ray", "hit rays")
         rows = []
         for method in args.methods:
             settings.method = method.upper()
@@ -67,17 +79,17 @@ def run(args):
             read_done = time.perf_counter()
             fields = job.build_fields()
             sdf_done = time.perf_counter()
-            cpu_start = time.process_time()
+            cpu_start = _cpu_seconds()
             result = render.render_passes(fields, job.camera, shading=job.shading,
                                           **job.options.as_kwargs())
             march_done = time.perf_counter()
-            march_cpu = time.process_time() - cpu_start
+            march_cpu = _cpu_seconds() - cpu_start
             stats = result.stats
             if job.shading is not None:
                 shaded[method] = (stats, job.shading)
             setting = (f"eta={job.options.eta:g}" if method == "adaptive"
                        else f"N={job.options.n_steps}")
-            rows.append((method, setting, f"{read_done - start:.2f}",
+            rows.append((method, setting, stats["workers"], f"{read_done - start:.2f}",
                          f"{sdf_done - read_done:.2f}", f"{march_done - sdf_done:.1f}",
                          f"{march_cpu:.1f}",
                          f"{march_done - start:.1f}",
@@ -147,6 +159,8 @@ def main(argv=None):
                         help="time the Combined pass under the scene's lights")
     parser.add_argument("--bounces", type=cli.int_at_least(0), default=4,
                         help="max bounces of the Combined pass")
+    parser.add_argument("--workers", type=cli.int_at_least(1), default=None,
+                        help="worker processes (default: the scene's Performance > Threads)")
     return run(parser.parse_args(argv))
 
 

@@ -2,6 +2,7 @@
 
 import bpy
 
+from ..gpis_addon.workers import parallel_available
 from .properties import PASS_PROPERTIES
 
 
@@ -76,6 +77,12 @@ class RENDER_PT_gpis(bpy.types.Panel):
         col.prop(settings, "samples")
         col.prop(settings, "seed")
         col.prop(settings, "sdf_resolution")
+        render = context.scene.render
+        col.prop(render, "threads_mode", text="Processes")
+        _inactive_unless(col, render.threads_mode == "FIXED").prop(render, "threads")
+        if not parallel_available():
+            col.label(text="Worker processes need Linux: this system renders in one",
+                      icon="INFO")
 
         col = layout.column(heading="Passes", align=True)
         for _, prop in PASS_PROPERTIES:

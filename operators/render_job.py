@@ -95,7 +95,7 @@ def read_job(context):
     depsgraph = context.evaluated_depsgraph_get()
     settings = scene.gpis_render
     camera = read_camera(scene, depsgraph)
-    options = read_render_options(settings)
+    options = read_render_options(settings, scene.render.threads)
     sdf_resolution = int(settings.sdf_resolution)
     if not MIN_RESOLUTION <= sdf_resolution <= MAX_SDF_RESOLUTION:
         raise SceneError(f"GPIS render settings: SDF Resolution must be between "

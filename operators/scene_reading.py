@@ -68,10 +68,11 @@ class RenderOptions:
     n_steps: int
     n_max: object            # int or None
     seed: int
+    workers: int = 1         # worker processes: the scene's Performance > Threads
 
     def as_kwargs(self):
         return dict(samples=self.samples, passes=self.passes, method=self.method, eta=self.eta,
-                    n_steps=self.n_steps, n_max=self.n_max, seed=self.seed)
+                    n_steps=self.n_steps, n_max=self.n_max, seed=self.seed, workers=self.workers)
 
 
 def _positive(owner, label, value):
@@ -201,8 +202,9 @@ def read_gpis_objects(scene, view_layer, depsgraph):
     return objects
 
 
-def read_render_options(settings):
-    """``render_passes`` options from ``Scene.gpis_render``."""
+def read_render_options(settings, threads=1):
+    """``render_passes`` options from ``Scene.gpis_render``; ``threads`` (the
+    scene's ``render.threads``) worker processes march side by side."""
     owner = "GPIS render settings"
     eta = float(settings.eta)   # the adaptive step bounds; the culling band of both methods
     if not (math.isfinite(eta) and 0.0 < eta < 1.0):
@@ -217,12 +219,12 @@ def read_render_options(settings):
     return RenderOptions(samples=int(settings.samples), passes=passes,
                          method=settings.method.lower(), eta=eta,
                          n_steps=int(settings.n_steps), n_max=n_max or None,
-                         seed=int(settings.seed))
+                         seed=int(settings.seed), workers=max(int(threads), 1))
 
 
 def check_memory(camera, options, sdf_resolution, n_objects):
     """Refuse renders whose buffers, images and SDF grids exceed MEMORY_LIMIT_BYTES."""
-    needed = estimated_memory(camera, options.passes, n_objects)
+    needed = estimated_memory(camera, options.passes, n_objects, options.workers)
     needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(options.passes)
     needed += n_objects * (sdf_resolution + 1) ** 3 * BYTES_PER_SDF_NODE
     if needed > MEMORY_LIMIT_BYTES:

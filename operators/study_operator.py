@@ -144,8 +144,8 @@ def read_study_job(context, props):
                          f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
     shading = read_study_shading(scene, context.view_layer, depsgraph, objects, props.passes)
-    check_memory(camera, SimpleNamespace(passes=study.study_passes(shading is not None)),
-                 sdf_resolution, len(objects))
+    needs = SimpleNamespace(passes=study.study_passes(shading is not None), workers=1)
+    check_memory(camera, needs, sdf_resolution, len(objects))
     title = (f"{os.path.basename(bpy.data.filepath) or scene.name}: "
              f"{', '.join(o.name for o in objects)}, {camera.width} x {camera.height}")
     return StudyJob(camera, objects, None, sdf_resolution, None, shading, study_options=options,

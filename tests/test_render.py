@@ -11,6 +11,7 @@ normal change over that displacement, ``dt / r``.
 """
 
 import math
+import multiprocessing
 
 import numpy as np
 import pytest
@@ -26,6 +27,7 @@ from gpis_addon.render import (
     estimated_memory,
     render_passes,
 )
+from gpis_addon.workers import parallel_available
 
 SIGMA = 1e-4
 LENGTHSCALE = 0.3
@@ -245,6 +247,61 @@ def test_batch_size_does_not_change_the_result():
     assert not np.array_equal(a.passes["Alpha"], d.passes["Alpha"])
 
 
+needs_workers = pytest.mark.skipif(not parallel_available(), reason="no worker processes here")
+
+
+@needs_workers
+def test_worker_processes_do_not_change_the_result():
+    cam = camera_at(width=120, height=80)
+    fields = [sphere_field((0.2, 0.1, 0.0), 1.0, sigma=0.05),
+              sphere_field((-0.6, 0.0, -0.5), 0.5, sigma=0.05)]
+    kw = dict(samples=3, seed=5, passes=ALL_PASSES, max_rays_per_batch=RAYS_PER_TILE)
+    serial = render_passes(fields, cam, **kw)
+    for workers in (2, 3):
+        calls = []
+        par = render_passes(fields, cam, workers=workers, progress=calls.append, **kw)
+        assert par.stats["workers"] == workers
+        for name in ALL_PASSES:
+            np.testing.assert_array_equal(serial.passes[name], par.passes[name], err_msg=name)
+        for key in ("rays", "hits", "gp_samples", "culled", "inconsistent_normals", "truncated",
+                    "pruned", "march_calls"):
+            assert serial.stats[key] == par.stats[key], key
+        n = cam.width * cam.height
+        np.testing.assert_allclose(calls, np.cumsum([RAYS_PER_TILE, n - RAYS_PER_TILE] * 3)
+                                   / (3 * n), rtol=1e-15)
+
+
+@needs_workers
+def test_cancel_with_worker_processes_keeps_finished_samples():
+    cam = camera_at(width=120, height=80)
+    fields = [sphere_field((0.2, 0.1, 0.0), 1.0, sigma=0.05)]
+    calls = []
+
+    def cancel_after_three(fraction):
+        calls.append(fraction)
+        return len(calls) < 3
+
+    part = render_passes(fields, cam, samples=4, seed=9, passes=ALL_PASSES, workers=2,
+                         progress=cancel_after_three, max_rays_per_batch=RAYS_PER_TILE)
+    assert len(calls) == 3 and part.cancelled and part.samples_done == 1
+    one = render_passes(fields, cam, samples=1, seed=9, passes=ALL_PASSES)
+    for name in ALL_PASSES:
+        np.testing.assert_array_equal(part.passes[name], one.passes[name], err_msg=name)
+    assert not multiprocessing.active_children()
+
+
+@needs_workers
+def test_an_error_in_a_worker_process_reaches_the_caller(monkeypatch):
+    def broken(*args, **kwargs):
+        raise FloatingPointError("broken march")
+
+    monkeypatch.setattr(render_module, "march", broken)
+    cam = camera_at(width=120, height=80)
+    with pytest.raises(FloatingPointError, match="broken march"):
+        render_passes([sphere_field((0, 0, 0), 1.0)], cam, samples=2, workers=2)
+    assert not multiprocessing.active_children()
+
+
 def test_progress_is_reported_and_cancel_keeps_finished_samples():
     cam = camera_at(width=120, height=80)
     n = cam.width * cam.height
@@ -328,6 +385,8 @@ def test_march_options_are_passed_on():
     (dict(max_rays_per_batch=RAYS_PER_TILE - 1), "max_rays_per_batch"),
     (dict(progress="yes"), "progress"),
     (dict(memory_limit=0), "memory_limit"),
+    (dict(workers=0), "workers"),
+    (dict(workers=1.5), "workers"),
 ])
 def test_invalid_arguments_are_refused(kwargs, name):
     cam = camera_at(width=8, height=6)

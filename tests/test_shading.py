@@ -24,6 +24,7 @@ from gpis_addon.lights import AreaLight, PointLight, SpotLight, SunLight
 from gpis_addon.materials import Material
 from gpis_addon.means import PlaneSDF, SphereSDF
 from gpis_addon.render import RAYS_PER_TILE, SHADING_TILES, render_passes
+from gpis_addon.workers import parallel_available
 
 SIGMA = 1e-5
 LENGTHSCALE = 0.3
@@ -142,7 +143,7 @@ def test_white_furnace_does_not_gain_energy(model):
     np.testing.assert_allclose(c[covered, 0], c[covered, 1], rtol=1e-6)
 
 
-def test_same_seed_same_image_any_batch_size_and_no_nan():
+def test_same_seed_same_image_any_batch_size_or_workers_and_no_nan():
     field = sphere(sigma=0.08, lengthscale=0.1, kernel=Matern32)
     lights = [SunLight(unit([1, 0.2, 0.05]), 3.0, angle=0.1),
               PointLight([0.0, 2.0, 1.5], 200.0, radius=0.2),
@@ -154,11 +155,17 @@ def test_same_seed_same_image_any_batch_size_and_no_nan():
     a = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=RAYS_PER_TILE)
     b = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=65536)
     c = render(field, shading, camera, samples=2, seed=6)
+    others = [b]
+    if parallel_available():
+        others.append(render(field, shading, camera, samples=2, seed=5, workers=2))
+        assert others[-1].stats["workers"] == 2
+    for other in others:
+        for name in ("Combined", "CombinedError"):
+            np.testing.assert_array_equal(a.passes[name], other.passes[name])
+        assert {k: a.stats[k] for k in COUNT_KEYS} == {k: other.stats[k] for k in COUNT_KEYS}
     for name in ("Combined", "CombinedError"):
-        np.testing.assert_array_equal(a.passes[name], b.passes[name])
         assert np.all(np.isfinite(a.passes[name]))
     assert not np.array_equal(a.passes["Combined"], c.passes["Combined"])
-    assert {k: a.stats[k] for k in COUNT_KEYS} == {k: b.stats[k] for k in COUNT_KEYS}
     # Grazing rays at the silhouette (the fix of inconsistent normals is covered
     # by tests/test_normals.py; this scene rarely produces one).
     assert a.stats["mirror_vertices"] > 0

@@ -100,7 +100,11 @@ def test_extension_reads_the_reference_values(extension, two_objects):
                                np.array(bpy.context.scene.camera.matrix_world), atol=1e-6)
     assert job.options.as_kwargs() == dict(samples=SAMPLES, passes=PASSES, method="adaptive",
                                            eta=pytest.approx(1e-3), n_steps=32, n_max=None,
-                                           seed=SEED)
+                                           seed=SEED, workers=bpy.context.scene.render.threads)
+    bpy.context.scene.render.threads_mode = "FIXED"
+    bpy.context.scene.render.threads = 3
+    reread = importlib.import_module(extension + ".operators.render_job").read_job(bpy.context)
+    assert reread.options.workers == 3
     assert job.output_path == str(output)
     assert job.sdf_resolution == SDF_RESOLUTION
 
