@@ -119,6 +119,7 @@ from scipy.spatial import cKDTree
 
 from . import validation
 from .means import Mean
+from .workers import effective_workers, ordered_map
 
 SIGN_RULES = ("auto", "pseudonormal", "winding")
 
@@ -429,6 +430,8 @@ class MeshSDF(Mean):
         the band the marcher samples (``Q_eta sigma`` plus its step margin),
         the truncated mean still certifies every long-range step there, so
         where ``f`` can cross zero is unchanged.
+    workers : processes that compute the distances of the band nodes side by
+        side (``gpis_addon.workers``); the grid does not depend on it.
 
     Outside the grid box ``G`` (``x_G`` the closest point of ``G``):
     ``mu(x) = max(I(x_G), b + |x - x_G|)`` with ``b`` the smallest node value
@@ -451,9 +454,11 @@ class MeshSDF(Mean):
     build_seconds : wall time of the construction.
     """
 
-    def __init__(self, vertices, triangles, resolution=DEFAULT_RESOLUTION, sign="auto", band=None):
+    def __init__(self, vertices, triangles, resolution=DEFAULT_RESOLUTION, sign="auto", band=None,
+                 workers=1):
         started = time.perf_counter()
         resolution = validation.positive_int("resolution", resolution, minimum=MIN_RESOLUTION)
+        workers = effective_workers(workers)
         if sign not in SIGN_RULES:
             raise ValueError(f"sign must be one of {SIGN_RULES}, got {sign!r}")
         band = None if band is None else validation.positive_scalar("band", band)
@@ -470,7 +475,7 @@ class MeshSDF(Mean):
         self._prepare_boundary()
         self._layout_grid(resolution, band)
         self._tree = None
-        self._grid = self._sample_grid()
+        self._grid = self._sample_grid(workers)
         self._flat = self._grid.reshape(-1)
         self.grid_lipschitz = self._grid_lipschitz()
         self.lipschitz = max(self.grid_lipschitz, 1.0)
@@ -892,7 +897,7 @@ class MeshSDF(Mean):
         theta = np.maximum(edge_angle.max(1), vertex_angle.max(1))
         return np.minimum(theta * (1 + 1e-9) + 1e-9, half_pi)
 
-    def _band_distances(self):
+    def _band_distances(self, workers):
         """Exact squared distance and nearest triangle at every node within B.
 
         Triangle ``t`` visits the nodes of the prism ``{|n_t . (x - a)| <= B,
@@ -931,35 +936,54 @@ class MeshSDF(Mean):
         columns = span[:, 0] * span[:, 1] * (span[:, 2] > 0)
         offset = (out * p).sum(2) + delta[:, None]
         plane = (n * p[:, 0]).sum(1)
-        best = np.full(int(shape.prod()), np.inf)
-        nearest = np.full(best.size, -1, dtype=np.int32)
         ends = np.cumsum(columns)
-        first = 0
-        while first < len(columns):
-            done = ends[first - 1] if first else 0
-            last = max(int(np.searchsorted(ends, done + _SCATTER_BUDGET // 8, side="right")), first + 1)
-            tri, local = _expand_ranges(np.zeros(last - first, dtype=np.int64), columns[first:last])
-            tri += first
-            i = lo[tri, 0] + local // span[tri, 1]
-            j = lo[tri, 1] + local % span[tri, 1]
-            x, y = self._axes[0][i], self._axes[1][j]
-            z_lo, z_hi, empty = self._prism_column(tri, x, y, box_lo[tri, 2], box_hi[tri, 2],
-                                                   n, plane, out, offset, B + slack)
-            k0 = np.maximum(np.ceil((z_lo - self.origin[2]) / h), lo[tri, 2]).astype(np.int64)
-            k1 = np.minimum(np.floor((z_hi - self.origin[2]) / h), hi[tri, 2]).astype(np.int64)
-            height = np.where(empty, 0, np.maximum(k1 - k0 + 1, 0))
-            col, k = _expand_ranges(k0, height)
-            tri, i, j = tri[col], i[col], j[col]
-            x = np.column_stack([self._axes[0][i], self._axes[1][j], self._axes[2][k]])
-            c = centre[tri]
-            keep = ((x[:, 0] - c[:, 0]) ** 2 + (x[:, 1] - c[:, 1]) ** 2 + (x[:, 2] - c[:, 2]) ** 2) <= reach[tri]
-            tri, x = tri[keep], x[keep]
-            node = ((i[keep] * shape[1]) + j[keep]) * shape[2] + k[keep]
-            d2 = self._pair_sqdist(x, tri)
-            np.minimum.at(best, node, d2)
-            won = d2 <= best[node]
-            nearest[node[won]] = tri[won]
-            first = last
+
+        def scatter(part):
+            """Node minima over the triangles ``part = (first, stop)``."""
+            first, stop = part
+            best = np.full(int(shape.prod()), np.inf)
+            nearest = np.full(best.size, -1, dtype=np.int32)
+            while first < stop:
+                done = ends[first - 1] if first else 0
+                last = max(int(np.searchsorted(ends, done + _SCATTER_BUDGET // 8, side="right")),
+                           first + 1)
+                last = min(last, stop)
+                tri, local = _expand_ranges(np.zeros(last - first, dtype=np.int64), columns[first:last])
+                tri += first
+                i = lo[tri, 0] + local // span[tri, 1]
+                j = lo[tri, 1] + local % span[tri, 1]
+                x, y = self._axes[0][i], self._axes[1][j]
+                z_lo, z_hi, empty = self._prism_column(tri, x, y, box_lo[tri, 2], box_hi[tri, 2],
+                                                       n, plane, out, offset, B + slack)
+                k0 = np.maximum(np.ceil((z_lo - self.origin[2]) / h), lo[tri, 2]).astype(np.int64)
+                k1 = np.minimum(np.floor((z_hi - self.origin[2]) / h), hi[tri, 2]).astype(np.int64)
+                height = np.where(empty, 0, np.maximum(k1 - k0 + 1, 0))
+                col, k = _expand_ranges(k0, height)
+                tri, i, j = tri[col], i[col], j[col]
+                x = np.column_stack([self._axes[0][i], self._axes[1][j], self._axes[2][k]])
+                c = centre[tri]
+                keep = ((x[:, 0] - c[:, 0]) ** 2 + (x[:, 1] - c[:, 1]) ** 2 + (x[:, 2] - c[:, 2]) ** 2) <= reach[tri]
+                tri, x = tri[keep], x[keep]
+                node = ((i[keep] * shape[1]) + j[keep]) * shape[2] + k[keep]
+                d2 = self._pair_sqdist(x, tri)
+                np.minimum.at(best, node, d2)
+                won = d2 <= best[node]
+                nearest[node[won]] = tri[won]
+                first = last
+            return best, nearest
+
+        # Triangles in contiguous parts of equal work, one per worker; a node's
+        # nearest triangle is the last one reaching its minimum, in any split.
+        parts = np.searchsorted(ends, ends[-1] * np.arange(1, workers) / workers, side="right")
+        bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
+        best = nearest = None
+        for part_best, part_nearest in ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers):
+            if best is None:
+                best, nearest = part_best, part_nearest
+                continue
+            later = part_best <= best
+            best = np.where(later, part_best, best)
+            nearest = np.where(later, part_nearest, nearest)
         return best, nearest
 
     @staticmethod
@@ -985,9 +1009,9 @@ class MeshSDF(Mean):
             empty |= (oz == 0) & (c < 0)
         return z_lo, z_hi, empty
 
-    def _sample_grid(self):
+    def _sample_grid(self, workers):
         B = self.band
-        best, nearest = self._band_distances()
+        best, nearest = self._band_distances(workers)
         band = best <= B * B
         flat = np.flatnonzero(band)
         values = np.empty(self.shape)

@@ -65,6 +65,11 @@ class RenderJob(StatusText):
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
+    @property
+    def workers(self):
+        """Worker processes of the SDF grids and the render (1 for a study)."""
+        return self.options.workers if self.options is not None else 1
+
     def build_fields(self):
         """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
         fields = []
@@ -72,7 +77,7 @@ class RenderJob(StatusText):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj))
+                              band=sdf_band(obj), workers=self.workers)
             except ValueError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))

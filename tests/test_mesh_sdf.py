@@ -12,6 +12,7 @@ import pytest
 
 from gpis_addon.means import BoxSDF
 from gpis_addon.mesh_sdf import MeshSDF, notched_cube, open_hemisphere, torus, uv_sphere
+from gpis_addon.workers import parallel_available
 
 FLOAT_TOL = 1e-12
 
@@ -303,6 +304,20 @@ def test_winding_and_pseudonormal_grids_agree_on_a_closed_mesh():
     assert np.array_equal(a._grid, b._grid)
 
 
+@pytest.mark.skipif(not parallel_available(), reason="no worker processes here")
+def test_worker_processes_give_the_same_grid(notch, hemisphere):
+    """Split over workers, the band's node minima and nearest triangles (ties
+    included: the notch's nodes are often equidistant to several faces) are
+    those of one process."""
+    for sdf in (notch, hemisphere):
+        best, nearest = sdf._band_distances(1)
+        for workers in (2, 3):
+            part_best, part_nearest = sdf._band_distances(workers)
+            assert np.array_equal(best, part_best) and np.array_equal(nearest, part_nearest)
+    v, t = notched_cube(2.0, subdivisions=2)
+    assert np.array_equal(MeshSDF(v, t, resolution=48, workers=2)._grid, notch._grid)
+
+
 # --------------------------------------------------------------------------
 # The grid mean
 
@@ -504,6 +519,7 @@ def test_degenerate_triangles_are_dropped_and_duplicate_vertices_merged():
     ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], {"band": np.nan}, "^band"),
     ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], {"sign": "parity"}, "^sign"),
     ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], {"sign": "pseudonormal"}, "^sign"),
+    ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], {"workers": 0}, "^workers"),
 ])
 def test_bad_arguments_raise_value_error_naming_them(vertices, triangles, kwargs, match):
     with pytest.raises(ValueError, match=match):
