@@ -129,6 +129,7 @@ def test_panels_draw_every_setting(empty_file, extension, kernel, method):
     drawn = _drawn(panels.RENDER_PT_gpis, context)
     assert {name for data, name in drawn if data == scene.gpis_render} == \
         _property_names(scene.gpis_render)
+    assert {name for data, name in drawn if data == scene.render} == {"threads_mode", "threads"}
     assert (None, "gpis.render_passes") in drawn
 
 
