@@ -16,6 +16,8 @@ import collections
 import multiprocessing
 import signal
 import sys
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 from . import validation
 
@@ -31,9 +33,12 @@ def parallel_available():
 
 
 def effective_workers(workers):
-    """The worker processes ``ordered_map`` will use for ``workers`` (1 without them)."""
+    """The worker processes ``ordered_map`` will use for ``workers``: 1 without
+    them, or inside a worker process of a pool (which may not have children)."""
     workers = validation.positive_int("workers", workers)
-    return workers if parallel_available() else 1
+    if not parallel_available() or multiprocessing.current_process().daemon:
+        return 1
+    return workers
 
 
 def _start_worker(task):
@@ -51,9 +56,11 @@ def ordered_map(task, pieces, workers):
     """Yield ``task(piece)`` for each of ``pieces`` (an iterable, read lazily), in order.
 
     With ``effective_workers(workers) > 1`` the calls run in that many forked
-    processes, with at most ``8 * workers`` pieces handed out ahead; closing
-    the generator early (a cancelled render) or an exception in a task stops
-    the workers at once. Pieces and results cross a pipe and must be
+    processes, with at most ``8 * workers`` pieces handed out ahead. Closing
+    the generator early (a cancelled render) or an exception in a task drops
+    the pieces not started and waits for the ones running (one per worker).
+    A worker that dies (killed, out of memory) raises RuntimeError instead of
+    leaving the caller waiting. Pieces and results cross a pipe and must be
     picklable; the task is inherited by ``fork``.
     """
     workers = effective_workers(workers)
@@ -63,19 +70,22 @@ def ordered_map(task, pieces, workers):
         return
     pending = collections.deque()
     pieces = iter(pieces)
-    pool = multiprocessing.get_context("fork").Pool(workers, initializer=_start_worker,
-                                                    initargs=(task,))
+    executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_start_worker, initargs=(task,))
     try:
         for piece in pieces:
-            pending.append(pool.apply_async(_run, (piece,)))
+            pending.append(executor.submit(_run, piece))
             if len(pending) >= _AHEAD_PER_WORKER * workers:
                 break
         while pending:
-            result = pending.popleft().get()
+            try:
+                result = pending.popleft().result()
+            except BrokenProcessPool:
+                raise RuntimeError(f"a worker process of the {workers} ended abruptly (killed, "
+                                   "or out of memory?); try fewer processes") from None
             for piece in pieces:
-                pending.append(pool.apply_async(_run, (piece,)))
+                pending.append(executor.submit(_run, piece))
                 break
             yield result
     finally:
-        pool.terminate()
-        pool.join()
+        executor.shutdown(wait=True, cancel_futures=True)

@@ -2,6 +2,7 @@
 
 import multiprocessing
 import os
+import signal
 import time
 
 import pytest
@@ -57,6 +58,33 @@ def test_an_error_in_a_task_stops_the_workers():
     with pytest.raises(ValueError, match="piece 5 is bad"):
         next(results)
     assert not multiprocessing.active_children()
+
+
+@needs_workers
+def test_a_worker_that_dies_raises_instead_of_hanging():
+    def killed_at_three(piece):
+        if piece == 3:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return piece
+
+    with pytest.raises(RuntimeError, match="ended abruptly"):
+        list(ordered_map(killed_at_three, range(10), 2))
+    assert not multiprocessing.active_children()
+
+
+def _workers_inside_a_daemon(queue):
+    queue.put(effective_workers(4))
+
+
+@needs_workers
+def test_a_daemon_process_works_alone():
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_workers_inside_a_daemon, args=(queue,), daemon=True)
+    child.start()
+    assert queue.get(timeout=60) == 1
+    child.join()
+    assert effective_workers(4) == 4
 
 
 def test_one_worker_runs_in_the_calling_process():
