@@ -4,7 +4,7 @@ Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.bench [--blend examples/example.blend] [--size 512]
         [--samples 16] [--methods adaptive,uniform] [--combined [--bounces 4]]
-        [--workers N]
+        [--processes N]
 
 The scene is rendered at ``size x size`` pixels (100 %) with the Alpha,
 Depth and Normal passes, once per method, through the same code the render
@@ -15,7 +15,7 @@ scene's lights with up to ``--bounces`` bounces, and a second table gives,
 per method and bounce, the rays marched and their GP samples per ray, and
 the work the path tracer skipped. The render uses as many worker processes
 as the scene's Performance > Threads gives (all cores when it is Auto), or
-``--workers``; "march CPU s" adds up the CPU time of all of them.
+``--processes``; "march CPU s" adds up the CPU time of all of them.
 """
 
 import argparse
@@ -64,9 +64,9 @@ def run(args):
             setattr(settings, prop, name in passes)
         settings.output_path = ""
         settings.max_bounces = args.bounces
-        if args.workers is not None:
+        if args.processes is not None:
             scene.render.threads_mode = "FIXED"
-            scene.render.threads = args.workers
+            scene.render.threads = args.processes
         shaded = {}
 
         header = ("method", "setting", "workers", "read s", "SDF s", "march s", "march CPU s",
@@ -159,7 +159,7 @@ def main(argv=None):
                         help="time the Combined pass under the scene's lights")
     parser.add_argument("--bounces", type=cli.int_at_least(0), default=4,
                         help="max bounces of the Combined pass")
-    parser.add_argument("--workers", type=cli.int_at_least(1), default=None,
+    parser.add_argument("--processes", type=cli.int_at_least(1), default=None,
                         help="worker processes (default: the scene's Performance > Threads)")
     return run(parser.parse_args(argv))
 

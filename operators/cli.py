@@ -75,6 +75,8 @@ def add_render_overrides(parser):
     parser.add_argument("--percentage", type=int_at_least(1), help="resolution percentage")
     parser.add_argument("--sdf-resolution", type=int_at_least(24),
                         help="mesh signed distance grid resolution")
+    parser.add_argument("--processes", type=int_at_least(1),
+                        help="worker processes (default: the scene's Performance > Threads)")
 
 
 def apply_render_overrides(scene, args):
@@ -94,6 +96,9 @@ def apply_render_overrides(scene, args):
         scene.render.resolution_x, scene.render.resolution_y = args.resolution
     if args.percentage is not None:
         scene.render.resolution_percentage = args.percentage
+    if args.processes is not None:
+        scene.render.threads_mode = "FIXED"
+        scene.render.threads = args.processes
 
 
 @contextlib.contextmanager

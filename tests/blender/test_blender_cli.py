@@ -6,11 +6,14 @@ import subprocess
 import sys
 
 import bpy
+import numpy as np
 import OpenEXR
 import pytest
 
 import blender_scenes
 from conftest import REPO_ROOT
+from gpis_addon.exr import read_multilayer_exr
+from gpis_addon.workers import parallel_available
 
 
 @pytest.fixture
@@ -44,6 +47,21 @@ def test_cli_renders_a_blend_file_and_prints_one_line(tiny_blend, tmp_path):
     assert not (tmp_path / "ignored.exr").exists()
 
 
+@pytest.mark.skipif(not parallel_available(), reason="no worker processes here")
+def test_cli_renders_the_same_file_in_one_or_three_processes(tiny_blend, tmp_path):
+    images = []
+    for processes in (1, 3):
+        out = tmp_path / f"frame{processes}.exr"
+        done = run_module("operators.cli", "render", tiny_blend, "--out", out, "--samples", 4,
+                          "--passes", "Alpha,Depth,Normal,Samples", "--processes", processes)
+        assert done.returncode == 0, done.stderr
+        images.append(read_multilayer_exr(out))
+    assert images[0].keys() == images[1].keys() == {"Alpha", "Depth", "Normal", "Samples"}
+    for name, image in images[0].items():
+        np.testing.assert_array_equal(image, images[1][name], err_msg=name)
+    assert 0 < images[0]["Alpha"].mean() < 1
+
+
 def test_cli_reports_errors_with_exit_status_1(tiny_blend, tmp_path):
     blocker = tmp_path / "not_a_folder"
     blocker.write_text("")
@@ -55,9 +73,11 @@ def test_cli_reports_errors_with_exit_status_1(tiny_blend, tmp_path):
 
 
 def test_bench_prints_one_row_per_method(tiny_blend):
-    done = run_module("operators.bench", "--blend", tiny_blend, "--size", 8, "--samples", 1)
+    done = run_module("operators.bench", "--blend", tiny_blend, "--size", 8, "--samples", 1,
+                      "--processes", 1)
     assert done.returncode == 0, done.stderr
     lines = done.stdout.strip().splitlines()
     assert lines[0].endswith("8 x 8, 1 samples per pixel, passes Alpha, Depth, Normal, "
                              "SDF resolution 32")
-    assert [line.split("|")[1].strip() for line in lines[3:]] == ["adaptive", "uniform"]
+    rows = [[cell.strip() for cell in line.split("|")[1:-1]] for line in lines[3:]]
+    assert [(row[0], row[2]) for row in rows] == [("adaptive", "1"), ("uniform", "1")]
