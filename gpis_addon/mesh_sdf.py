@@ -107,9 +107,11 @@ per grid column and the curtain term at O(nodes x boundary edges).
 Band nodes hold exactly ``clamp(exact_value(node), -B, B)``.
 """
 
+import functools
 import time
 from fractions import Fraction
 from itertools import chain
+from types import SimpleNamespace
 
 import numpy as np
 from scipy import ndimage
@@ -937,41 +939,11 @@ class MeshSDF(Mean):
         offset = (out * p).sum(2) + delta[:, None]
         plane = (n * p[:, 0]).sum(1)
         ends = np.cumsum(columns)
-
-        def scatter(part):
-            """Node minima over the triangles ``part = (first, stop)``."""
-            first, stop = part
-            best = np.full(int(shape.prod()), np.inf)
-            nearest = np.full(best.size, -1, dtype=np.int32)
-            while first < stop:
-                done = ends[first - 1] if first else 0
-                last = max(int(np.searchsorted(ends, done + _SCATTER_BUDGET // 8, side="right")),
-                           first + 1)
-                last = min(last, stop)
-                tri, local = _expand_ranges(np.zeros(last - first, dtype=np.int64), columns[first:last])
-                tri += first
-                i = lo[tri, 0] + local // span[tri, 1]
-                j = lo[tri, 1] + local % span[tri, 1]
-                x, y = self._axes[0][i], self._axes[1][j]
-                z_lo, z_hi, empty = self._prism_column(tri, x, y, box_lo[tri, 2], box_hi[tri, 2],
-                                                       n, plane, out, offset, B + slack)
-                k0 = np.maximum(np.ceil((z_lo - self.origin[2]) / h), lo[tri, 2]).astype(np.int64)
-                k1 = np.minimum(np.floor((z_hi - self.origin[2]) / h), hi[tri, 2]).astype(np.int64)
-                height = np.where(empty, 0, np.maximum(k1 - k0 + 1, 0))
-                col, k = _expand_ranges(k0, height)
-                tri, i, j = tri[col], i[col], j[col]
-                x = np.column_stack([self._axes[0][i], self._axes[1][j], self._axes[2][k]])
-                c = centre[tri]
-                keep = ((x[:, 0] - c[:, 0]) ** 2 + (x[:, 1] - c[:, 1]) ** 2 + (x[:, 2] - c[:, 2]) ** 2) <= reach[tri]
-                tri, x = tri[keep], x[keep]
-                node = ((i[keep] * shape[1]) + j[keep]) * shape[2] + k[keep]
-                d2 = self._pair_sqdist(x, tri)
-                np.minimum.at(best, node, d2)
-                won = d2 <= best[node]
-                nearest[node[won]] = tri[won]
-                first = last
-            return best, nearest
-
+        setup = SimpleNamespace(shape=shape, h=h, lo=lo, hi=hi, span=span, columns=columns,
+                                ends=ends, box_lo=box_lo, box_hi=box_hi, n=n, plane=plane,
+                                out=out, offset=offset, band=B + slack, centre=centre,
+                                reach=reach)
+        scatter = functools.partial(self._scatter_part, setup)
         # Triangles in contiguous parts of equal work, one per worker; a node's
         # nearest triangle is the last one reaching its minimum, in any split.
         parts = np.searchsorted(ends, ends[-1] * np.arange(1, workers) / workers, side="right")
@@ -984,6 +956,45 @@ class MeshSDF(Mean):
             later = part_best <= best
             best = np.where(later, part_best, best)
             nearest = np.where(later, part_nearest, nearest)
+        return best, nearest
+
+    def _scatter_part(self, setup, part):
+        """Node minima (squared distance, nearest triangle) over the triangles
+        ``part = (first, stop)`` (``setup``: the prisms of ``_band_distances``)."""
+        first, stop = part
+        shape, h, lo, hi, span = setup.shape, setup.h, setup.lo, setup.hi, setup.span
+        columns, ends, box_lo, box_hi = setup.columns, setup.ends, setup.box_lo, setup.box_hi
+        n, plane, out, offset = setup.n, setup.plane, setup.out, setup.offset
+        centre, reach = setup.centre, setup.reach
+        best = np.full(int(shape.prod()), np.inf)
+        nearest = np.full(best.size, -1, dtype=np.int32)
+        while first < stop:
+            done = ends[first - 1] if first else 0
+            last = max(int(np.searchsorted(ends, done + _SCATTER_BUDGET // 8, side="right")),
+                       first + 1)
+            last = min(last, stop)
+            tri, local = _expand_ranges(np.zeros(last - first, dtype=np.int64), columns[first:last])
+            tri += first
+            i = lo[tri, 0] + local // span[tri, 1]
+            j = lo[tri, 1] + local % span[tri, 1]
+            x, y = self._axes[0][i], self._axes[1][j]
+            z_lo, z_hi, empty = self._prism_column(tri, x, y, box_lo[tri, 2], box_hi[tri, 2],
+                                                   n, plane, out, offset, setup.band)
+            k0 = np.maximum(np.ceil((z_lo - self.origin[2]) / h), lo[tri, 2]).astype(np.int64)
+            k1 = np.minimum(np.floor((z_hi - self.origin[2]) / h), hi[tri, 2]).astype(np.int64)
+            height = np.where(empty, 0, np.maximum(k1 - k0 + 1, 0))
+            col, k = _expand_ranges(k0, height)
+            tri, i, j = tri[col], i[col], j[col]
+            x = np.column_stack([self._axes[0][i], self._axes[1][j], self._axes[2][k]])
+            c = centre[tri]
+            keep = ((x[:, 0] - c[:, 0]) ** 2 + (x[:, 1] - c[:, 1]) ** 2 + (x[:, 2] - c[:, 2]) ** 2) <= reach[tri]
+            tri, x = tri[keep], x[keep]
+            node = ((i[keep] * shape[1]) + j[keep]) * shape[2] + k[keep]
+            d2 = self._pair_sqdist(x, tri)
+            np.minimum.at(best, node, d2)
+            won = d2 <= best[node]
+            nearest[node[won]] = tri[won]
+            first = last
         return best, nearest
 
     @staticmethod

@@ -1,11 +1,16 @@
 """Run independent pieces of a render in worker processes, results in order.
 
 The marcher is numpy code driven by a Python loop, so threads share one
-core (the interpreter lock); processes use them all. Workers are made by
-``fork``: they inherit the task (fields, camera, shading) without copying
-or pickling it, and only the small inputs and outputs of each piece cross
-the pipe. Where ``fork`` is not offered (Windows) or not safe (macOS, whose
-system frameworks do not survive it) the pieces run in the calling process.
+core (the interpreter lock); processes use them all. On Linux, workers are
+made by ``fork``: they inherit the task (fields, camera, shading) without
+pickling it. Elsewhere (macOS, whose system frameworks do not survive
+``fork``, and Windows, which has no ``fork``) they are fresh interpreters
+(``spawn``) that receive the task pickled once. Inside Blender this core is
+a subpackage of the extension (``bl_ext.<repository>.<id>.gpis_addon``),
+whose top package only Blender can import; a spawned worker therefore
+registers empty stand-ins for the packages above ``gpis_addon`` (with the
+parent's search paths) before it reads the task, so the core's modules keep
+their names and nothing of Blender is imported.
 
 Results come back in the order of the inputs whatever the number of
 workers, so a caller that adds them up gets the same floating-point sums
@@ -13,9 +18,14 @@ as a serial run.
 """
 
 import collections
+import contextlib
 import multiprocessing
+import os
+import pickle
 import signal
 import sys
+import tempfile
+import types
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -23,22 +33,34 @@ from . import validation
 
 # Pieces handed out ahead of the one being waited for, per worker.
 _AHEAD_PER_WORKER = 8
+START_METHODS = ("fork", "spawn")
 
 _task = None
 
+# Run by a spawned worker before anything of the core is unpickled.
+_SPAWN_BOOTSTRAP = """
+import importlib, pickle, sys, types
+for name, path in stubs:
+    if name not in sys.modules:
+        package = types.ModuleType(name)
+        package.__path__ = list(path)
+        sys.modules[name] = package
+with open(task_path, "rb") as task_file:
+    task = pickle.load(task_file)
+importlib.import_module(module)._start_worker(task)
+"""
 
-def parallel_available():
-    """True when worker processes can be made: ``fork`` exists and is safe."""
-    return sys.platform != "darwin" and "fork" in multiprocessing.get_all_start_methods()
+
+def default_start_method():
+    """``fork`` on Linux, ``spawn`` elsewhere."""
+    return "fork" if sys.platform.startswith("linux") else "spawn"
 
 
 def effective_workers(workers):
-    """The worker processes ``ordered_map`` will use for ``workers``: 1 without
-    them, or inside a worker process of a pool (which may not have children)."""
+    """The worker processes ``ordered_map`` will use for ``workers``: 1 inside
+    a worker process of a pool (which may not have children)."""
     workers = validation.positive_int("workers", workers)
-    if not parallel_available() or multiprocessing.current_process().daemon:
-        return 1
-    return workers
+    return 1 if multiprocessing.current_process().daemon else workers
 
 
 def _start_worker(task):
@@ -52,40 +74,90 @@ def _run(piece):
     return _task(piece)
 
 
-def ordered_map(task, pieces, workers):
+def _spawn_bootstrap(task_path):
+    """``exec`` arguments that make a spawned worker load its task from ``task_path``.
+
+    The task travels in a file rather than with the process: the start of a
+    process blocks until its pipe is read, for ever if the new interpreter
+    dies first, and a task holds whole SDF grids.
+    """
+    package = __name__.rpartition(".")[0]
+    above = package.split(".")[:-1]
+    names = [".".join(above[:k]) for k in range(1, len(above) + 1)]
+    stubs = [(name, list(getattr(sys.modules[name], "__path__", []))) for name in names]
+    return _SPAWN_BOOTSTRAP, {"stubs": stubs, "module": __name__, "task_path": task_path}
+
+
+@contextlib.contextmanager
+def _task_file(task):
+    """The path of a temporary file holding ``task`` pickled, removed on exit."""
+    with tempfile.TemporaryDirectory(prefix="gpis-task-") as folder:
+        path = os.path.join(folder, "task.pickle")
+        with open(path, "wb") as task_file:
+            pickle.dump(task, task_file, protocol=pickle.HIGHEST_PROTOCOL)
+        yield path
+
+
+@contextlib.contextmanager
+def _main_without_file():
+    """A main module without a file while workers are spawned, so that they do
+    not run the caller's script again (a ``--python`` script in Blender
+    imports ``bpy``, which they cannot)."""
+    main = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        sys.modules["__main__"] = main
+
+
+def ordered_map(task, pieces, workers, start_method=None):
     """Yield ``task(piece)`` for each of ``pieces`` (an iterable, read lazily), in order.
 
-    With ``effective_workers(workers) > 1`` the calls run in that many forked
-    processes, with at most ``8 * workers`` pieces handed out ahead. Closing
-    the generator early (a cancelled render) or an exception in a task drops
-    the pieces not started and waits for the ones running (one per worker).
-    A worker that dies (killed, out of memory) raises RuntimeError instead of
-    leaving the caller waiting. Pieces and results cross a pipe and must be
-    picklable; the task is inherited by ``fork``.
+    With ``effective_workers(workers) > 1`` the calls run in that many
+    worker processes (``start_method`` ``"fork"`` or ``"spawn"``, default
+    ``default_start_method()``), with at most ``8 * workers`` pieces handed
+    out ahead. Closing the generator early (a cancelled render) or an
+    exception in a task drops the pieces not started and waits for the ones
+    running (one per worker). A worker that dies (killed, out of memory) or
+    cannot start raises RuntimeError instead of leaving the caller waiting.
+    Pieces and results cross a pipe and must be picklable; so must the task
+    with ``spawn`` (and not be defined in the caller's main script).
     """
     workers = effective_workers(workers)
+    if start_method is None:
+        start_method = default_start_method()
+    if start_method not in START_METHODS:
+        raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
     if workers == 1:
         for piece in pieces:
             yield task(piece)
         return
     pending = collections.deque()
     pieces = iter(pieces)
-    executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
-                                   initializer=_start_worker, initargs=(task,))
-    try:
-        for piece in pieces:
-            pending.append(executor.submit(_run, piece))
-            if len(pending) >= _AHEAD_PER_WORKER * workers:
-                break
+    with contextlib.ExitStack() as stack:
+        if start_method == "fork":
+            initializer, initargs, starts = _start_worker, (task,), contextlib.nullcontext()
+        else:
+            initializer, initargs = exec, _spawn_bootstrap(stack.enter_context(_task_file(task)))
+            starts = _main_without_file()
+        executor = ProcessPoolExecutor(workers,
+                                       mp_context=multiprocessing.get_context(start_method),
+                                       initializer=initializer, initargs=initargs)
+        stack.callback(executor.shutdown, wait=True, cancel_futures=True)
+        with starts:  # the first submissions start every worker
+            for piece in pieces:
+                pending.append(executor.submit(_run, piece))
+                if len(pending) >= _AHEAD_PER_WORKER * workers:
+                    break
         while pending:
             try:
                 result = pending.popleft().result()
             except BrokenProcessPool:
-                raise RuntimeError(f"a worker process of the {workers} ended abruptly (killed, "
-                                   "or out of memory?); try fewer processes") from None
+                raise RuntimeError(f"a worker process of the {workers} ended abruptly or could "
+                                   "not start (killed, out of memory?); try fewer processes"
+                                   ) from None
             for piece in pieces:
                 pending.append(executor.submit(_run, piece))
                 break
             yield result
-    finally:
-        executor.shutdown(wait=True, cancel_futures=True)

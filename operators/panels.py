@@ -2,7 +2,6 @@
 
 import bpy
 
-from ..gpis_addon.workers import parallel_available
 from .properties import PASS_PROPERTIES
 
 
@@ -80,9 +79,6 @@ class RENDER_PT_gpis(bpy.types.Panel):
         render = context.scene.render
         col.prop(render, "threads_mode", text="Processes")
         _inactive_unless(col, render.threads_mode == "FIXED").prop(render, "threads")
-        if not parallel_available():
-            col.label(text="Worker processes need Linux: this system renders in one",
-                      icon="INFO")
 
         col = layout.column(heading="Passes", align=True)
         for _, prop in PASS_PROPERTIES:

@@ -12,7 +12,6 @@ import pytest
 
 from gpis_addon.means import BoxSDF
 from gpis_addon.mesh_sdf import MeshSDF, notched_cube, open_hemisphere, torus, uv_sphere
-from gpis_addon.workers import parallel_available
 
 FLOAT_TOL = 1e-12
 
@@ -304,7 +303,6 @@ def test_winding_and_pseudonormal_grids_agree_on_a_closed_mesh():
     assert np.array_equal(a._grid, b._grid)
 
 
-@pytest.mark.skipif(not parallel_available(), reason="no worker processes here")
 def test_worker_processes_give_the_same_grid(notch, hemisphere):
     """Split over workers, the band's node minima and nearest triangles (ties
     included: the notch's nodes are often equidistant to several faces) are

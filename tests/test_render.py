@@ -27,7 +27,8 @@ from gpis_addon.render import (
     estimated_memory,
     render_passes,
 )
-from gpis_addon.workers import parallel_available
+import gpis_addon.workers as workers_module
+from gpis_addon.workers import START_METHODS
 
 SIGMA = 1e-4
 LENGTHSCALE = 0.3
@@ -247,11 +248,10 @@ def test_batch_size_does_not_change_the_result():
     assert not np.array_equal(a.passes["Alpha"], d.passes["Alpha"])
 
 
-needs_workers = pytest.mark.skipif(not parallel_available(), reason="no worker processes here")
-
-
-@needs_workers
-def test_worker_processes_do_not_change_the_result():
+@pytest.mark.parametrize("start_method", [m for m in START_METHODS
+                                          if m in multiprocessing.get_all_start_methods()])
+def test_worker_processes_do_not_change_the_result(monkeypatch, start_method):
+    monkeypatch.setattr(workers_module, "default_start_method", lambda: start_method)
     cam = camera_at(width=120, height=80)
     fields = [sphere_field((0.2, 0.1, 0.0), 1.0, sigma=0.05),
               sphere_field((-0.6, 0.0, -0.5), 0.5, sigma=0.05)]
@@ -271,7 +271,6 @@ def test_worker_processes_do_not_change_the_result():
                                    / (3 * n), rtol=1e-15)
 
 
-@needs_workers
 def test_cancel_with_worker_processes_keeps_finished_samples():
     cam = camera_at(width=120, height=80)
     fields = [sphere_field((0.2, 0.1, 0.0), 1.0, sigma=0.05)]
@@ -290,7 +289,6 @@ def test_cancel_with_worker_processes_keeps_finished_samples():
     assert not multiprocessing.active_children()
 
 
-@needs_workers
 def test_an_error_in_a_worker_process_reaches_the_caller(monkeypatch):
     def broken(*args, **kwargs):
         raise FloatingPointError("broken march")

@@ -24,7 +24,6 @@ from gpis_addon.lights import AreaLight, PointLight, SpotLight, SunLight
 from gpis_addon.materials import Material
 from gpis_addon.means import PlaneSDF, SphereSDF
 from gpis_addon.render import RAYS_PER_TILE, SHADING_TILES, render_passes
-from gpis_addon.workers import parallel_available
 
 SIGMA = 1e-5
 LENGTHSCALE = 0.3
@@ -155,10 +154,8 @@ def test_same_seed_same_image_any_batch_size_or_workers_and_no_nan():
     a = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=RAYS_PER_TILE)
     b = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=65536)
     c = render(field, shading, camera, samples=2, seed=6)
-    others = [b]
-    if parallel_available():
-        others.append(render(field, shading, camera, samples=2, seed=5, workers=2))
-        assert others[-1].stats["workers"] == 2
+    others = [b, render(field, shading, camera, samples=2, seed=5, workers=2)]
+    assert others[-1].stats["workers"] == 2
     for other in others:
         for name in ("Combined", "CombinedError"):
             np.testing.assert_array_equal(a.passes[name], other.passes[name])

@@ -1,16 +1,20 @@
 """Worker processes: results in input order, errors and early stops, fallback."""
 
+import functools
 import multiprocessing
 import os
-import signal
+import pathlib
+import subprocess
+import sys
 import time
 
 import pytest
 
 import gpis_addon.workers as workers
-from gpis_addon.workers import effective_workers, ordered_map, parallel_available
+from gpis_addon.workers import START_METHODS, effective_workers, ordered_map
 
-needs_workers = pytest.mark.skipif(not parallel_available(), reason="no worker processes here")
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+AVAILABLE = [m for m in START_METHODS if m in multiprocessing.get_all_start_methods()]
 
 
 def slow_when_even(piece):
@@ -19,17 +23,16 @@ def slow_when_even(piece):
     return piece, os.getpid()
 
 
-@needs_workers
-def test_results_come_in_input_order_from_several_processes():
+@pytest.mark.parametrize("start_method", AVAILABLE)
+def test_results_come_in_input_order_from_several_processes(start_method):
     pieces = range(40)
-    results = list(ordered_map(slow_when_even, pieces, 3))
+    results = list(ordered_map(slow_when_even, pieces, 3, start_method))
     assert [r[0] for r in results] == list(pieces)
     pids = {r[1] for r in results}
     assert os.getpid() not in pids and len(pids) > 1
     assert not multiprocessing.active_children()
 
 
-@needs_workers
 def test_pieces_are_read_lazily_a_window_ahead():
     read = []
 
@@ -46,39 +49,77 @@ def test_pieces_are_read_lazily_a_window_ahead():
     assert not multiprocessing.active_children()
 
 
-@needs_workers
-def test_an_error_in_a_task_stops_the_workers():
-    def fails_at_five(piece):
-        if piece == 5:
-            raise ValueError("piece 5 is bad")
-        return piece
+def fails_at_five(piece):
+    if piece == 5:
+        raise ValueError("piece 5 is bad")
+    return piece
 
-    results = ordered_map(fails_at_five, range(20), 2)
+
+def exits_at_three(piece):
+    if piece == 3:
+        os._exit(1)
+    return piece
+
+
+@pytest.mark.parametrize("start_method", AVAILABLE)
+def test_an_error_in_a_task_stops_the_workers(start_method):
+    results = ordered_map(fails_at_five, range(20), 2, start_method)
     assert [next(results) for _ in range(5)] == list(range(5))
     with pytest.raises(ValueError, match="piece 5 is bad"):
         next(results)
     assert not multiprocessing.active_children()
 
 
-@needs_workers
-def test_a_worker_that_dies_raises_instead_of_hanging():
-    def killed_at_three(piece):
-        if piece == 3:
-            os.kill(os.getpid(), signal.SIGKILL)
+@pytest.mark.parametrize("start_method", AVAILABLE)
+def test_a_worker_that_dies_raises_instead_of_hanging(start_method):
+    with pytest.raises(RuntimeError, match="ended abruptly"):
+        list(ordered_map(exits_at_three, range(10), 2, start_method))
+    assert not multiprocessing.active_children()
+
+
+class ExitsWhenLoaded:
+    """Unpickling it ends the process, as a worker that cannot start."""
+
+    def __reduce__(self):
+        return os._exit, (3,)
+
+    def __call__(self, piece):
         return piece
 
-    with pytest.raises(RuntimeError, match="ended abruptly"):
-        list(ordered_map(killed_at_three, range(10), 2))
+
+def test_a_worker_that_cannot_start_raises_instead_of_hanging():
+    # A task far larger than a pipe's buffer, which a dead worker never reads.
+    task = functools.partial(ExitsWhenLoaded(), b"x" * (8 << 20))
+    with pytest.raises(RuntimeError, match="could not start"):
+        list(ordered_map(task, range(4), 2, "spawn"))
     assert not multiprocessing.active_children()
+
+
+UNGUARDED_SCRIPT = """
+import sys
+sys.path.insert(0, {root!r})
+from gpis_addon.workers import ordered_map
+print(sum(ordered_map(abs, range(-10, 0), 2, "spawn")))
+"""
+
+
+def test_spawned_workers_do_not_run_the_callers_script(tmp_path):
+    """A script without a main guard (as Blender's ``--python`` scripts) is not
+    run again by the workers it starts."""
+    script = tmp_path / "script.py"
+    script.write_text(UNGUARDED_SCRIPT.format(root=str(REPO_ROOT)))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["55"]
 
 
 def _workers_inside_a_daemon(queue):
     queue.put(effective_workers(4))
 
 
-@needs_workers
 def test_a_daemon_process_works_alone():
-    context = multiprocessing.get_context("fork")
+    context = multiprocessing.get_context("spawn")
     queue = context.Queue()
     child = context.Process(target=_workers_inside_a_daemon, args=(queue,), daemon=True)
     child.start()
@@ -91,10 +132,15 @@ def test_one_worker_runs_in_the_calling_process():
     assert {pid for _, pid in ordered_map(slow_when_even, range(3), 1)} == {os.getpid()}
 
 
-def test_without_fork_the_work_stays_in_this_process(monkeypatch):
-    monkeypatch.setattr(workers.sys, "platform", "darwin")
-    assert not parallel_available() and effective_workers(4) == 1
-    assert {pid for _, pid in ordered_map(slow_when_even, range(3), 4)} == {os.getpid()}
+def test_linux_forks_and_other_systems_spawn(monkeypatch):
+    for platform, method in (("linux", "fork"), ("darwin", "spawn"), ("win32", "spawn")):
+        monkeypatch.setattr(workers.sys, "platform", platform)
+        assert workers.default_start_method() == method
+
+
+def test_unknown_start_methods_are_refused():
+    with pytest.raises(ValueError, match="start_method"):
+        next(ordered_map(abs, range(3), 2, "forkserver"))
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, "2", None])

@@ -13,7 +13,6 @@ import pytest
 import blender_scenes
 from conftest import REPO_ROOT
 from gpis_addon.exr import read_multilayer_exr
-from gpis_addon.workers import parallel_available
 
 
 @pytest.fixture
@@ -47,7 +46,6 @@ def test_cli_renders_a_blend_file_and_prints_one_line(tiny_blend, tmp_path):
     assert not (tmp_path / "ignored.exr").exists()
 
 
-@pytest.mark.skipif(not parallel_available(), reason="no worker processes here")
 def test_cli_renders_the_same_file_in_one_or_three_processes(tiny_blend, tmp_path):
     images = []
     for processes in (1, 3):

@@ -178,6 +178,24 @@ def test_operator_passes_equal_the_core_on_the_same_scene(extension, two_objects
                                    err_msg=name)
 
 
+def test_spawned_worker_processes_bake_the_same_images(extension, two_objects, monkeypatch):
+    """Fresh worker interpreters (as on macOS and Windows) load the core under
+    the extension's own module names, without Blender."""
+    scene = bpy.context.scene
+    scene.render.threads_mode = "FIXED"
+    scene.render.threads = 1
+    bpy.ops.gpis.render_passes()
+    one = {name: baked(name, CHANNELS[name]) for name in PASSES}
+    spawned = []
+    monkeypatch.setattr(core(extension, "workers"), "default_start_method",
+                        lambda: spawned.append(1) or "spawn")
+    scene.render.threads = 2
+    bpy.ops.gpis.render_passes()
+    assert len(spawned) == 3, "the two SDF grids and the render start worker processes"
+    for name in PASSES:
+        np.testing.assert_array_equal(baked(name, CHANNELS[name]), one[name], err_msg=name)
+
+
 def test_images_are_float_rgba_data_and_misses_have_background_depth(extension, two_objects):
     bpy.ops.gpis.render_passes()
     for name in PASSES:
