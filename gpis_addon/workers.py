@@ -5,7 +5,7 @@ core (the interpreter lock); processes use them all. On Linux, workers are
 made by ``fork``: they inherit the task (fields, camera, shading) without
 pickling it. Elsewhere (macOS, whose system frameworks do not survive
 ``fork``, and Windows, which has no ``fork``) they are fresh interpreters
-(``spawn``) that receive the task pickled once. Inside Blender this core is
+(``spawn``) that load the task from a file it is pickled into once. Inside Blender this core is
 a subpackage of the extension (``bl_ext.<repository>.<id>.gpis_addon``),
 whose top package only Blender can import; a spawned worker therefore
 registers empty stand-ins for the packages above ``gpis_addon`` (with the
