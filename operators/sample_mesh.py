@@ -121,6 +121,7 @@ class BakeJob(StatusText):
     seed: int
     directory: object         # folder of kept .vdb files, or None for a temporary one
     openvdb: object
+    workers: int = 1          # processes of the SDF grid: the scene's Performance > Threads
     status: str = "waiting"
     written: list = field(default_factory=list)   # paths of the .vdb files written
     created_directory: object = None              # the folder this job created, if any
@@ -173,7 +174,8 @@ class BakeJob(StatusText):
         source = self.source
         self.set_status(f"signed distance of '{source.name}'")
         try:
-            sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution)
+            sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution,
+                          workers=self.workers)
             gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
             sampler = RealizationSampler(gpis, resolution=self.resolution,
                                          max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)
@@ -215,7 +217,7 @@ def read_job(context, operator):
     source = read_active_gpis_object(context)
     directory = volume_directory(operator.volume_directory) if operator.keep_volume else None
     job = BakeJob(source, sdf_resolution, resolution, count, int(operator.seed), directory,
-                  openvdb_module())
+                  openvdb_module(), workers=max(int(context.scene.render.threads), 1))
     if job.sdf_bytes >= scene_reading.MEMORY_LIMIT_BYTES:
         raise SceneError(f"GPIS render settings: SDF Resolution {sdf_resolution} needs "
                          f"{job.sdf_bytes / 2**30:.1f} GiB, more than the limit of "

@@ -160,6 +160,7 @@ def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extensio
     sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
     settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
     job = sample_mesh.read_job(bpy.context, settings)
+    assert job.workers == bpy.context.scene.render.threads
     worker = importlib.import_module(extension + ".operators.render_operator").Worker(job)
     progress = worker._progress
     fractions = []
