@@ -387,8 +387,9 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     dropped; ``cancelled`` is then True). A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
-    (``gpis_addon.workers``); the passes do not depend on it. Returns a ``RenderResult``; see the module docstring for the passes and
-    for how the result is made independent of the batch size.
+    (``gpis_addon.workers``); the passes do not depend on it. Returns a
+    ``RenderResult``; see the module docstring for the passes and for how
+    the result is made independent of the batch size.
     """
     start = time.perf_counter()
     fields = checked_fields(fields)
