@@ -115,33 +115,42 @@ class OnlineSampler:
     def capacity(self):
         return self.w.shape[1]
 
-    def _resize(self, new_cap):
-        r, cap = self.w.shape
+    def _resize(self, new_cap, rows=slice(None)):
+        """Keep ``rows`` (an index, default all) and make the capacity ``new_cap``.
+
+        The factor is padded with the identity past each row's points, so a
+        smaller capacity (still above every row's count) is a slice, and a
+        larger one adds identity rows.
+        """
+        cap = self.capacity
         keep = min(cap, new_cap)
         for name, old in self.slots.items():
-            new = np.zeros((r, new_cap) + old.shape[2:], dtype=old.dtype)
-            new[:, :keep] = old[:, :keep]
+            new = old[rows, :keep]
+            if new_cap > cap:
+                new = np.concatenate([new, np.zeros((new.shape[0], new_cap - cap) + old.shape[2:],
+                                                    dtype=old.dtype)], axis=1)
             self.slots[name] = new
-        chol = np.broadcast_to(np.eye(new_cap), (r, new_cap, new_cap)).copy()
-        chol[:, :keep, :keep] = self.chol[:, :keep, :keep]
-        w = np.zeros((r, new_cap))
-        w[:, :keep] = self.w[:, :keep]
+        chol = self.chol[rows, :keep, :keep]
+        w = self.w[rows, :keep]
+        if new_cap > cap:
+            grown = np.zeros((chol.shape[0], new_cap, new_cap))
+            grown[:, :cap, :cap] = chol
+            pad = np.arange(cap, new_cap)
+            grown[:, pad, pad] = 1.0
+            chol = grown
+            w = np.concatenate([w, np.zeros((w.shape[0], new_cap - cap))], axis=1)
         self.chol, self.w = chol, w
 
     def keep(self, mask):
         """Drop the rays where ``mask`` is False (finished rays); shrink the capacity if it can."""
-        for name in self.slots:
-            self.slots[name] = self.slots[name][mask]
-        self.chol = self.chol[mask]
-        self.w = self.w[mask]
         self.n = self.n[mask]
         self.pruned = self.pruned[mask]
         self.sqrt_a = self.sqrt_a[mask]
         self.a = self.a[mask]
         self.directions = self.directions[mask]
         need = int(self.n.max(initial=0)) + 1
-        if 2 * need <= self.capacity and self.capacity > 8:
-            self._resize(max(8, need))
+        cap = self.capacity
+        self._resize(max(8, need) if 2 * need <= cap and cap > 8 else cap, mask)
 
     def covariance_to(self, t_new, m=None):
         """Covariances of the values at ``t_new`` with the first ``m`` slots (default all),
