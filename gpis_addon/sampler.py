@@ -67,6 +67,8 @@ def solve_lower(chol, b, m):
         acc = b[:, j] - (np.einsum("ri,ri...->r...", chol[:, j, :j], x[:, :j]) if j else 0.0)
         x[:, j] = acc / (chol[:, j, j] if b.ndim == 2 else chol[:, j, j, None])
     return x
+
+
 MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
 
 
@@ -285,6 +287,7 @@ class OnlineSampler:
             raise ValueError("a ray's memory may hold at most one derivative observation, and it comes last")
         k[np.arange(self.capacity)[None, :] >= self.n[:, None]] = 0.0
         return k
+
     def _evict_oldest(self, rows):
         """Remove the first conditioning point of ``rows`` (eq. (3)-(4))."""
         chol = self.chol[rows]
