@@ -65,8 +65,7 @@ def run(args):
         settings.output_path = ""
         settings.max_bounces = args.bounces
         if args.processes is not None:
-            scene.render.threads_mode = "FIXED"
-            scene.render.threads = args.processes
+            cli.use_processes(scene, args.processes)
         shaded = {}
 
         header = ("method", "setting", "workers", "read s", "SDF s", "march s", "march CPU s",

@@ -97,8 +97,13 @@ def apply_render_overrides(scene, args):
     if args.percentage is not None:
         scene.render.resolution_percentage = args.percentage
     if args.processes is not None:
-        scene.render.threads_mode = "FIXED"
-        scene.render.threads = args.processes
+        use_processes(scene, args.processes)
+
+
+def use_processes(scene, processes):
+    """Run the scene's jobs in ``processes`` worker processes (Performance > Threads, Fixed)."""
+    scene.render.threads_mode = "FIXED"
+    scene.render.threads = processes
 
 
 @contextlib.contextmanager

@@ -22,6 +22,7 @@ from .scene_reading import (
     read_gpis_objects,
     read_output_path,
     read_render_options,
+    read_workers,
 )
 
 MAX_SDF_RESOLUTION = 1024
@@ -31,6 +32,15 @@ MAX_SDF_RESOLUTION = 1024
 # crossings of g below -6 sigma at about exp(-18) / (2 pi) ~ 2.4e-9 per
 # lengthscale of ray: none in a render.
 BAND_SIGMAS = 6.0
+
+
+def read_sdf_resolution(settings):
+    """``Scene.gpis_render``'s SDF Resolution, checked against the grid's limits."""
+    sdf_resolution = int(settings.sdf_resolution)
+    if not MIN_RESOLUTION <= sdf_resolution <= MAX_SDF_RESOLUTION:
+        raise SceneError(f"GPIS render settings: SDF Resolution must be between "
+                         f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
+    return sdf_resolution
 
 
 def sdf_band(obj):
@@ -100,14 +110,11 @@ def read_job(context):
     depsgraph = context.evaluated_depsgraph_get()
     settings = scene.gpis_render
     camera = read_camera(scene, depsgraph)
-    options = read_render_options(settings, scene.render.threads)
-    sdf_resolution = int(settings.sdf_resolution)
-    if not MIN_RESOLUTION <= sdf_resolution <= MAX_SDF_RESOLUTION:
-        raise SceneError(f"GPIS render settings: SDF Resolution must be between "
-                         f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
+    options = read_render_options(settings, read_workers(scene))
+    sdf_resolution = read_sdf_resolution(settings)
     output_path = read_output_path(settings)
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
-    check_memory(camera, options, sdf_resolution, len(objects))
+    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers)
     shading = None
     if any(name in SHADED_PASSES for name in options.passes):
         shading = read_shading(scene, context.view_layer, depsgraph, objects)

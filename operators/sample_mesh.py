@@ -34,11 +34,11 @@ from bpy.props import BoolProperty, IntProperty, StringProperty
 
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.means import AffineMean
-from ..gpis_addon.mesh_sdf import MIN_RESOLUTION, MeshSDF
+from ..gpis_addon.mesh_sdf import MeshSDF
 from ..gpis_addon.realization import RealizationSampler
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
-from .render_job import MAX_SDF_RESOLUTION, StatusText
+from .render_job import StatusText, read_sdf_resolution
 from .render_operator import JobOperator
 from .scene_reading import SceneError
 
@@ -210,14 +210,11 @@ def read_job(context, operator):
     count = int(operator.count)
     if not 1 <= count <= MAX_COUNT:
         raise SceneError(f"GPIS sample mesh: Count must be between 1 and {MAX_COUNT}, got {count}")
-    sdf_resolution = int(context.scene.gpis_render.sdf_resolution)
-    if not MIN_RESOLUTION <= sdf_resolution <= MAX_SDF_RESOLUTION:
-        raise SceneError(f"GPIS render settings: SDF Resolution must be between "
-                         f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
+    sdf_resolution = read_sdf_resolution(context.scene.gpis_render)
     source = read_active_gpis_object(context)
     directory = volume_directory(operator.volume_directory) if operator.keep_volume else None
     job = BakeJob(source, sdf_resolution, resolution, count, int(operator.seed), directory,
-                  openvdb_module(), workers=max(int(context.scene.render.threads), 1))
+                  openvdb_module(), workers=scene_reading.read_workers(context.scene))
     if job.sdf_bytes >= scene_reading.MEMORY_LIMIT_BYTES:
         raise SceneError(f"GPIS render settings: SDF Resolution {sdf_resolution} needs "
                          f"{job.sdf_bytes / 2**30:.1f} GiB, more than the limit of "

@@ -202,9 +202,14 @@ def read_gpis_objects(scene, view_layer, depsgraph):
     return objects
 
 
-def read_render_options(settings, threads=1):
-    """``render_passes`` options from ``Scene.gpis_render``; ``threads`` (the
-    scene's ``render.threads``) worker processes march side by side."""
+def read_workers(scene):
+    """Worker processes of the scene's jobs: its Performance > Threads."""
+    return max(int(scene.render.threads), 1)
+
+
+def read_render_options(settings, workers=1):
+    """``render_passes`` options from ``Scene.gpis_render``, with ``workers``
+    processes (``read_workers``)."""
     owner = "GPIS render settings"
     eta = float(settings.eta)   # the adaptive step bounds; the culling band of both methods
     if not (math.isfinite(eta) and 0.0 < eta < 1.0):
@@ -219,13 +224,13 @@ def read_render_options(settings, threads=1):
     return RenderOptions(samples=int(settings.samples), passes=passes,
                          method=settings.method.lower(), eta=eta,
                          n_steps=int(settings.n_steps), n_max=n_max or None,
-                         seed=int(settings.seed), workers=max(int(threads), 1))
+                         seed=int(settings.seed), workers=workers)
 
 
-def check_memory(camera, options, sdf_resolution, n_objects):
+def check_memory(camera, passes, sdf_resolution, n_objects, workers=1):
     """Refuse renders whose buffers, images and SDF grids exceed MEMORY_LIMIT_BYTES."""
-    needed = estimated_memory(camera, options.passes, n_objects, options.workers)
-    needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(options.passes)
+    needed = estimated_memory(camera, passes, n_objects, workers)
+    needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(passes)
     needed += n_objects * (sdf_resolution + 1) ** 3 * BYTES_PER_SDF_NODE
     if needed > MEMORY_LIMIT_BYTES:
         raise SceneError(

@@ -23,15 +23,13 @@ property ``gpis_error_report``.
 
 import os
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import bpy
 import numpy as np
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..gpis_addon import render, study, study_outputs
-from ..gpis_addon.mesh_sdf import MIN_RESOLUTION
-from .render_job import MAX_SDF_RESOLUTION, RenderJob
+from .render_job import RenderJob, read_sdf_resolution
 from .properties import _BLEND_RELATIVE_PATH
 from .render_operator import GPIS_OT_render_passes, JobOperator
 from .scene_lighting import read_shading
@@ -138,14 +136,10 @@ def read_study_job(context, props):
     except ValueError as exc:  # the core names the offending setting
         raise SceneError(f"{OWNER}: {exc}") from None
     output_dir = read_output_dir(props.output_dir)
-    sdf_resolution = int(scene.gpis_render.sdf_resolution)
-    if not MIN_RESOLUTION <= sdf_resolution <= MAX_SDF_RESOLUTION:
-        raise SceneError(f"GPIS render settings: SDF Resolution must be between "
-                         f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
+    sdf_resolution = read_sdf_resolution(scene.gpis_render)
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
     shading = read_study_shading(scene, context.view_layer, depsgraph, objects, props.passes)
-    needs = SimpleNamespace(passes=study.study_passes(shading is not None), workers=1)
-    check_memory(camera, needs, sdf_resolution, len(objects))
+    check_memory(camera, study.study_passes(shading is not None), sdf_resolution, len(objects))
     title = (f"{os.path.basename(bpy.data.filepath) or scene.name}: "
              f"{', '.join(o.name for o in objects)}, {camera.width} x {camera.height}")
     return StudyJob(camera, objects, None, sdf_resolution, None, shading, study_options=options,
