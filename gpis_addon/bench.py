@@ -22,11 +22,11 @@ import time
 import numpy as np
 from scipy import stats
 
-from . import bounds
+from .gp import bounds
 from .field import GPIS
-from .kernels import SquaredExponential
-from .march import march
-from .means import SphereSDF
+from .gp.kernels import SquaredExponential
+from .marching.march import march
+from .geometry.means import SphereSDF
 
 CASES = {
     "surface (sigma 0.01, l 0.3)": (0.01, 0.3),

@@ -1,7 +1,7 @@
 """The GPIS field ``f(x) = mu(x) + g(x)``, ``g ~ GP(0, k)``."""
 
-from .kernels import Kernel
-from .means import Mean
+from .gp.kernels import Kernel
+from .geometry.means import Mean
 
 
 class GPIS:

@@ -51,7 +51,7 @@ def run(args):
     bpy, user_resources = cli.start_blender()
     try:
         render_job = cli.extension_module("operators.render_job")
-        render = cli.extension_module("gpis_addon.render")
+        render = cli.extension_module("gpis_addon.render.passes")
         with cli.blender_log_silenced():
             bpy.ops.wm.open_mainfile(filepath=blend)
         scene = bpy.context.scene

@@ -138,7 +138,7 @@ def start_blender():
 
 
 def extension_module(name):
-    """A submodule of the enabled extension, e.g. ``extension_module("gpis_addon.exr")``."""
+    """A submodule of the enabled extension, e.g. ``extension_module("gpis_addon.render.exr")``."""
     return importlib.import_module(f"{source_extension.MODULE_NAME}.{name}")
 
 
@@ -163,7 +163,7 @@ def render(args):
             print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
             return 1
         elapsed = time.perf_counter() - start
-        attributes = extension_module("gpis_addon.exr").read_exr_attributes(out)
+        attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
         settings = scene.gpis_render
         width = scene.render.resolution_x * scene.render.resolution_percentage // 100
         height = scene.render.resolution_y * scene.render.resolution_percentage // 100

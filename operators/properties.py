@@ -64,7 +64,7 @@ MEMORY_ITEMS = (
                                  "gradient along the new ray"),
     ("GLOBAL", "Global", "Conditioned on the values drawn on the previous ray segment too"),
 )
-# MEMORY_ITEMS identifier -> gpis_addon.memory model name.
+# MEMORY_ITEMS identifier -> gpis_addon.marching.memory model name.
 MEMORY_MODELS = {"NONE": "none", "RENEWAL": "renewal", "RENEWAL_PLUS": "renewal+",
                  "GLOBAL": "global"}
 

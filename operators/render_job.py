@@ -11,9 +11,9 @@ import threading
 from dataclasses import dataclass, field
 
 from ..gpis_addon.field import GPIS
-from ..gpis_addon.means import AffineMean
-from ..gpis_addon.mesh_sdf import MIN_RESOLUTION, MeshSDF
-from ..gpis_addon.render import SHADED_PASSES, render_passes
+from ..gpis_addon.geometry.means import AffineMean
+from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION, MeshSDF
+from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
 from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
@@ -66,12 +66,12 @@ class StatusText:
 
 @dataclass
 class RenderJob(StatusText):
-    camera: object            # gpis_addon.camera.Camera
+    camera: object            # gpis_addon.render.camera.Camera
     objects: list             # [scene_reading.GPISObject]
     options: object           # scene_reading.RenderOptions
     sdf_resolution: int
     output_path: object       # absolute path or None
-    shading: object = None    # gpis_addon.integrator.Shading when a Combined pass is rendered
+    shading: object = None    # gpis_addon.render.integrator.Shading when a Combined pass is rendered
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 

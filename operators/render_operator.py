@@ -16,7 +16,7 @@ import time
 import bpy
 import numpy as np
 
-from ..gpis_addon.exr import write_multilayer_exr
+from ..gpis_addon.render.exr import write_multilayer_exr
 from .render_job import read_job
 from .scene_reading import SceneError
 

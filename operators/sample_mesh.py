@@ -2,7 +2,7 @@
 
 Each realization of ``f = a * sdf + b + g`` (the field the renderer draws,
 with the scene's SDF Resolution) is drawn exactly in law on a grid covering
-the band where the surface can be (``gpis_addon.realization``), written to an
+the band where the surface can be (``gpis_addon.realization.grid``), written to an
 OpenVDB file as ``density = -f`` (positive inside, as Blender's Volume to
 Mesh modifier expects: it keeps values above its threshold, here 0), and
 meshed by that modifier at the grid's own voxel size with adaptivity 0.
@@ -33,9 +33,9 @@ import numpy as np
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
 from ..gpis_addon.field import GPIS
-from ..gpis_addon.means import AffineMean
-from ..gpis_addon.mesh_sdf import MeshSDF
-from ..gpis_addon.realization import RealizationSampler
+from ..gpis_addon.geometry.means import AffineMean
+from ..gpis_addon.geometry.mesh_sdf import MeshSDF
+from ..gpis_addon.realization.grid import RealizationSampler
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
 from .render_job import StatusText, read_sdf_resolution

@@ -1,9 +1,9 @@
 """Read the scene's lights and world for the Combined pass, as Cycles defines them.
 
 Runs on the main thread like ``scene_reading`` and returns plain values:
-``gpis_addon.lights`` lights, the world's constant radiance and the
-``gpis_addon.integrator.Shading`` of a render. What each Blender setting
-becomes, as measured against Cycles (see ``gpis_addon.lights``):
+``gpis_addon.render.lights`` lights, the world's constant radiance and the
+``gpis_addon.render.integrator.Shading`` of a render. What each Blender setting
+becomes, as measured against Cycles (see ``gpis_addon.render.lights``):
 
 - every light: ``color * energy * 2^exposure``, the colour times the
   blackbody colour when *Use Temperature* is on;
@@ -27,8 +27,8 @@ import math
 
 import numpy as np
 
-from ..gpis_addon.integrator import Shading
-from ..gpis_addon.lights import AreaLight, PointLight, SpotLight, SunLight
+from ..gpis_addon.render.integrator import Shading
+from ..gpis_addon.render.lights import AreaLight, PointLight, SpotLight, SunLight
 from .properties import MEMORY_MODELS
 from .scene_reading import SceneError, _renderable
 
@@ -78,7 +78,7 @@ def _read_light(obj, light, matrix):
 
 
 def read_lights(scene, view_layer, depsgraph):
-    """The scene's renderable lights as ``gpis_addon.lights`` lights (portals skipped)."""
+    """The scene's renderable lights as ``gpis_addon.render.lights`` lights (portals skipped)."""
     lights = []
     for obj in scene.objects:
         if obj.type != "LIGHT" or not _renderable(obj, view_layer):

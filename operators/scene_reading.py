@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..gpis_addon.camera import Camera
-from ..gpis_addon.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
-from ..gpis_addon.materials import Material
-from ..gpis_addon.render import estimated_memory
+from ..gpis_addon.render.camera import Camera
+from ..gpis_addon.gp.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
+from ..gpis_addon.render.materials import Material
+from ..gpis_addon.render.passes import estimated_memory
 from .properties import PASS_PROPERTIES
 
 KERNELS = {
@@ -51,10 +51,10 @@ class GPISObject:
     name: str
     vertices: np.ndarray     # (V, 3) float64, world space
     triangles: np.ndarray    # (T, 3) int64 vertex indices
-    kernel: object           # a gpis_addon.kernels.Kernel
+    kernel: object           # a gpis_addon.gp.kernels.Kernel
     mean_scale: float
     mean_offset: float
-    material: object = None  # a gpis_addon.materials.Material (the Combined pass)
+    material: object = None  # a gpis_addon.render.materials.Material (the Combined pass)
 
 
 @dataclass(frozen=True)

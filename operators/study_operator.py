@@ -28,7 +28,9 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..gpis_addon import render, study, study_outputs
+from ..gpis_addon.render import passes as render
+from ..gpis_addon.study import outputs as study_outputs
+from ..gpis_addon.study import run as study
 from .render_job import RenderJob, read_sdf_resolution
 from .properties import _BLEND_RELATIVE_PATH
 from .render_operator import GPIS_OT_render_passes, JobOperator
@@ -43,8 +45,8 @@ OWNER = "GPIS error report"
 
 @dataclass
 class StudyOutcome:
-    result: object      # gpis_addon.study.StudyResult
-    paths: dict         # gpis_addon.study_outputs.write_outputs
+    result: object      # gpis_addon.study.run.StudyResult
+    paths: dict         # gpis_addon.study.outputs.write_outputs
     plot: object        # float32 RGBA (H, W, 4), row 0 at the top, or None
 
 
@@ -52,7 +54,7 @@ class StudyOutcome:
 class StudyJob(RenderJob):
     """A ``RenderJob`` whose ``run`` is the study (same scene values and fields)."""
 
-    study_options: object = None    # gpis_addon.study.StudyOptions
+    study_options: object = None    # gpis_addon.study.run.StudyOptions
     output_dir: str = ""
     title: str = ""
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import optimize, special
 
-from gpis_addon import bounds
+from gpis_addon.gp import bounds
 
 
 def test_c1_matches_the_series_value():

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from gpis_addon.camera import Camera
+from gpis_addon.render.camera import Camera
 
 
 def rotation_matrix(rx, ry, rz):

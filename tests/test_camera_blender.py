@@ -24,7 +24,7 @@ bpy = pytest.importorskip("bpy")
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from mathutils import Euler, Matrix, Vector  # noqa: E402
 
-from gpis_addon.camera import Camera  # noqa: E402
+from gpis_addon.render.camera import Camera  # noqa: E402
 
 CAMERA_FIELDS = ("type", "lens", "sensor_width", "sensor_height", "sensor_fit", "ortho_scale",
                  "shift_x", "shift_y", "clip_start", "clip_end")
@@ -131,7 +131,7 @@ CYCLES_CASES = [
 
 def render_cycles_passes(scene, tmp_path):
     """One Cycles sample with a 0.01 px filter: the passes at (almost) pixel centres."""
-    from gpis_addon.exr import read_multilayer_exr
+    from gpis_addon.render.exr import read_multilayer_exr
 
     scene.render.engine = "CYCLES"
     scene.cycles.samples = 1

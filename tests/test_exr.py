@@ -7,7 +7,7 @@ import pytest
 
 OpenEXR = pytest.importorskip("OpenEXR")
 
-from gpis_addon.exr import (  # noqa: E402
+from gpis_addon.render.exr import (  # noqa: E402
     read_exr_attributes,
     read_multilayer_exr,
     write_multilayer_exr,

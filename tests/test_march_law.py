@@ -12,7 +12,7 @@ import pytest
 from scipy import stats
 
 from gpis_addon import GPIS, Matern52, PlaneSDF, RationalQuadratic, SphereSDF, SquaredExponential, march
-from gpis_addon import bounds
+from gpis_addon.gp import bounds
 from tests.dense_reference import dense_first_hits
 
 ALPHA = 1e-3

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from gpis_addon import GPIS, PlaneSDF, SquaredExponential, march
-from gpis_addon.memory import MEMORY_MODELS, START_OFFSET, RayMemory, secondary_memory
-from gpis_addon.sampler import OnlineSampler
+from gpis_addon.marching.memory import MEMORY_MODELS, START_OFFSET, RayMemory, secondary_memory
+from gpis_addon.gp.sampler import OnlineSampler
 
 N = 4000
 

@@ -1,4 +1,4 @@
-"""Tests of the mesh-derived GPIS mean (gpis_addon.mesh_sdf).
+"""Tests of the mesh-derived GPIS mean (gpis_addon.geometry.mesh_sdf).
 
 Exact distances are checked against analytic shapes: exactly where the mesh
 is the shape (boxes, the notched cube), and within proved bounds where the
@@ -10,8 +10,8 @@ interpolation error bound, band box, behaviour outside the grid.
 import numpy as np
 import pytest
 
-from gpis_addon.means import BoxSDF
-from gpis_addon.mesh_sdf import MeshSDF, notched_cube, open_hemisphere, torus, uv_sphere
+from gpis_addon.geometry.means import BoxSDF
+from gpis_addon.geometry.mesh_sdf import MeshSDF, notched_cube, open_hemisphere, torus, uv_sphere
 
 FLOAT_TOL = 1e-12
 

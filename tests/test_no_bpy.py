@@ -8,7 +8,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_core_imports_with_bpy_blocked():
-    modules = sorted(p.stem for p in (ROOT / "gpis_addon").glob("*.py") if p.stem != "__init__")
+    core = ROOT / "gpis_addon"
+    modules = sorted(".".join(p.relative_to(core).with_suffix("").parts)
+                     for p in core.rglob("*.py") if p.name not in ("__init__.py", "__main__.py"))
     code = ("import sys; sys.modules['bpy'] = None; sys.modules['mathutils'] = None; import gpis_addon; "
             + "; ".join(f"import gpis_addon.{m}" for m in modules) + "; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)

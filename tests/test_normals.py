@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from gpis_addon import GPIS, Matern32, Matern52, SphereSDF, SquaredExponential, march
-from gpis_addon.normals import conditional_gradient_sample
-from gpis_addon.sampler import OnlineSampler
+from gpis_addon.marching.normals import conditional_gradient_sample
+from gpis_addon.gp.sampler import OnlineSampler
 
 
 def test_tiny_sigma_gives_the_mean_normal():

@@ -16,9 +16,9 @@ import pytest
 from scipy.stats import norm
 
 from gpis_addon.field import GPIS
-from gpis_addon.kernels import Matern52, SquaredExponential
-from gpis_addon.means import PlaneSDF, SphereSDF
-from gpis_addon.realization import (
+from gpis_addon.gp.kernels import Matern52, SquaredExponential
+from gpis_addon.geometry.means import PlaneSDF, SphereSDF
+from gpis_addon.realization.grid import (
     DEFAULT_RESOLUTION,
     NODES_PER_LENGTHSCALE,
     RealizationSampler,

@@ -16,12 +16,12 @@ import multiprocessing
 import numpy as np
 import pytest
 
-import gpis_addon.render as render_module
-from gpis_addon.camera import Camera
+import gpis_addon.render.passes as render_module
+from gpis_addon.render.camera import Camera
 from gpis_addon.field import GPIS
-from gpis_addon.kernels import SquaredExponential
-from gpis_addon.means import SphereSDF
-from gpis_addon.render import (
+from gpis_addon.gp.kernels import SquaredExponential
+from gpis_addon.geometry.means import SphereSDF
+from gpis_addon.render.passes import (
     BACKGROUND_DEPTH,
     RAYS_PER_TILE,
     estimated_memory,

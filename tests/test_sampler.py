@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gpis_addon import Matern52, RationalQuadratic, SquaredExponential
-from gpis_addon.sampler import OnlineSampler
+from gpis_addon.gp.sampler import OnlineSampler
 
 N_DRAWS = 100_000
 

@@ -14,16 +14,16 @@ import math
 import numpy as np
 import pytest
 
-import gpis_addon.integrator as integrator
-from gpis_addon.camera import Camera
-from gpis_addon.exr import read_multilayer_exr, write_multilayer_exr
+import gpis_addon.render.integrator as integrator
+from gpis_addon.render.camera import Camera
+from gpis_addon.render.exr import read_multilayer_exr, write_multilayer_exr
 from gpis_addon.field import GPIS
-from gpis_addon.integrator import COUNT_KEYS, Shading, depth_keys
-from gpis_addon.kernels import Matern32, SquaredExponential
-from gpis_addon.lights import AreaLight, PointLight, SpotLight, SunLight
-from gpis_addon.materials import Material
-from gpis_addon.means import PlaneSDF, SphereSDF
-from gpis_addon.render import RAYS_PER_TILE, SHADING_TILES, render_passes
+from gpis_addon.render.integrator import COUNT_KEYS, Shading, depth_keys
+from gpis_addon.gp.kernels import Matern32, SquaredExponential
+from gpis_addon.render.lights import AreaLight, PointLight, SpotLight, SunLight
+from gpis_addon.render.materials import Material
+from gpis_addon.geometry.means import PlaneSDF, SphereSDF
+from gpis_addon.render.passes import RAYS_PER_TILE, SHADING_TILES, render_passes
 
 SIGMA = 1e-5
 LENGTHSCALE = 0.3

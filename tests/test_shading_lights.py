@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from gpis_addon.lights import AreaLight, PointLight, SpotLight, SunLight
-from gpis_addon.sampling import cosine_hemisphere, orthonormal_basis, uniform_cone
+from gpis_addon.render.lights import AreaLight, PointLight, SpotLight, SunLight
+from gpis_addon.render.sampling import cosine_hemisphere, orthonormal_basis, uniform_cone
 
 N = 200_000
 

@@ -25,16 +25,16 @@ import math
 
 import numpy as np
 
-from gpis_addon.camera import Camera
+from gpis_addon.render.camera import Camera
 from gpis_addon.field import GPIS
-from gpis_addon.integrator import Shading
-from gpis_addon.kernels import SquaredExponential
-from gpis_addon.lights import SunLight
-from gpis_addon.materials import Material
-from gpis_addon.means import PlaneSDF
-from gpis_addon.memory import MEMORY_MODELS
-from gpis_addon.render import render_passes
-from gpis_addon.sampling import orthonormal_basis, reflect
+from gpis_addon.render.integrator import Shading
+from gpis_addon.gp.kernels import SquaredExponential
+from gpis_addon.render.lights import SunLight
+from gpis_addon.render.materials import Material
+from gpis_addon.geometry.means import PlaneSDF
+from gpis_addon.marching.memory import MEMORY_MODELS
+from gpis_addon.render.passes import render_passes
+from gpis_addon.render.sampling import orthonormal_basis, reflect
 
 
 def plane(sigma, lengthscale):

@@ -15,13 +15,15 @@ import sys
 import numpy as np
 import pytest
 
-import gpis_addon.render as render_module
-from gpis_addon import study, study_outputs, study_statistics
-from gpis_addon.camera import Camera
+import gpis_addon.render.passes as render_module
+from gpis_addon.study import outputs as study_outputs
+from gpis_addon.study import run as study
+from gpis_addon.study import statistics as study_statistics
+from gpis_addon.render.camera import Camera
 from gpis_addon.field import GPIS
-from gpis_addon.kernels import SquaredExponential
-from gpis_addon.means import SphereSDF
-from gpis_addon.render import RenderResult, render_passes
+from gpis_addon.gp.kernels import SquaredExponential
+from gpis_addon.geometry.means import SphereSDF
+from gpis_addon.render.passes import RenderResult, render_passes
 
 K_SIGMA = 4.0
 HAS_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
@@ -429,9 +431,9 @@ def test_command_line_runs_a_built_in_scene(tmp_path, capsys):
 def test_a_shaded_study_measures_the_combined_pass():
     if "Combined" not in render_module.PASSES:
         pytest.skip("this renderer has no Combined pass")
-    from gpis_addon.integrator import Shading
-    from gpis_addon.lights import SunLight
-    from gpis_addon.materials import Material
+    from gpis_addon.render.integrator import Shading
+    from gpis_addon.render.lights import SunLight
+    from gpis_addon.render.materials import Material
 
     fields, camera = small_scene(6)
     shading = Shading(materials=(Material(),), lights=(SunLight((0.0, 0.3, 1.0), 3.0),),

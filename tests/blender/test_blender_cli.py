@@ -12,7 +12,7 @@ import pytest
 
 import blender_scenes
 from conftest import REPO_ROOT
-from gpis_addon.exr import read_multilayer_exr
+from gpis_addon.render.exr import read_multilayer_exr
 
 
 @pytest.fixture

@@ -112,7 +112,8 @@ def test_extension_reads_the_reference_values(extension, two_objects):
 def reference_passes(extension, objects, method="adaptive"):
     """``render_passes`` on values read here, independently of the extension's reader."""
     camera_mod, kernels, means, mesh_sdf, field, render = (
-        core(extension, n) for n in ("camera", "kernels", "means", "mesh_sdf", "field", "render"))
+        core(extension, n) for n in ("render.camera", "gp.kernels", "geometry.means", "geometry.mesh_sdf", "field",
+                                     "render.passes"))
     render_job = importlib.import_module(extension + ".operators.render_job")
     scene = bpy.context.scene
     cam = scene.camera
@@ -209,7 +210,7 @@ def test_images_are_float_rgba_data_and_misses_have_background_depth(extension, 
             np.testing.assert_array_equal(rgba[..., 1], rgba[..., 0])
             np.testing.assert_array_equal(rgba[..., 2], rgba[..., 0])
     alpha, depth = baked("Alpha", 1), baked("Depth", 1)
-    background = core(extension, "render").BACKGROUND_DEPTH
+    background = core(extension, "render.passes").BACKGROUND_DEPTH
     assert np.any(alpha == 0)
     np.testing.assert_array_equal(depth[alpha == 0], np.float32(background))
     assert np.all(depth[alpha > 0] < 100.0)

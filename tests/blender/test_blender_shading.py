@@ -99,12 +99,12 @@ def gpis_combined(extension, scene, field, color, ray_length=None):
     lighting = ops(extension, "scene_lighting")
     depsgraph = bpy.context.evaluated_depsgraph_get()
     camera = reading.read_camera(scene, depsgraph)
-    shading = core(extension, "integrator").Shading(
-        materials=[core(extension, "materials").Material(color)],
+    shading = core(extension, "render.integrator").Shading(
+        materials=[core(extension, "render.materials").Material(color)],
         lights=lighting.read_lights(scene, bpy.context.view_layer, depsgraph),
         world=lighting.read_world(scene), max_bounces=0,
         ray_length=np.inf if ray_length is None else ray_length)
-    res = core(extension, "render").render_passes(
+    res = core(extension, "render.passes").render_passes(
         [field], camera, samples=GPIS_SAMPLES, passes=("Combined", "CombinedError"), seed=1,
         shading=shading)
     return (res.passes["Combined"].astype(np.float64),
@@ -177,8 +177,8 @@ LIGHTS = {
 def test_plane_under_each_light_matches_cycles(extension, plane_scene, tmp_path, name):
     values = dict(LIGHTS[name])
     add_light(values.pop("kind"), **values)
-    field = core(extension, "field").GPIS(core(extension, "means").PlaneSDF([0, 0, 1], 0.0),
-                                          core(extension, "kernels").SquaredExponential(SIGMA, 0.3))
+    field = core(extension, "field").GPIS(core(extension, "geometry.means").PlaneSDF([0, 0, 1], 0.0),
+                                          core(extension, "gp.kernels").SquaredExponential(SIGMA, 0.3))
     gpis, gpis_error, stats = gpis_combined(extension, plane_scene, field, (0.8, 0.6, 0.4),
                                             ray_length=20.0)
     # A camera ray misses the plane only when the marcher steps over its
@@ -199,8 +199,8 @@ def test_zero_variance_sphere_under_a_sun_matches_cycles(extension, empty_file, 
     color = (0.8, 0.5, 0.2)
     bpy.context.active_object.data.materials.append(diffuse_material(color))
     add_light("SUN", rotation=(0.9, 0.0, 1.2), energy=3.0)
-    field = core(extension, "field").GPIS(core(extension, "means").SphereSDF([0, 0, 0], 1.0),
-                                          core(extension, "kernels").SquaredExponential(SIGMA, 0.3))
+    field = core(extension, "field").GPIS(core(extension, "geometry.means").SphereSDF([0, 0, 0], 1.0),
+                                          core(extension, "gp.kernels").SquaredExponential(SIGMA, 0.3))
     gpis, gpis_error, stats = gpis_combined(extension, scene, field, color)
     assert stats["shadow_rays"] > 0 and stats["bounce_rays"] == 0
     cycles, cycles_error = cycles_combined(scene, tmp_path)
@@ -211,7 +211,7 @@ def test_zero_variance_sphere_under_a_sun_matches_cycles(extension, empty_file, 
 
 def test_lights_are_read_as_cycles_renders_them(extension, empty_file):
     lighting = ops(extension, "scene_lighting")
-    lights_module = core(extension, "lights")
+    lights_module = core(extension, "render.lights")
     sun = add_light("SUN", rotation=(0.3, 0.0, 0.0), energy=2.0, angle=0.1, exposure=1.0,
                     color=(1.0, 0.5, 0.25))
     point = add_light("POINT", location=(1, 2, 3), energy=10.0, shadow_soft_size=0.5,
@@ -319,7 +319,7 @@ def test_operator_writes_the_combined_pass_and_its_image(extension, empty_file, 
     combined = np.stack([channels[f"ViewLayer.Combined.{c}"] for c in "RGBA"], axis=-1)
     assert {f"ViewLayer.CombinedError.{c}" for c in "RGB"} <= set(channels)
     np.testing.assert_array_equal(combined[..., 3], channels["ViewLayer.Alpha.A"])
-    header = core(extension, "exr").read_exr_attributes(str(output))
+    header = core(extension, "render.exr").read_exr_attributes(str(output))
     assert header["gpis/max_bounces"] == 2 and header["gpis/memory_model"] == "renewal+"
     image = bpy.data.images["GPIS Combined"]
     assert image.alpha_mode == "PREMUL" and not image.colorspace_settings.is_data
@@ -329,7 +329,7 @@ def test_operator_writes_the_combined_pass_and_its_image(extension, empty_file, 
     np.testing.assert_array_equal(pixels.reshape(12, 16, 4), combined)
     # The operator adds nothing to the core: same scene values, same seed, same image.
     job = ops(extension, "render_job").read_job(bpy.context)
-    core_result = core(extension, "render").render_passes(
+    core_result = core(extension, "render.passes").render_passes(
         job.build_fields(), job.camera, shading=job.shading, **job.options.as_kwargs())
     np.testing.assert_array_equal(core_result.passes["Combined"], combined)
     assert combined[..., :3].max() > 0.05 and np.all(np.isfinite(combined))

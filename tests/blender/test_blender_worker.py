@@ -28,7 +28,7 @@ def _job(extension, tmp_path):
 
 def test_worker_stopped_early_keeps_the_finished_samples(extension, empty_file, tmp_path):
     operator = importlib.import_module(extension + ".operators.render_operator")
-    render = importlib.import_module(extension + ".gpis_addon.render")
+    render = importlib.import_module(extension + ".gpis_addon.render.passes")
     job = _job(extension, tmp_path)
     worker = operator.Worker(job)
     worker.cancel_requested = True  # Esc before the first batch ends

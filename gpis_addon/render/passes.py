@@ -17,7 +17,7 @@ first crossings. Per pixel, over the ``S`` camera samples finished:
 - ``Samples`` (1): GP samples drawn for the pixel, summed over its camera
   samples and objects (with Combined: over its secondary rays too);
 - ``Combined`` (4): the shaded image under the scene's lights
-  (``gpis_addon.integrator``), premultiplied linear RGBA: RGB is the mean
+  (``gpis_addon.render.integrator``), premultiplied linear RGBA: RGB is the mean
   radiance over the ``S`` samples (a miss adds 0, as Cycles' Combined with
   a transparent film), A the coverage;
 - ``CombinedError`` (3): the standard error of that RGB mean estimated
@@ -35,7 +35,7 @@ and the rays of sample ``k`` are marched in fixed tiles of
 pass, runs of ``SHADING_TILES`` consecutive tiles (aligned on multiples of
 it) are shaded together, so that the secondary rays of a bounce are
 marched in batches of thousands; the run starting at tile ``t`` uses the
-streams of ``gpis_addon.integrator`` keyed by ``(seed, k, t)``. Batches
+streams of ``gpis_addon.render.integrator`` keyed by ``(seed, k, t)``. Batches
 group whole tiles (whole runs when shading), so the result does not depend
 on ``max_rays_per_batch``, nor on the number of worker processes (their
 results are added in the same order).
@@ -47,12 +47,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import validation
-from . import workers as workers_module
+from .. import validation
+from .. import workers as workers_module
 from .camera import Camera
-from .field import GPIS
+from ..field import GPIS
 from .integrator import Shading, joined_results, shade_rays
-from .march import march
+from ..marching.march import march
 
 PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples", "Combined", "CombinedError")
 PASS_CHANNELS = {"Alpha": 1, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1,
@@ -78,7 +78,7 @@ _ACCUMULATED = {"Alpha": 0, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1
 # distances, and the march result (t, position, normal, counts, flags).
 _VALUES_PER_TILE_RAY = 24
 # Float64 values per ray and object of a shaded run: the kept memory of the
-# hit (gpis_addon.memory.HitMemory, 164 values) and the path state.
+# hit (gpis_addon.marching.memory.HitMemory, 164 values) and the path state.
 _VALUES_PER_SHADED_RAY = 200
 
 
@@ -98,7 +98,7 @@ class RenderResult:
     ``wall_time`` in seconds, ``workers`` the processes used. With a
     shaded pass, ``gp_samples`` includes the secondary rays and
     ``march_time`` the shading, and the counters of
-    ``gpis_addon.integrator.COUNT_KEYS`` and ``depth_keys`` are added
+    ``gpis_addon.render.integrator.COUNT_KEYS`` and ``depth_keys`` are added
     (``march_calls`` counts the camera rays' marches only).
     """
 
@@ -141,7 +141,7 @@ def _checked_shading(shading, names, fields):
     if not any(n in SHADED_PASSES for n in names):
         return None
     if not isinstance(shading, Shading):
-        raise ValueError("shading must be a gpis_addon.integrator.Shading for the Combined and "
+        raise ValueError("shading must be a gpis_addon.render.integrator.Shading for the Combined and "
                          f"CombinedError passes, got {type(shading).__name__}")
     if len(shading.materials) != len(fields):
         raise ValueError(f"shading must have one material per field: {len(shading.materials)} "
@@ -373,11 +373,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
-    ``eta``, ``n_steps``, ``n_max`` go to ``gpis_addon.march.march`` (normals
+    ``eta``, ``n_steps``, ``n_max`` go to ``gpis_addon.marching.march`` (normals
     are only sampled when the Normal pass is asked for); ``march_options``
     is a dict of further ``march`` keywords among ``MARCH_OPTIONS``
     (``floor_fraction``, ...). The Combined and CombinedError passes need
-    ``shading`` (a ``gpis_addon.integrator.Shading`` with one material per
+    ``shading`` (a ``gpis_addon.render.integrator.Shading`` with one material per
     field): lights, world, bounces and memory model. Work is done in
     batches of whole tiles of at most ``max_rays_per_batch`` rays (at least
     ``RAYS_PER_TILE``, or one run of ``SHADING_TILES`` tiles with a shaded

@@ -51,7 +51,7 @@ import numpy as np
 import scipy.fft
 from scipy.stats import norm
 
-from . import validation
+from .. import validation
 
 DEFAULT_RESOLUTION = 64
 NODES_PER_LENGTHSCALE = 4
@@ -401,9 +401,9 @@ def _benchmark(n=128):
     import time
     import tracemalloc
 
-    from .field import GPIS
-    from .kernels import Matern52, SquaredExponential
-    from .means import SphereSDF
+    from ..field import GPIS
+    from ..gp.kernels import Matern52, SquaredExponential
+    from ..geometry.means import SphereSDF
 
     for kernel in (SquaredExponential(0.05, 0.1), Matern52(0.05, 0.1)):
         field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), kernel)

@@ -119,9 +119,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from . import validation
+from .. import validation
 from .means import Mean
-from .workers import effective_workers, ordered_map
+from ..workers import effective_workers, ordered_map
 
 SIGN_RULES = ("auto", "pseudonormal", "winding")
 
@@ -1244,7 +1244,7 @@ class MeshSDF(Mean):
 def benchmark():
     """Print build time, evaluation cost, Lipschitz constant and error.
 
-    ``python -c "from gpis_addon.mesh_sdf import benchmark; benchmark()"``
+    ``python -c "from gpis_addon.geometry.mesh_sdf import benchmark; benchmark()"``
     (or run this file). Evaluation is timed on 1e6 uniform
     random points of the grid box (the cache-unfriendly case); the error is
     ``measure_error(20000)``.

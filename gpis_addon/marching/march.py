@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from . import validation
+from .. import validation
 from .adaptive import march_adaptive
-from .field import GPIS
+from ..field import GPIS
 from .memory import HitMemory, RayMemory
 from .normals import conditional_gradient_sample, consistent_normals
 from .uniform import march_uniform
@@ -28,7 +28,7 @@ class MarchResult:
     (NaN-free: zero on a miss), ``normal`` (unit, zero on a miss or when
     normals were not asked for), ``n_samples`` (GP samples drawn),
     ``culled`` (no sample needed), ``inconsistent`` (normal fixed, see
-    ``gpis_addon.normals``), ``truncated`` (stopped by ``max_samples``),
+    ``gpis_addon.marching.normals``), ``truncated`` (stopped by ``max_samples``),
     ``pruned`` (conditioning set capped).
     """
 
@@ -138,7 +138,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     caps the exact conditioning set when ``n_max`` is None (rays past it are
     pruned and counted); rays are processed ``batch_size`` at a time.
     ``keep_memory=True`` stores in ``result.memory`` what secondary rays
-    need to stay on the realization (``gpis_addon.memory``); ``memory`` (a
+    need to stay on the realization (``gpis_addon.marching.memory``); ``memory`` (a
     ``RayMemory`` from ``secondary_memory``) conditions the rays on it.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(

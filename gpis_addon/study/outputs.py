@@ -9,7 +9,7 @@ import os
 
 import numpy as np
 
-from .study_statistics import MIN_BATCHES, SAMPLE_AVERAGED, curves_of
+from .statistics import MIN_BATCHES, SAMPLE_AVERAGED, curves_of
 
 
 class PlotUnavailable(RuntimeError):

@@ -7,7 +7,7 @@ Per ray, the part of ``[t_min, t_max]`` inside the box that holds the band
 jointly from ``N(mu, K)`` with a dense Cholesky factor (O(N^3)), conditioned
 on the last value of the previous segment. The hit is the first sign change,
 refined by one secant step. Culling and clipping use the same band as
-``adaptive`` (``gpis_addon.culling``), so both marchers see the same rays.
+``adaptive`` (``gpis_addon.geometry.culling``), so both marchers see the same rays.
 
 The dense factor is taken of ``K + tau sigma^2 I`` (``tau = 1e-10``): a
 nugget that adds independent noise of standard deviation ``1e-5 sigma`` to
@@ -18,9 +18,9 @@ decomposition with negative eigenvalues clipped to zero.
 
 import numpy as np
 
-from . import bounds
-from .culling import clip_to_band
-from .sampler import OnlineSampler
+from ..gp import bounds
+from ..geometry.culling import clip_to_band
+from ..gp.sampler import OnlineSampler
 
 
 def joint_factor(cov, tau, variance):

@@ -42,7 +42,7 @@ and do not block rays.
 
 import numpy as np
 
-from . import validation
+from .. import validation
 from .sampling import orthonormal_basis, ray_sphere, uniform_cone, uniform_disk, uniform_sphere
 
 AREA_SHAPES = ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE")

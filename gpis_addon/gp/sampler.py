@@ -40,7 +40,7 @@ and ``C x = b`` is solved by ``x_i = (b_i - p_i T_i / s_{i-1}) / C_ii`` with the
 running sum ``T_i = sum_{j<i} p_j b_j``; ``w' = C^{-1} (p w_1 + w_3)``.
 
 **Memory** (method note section 7). Rays that leave a hit start conditioned
-on observations of the realization they leave (``gpis_addon.memory``): values
+on observations of the realization they leave (``gpis_addon.marching.memory``): values
 ``g(x_k)`` and at most one directional derivative ``u . grad g(x_k)`` at
 points off the ray. Writing each observation point as ``x_k = o + t_k d +
 e_k`` (``e_k`` orthogonal to ``d``), its covariance with a value at
@@ -75,7 +75,7 @@ MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
 class OnlineSampler:
     """Conditioning state of ``R`` independent GPs along rays.
 
-    ``kernel`` is a ``gpis_addon.kernels.Kernel``; ``directions`` (R, 3)
+    ``kernel`` is a ``gpis_addon.gp.kernels.Kernel``; ``directions`` (R, 3)
     the unit ray directions. ``max_points`` bounds the conditioning set when
     ``n_max`` is None: a ray that would exceed it is pruned from then on and
     counted in ``pruned`` (an approximation, reported). Per slot the sampler
@@ -234,7 +234,7 @@ class OnlineSampler:
         return f
 
     def observe(self, origins, memory):
-        """Condition every ray on its memory observations (``gpis_addon.memory.RayMemory``).
+        """Condition every ray on its memory observations (``gpis_addon.marching.memory.RayMemory``).
 
         Observations are added in order; one that the previous ones determine
         (conditional variance below ``tau`` of its prior variance) is skipped

@@ -1,9 +1,9 @@
 """Adaptive ray marching of a GPIS (method note sections 4-5).
 
-Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.bounds``):
+Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.gp.bounds``):
 
 1. **Culling and mean pre-march.** Rays are clipped to the mean's band
-   (``gpis_addon.culling``); then, while ``|mu(t)| - Q_eta sigma`` allows a
+   (``gpis_addon.geometry.culling``); then, while ``|mu(t)| - Q_eta sigma`` allows a
    long-range step of at least the floor, step ``D = (|mu| - Q_eta sigma) /
    Lambda_mu`` without drawing any GP sample: on that stretch ``f`` keeps the
    sign of ``mu`` with probability >= 1 - eta (long-range bound). A ray that
@@ -35,9 +35,9 @@ a ray that reaches it stops as a miss and is counted in ``truncated``.
 
 import numpy as np
 
-from . import bounds
-from .culling import clip_to_band
-from .sampler import OnlineSampler
+from ..gp import bounds
+from ..geometry.culling import clip_to_band
+from ..gp.sampler import OnlineSampler
 
 
 class RayState:

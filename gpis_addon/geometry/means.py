@@ -13,7 +13,7 @@ segment (or ``None``), which culls rays of unbounded means such as planes.
 
 import numpy as np
 
-from . import validation
+from .. import validation
 
 
 class Mean:

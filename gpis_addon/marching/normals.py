@@ -25,7 +25,7 @@ the ray is counted.
 
 import numpy as np
 
-from .sampler import solve_lower
+from ..gp.sampler import solve_lower
 
 
 def slot_cross_covariance(kernel, directions, t_hit, slots, n):

@@ -24,7 +24,7 @@ Restricted to a ray ``o + t d`` the kernel is the 1D stationary kernel
 
 import numpy as np
 
-from . import validation
+from .. import validation
 
 _SQRT3 = np.sqrt(3.0)
 _SQRT5 = np.sqrt(5.0)

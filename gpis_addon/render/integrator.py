@@ -4,15 +4,15 @@ A camera ray's radiance is estimated on one realization per ray segment:
 the camera ray meets an independent realization of each object (the
 expected rendering of the method note, section 1); every ray that leaves
 a hit (a shadow ray, a bounce) continues on the realization it leaves
-through the chosen memory model (``gpis_addon.memory``, method note
+through the chosen memory model (``gpis_addon.marching.memory``, method note
 section 7) and meets independent realizations of the other objects.
 
 At each hit (vertex ``k = 0, 1, ...``) with throughput ``beta``, material
-colour ``c`` and mirror fraction ``m`` (``gpis_addon.materials``), with the
+colour ``c`` and mirror fraction ``m`` (``gpis_addon.render.materials``), with the
 shading normal ``n`` the sampled normal turned towards the incoming ray:
 
 1. **Direct light** (the diffuse part): for every light, one sample
-   ``(w, W)`` (``gpis_addon.lights``) and, where ``W > 0`` and
+   ``(w, W)`` (``gpis_addon.render.lights``) and, where ``W > 0`` and
    ``w . n > 0``, a shadow ray through every GPIS object up to the light;
    unblocked, it adds ``beta (1 - m) c / pi W (w . n)``.
 2. **Continuation**: with probability ``m`` the mirror direction about
@@ -52,11 +52,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import validation
+from .. import validation
 from .lights import Light
-from .march import MarchResult, march
+from ..marching.march import MarchResult, march
 from .materials import Material
-from .memory import MEMORY_MODELS, START_OFFSET, HitMemory, RayMemory, secondary_memory
+from ..marching.memory import MEMORY_MODELS, START_OFFSET, HitMemory, RayMemory, secondary_memory
 from .sampling import cosine_hemisphere, reflect
 
 SHADING_STREAM = 2
@@ -97,10 +97,10 @@ class Shading:
     """What the Combined pass needs besides the fields and the camera.
 
     ``materials``: one ``Material`` per field (same order); ``lights``: a
-    sequence of ``gpis_addon.lights`` lights; ``world``: the constant
+    sequence of ``gpis_addon.render.lights`` lights; ``world``: the constant
     radiance of the environment (linear RGB, Cycles' world Background
     colour times strength); ``max_bounces`` >= 0; ``memory_model`` one of
-    ``gpis_addon.memory.MEMORY_MODELS``; ``russian_roulette_depth`` >= 1;
+    ``gpis_addon.marching.memory.MEMORY_MODELS``; ``russian_roulette_depth`` >= 1;
     ``ray_length`` the longest distance a shadow or continuation ray is
     marched. The default ``inf`` relies on each mean's band box to end the
     rays (every mesh and sphere mean has one); a mean without one, such as

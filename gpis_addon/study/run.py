@@ -6,7 +6,7 @@ increasing samples per pixel, recording wall time, GP samples and the mean
 squared error against the reference, and compares the methods at equal time.
 
 Passes. The study measures ``Combined`` when ``render_passes`` offers it
-(``gpis_addon.render.PASSES``) and a ``shading`` (lights and materials) is
+(``gpis_addon.render.passes.PASSES``) and a ``shading`` (lights and materials) is
 given, otherwise ``Alpha`` and ``Depth``:
 
 - Alpha and Combined: averaged over all camera samples of a pixel; the
@@ -60,7 +60,7 @@ budgets: ``n_budgets`` log-spaced times across the span both methods cover.
 Rows record wall time and the CPU time of the process; the ratios are given
 on both clocks, ``clock`` chooses the one of the plot and the headline.
 
-Outputs (``gpis_addon.study_outputs.write_outputs``): ``study.csv`` (one
+Outputs (``gpis_addon.study.outputs.write_outputs``): ``study.csv`` (one
 row per setting and sample count), ``ratios.csv``, ``summary.md`` and, when
 matplotlib is installed, ``study.png`` (log-log MSE against time, one curve
 per setting).
@@ -75,13 +75,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import render, validation
-from .camera import Camera
-from .field import GPIS
-from .kernels import SquaredExponential
-from .means import SphereSDF
-from .study_outputs import summary_text, write_outputs
-from .study_statistics import (
+from ..render import passes as render
+
+from .. import validation
+from ..render.camera import Camera
+from ..field import GPIS
+from ..gp.kernels import SquaredExponential
+from ..geometry.means import SphereSDF
+from .outputs import summary_text, write_outputs
+from .statistics import (
     MIN_BATCHES,
     SAMPLE_AVERAGED,
     curves_of,
@@ -481,7 +483,7 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
     """Run the study of the GPIS ``fields`` seen by ``camera``; returns a ``StudyResult``.
 
     ``options`` a ``StudyOptions`` (defaults when None); ``shading`` (a
-    ``gpis_addon.integrator.Shading``) makes it measure the Combined pass
+    ``gpis_addon.render.integrator.Shading``) makes it measure the Combined pass
     when the renderer has it. ``progress(fraction)``
     is called as for ``render_passes``; when it returns False the study
     stops, keeping the rows measured (a study stopped before the reference
@@ -730,6 +732,3 @@ def main(argv=None):
           + (f", {paths['plot']}" if paths["plot"] else f" ({paths['note']})"))
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

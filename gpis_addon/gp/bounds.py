@@ -18,7 +18,7 @@ holds with probability at least ``1 - eta``, with
 import numpy as np
 from scipy.special import erfcinv
 
-from . import validation
+from .. import validation
 
 
 def _c1(terms=400):

@@ -1,0 +1,7 @@
+"""``python -m gpis_addon.study``: the error study on a built-in scene."""
+
+import sys
+
+from .run import main
+
+sys.exit(main())
