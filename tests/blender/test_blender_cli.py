@@ -7,12 +7,13 @@ import sys
 
 import bpy
 import numpy as np
-import OpenEXR
 import pytest
 
 import blender_scenes
 from conftest import REPO_ROOT
 from gpis_addon.render.exr import read_multilayer_exr
+
+OpenEXR = pytest.importorskip("OpenEXR")
 
 
 @pytest.fixture

@@ -25,12 +25,13 @@ import importlib
 
 import bpy
 import numpy as np
-import OpenEXR
 import pytest
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Vector
 
 import blender_scenes
+
+OpenEXR = pytest.importorskip("OpenEXR")
 
 RESOLUTION = (48, 32)
 OVERSAMPLING = 8

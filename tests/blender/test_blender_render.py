@@ -14,11 +14,12 @@ import importlib
 
 import bpy
 import numpy as np
-import OpenEXR
 import pytest
 from scipy.spatial.transform import Rotation
 
 import blender_scenes
+
+OpenEXR = pytest.importorskip("OpenEXR")
 
 PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples")
 RESOLUTION = (20, 14)

@@ -19,10 +19,11 @@ import math
 
 import bpy
 import numpy as np
-import OpenEXR
 import pytest
 
 import blender_scenes
+
+OpenEXR = pytest.importorskip("OpenEXR")
 
 RESOLUTION = (16, 16)
 CYCLES_SEEDS = 8

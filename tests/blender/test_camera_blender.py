@@ -6,21 +6,17 @@ normalised frame coordinates, and the camera depth it returns must equal
 ``Camera.planar_depth``. mathutils works in float32, hence the 1e-6 bounds.
 """
 
-import atexit
+
 import itertools
 import os
-import shutil
+
 import sys
-import tempfile
+
 
 import numpy as np
 import pytest
 
-if "bpy" not in sys.modules and "BLENDER_USER_RESOURCES" not in os.environ:
-    _user_resources = tempfile.mkdtemp(prefix="gpis-blender-user-")
-    os.environ["BLENDER_USER_RESOURCES"] = _user_resources
-    atexit.register(shutil.rmtree, _user_resources, ignore_errors=True)
-bpy = pytest.importorskip("bpy")
+import bpy  # noqa: E402  (private user resources: tests/blender/conftest.py)
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from mathutils import Euler, Matrix, Vector  # noqa: E402
 
