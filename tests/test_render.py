@@ -16,7 +16,7 @@ import multiprocessing
 import numpy as np
 import pytest
 
-import gpis_addon.render.passes as render_module
+import gpis_addon.render.scene as scene_module
 from gpis_addon.render.camera import Camera
 from gpis_addon.field import GPIS
 from gpis_addon.gp.kernels import SquaredExponential
@@ -293,7 +293,7 @@ def test_an_error_in_a_worker_process_reaches_the_caller(monkeypatch):
     def broken(*args, **kwargs):
         raise FloatingPointError("broken march")
 
-    monkeypatch.setattr(render_module, "march", broken)
+    monkeypatch.setattr(scene_module, "march", broken)
     cam = camera_at(width=120, height=80)
     with pytest.raises(FloatingPointError, match="broken march"):
         render_passes([sphere_field((0, 0, 0), 1.0)], cam, samples=2, workers=2)
@@ -350,13 +350,13 @@ def test_cancel_on_the_last_batch_changes_nothing():
 
 def test_normals_are_only_sampled_for_the_normal_pass(monkeypatch):
     seen = []
-    real = render_module.march
+    real = scene_module.march
 
     def spy(*args, **kwargs):
         seen.append(kwargs["normals"])
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(render_module, "march", spy)
+    monkeypatch.setattr(scene_module, "march", spy)
     cam = camera_at(width=8, height=6)
     fields = [sphere_field((0.0, 0.0, 0.0), 1.0)]
     render_passes(fields, cam, samples=1, passes=("Alpha", "Depth", "Position", "Samples"))

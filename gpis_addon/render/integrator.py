@@ -53,11 +53,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation
+from ..marching.march import march
+from ..marching.memory import MEMORY_MODELS, START_OFFSET, RayMemory, secondary_memory
 from .lights import Light
-from ..marching.march import MarchResult, march
 from .materials import Material
-from ..marching.memory import MEMORY_MODELS, START_OFFSET, HitMemory, RayMemory, secondary_memory
 from .sampling import cosine_hemisphere, reflect
+from .scene import Hits
 
 SHADING_STREAM = 2
 _SHADOW, _CONTINUATION, _CHOICES = 0, 1, 2
@@ -163,26 +164,6 @@ def _seed(key, depth, purpose, obj):
     seed, sample, tile = key
     ss = np.random.SeedSequence(seed, spawn_key=(SHADING_STREAM, sample, tile, depth, purpose, obj))
     return int(ss.generate_state(1, dtype=np.uint64)[0])
-
-
-class _Hits:
-    """Nearest hit over the objects of rays marched together."""
-
-    def __init__(self, results):
-        n = results[0].n_rays
-        self.results = results
-        self.obj = np.full(n, -1)
-        self.t = np.full(n, np.inf)
-        for k, r in enumerate(results):
-            nearer = r.t < self.t
-            self.obj[nearer] = k
-            self.t[nearer] = r.t[nearer]
-        self.position = np.zeros((n, 3))
-        self.normal = np.zeros((n, 3))
-        for k, r in enumerate(results):
-            sel = self.obj == k
-            self.position[sel] = r.position[sel]
-            self.normal[sel] = r.normal[sel]
 
 
 class _Source:
@@ -306,11 +287,10 @@ class _Tracer:
             if np.any(seen):
                 np.add.at(self.radiance, path_ray[seen], beta[seen] * radiance[seen])
 
-    def run(self, origins, directions, primary):
+    def run(self, origins, directions, hits):
         n = origins.shape[0]
         self.radiance = np.zeros((n, 3))
         self.samples = np.zeros(n, dtype=np.int64)
-        hits = _Hits(primary)
         path_ray = np.flatnonzero(hits.obj >= 0)
         if not (self.lights or self.world_emits):
             self.counts["paths_skipped"] += path_ray.size
@@ -319,7 +299,7 @@ class _Tracer:
         d_in = directions[path_ray]
         obj = hits.obj[path_ray]
         pos, nrm = hits.position[path_ray], hits.normal[path_ray]
-        source = _Source(primary, obj, path_ray)
+        source = _Source(hits.results, obj, path_ray)
         shadows = bool(self.lights) and self.has_diffuse
         max_bounces = self.shading.max_bounces
         for depth in range(max_bounces + 1):
@@ -369,7 +349,7 @@ class _Tracer:
             if not last:
                 self.counts[f"bounce{depth + 1}_rays"] += keep.size
                 self.counts[f"bounce{depth + 1}_samples"] += int(samples.sum())
-            nxt = _Hits(results)
+            nxt = Hits.nearest(results)
             escaped = nxt.obj < 0
             if self.world_emits and np.any(escaped):
                 np.add.at(self.radiance, path_ray[escaped], beta[escaped] * self.world)
@@ -385,25 +365,10 @@ class _Tracer:
             source = _Source(results, obj, hit)
 
 
-def joined_results(results):
-    """One ``MarchResult`` holding the rays of ``results`` in order (memory included)."""
-    joined = MarchResult(sum(r.n_rays for r in results), results[0].method)
-    for name, value in vars(joined).items():
-        if isinstance(value, np.ndarray):
-            setattr(joined, name, np.concatenate([getattr(r, name) for r in results]))
-    joined.determined = sum(r.determined for r in results)
-    joined.wall_time = sum(r.wall_time for r in results)
-    if all(r.memory is not None for r in results):
-        joined.memory = HitMemory(0)
-        for name in vars(joined.memory):
-            setattr(joined.memory, name, np.concatenate([getattr(r.memory, name) for r in results]))
-    return joined
+def shade_rays(fields, shading, origins, directions, hits, key, march_args):
+    """Radiance (R, 3) of camera rays whose nearest hits are ``hits``.
 
-
-def shade_rays(fields, shading, origins, directions, primary, key, march_args):
-    """Radiance (R, 3) of camera rays whose primary marches are ``primary``.
-
-    ``primary`` holds one ``MarchResult`` per field for the rays
+    ``hits`` is the ``scene.Hits`` of one ``MarchResult`` per field for the rays
     ``origins``/``directions`` (marched with normals, and with
     ``keep_memory=True`` unless the memory model is ``none``); ``key`` is
     ``(seed, sample, tile)`` (see the module docstring); ``march_args`` go
@@ -412,5 +377,5 @@ def shade_rays(fields, shading, origins, directions, primary, key, march_args):
     ray (R,) and the counters of ``shading.count_keys``.
     """
     tracer = _Tracer(fields, shading, key, march_args)
-    tracer.run(origins, directions, primary)
+    tracer.run(origins, directions, hits)
     return tracer.radiance, tracer.samples, tracer.counts

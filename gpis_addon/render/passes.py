@@ -50,15 +50,14 @@ import numpy as np
 from .. import validation
 from .. import workers as workers_module
 from .camera import Camera
-from ..field import GPIS
-from .integrator import Shading, joined_results, shade_rays
-from ..marching.march import march
+from .film import (BACKGROUND_DEPTH, PASS_CHANNELS, PASSES, SHADED_PASSES, Film, RayValues,
+                   checked_passes, ray_sums, summed_values_per_pixel)
+from .integrator import Shading, shade_rays
+from .scene import Scene, checked_fields
 
-PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples", "Combined", "CombinedError")
-PASS_CHANNELS = {"Alpha": 1, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1,
-                 "Combined": 4, "CombinedError": 3}
-SHADED_PASSES = ("Combined", "CombinedError")
-BACKGROUND_DEPTH = 1e10
+__all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
+           "checked_fields", "estimated_memory", "render_passes"]
+
 RAYS_PER_TILE = 8192
 MARCH_STREAM = 1
 # Tiles shaded together (a batch of a shaded render holds at least one run).
@@ -68,12 +67,10 @@ DEFAULT_MEMORY_LIMIT = 4 * 2**30
 # the others are set by the render itself.
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
                  "segment_length", "batch_size")
+# Counters of every render (a shading adds its own).
+COUNT_KEYS = ("rays", "hits", "gp_samples", "culled", "inconsistent_normals", "truncated",
+              "pruned")
 
-# Float64 values kept per pixel for each pass while rendering (the hit count
-# comes with every pass), twice: finished samples and the sample in progress.
-# CombinedError keeps the sum of squares and needs the Combined sum too.
-_ACCUMULATED = {"Alpha": 0, "Depth": 1, "Normal": 3, "Position": 3, "Samples": 1,
-                "Combined": 3, "CombinedError": 3}
 # Float64 values per ray of one tile and object: origins, directions, clip
 # distances, and the march result (t, position, normal, counts, flags).
 _VALUES_PER_TILE_RAY = 24
@@ -108,22 +105,6 @@ class RenderResult:
     stats: dict = field(default_factory=dict)
 
 
-def _checked_passes(passes):
-    if isinstance(passes, str):
-        raise ValueError(f"passes must be a sequence of pass names, got the string {passes!r}")
-    try:
-        names = list(dict.fromkeys(passes))
-    except TypeError:
-        raise ValueError(f"passes must be a sequence of pass names, got {passes!r}") from None
-    if not names:
-        raise ValueError("passes must name at least one pass")
-    unknown = [n for n in names if n not in PASSES]
-    if unknown:
-        raise ValueError(f"passes: unknown pass {unknown[0]!r}; known passes are "
-                         f"{', '.join(PASSES)}")
-    return names
-
-
 def _checked_march_options(options):
     if options is None:
         return {}
@@ -154,22 +135,6 @@ def _checked_shading(shading, names, fields):
     return shading
 
 
-def checked_fields(fields):
-    """``fields`` as a non-empty list of ``GPIS`` (one is accepted alone); ValueError otherwise."""
-    if isinstance(fields, GPIS):
-        fields = [fields]
-    try:
-        fields = list(fields)
-    except TypeError:
-        raise ValueError("fields must be a list of GPIS objects") from None
-    if not fields:
-        raise ValueError("fields must contain at least one GPIS")
-    for k, f in enumerate(fields):
-        if not isinstance(f, GPIS):
-            raise ValueError(f"fields[{k}] must be a GPIS, got {type(f).__name__}")
-    return fields
-
-
 def estimated_memory(camera, passes, n_objects=1, workers=1):
     """Bytes the render keeps in memory for ``camera``'s image (an estimate).
 
@@ -179,54 +144,14 @@ def estimated_memory(camera, passes, n_objects=1, workers=1):
     pass the path state and the kept memories of a run of tiles. The
     marcher's own working set is not included.
     """
-    names = _checked_passes(passes)
-    per_pixel = (2 * 8 * (1 + sum(_ACCUMULATED[n] for n in _accumulated(names)))
+    names = checked_passes(passes)
+    per_pixel = (2 * 8 * summed_values_per_pixel(names)
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
     per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
     if any(n in SHADED_PASSES for n in names):
         per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE * SHADING_TILES * n_objects
     workers = validation.positive_int("workers", workers)
     return camera.width * camera.height * per_pixel + per_tile * workers
-
-
-def _accumulated(names):
-    """The passes whose sums are kept: CombinedError needs Combined's as well."""
-    if "CombinedError" in names and "Combined" not in names:
-        return list(names) + ["Combined"]
-    return list(names)
-
-
-class _Accumulator:
-    """Per-pixel sums of one set of camera samples, and their counters."""
-
-    def __init__(self, n_pixels, names, extra_counts=()):
-        self.hits = np.zeros(n_pixels)
-        self.sums = {n: np.zeros((n_pixels, _ACCUMULATED[n])) for n in _accumulated(names)
-                     if _ACCUMULATED[n]}
-        self.counts = dict.fromkeys(
-            ("rays", "hits", "gp_samples", "culled", "inconsistent_normals", "truncated",
-             "pruned") + tuple(extra_counts), 0)
-
-    def add(self, other):
-        self.hits += other.hits
-        for n, s in self.sums.items():
-            s += other.sums[n]
-        for k, v in other.counts.items():
-            self.counts[k] += v
-
-    def add_tile(self, pixels, tile_sums):
-        self.hits[pixels] += tile_sums.hits
-        for n, s in self.sums.items():
-            s[pixels] += tile_sums.sums[n]
-        for k, v in tile_sums.counts.items():
-            self.counts[k] += v
-
-    def clear(self):
-        self.hits[:] = 0.0
-        for s in self.sums.values():
-            s[:] = 0.0
-        for k in self.counts:
-            self.counts[k] = 0
 
 
 def _tile_seed(seed, sample, obj, tile):
@@ -246,69 +171,39 @@ class _TileSums:
     march_time: float
 
 
-def _render_tile(fields, camera, names, seed, march_args, shading, piece):
+def _render_tile(scene, camera, names, seed, march_args, shading, piece):
     """March the tiles of ``piece = (px, py, sample, tile)`` (jittered pixel
     positions of consecutive tiles from ``tile`` on, of one sample) against
-    every object (one march per tile and object), shade them together when
+    the ``scene`` (one march per tile and object), shade them together when
     ``shading`` is given, and return their ``_TileSums``."""
     px, py, sample, tile = piece
     origins, directions, t_min, t_max = camera.rays(px, py)
     n = origins.shape[0]
-    best_t = np.full(n, np.inf)
-    best_position = np.zeros((n, 3))
-    best_normal = np.zeros((n, 3))
-    best_inconsistent = np.zeros(n, dtype=bool)
-    gp_samples = np.zeros(n)
-    counts = dict.fromkeys(("culled", "truncated", "pruned"), 0)
-    march_time = 0.0
-    primary = []
-    for k, f in enumerate(fields):
-        start = time.perf_counter()
-        parts = [march(f, origins[lo:lo + RAYS_PER_TILE], directions[lo:lo + RAYS_PER_TILE],
-                       t_min=t_min[lo:lo + RAYS_PER_TILE], t_max=t_max[lo:lo + RAYS_PER_TILE],
-                       seed=_tile_seed(seed, sample, k, tile + j),
-                       keep_memory=shading is not None and shading.needs_memory, **march_args)
-                 for j, lo in enumerate(range(0, n, RAYS_PER_TILE))]
-        r = parts[0] if len(parts) == 1 else joined_results(parts)
-        march_time += time.perf_counter() - start
-        primary.append(r)
-        nearer = r.t < best_t
-        best_t[nearer] = r.t[nearer]
-        best_position[nearer] = r.position[nearer]
-        best_normal[nearer] = r.normal[nearer]
-        best_inconsistent[nearer] = r.inconsistent[nearer]
-        gp_samples += r.n_samples
-        counts["culled"] += r.n_culled
-        counts["truncated"] += r.n_truncated
-        counts["pruned"] += r.n_pruned
-    hit = np.isfinite(best_t)
-    sums = {}
+    hits, gp_samples, march_time = scene.intersect(
+        origins, directions, t_min, t_max,
+        seed_of=lambda k, j: _tile_seed(seed, sample, k, tile + j), chunk=RAYS_PER_TILE,
+        keep_memory=shading is not None and shading.needs_memory, **march_args)
+    counts = {key: sum(getattr(r, f"n_{key}") for r in hits.results)
+              for key in ("culled", "truncated", "pruned")}
+    hit = hits.hit
+    radiance = None
     if shading is not None:
         start = time.perf_counter()
         secondary_args = {k: v for k, v in march_args.items() if k != "normals"}
         radiance, secondary, shading_counts = shade_rays(
-            fields, shading, origins, directions, primary, (seed, sample, tile), secondary_args)
+            scene.fields, shading, origins, directions, hits, (seed, sample, tile), secondary_args)
         march_time += time.perf_counter() - start
         gp_samples += secondary
-        sums["Combined"] = radiance
-        if "CombinedError" in names:
-            sums["CombinedError"] = radiance * radiance
         counts.update(shading_counts)
+    depth = np.zeros(n)
     if "Depth" in names:
-        depth = np.zeros(n)
-        depth[hit] = camera.planar_depth(best_position[hit])
-        sums["Depth"] = depth[:, None]
-    if "Normal" in names:
-        sums["Normal"] = best_normal
-    if "Position" in names:
-        sums["Position"] = best_position
-    if "Samples" in names:
-        sums["Samples"] = gp_samples[:, None]
+        depth[hit] = camera.planar_depth(hits.position[hit])
+    values = RayValues(hit, depth, hits.position, hits.normal, gp_samples, radiance)
     counts["rays"] = n
     counts["hits"] = int(np.count_nonzero(hit))
     counts["gp_samples"] = int(gp_samples.sum())
-    counts["inconsistent_normals"] = int(np.count_nonzero(best_inconsistent & hit))
-    return _TileSums(hit.astype(np.float64), sums, counts, march_time)
+    counts["inconsistent_normals"] = int(np.count_nonzero(hits.inconsistent & hit))
+    return _TileSums(hit.astype(np.float64), ray_sums(names, values), counts, march_time)
 
 
 def _pieces(camera, seed, units, tiles, tile_size):
@@ -337,35 +232,6 @@ def _batches(samples, tiles, max_rays):
     yield batch
 
 
-def _passes_from(acc, names, samples_done, height, width):
-    hits = acc.hits
-    hit = hits > 0
-    out = {}
-    for n in names:
-        if n == "Alpha":
-            value = hits[:, None] / samples_done if samples_done else np.zeros((hits.size, 1))
-        elif n == "Samples":
-            value = acc.sums[n]
-        elif n == "Combined":
-            value = np.zeros((hits.size, 4))
-            if samples_done:
-                value[:, :3] = acc.sums[n] / samples_done
-                value[:, 3] = hits / samples_done
-        elif n == "CombinedError":
-            value = np.zeros((hits.size, 3))
-            if samples_done >= 2:
-                mean = acc.sums["Combined"] / samples_done
-                var = (acc.sums[n] - samples_done * mean * mean) / (samples_done - 1)
-                value = np.sqrt(np.maximum(var, 0.0) / samples_done)
-        else:
-            value = np.zeros_like(acc.sums[n])
-            value[hit] = acc.sums[n][hit] / hits[hit, None]
-            if n == "Depth":
-                value[~hit] = BACKGROUND_DEPTH
-        out[n] = np.ascontiguousarray(value.reshape(height, width, -1), dtype=np.float32)
-    return out
-
-
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
@@ -392,10 +258,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     the result is made independent of the batch size.
     """
     start = time.perf_counter()
-    fields = checked_fields(fields)
+    scene = Scene(fields)
+    fields = scene.fields
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
-    names = _checked_passes(passes)
+    names = checked_passes(passes)
     samples = validation.positive_int("samples", samples)
     seed = validation.positive_int("seed", seed, minimum=0)
     max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
@@ -420,8 +287,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     n_pixels = H * W
     tile_size = RAYS_PER_TILE * (SHADING_TILES if shading is not None else 1)
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
-    total = _Accumulator(n_pixels, names, extra_counts)
-    current = _Accumulator(n_pixels, names, extra_counts)
+    total = Film(n_pixels, names, COUNT_KEYS + tuple(extra_counts))
+    current = Film(n_pixels, names, COUNT_KEYS + tuple(extra_counts))
     samples_done = 0
     march_time = 0.0
     march_calls = 0
@@ -430,13 +297,13 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batches = list(_batches(samples, tiles, max_rays_per_batch))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
-    task = functools.partial(_render_tile, fields, camera, names, seed, march_args, shading)
+    task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading)
     results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
                                          workers)
     try:
         for u, ((s, t), tile_sums) in enumerate(zip(units, results)):
             tile = tiles[t]
-            current.add_tile(tile, tile_sums)
+            current.add_tile(tile, tile_sums.hits, tile_sums.sums, tile_sums.counts)
             march_time += tile_sums.march_time
             march_calls += len(fields) * -(-(tile.stop - tile.start) // RAYS_PER_TILE)
             rays_done += tile.stop - tile.start
@@ -457,5 +324,5 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     stats = dict(total.counts)
     stats.update(discarded_rays=current.counts["rays"], march_calls=march_calls,
                  march_time=march_time, workers=workers, wall_time=time.perf_counter() - start)
-    return RenderResult(passes=_passes_from(total, names, samples_done, H, W),
+    return RenderResult(passes=total.passes(samples_done, H, W),
                         samples_done=samples_done, cancelled=cancelled, stats=stats)

@@ -1,0 +1,120 @@
+"""The GPIS objects of a render and the nearest hit of a ray over them.
+
+Every object is marched on its own (its own realization per ray); the hit
+of a ray is the object with the smallest crossing distance ``t``, the
+earlier object on a tie. Camera rays (``render.passes``) and secondary rays
+(``render.integrator``) take their hits the same way.
+"""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..field import GPIS
+from ..marching.march import MarchResult, march
+from ..marching.memory import HitMemory
+
+
+def checked_fields(fields):
+    """``fields`` as a non-empty list of ``GPIS`` (one is accepted alone); ValueError otherwise."""
+    if isinstance(fields, GPIS):
+        fields = [fields]
+    try:
+        fields = list(fields)
+    except TypeError:
+        raise ValueError("fields must be a list of GPIS objects") from None
+    if not fields:
+        raise ValueError("fields must contain at least one GPIS")
+    for k, f in enumerate(fields):
+        if not isinstance(f, GPIS):
+            raise ValueError(f"fields[{k}] must be a GPIS, got {type(f).__name__}")
+    return fields
+
+
+def joined_results(results):
+    """One ``MarchResult`` holding the rays of ``results`` in order (memory included)."""
+    joined = MarchResult(sum(r.n_rays for r in results), results[0].method)
+    for name, value in vars(joined).items():
+        if isinstance(value, np.ndarray):
+            setattr(joined, name, np.concatenate([getattr(r, name) for r in results]))
+    joined.determined = sum(r.determined for r in results)
+    joined.wall_time = sum(r.wall_time for r in results)
+    if all(r.memory is not None for r in results):
+        joined.memory = HitMemory(0)
+        for name in vars(joined.memory):
+            setattr(joined.memory, name, np.concatenate([getattr(r.memory, name) for r in results]))
+    return joined
+
+
+@dataclass
+class Hits:
+    """The nearest hit of each ray over the objects' march ``results``.
+
+    ``obj`` is the index of the object hit (-1 for a miss), ``t`` its
+    distance (inf for a miss), ``position`` and ``normal`` its point and
+    sampled normal (0 for a miss), ``inconsistent`` whether that normal was
+    corrected by the marcher.
+    """
+
+    results: list
+    obj: np.ndarray
+    t: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    inconsistent: np.ndarray
+
+    @classmethod
+    def nearest(cls, results):
+        n = results[0].n_rays
+        obj = np.full(n, -1)
+        t = np.full(n, np.inf)
+        position = np.zeros((n, 3))
+        normal = np.zeros((n, 3))
+        inconsistent = np.zeros(n, dtype=bool)
+        for k, r in enumerate(results):
+            nearer = r.t < t
+            obj[nearer] = k
+            t[nearer] = r.t[nearer]
+            position[nearer] = r.position[nearer]
+            normal[nearer] = r.normal[nearer]
+            inconsistent[nearer] = r.inconsistent[nearer]
+        return cls(results, obj, t, position, normal, inconsistent)
+
+    @property
+    def hit(self):
+        return self.obj >= 0
+
+
+class Scene:
+    """The GPIS objects ``fields`` (a list of ``GPIS``) of a render."""
+
+    def __init__(self, fields):
+        self.fields = checked_fields(fields)
+
+    def __len__(self):
+        return len(self.fields)
+
+    def intersect(self, origins, directions, t_min, t_max, seed_of, chunk, **march_args):
+        """March the rays against every object and take the nearest hits.
+
+        The rays are marched in consecutive chunks of ``chunk`` rays, chunk
+        ``j`` of object ``k`` with the seed ``seed_of(k, j)``, so that the
+        result does not depend on how callers group their rays.
+        ``march_args`` go to every ``march``. Returns ``(hits, samples,
+        march_time)``: the ``Hits``, the GP samples drawn per ray over all
+        objects, and the seconds spent marching.
+        """
+        n = origins.shape[0]
+        samples = np.zeros(n)
+        results = []
+        start = time.perf_counter()
+        for k, f in enumerate(self.fields):
+            parts = [march(f, origins[lo:lo + chunk], directions[lo:lo + chunk],
+                           t_min=t_min[lo:lo + chunk], t_max=t_max[lo:lo + chunk],
+                           seed=seed_of(k, j), **march_args)
+                     for j, lo in enumerate(range(0, n, chunk))]
+            r = parts[0] if len(parts) == 1 else joined_results(parts)
+            results.append(r)
+            samples += r.n_samples
+        return Hits.nearest(results), samples, time.perf_counter() - start
