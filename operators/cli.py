@@ -20,9 +20,9 @@ import shutil
 import sys
 import time
 
-from . import source_extension
+from gpis_addon.render.film import PASSES as PASS_NAMES
 
-PASS_NAMES = ("Alpha", "Depth", "Normal", "Position", "Samples", "Combined", "CombinedError")
+from . import source_extension
 
 
 def int_at_least(minimum):

@@ -23,6 +23,9 @@ from bpy.props import (
     StringProperty,
 )
 
+from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
+from ..gpis_addon.render.film import PASS_TABLE
+
 KERNEL_ITEMS = (
     ("SQUARED_EXPONENTIAL", "Squared Exponential",
      "k(r) = sigma^2 exp(-r^2 / 2 l^2): infinitely smooth surfaces"),
@@ -68,16 +71,8 @@ MEMORY_ITEMS = (
 MEMORY_MODELS = {"NONE": "none", "RENEWAL": "renewal", "RENEWAL_PLUS": "renewal+",
                  "GLOBAL": "global"}
 
-# Pass name in the core -> property name in GPISRenderSettings.
-PASS_PROPERTIES = (
-    ("Alpha", "pass_alpha"),
-    ("Depth", "pass_depth"),
-    ("Normal", "pass_normal"),
-    ("Position", "pass_position"),
-    ("Samples", "pass_samples"),
-    ("Combined", "pass_combined"),
-    ("CombinedError", "pass_combined_error"),
-)
+# Pass name in the core -> its switch in GPISRenderSettings, one per row of the core's table.
+PASS_PROPERTIES = tuple((spec.name, spec.property_name) for spec in PASS_TABLE)
 
 
 class GPISObjectSettings(bpy.types.PropertyGroup):
@@ -187,21 +182,6 @@ class GPISRenderSettings(bpy.types.PropertyGroup):
         description="Random seed: the same seed and settings give the same passes",
         default=0, min=0,
     )
-    pass_alpha: BoolProperty(name="Alpha", description="Fraction of samples that hit", default=True)
-    pass_depth: BoolProperty(name="Depth", description="Camera-space depth of the hits", default=True)
-    pass_normal: BoolProperty(name="Normal", description="World-space normal of the hits", default=True)
-    pass_position: BoolProperty(name="Position", description="World-space position of the hits",
-                                default=False)
-    pass_samples: BoolProperty(name="Samples", description="Gaussian process values drawn per pixel",
-                               default=False)
-    pass_combined: BoolProperty(
-        name="Combined",
-        description="Shaded image under the scene's lights and world (premultiplied RGBA)",
-        default=False)
-    pass_combined_error: BoolProperty(
-        name="Combined Error",
-        description="Standard error of the Combined pass per pixel, estimated from its samples",
-        default=False)
     max_bounces: IntProperty(
         name="Max Bounces",
         description="Combined pass: light bounces between GPIS objects after the camera hit "
@@ -225,13 +205,17 @@ class GPISRenderSettings(bpy.types.PropertyGroup):
     sdf_resolution: IntProperty(
         name="SDF Resolution",
         description="Grid resolution of the mesh signed distance along the longest axis",
-        default=128, min=24, soft_min=32, soft_max=256, max=1024,  # 24: mesh_sdf.MIN_RESOLUTION
+        default=128, min=MIN_RESOLUTION, soft_min=32, soft_max=256, max=1024,
     )
 
     def enabled_passes(self):
         """Core pass names switched on, in the fixed order of PASS_PROPERTIES."""
         return tuple(name for name, prop in PASS_PROPERTIES if getattr(self, prop))
 
+
+for _spec in PASS_TABLE:
+    GPISRenderSettings.__annotations__[_spec.property_name] = BoolProperty(
+        name=_spec.label, description=_spec.description, default=_spec.default)
 
 CLASSES = (GPISObjectSettings, GPISRenderSettings)
 

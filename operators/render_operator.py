@@ -17,12 +17,13 @@ import bpy
 import numpy as np
 
 from ..gpis_addon.render.exr import write_multilayer_exr
+from ..gpis_addon.render.film import PASS_TABLE
 from .render_job import read_job
 from .scene_reading import SceneError
 
 IMAGE_PREFIX = "GPIS "
 # Passes holding colour-like data; the others are data (Non-Color).
-COLOR_PASSES = frozenset({"Alpha", "Combined"})
+COLOR_PASSES = frozenset(spec.name for spec in PASS_TABLE if spec.color)
 TIMER_INTERVAL = 0.1
 
 

@@ -28,7 +28,6 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..gpis_addon.render import passes as render
 from ..gpis_addon.study import outputs as study_outputs
 from ..gpis_addon.study import run as study
 from .render_job import RenderJob, read_sdf_resolution
@@ -94,14 +93,10 @@ def read_output_dir(text):
 def read_study_shading(scene, view_layer, depsgraph, objects, mode):
     """The ``Shading`` the study renders the Combined pass with, or None for Alpha and Depth.
 
-    ``mode`` "AUTO" (Combined when the renderer has it and the scene emits
+    ``mode`` "AUTO" (Combined when the scene emits
     light), "COMBINED" (a SceneError when it cannot be) or "ALPHA_DEPTH".
     """
     if mode == "ALPHA_DEPTH":
-        return None
-    if "Combined" not in render.PASSES:
-        if mode == "COMBINED":
-            raise SceneError(f"{OWNER}: this renderer has no Combined pass")
         return None
     try:
         shading = read_shading(scene, view_layer, depsgraph, objects)

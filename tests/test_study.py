@@ -15,7 +15,6 @@ import sys
 import numpy as np
 import pytest
 
-import gpis_addon.render.passes as render_module
 from gpis_addon.study import outputs as study_outputs
 from gpis_addon.study import run as study
 from gpis_addon.study import statistics as study_statistics
@@ -209,10 +208,9 @@ def test_resized_camera_keeps_the_view():
     np.testing.assert_allclose(small.view_plane(64, 36), camera.view_plane(960, 540), atol=1e-12)
 
 
-def test_study_passes_use_combined_when_offered_and_shaded():
-    assert study.study_passes(True, ("Alpha", "Depth", "Normal")) == ("Alpha", "Depth")
-    assert study.study_passes(True, ("Combined", "Alpha", "Depth")) == ("Combined",)
-    assert study.study_passes(False, ("Combined", "Alpha", "Depth")) == ("Alpha", "Depth")
+def test_study_passes_use_combined_when_shaded():
+    assert study.study_passes(True) == ("Combined",)
+    assert study.study_passes(False) == ("Alpha", "Depth")
 
 
 def test_render_passes_forwards_march_options():
@@ -429,8 +427,6 @@ def test_command_line_runs_a_built_in_scene(tmp_path, capsys):
 
 
 def test_a_shaded_study_measures_the_combined_pass():
-    if "Combined" not in render_module.PASSES:
-        pytest.skip("this renderer has no Combined pass")
     from gpis_addon.render.integrator import Shading
     from gpis_addon.render.lights import SunLight
     from gpis_addon.render.materials import Material

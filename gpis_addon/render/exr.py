@@ -17,6 +17,8 @@ read or written.
 
 import numpy as np
 
+from .film import PASS_TABLE
+
 # Channel letters of the passes Blender and Cycles define.
 CHANNEL_IDS = {
     "Combined": "RGBA",
@@ -31,7 +33,7 @@ CHANNEL_IDS = {
 # Channel letters of any other pass, by channel count.
 DEFAULT_CHANNEL_IDS = {1: "X", 2: "XY", 3: "RGB", 4: "RGBA"}
 # Pass names that are stored under another name in the file.
-FILE_PASS_NAMES = {"Samples": "GPISSamples"}
+FILE_PASS_NAMES = {spec.name: spec.exr_name for spec in PASS_TABLE if spec.exr_name != spec.name}
 CORE_PASS_NAMES = {v: k for k, v in FILE_PASS_NAMES.items()}
 # Order of channel letters within a pass; letters not listed sort after, by name.
 CHANNEL_ORDER = "RGBUVAXYZW"

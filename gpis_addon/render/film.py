@@ -117,10 +117,10 @@ PASS_TABLE = (
     Pass("Samples", 1, 1, lambda v: v.gp_samples[:, None], lambda s, h, n: s, "Samples",
          "Gaussian process values drawn per pixel", file_name="GPISSamples"),
     Pass("Combined", 4, 3, lambda v: v.radiance, _combined, "Combined",
-         "The shaded image under the scene's lights and world (premultiplied RGBA)",
+         "Shaded image under the scene's lights and world (premultiplied RGBA)",
          shaded=True, color=True),
     Pass("CombinedError", 3, 3, lambda v: v.radiance * v.radiance, _combined_error,
-         "Combined Error", "Standard error of the Combined pixel mean, from the samples",
+         "Combined Error", "Standard error of the Combined pass per pixel, estimated from its samples",
          needs=("Combined",), shaded=True),
 )
 PASSES_BY_NAME = {p.name: p for p in PASS_TABLE}

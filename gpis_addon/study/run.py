@@ -99,11 +99,9 @@ REFERENCE_METHODS = ("adaptive", "uniform")
 _REFERENCE, _DENSE, _SETTING = 0, 1, 2
 
 
-def study_passes(shaded, available=None):
-    """``("Combined",)`` if ``shaded`` and the renderer offers it (``available``
-    defaults to ``render.PASSES``), else ``("Alpha", "Depth")``."""
-    available = render.PASSES if available is None else tuple(available)
-    return ("Combined",) if shaded and "Combined" in available else ("Alpha", "Depth")
+def study_passes(shaded):
+    """``("Combined",)`` if ``shaded``, else ``("Alpha", "Depth")``."""
+    return ("Combined",) if shaded else ("Alpha", "Depth")
 
 
 def _measured(result, name):
