@@ -33,10 +33,6 @@ class Mean:
     def segment_range(self, origins, directions, t0, t1):
         return None
 
-    def scaled(self, scale=1.0, offset=0.0):
-        """``scale * self + offset`` as a new mean."""
-        return AffineMean(self, scale, offset)
-
 
 class SphereSDF(Mean):
     """Signed distance to a sphere: ``mu(x) = |x - c| - r``; Lambda_mu = 1."""

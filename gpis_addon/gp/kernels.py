@@ -22,40 +22,53 @@ Restricted to a ray ``o + t d`` the kernel is the 1D stationary kernel
 ``k_d(tau) = sigma^2 phi(|tau| sqrt(d^T A d))``.
 """
 
+import abc
+
 import numpy as np
 
 from .. import validation
+from ..immutable import Immutable
 
 _SQRT3 = np.sqrt(3.0)
 _SQRT5 = np.sqrt(5.0)
 
 
-class Kernel:
-    """Base class: ``sigma``, ``lengthscale`` (scalar or 3), optional ``rotation``."""
+def _read_only(array):
+    array.flags.writeable = False
+    return array
+
+
+class Kernel(Immutable):
+    """Base class: ``sigma``, ``lengthscale`` (scalar or 3), optional ``rotation``.
+
+    A kernel is immutable (make a new one to change a setting). Subclasses
+    give the profile's ``phi``, ``dphi_over_r``, ``d2phi_q`` (module
+    docstring) and the class attribute ``curvature = -phi''(0)``; a class
+    without them cannot be instantiated.
+    """
 
     name = "kernel"
-    curvature = np.inf
 
     def __init__(self, sigma, lengthscale, rotation=None):
         self.sigma = validation.positive_scalar("sigma", sigma)
-        ls = np.asarray(lengthscale, dtype=np.float64)
+        ls = np.array(lengthscale, dtype=np.float64)
         if ls.ndim == 0:
             ls = np.full(3, float(ls))
         if ls.shape != (3,):
             raise ValueError(f"lengthscale must be a number or 3 numbers, got shape {ls.shape}")
         for value in ls:
             validation.positive_scalar("lengthscale", value)
-        self.lengthscale = ls
+        self.lengthscale = _read_only(ls)
         if rotation is None:
             rot = np.eye(3)
         else:
-            rot = np.asarray(rotation, dtype=np.float64)
+            rot = np.array(rotation, dtype=np.float64)
             if rot.shape != (3, 3) or not np.all(np.isfinite(rot)):
                 raise ValueError("rotation must be a finite 3x3 matrix")
             if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-8):
                 raise ValueError("rotation must be orthonormal")
-        self.rotation = rot
-        self.precision = rot @ np.diag(1.0 / ls**2) @ rot.T
+        self.rotation = _read_only(rot)
+        self.precision = _read_only(rot @ np.diag(1.0 / ls**2) @ rot.T)
 
     @property
     def variance(self):
@@ -66,14 +79,21 @@ class Kernel:
         return float(self.lengthscale.min())
 
     @property
-    def is_isotropic(self):
-        return bool(np.all(self.lengthscale == self.lengthscale[0]))
+    @abc.abstractmethod
+    def curvature(self):
+        """``-phi''(0)`` (infinite for paths without derivative)."""
 
+    @abc.abstractmethod
     def phi(self, r):
-        raise NotImplementedError
+        """The correlation ``phi(r)``."""
 
+    @abc.abstractmethod
     def dphi_over_r(self, r):
-        raise NotImplementedError
+        """``phi'(r) / r``, finite at 0."""
+
+    @abc.abstractmethod
+    def d2phi_q(self, r):
+        """``(1/r) d/dr (phi'(r)/r)``."""
 
     def __call__(self, delta):
         """``k(delta)`` for displacements of shape (..., 3)."""
@@ -88,10 +108,6 @@ class Kernel:
     def direction_scale(self, directions):
         """``a = d^T A d`` per unit direction, so ``k_d(tau) = k(|tau| sqrt(a))``."""
         return np.einsum("...i,ij,...j->...", directions, self.precision, directions)
-
-    def along_ray(self, tau, a):
-        """1D kernel ``k_d(tau)`` along directions with scale ``a`` (broadcast)."""
-        return self.variance * self.phi(np.abs(tau) * np.sqrt(a))
 
     def derivative_bound(self, directions):
         """``M(d) = sup |d^2 k / ds dt| = sigma^2 curvature d^T A d``."""
@@ -188,4 +204,7 @@ class Exponential(Kernel):
         return np.exp(-r)
 
     def dphi_over_r(self, r):
+        raise ValueError("the exponential kernel has no gradient: its paths are not differentiable")
+
+    def d2phi_q(self, r):
         raise ValueError("the exponential kernel has no gradient: its paths are not differentiable")
