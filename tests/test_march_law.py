@@ -111,6 +111,7 @@ def fine_steps(kernel, mean_name):
     return int(np.ceil(span / (kernel.lengthscale[0] / 20.0)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mean_name", ["plane", "sphere"])
 @pytest.mark.parametrize("kname", list(KERNELS))
 @pytest.mark.parametrize("regime", list(REGIMES))

@@ -31,6 +31,7 @@ def shadow_fraction(field, res, model, method="adaptive"):
     return shadow.hit.mean()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["adaptive", "uniform"])
 def test_memory_models_decide_self_shadowing(method):
     field, res = surface_hits(method)

@@ -63,6 +63,7 @@ def perturbations(kernel, count, seed):
     return np.array([grid.values - z[None, None, :] for grid in grids]), grids[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "kernel",
     [

@@ -174,6 +174,7 @@ LIGHTS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(LIGHTS))
 def test_plane_under_each_light_matches_cycles(extension, plane_scene, tmp_path, name):
     values = dict(LIGHTS[name])
@@ -192,6 +193,7 @@ def test_plane_under_each_light_matches_cycles(extension, plane_scene, tmp_path,
     assert_matches_cycles(gpis, gpis_error / alpha, cycles, cycles_error)
 
 
+@pytest.mark.slow
 def test_zero_variance_sphere_under_a_sun_matches_cycles(extension, empty_file, tmp_path):
     scene = bpy.context.scene
     blender_scenes.add_camera(location=(1.0, -5.0, 1.5), resolution=(20, 20))
