@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
+from ..gpis_addon.limits import MEMORY_LIMIT
 from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.gp.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
 from ..gpis_addon.render.materials import Material
@@ -33,7 +34,7 @@ RENDER_FIELDS = ("resolution_x", "resolution_y", "resolution_percentage",
                  "pixel_aspect_x", "pixel_aspect_y")
 
 # Refuse renders whose buffers alone would need more memory than this.
-MEMORY_LIMIT_BYTES = 4 * 2**30
+MEMORY_LIMIT_BYTES = MEMORY_LIMIT
 # Bytes per pixel of each baked image (float32 RGBA).
 BYTES_PER_IMAGE_PIXEL = 16
 # Bytes per SDF grid node: float64 distance (and a float64 copy while built).

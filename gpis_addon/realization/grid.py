@@ -52,11 +52,12 @@ import scipy.fft
 from scipy.stats import norm
 
 from .. import validation
+from ..limits import MEMORY_LIMIT
 
 DEFAULT_RESOLUTION = 64
 NODES_PER_LENGTHSCALE = 4
 DEFAULT_TOLERANCE = 1e-6
-DEFAULT_MAX_BYTES = 4 * 2**30
+DEFAULT_MAX_BYTES = MEMORY_LIMIT
 CORRELATION_CUTOFF = 1e-12
 TORUS_GROWTH = 2.0 ** (1.0 / 3.0)
 # Negative eigenvalues smaller than this times the largest are FFT round-off.

@@ -49,6 +49,7 @@ import numpy as np
 
 from .. import validation
 from .. import workers as workers_module
+from ..limits import MEMORY_LIMIT
 from .camera import Camera
 from .film import (BACKGROUND_DEPTH, PASS_CHANNELS, PASSES, SHADED_PASSES, Film, RayValues,
                    checked_passes, ray_sums, summed_values_per_pixel)
@@ -62,7 +63,7 @@ RAYS_PER_TILE = 8192
 MARCH_STREAM = 1
 # Tiles shaded together (a batch of a shaded render holds at least one run).
 SHADING_TILES = 4
-DEFAULT_MEMORY_LIMIT = 4 * 2**30
+DEFAULT_MEMORY_LIMIT = MEMORY_LIMIT
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
