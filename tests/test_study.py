@@ -451,3 +451,32 @@ def test_crop_window_holds_the_largest_weight():
     assert study._crop_window(weight, 3) == (1, 6, 3, 3)
     assert study._crop_window(weight, 20) == (0, 0, 12, 10)
     assert study._crop_window(np.zeros((4, 4)), 2) == (0, 0, 2, 2)
+
+
+def test_uniform_segment_lengths_and_the_published_baseline_are_settings():
+    options = study.StudyOptions(etas=(1e-2,), n_steps=(8, 16), segment_lengths=(10.0,),
+                                 published_n_steps=(32,), published_segment=4.0)
+    labels = [s.label for s in options.settings]
+    assert labels == ["adaptive eta=0.01", "uniform N=8", "uniform N=16",
+                      "uniform N=8 seg=10l", "uniform N=16 seg=10l", "published N=32 seg=4l"]
+    fields, _ = small_scene(4)
+    lengthscale = fields[0].kernel.min_lengthscale
+    by_label = {s.label: options.march_kwargs(s, fields) for s in options.settings}
+    assert "march_options" not in by_label["uniform N=8"]
+    assert by_label["uniform N=16 seg=10l"]["march_options"] == dict(
+        segment_length=10.0 * lengthscale)
+    assert by_label["published N=32 seg=4l"]["march_options"] == dict(
+        segment_length=4.0 * lengthscale, band_clip=False)
+    assert by_label["published N=32 seg=4l"]["method"] == "uniform"
+
+
+def test_equal_time_ratios_against_the_published_baseline():
+    adaptive = {"a": ([1.0, 2.0], [1e-2, 1e-3])}
+    uniform = {"u": ([1.0, 2.0], [2e-2, 1e-2])}
+    published = {"p": ([1.5, 3.0], [1e-1, 5e-2])}
+    ratios = study_statistics.equal_time_ratios(adaptive, uniform, [1.0, 2.0], published)
+    assert ratios[0]["best_published"] is None and ratios[0]["published_over_adaptive"] is None
+    assert ratios[1]["best_published"] == "p"
+    expected = study_statistics.interpolate_log_curve([1.5, 3.0], [1e-1, 5e-2], 2.0) / 1e-3
+    assert ratios[1]["published_over_adaptive"] == pytest.approx(expected)
+    assert ratios[1]["uniform_over_adaptive"] == pytest.approx(10.0)

@@ -23,7 +23,7 @@ def headline_ratios(result, pass_name):
 
 
 def table_columns(result):
-    columns = ["method", "setting", "eta", "n_steps", "samples", "wall_time_s", "cpu_time_s",
+    columns = ["method", "setting", "eta", "n_steps", "segment_lengthscales", "samples", "wall_time_s", "cpu_time_s",
                "gp_samples"]
     for name in result.passes:
         key = name.lower()
@@ -35,6 +35,13 @@ def table_columns(result):
 
 RATIO_COLUMNS = ("pass_name", "mse", "clock", "budget_s", "best_adaptive", "adaptive_mse",
                  "best_uniform", "uniform_mse", "uniform_over_adaptive")
+PUBLISHED_COLUMNS = ("best_published", "published_mse", "published_over_adaptive")
+
+
+def ratio_columns(result):
+    """The ratio table's columns: the published baseline's when the study ran it."""
+    published = any("best_published" in r for r in result.ratios)
+    return RATIO_COLUMNS + (PUBLISHED_COLUMNS if published else ())
 
 
 def _cell(value):
@@ -65,8 +72,8 @@ def _figure(result):
     for p, name in enumerate(result.passes):
         ax = fig.add_subplot(1, len(result.passes), p + 1)
         curves = curves_of(result.rows, name, clock=result.clock)
-        for method, style in (("adaptive", "-o"), ("uniform", "--s")):
-            for label, (times, mses) in curves[method].items():
+        for method, style in (("adaptive", "-o"), ("uniform", "--s"), ("published", ":^")):
+            for label, (times, mses) in curves.get(method, {}).items():
                 ax.plot(times, mses, style, markersize=3, label=label)
         for budget in sorted({r["budget_s"] for r in headline_ratios(result, name)}):
             ax.axvline(budget, color="0.7", linewidth=0.8, linestyle=":")
@@ -124,11 +131,13 @@ def summary_text(result):
     lines += ["", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in result.rows:
         lines.append("| " + " | ".join(str(_cell(row.get(c))) for c in columns) + " |")
-    lines += ["", "Equal-time MSE ratio (best uniform / best adaptive):", ""]
+    lines += ["", "Equal-time MSE ratio (best uniform / best adaptive; best published / best "
+              "adaptive when the published baseline ran):", ""]
+    columns = ratio_columns(result)
     if result.ratios:
-        lines += ["| " + " | ".join(RATIO_COLUMNS) + " |", "|" + "---|" * len(RATIO_COLUMNS)]
+        lines += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
         for r in result.ratios:
-            lines.append("| " + " | ".join(str(_cell(r[c])) for c in RATIO_COLUMNS) + " |")
+            lines.append("| " + " | ".join(str(_cell(r.get(c))) for c in columns) + " |")
     else:
         lines.append("none: no time budget is covered by both methods")
     if result.cancelled:
@@ -147,7 +156,7 @@ def write_outputs(result, folder):
     paths = dict(csv=os.path.join(folder, "study.csv"), ratios=os.path.join(folder, "ratios.csv"),
                  summary=os.path.join(folder, "summary.md"), plot=None, note="")
     write_csv(result.rows, table_columns(result), paths["csv"])
-    write_csv(result.ratios, RATIO_COLUMNS, paths["ratios"])
+    write_csv(result.ratios, ratio_columns(result), paths["ratios"])
     with open(paths["summary"], "w") as f:
         f.write(summary_text(result))
     try:

@@ -81,7 +81,7 @@ from .. import validation
 from ..render.camera import Camera
 from ..field import GPIS
 from ..gp.kernels import SquaredExponential
-from ..geometry.means import SphereSDF
+from ..geometry.means import PlaneSDF, SphereSDF
 from .outputs import summary_text, write_outputs
 from .statistics import (
     MIN_BATCHES,
@@ -117,16 +117,20 @@ def _rendered_passes(passes):
 
 @dataclass(frozen=True)
 class Setting:
-    """A method and its parameter: ``eta`` (adaptive) or ``N`` (uniform)."""
+    """A method and its parameter: ``eta`` (adaptive) or ``N`` (uniform and
+    published), and for these the segment length in lengthscales (None: one
+    segment over the band)."""
 
     method: str
     value: float
+    segment: float = None
 
     @property
     def label(self):
         if self.method == "adaptive":
             return f"adaptive eta={self.value:g}"
-        return f"uniform N={int(self.value)}"
+        segment = "" if self.segment is None else f" seg={self.segment:g}l"
+        return f"{self.method} N={int(self.value)}{segment}"
 
 
 def _sequence(name, values, check):
@@ -145,7 +149,13 @@ class StudyOptions:
 
     ``sample_counts`` strictly increasing samples per pixel of the rows;
     ``etas`` / ``n_steps`` the adaptive / uniform settings (either may be
-    empty, not both); ``uniform_eta`` the culling band of the uniform
+    empty, not both); ``segment_lengths`` (in lengthscales) adds, for each
+    of them, uniform settings with segments of that length besides the one
+    segment over the band, so that the best uniform setting is the best
+    ``N`` and segment length; ``published_n_steps`` runs the published
+    baseline (fixed segments of ``published_segment`` lengthscales from the
+    ray's start, no band clipping) at those ``N``;
+    ``uniform_eta`` the culling band of the uniform
     settings (the renderer's default); ``n_max`` goes to every march;
     ``crop_size = 0`` skips the dense cross-check; ``budgets`` (seconds) or
     ``n_budgets`` log-spaced defaults; ``reference_method`` "adaptive" (the
@@ -158,6 +168,9 @@ class StudyOptions:
     sample_counts: tuple = (1, 2, 4, 8, 16)
     etas: tuple = (1e-1, 1e-2, 1e-3, 1e-4)
     n_steps: tuple = (8, 16, 32, 64)
+    segment_lengths: tuple = ()
+    published_n_steps: tuple = ()
+    published_segment: float = 4.0
     uniform_eta: float = 1e-3
     n_max: object = None
     reference_batches: int = 8
@@ -190,6 +203,12 @@ class StudyOptions:
                                  lambda n, v: validation.positive_int(n, v, minimum=2)))
         if not self.etas and not self.n_steps:
             raise ValueError("etas and n_steps are both empty: the study needs a setting")
+        put("segment_lengths", _sequence("segment_lengths", self.segment_lengths,
+                                         validation.positive_scalar))
+        put("published_n_steps", _sequence("published_n_steps", self.published_n_steps,
+                                           lambda n, v: validation.positive_int(n, v, minimum=2)))
+        put("published_segment", validation.positive_scalar("published_segment",
+                                                            self.published_segment))
         put("uniform_eta", validation.open_unit_interval("uniform_eta", self.uniform_eta))
         if self.n_max is not None:
             put("n_max", validation.positive_int("n_max", self.n_max, minimum=2))
@@ -224,7 +243,10 @@ class StudyOptions:
     @property
     def settings(self):
         return ([Setting("adaptive", eta) for eta in self.etas]
-                + [Setting("uniform", n) for n in self.n_steps])
+                + [Setting("uniform", n) for n in self.n_steps]
+                + [Setting("uniform", n, s) for s in self.segment_lengths for n in self.n_steps]
+                + [Setting("published", n, self.published_segment)
+                   for n in self.published_n_steps])
 
     def conservative_marchers(self, fields):
         """``(label, render keywords)`` of the reference and of the crop's check.
@@ -246,11 +268,20 @@ class StudyOptions:
                                                        * spacing)))
         return (adaptive, uniform) if self.reference_method == "adaptive" else (uniform, adaptive)
 
-    def march_kwargs(self, setting):
+    def march_kwargs(self, setting, fields):
         if setting.method == "adaptive":
             return dict(method="adaptive", eta=setting.value, n_max=self.n_max)
-        return dict(method="uniform", eta=self.uniform_eta, n_steps=int(setting.value),
-                    n_max=self.n_max)
+        kwargs = dict(method="uniform", eta=self.uniform_eta, n_steps=int(setting.value),
+                      n_max=self.n_max)
+        options = {}
+        if setting.segment is not None:
+            lengthscale = min(f.kernel.min_lengthscale for f in fields)
+            options["segment_length"] = setting.segment * lengthscale
+        if setting.method == "published":
+            options["band_clip"] = False
+        if options:
+            kwargs["march_options"] = options
+        return kwargs
 
 
 @dataclass
@@ -540,7 +571,7 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
         for k, s in enumerate(settings):
             run.say(f"{s.label}: {count} samples per pixel")
             r = run.render(camera, chunk, rendered, _seed(options.seed, _SETTING, k, c),
-                           **options.march_kwargs(s))
+                           **options.march_kwargs(s, fields))
             if r is None:
                 break
             m = merged[s.label]
@@ -597,7 +628,8 @@ def _crop_check(run, camera, options, passes, rendered, reference, check):
 def _row(setting, merged, errors):
     row = dict(method=setting.method, setting=setting.label,
                eta=setting.value if setting.method == "adaptive" else "",
-               n_steps=int(setting.value) if setting.method == "uniform" else "",
+               n_steps=int(setting.value) if setting.method != "adaptive" else "",
+               segment_lengthscales="" if setting.segment is None else setting.segment,
                samples=merged.samples, wall_time_s=merged.wall_time,
                cpu_time_s=merged.cpu_time, gp_samples=merged.gp_samples)
     for name, e in errors.items():
@@ -619,7 +651,8 @@ def _ratios(rows, passes, options):
                 curves = curves_of(rows, name, kind, clock)
                 budgets = options.budgets or default_budgets(
                     curves["adaptive"], curves["uniform"], options.n_budgets)
-                for r in equal_time_ratios(curves["adaptive"], curves["uniform"], budgets):
+                for r in equal_time_ratios(curves["adaptive"], curves["uniform"], budgets,
+                                           curves.get("published")):
                     out.append(dict(pass_name=name, mse=kind, clock=clock, **r))
     return out
 
@@ -631,6 +664,19 @@ def _camera(size, distance=4.0):
     m[2, 3] = distance
     return Camera(matrix_world=m, resolution_x=size, resolution_y=size, lens=50.0,
                   sensor_width=36.0, clip_start=0.1, clip_end=100.0)
+
+
+def _looking_at(size, eye, target, clip_end):
+    """A camera at ``eye`` looking at ``target`` with world +z up."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    back = eye - target
+    back /= np.linalg.norm(back)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, np.cross(back, right), back, eye
+    return Camera(matrix_world=m, resolution_x=size, resolution_y=size, lens=50.0,
+                  sensor_width=36.0, clip_start=0.1, clip_end=clip_end)
 
 
 def _scene_volumetric(size):
@@ -646,6 +692,17 @@ def _scene_surface(size):
             GPIS(SphereSDF([0.55, 0.1, -0.3], 0.4), SquaredExponential(0.05, 0.15))], _camera(size)
 
 
+def _scene_grazing(size):
+    # The camera's central ray meets the plane at 1.4 degrees: chords of 20 to
+    # 60 lengthscales through the band of a rough, surface-like prior.
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), SquaredExponential(0.005, 0.05))
+    return [field], _looking_at(size, (0.0, -4.0, 0.1), (0.0, 0.0, 0.0), clip_end=12.0)
+
+
+def _scene_fuzz(size):
+    return [GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), SquaredExponential(0.1, 0.01))], _camera(size)
+
+
 SCENES = {
     "volumetric": ("a unit sphere, SE kernel sigma 0.1, lengthscale 0.05 (1/20 of the radius)",
                    _scene_volumetric),
@@ -653,6 +710,10 @@ SCENES = {
              _scene_fine),
     "surface": ("two spheres (radius 0.5, sigma 0.02, l 0.3; radius 0.4, sigma 0.05, l 0.15)",
                 _scene_surface),
+    "grazing": ("a plane seen at 1.4 degrees, SE kernel sigma 0.005, lengthscale 0.05 "
+                "(rough surface, chords of 20 to 60 lengthscales)", _scene_grazing),
+    "fuzz": ("a unit sphere, SE kernel sigma 0.1, lengthscale 0.01 (volumetric fuzz, chords "
+             "of 100 to 200 lengthscales)", _scene_fuzz),
 }
 
 
@@ -680,6 +741,13 @@ def build_parser():
                    help="comma-separated samples per pixel of the rows (increasing)")
     p.add_argument("--etas", type=_numbers(float), default=d.etas, help="adaptive settings")
     p.add_argument("--n-steps", type=_numbers(int), default=d.n_steps, help="uniform settings")
+    p.add_argument("--segment-lengths", type=_numbers(float), default=d.segment_lengths,
+                   help="uniform settings with segments of these lengths (in lengthscales) too")
+    p.add_argument("--published", type=_numbers(int), default=d.published_n_steps,
+                   help="N of the published baseline (fixed segments from the ray's start, "
+                        "no band clipping)")
+    p.add_argument("--published-segment", type=float, default=d.published_segment,
+                   help="its segment length, in lengthscales")
     p.add_argument("--reference-batches", type=int, default=d.reference_batches)
     p.add_argument("--reference-batch-samples", type=int, default=d.reference_batch_samples)
     p.add_argument("--reference-eta", type=float, default=d.reference_eta)
@@ -707,6 +775,8 @@ def main(argv=None):
     try:
         options = StudyOptions(
             sample_counts=args.samples, etas=args.etas, n_steps=args.n_steps,
+            segment_lengths=args.segment_lengths, published_n_steps=args.published,
+            published_segment=args.published_segment,
             reference_batches=args.reference_batches,
             reference_batch_samples=args.reference_batch_samples,
             reference_eta=args.reference_eta, reference_floor_fraction=args.reference_floor,

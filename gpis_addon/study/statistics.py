@@ -12,7 +12,6 @@ import numpy as np
 SAMPLE_AVERAGED = frozenset({"Alpha", "Combined"})
 # Batches needed to estimate a variance from their spread.
 MIN_BATCHES = 2
-METHODS = ("adaptive", "uniform")
 
 
 def squared_error_mse(x, ref, mask=None):
@@ -117,20 +116,27 @@ def default_budgets(adaptive, uniform, n):
     return tuple(float(b) for b in np.geomspace(lo, hi, n))
 
 
-def equal_time_ratios(adaptive, uniform, budgets):
+def equal_time_ratios(adaptive, uniform, budgets, published=None):
     """Best adaptive and best uniform curve at each budget, and their MSE ratio.
 
     Returns one dict per budget where both methods have a setting that fits in it:
     ``budget_s``, ``best_adaptive``, ``adaptive_mse``, ``best_uniform``,
-    ``uniform_mse``, ``uniform_over_adaptive``.
+    ``uniform_mse``, ``uniform_over_adaptive``. With ``published`` curves, the
+    same against the best of them: ``best_published``, ``published_mse`` and
+    ``published_over_adaptive`` (None where none fits in the budget).
     """
     out = []
     for budget in budgets:
         a, u = best_at(adaptive, budget), best_at(uniform, budget)
         if a is None or u is None:
             continue
-        out.append(dict(budget_s=float(budget), best_adaptive=a[0], adaptive_mse=a[1],
-                        best_uniform=u[0], uniform_mse=u[1], uniform_over_adaptive=u[1] / a[1]))
+        row = dict(budget_s=float(budget), best_adaptive=a[0], adaptive_mse=a[1],
+                   best_uniform=u[0], uniform_mse=u[1], uniform_over_adaptive=u[1] / a[1])
+        if published:
+            p = best_at(published, budget)
+            row.update(best_published=p and p[0], published_mse=p and p[1],
+                       published_over_adaptive=p and p[1] / a[1])
+        out.append(row)
     return out
 
 
@@ -139,15 +145,16 @@ def curves_of(rows, pass_name, kind="corrected", clock="wall"):
 
     ``kind`` "corrected" or "raw", ``clock`` "wall" or "cpu" (the rows'
     ``wall_time_s`` or ``cpu_time_s``); rows whose MSE is missing or <= 0 are
-    left out, and so are settings with no row left.
+    left out, and so are settings with no row left. The published baseline
+    has its curves under "published" when the rows hold it.
     """
     key = pass_name.lower() + ("_mse" if kind == "corrected" else "_mse_raw")
-    curves = {m: {} for m in METHODS}
+    curves = {"adaptive": {}, "uniform": {}}
     for row in rows:
         value = row.get(key)
         if value is None or not value > 0:
             continue
-        times, mses = curves[row["method"]].setdefault(row["setting"], ([], []))
+        times, mses = curves.setdefault(row["method"], {}).setdefault(row["setting"], ([], []))
         times.append(row[f"{clock}_time_s"])
         mses.append(value)
     return curves
