@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from gpis_addon.geometry.means import BoxSDF
-from gpis_addon.geometry.mesh_sdf import MeshSDF, notched_cube, open_hemisphere, torus, uv_sphere
+from gpis_addon.geometry.mesh_sdf import MeshSDF
+from meshes import notched_cube, open_hemisphere, torus, uv_sphere
 
 FLOAT_TOL = 1e-12
 
