@@ -544,3 +544,49 @@ def test_band_argument_sets_truncation_and_margin():
     assert np.abs(sdf._grid).max() == 0.5
     tiny = MeshSDF(v, t, resolution=40, band=1e-6)
     assert tiny.band == pytest.approx(2 * tiny.spacing)
+
+
+# --------------------------------------------------------------------------
+# Wide bands: the grid and the exact band stop growing with B
+
+
+def test_wide_band_grid_does_not_depend_on_the_band():
+    """For ``B >= L / 2`` the layout, the exact band and every node value are
+    the same for any wider ``B`` (the nodes are nearer than ``B``): the build
+    does the same work for B = 10 as for B = 1e300."""
+    v, t = uv_sphere(1.0, 32, 16)
+    a = MeshSDF(v, t, resolution=32, band=10.0)
+    b = MeshSDF(v, t, resolution=32, band=1e300)
+    assert a.reach == b.reach == 1.0 and a.exact_band == b.exact_band == 6 * a.spacing
+    assert a.shape == b.shape and np.array_equal(a._grid, b._grid)
+    grow = a.reach + 2 * a.spacing + 1e-12
+    assert np.all(a.box[0] >= a.lo - grow - a.spacing) and np.all(a.box[1] <= a.hi + grow + a.spacing)
+    # Beyond the grid the far field is within the spread of the boundary
+    # values (plus a few h) of the distance, however far the point.
+    faces = np.concatenate([a._grid[[0, -1]].ravel(), a._grid[:, [0, -1]].ravel(),
+                            a._grid[:, :, [0, -1]].ravel()])
+    x = np.array([[0.0, 0.0, 50.0], [1e6, 0.0, 0.0], [-30.0, 40.0, 7.0]])
+    error = np.abs(a.value(x) - a.exact_value(x))
+    assert np.all(error <= faces.max() - faces.min() + 3 * a.spacing)
+
+
+@pytest.mark.parametrize("mesh, sign", [("torus", "pseudonormal"), ("hemisphere", "winding")])
+def test_wide_band_nodes_beyond_the_exact_band_are_within_sqrt3_h(mesh, sign):
+    """Nodes within ``E`` hold the exact truncated distance; beyond it the
+    sign is exact and ``d <= |value| <= d + sqrt(3) h`` (before clamping at B)."""
+    v, t = torus(1.0, 0.35, 40, 20) if mesh == "torus" else open_hemisphere(1.0, 24, 8)
+    sdf = MeshSDF(v, t, resolution=40, band=1.0)
+    assert sdf.sign_rule == sign and sdf.exact_band < sdf.band
+    rng = np.random.default_rng(12)
+    flat = rng.choice(sdf._grid.size, 3000, replace=False)
+    exact = sdf.exact_value(sdf._node_points(flat))
+    grid = sdf._grid.ravel()[flat]
+    near = np.abs(exact) <= sdf.exact_band
+    assert near.sum() > 100 and (~near).sum() > 1000
+    B = sdf.band
+    assert np.array_equal(grid[near], np.clip(exact[near], -B, B))
+    far_exact, far_grid = exact[~near], grid[~near]
+    assert np.all(np.sign(far_grid) == np.sign(far_exact))
+    d, value = np.abs(far_exact), np.abs(far_grid)
+    assert np.all(value >= np.minimum(d, B) * (1 - 1e-12))
+    assert np.all(value <= np.minimum(d + np.sqrt(3) * sdf.spacing, B) * (1 + 1e-12))

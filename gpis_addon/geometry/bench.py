@@ -6,6 +6,11 @@ triangles, grid shape, sign rule, build wall and CPU time, evaluation cost
 on 1e6 uniform random points of the grid box (the cache-unfriendly case),
 Lipschitz constant, and ``measure_error(20000)`` absolute and in grid
 spacings.
+
+``--bands 0.3,1,3,6e6`` instead times the build of one test mesh
+(``--mesh torus`` or ``notched_cube``) for each truncation band ``B``, the
+case that grows with a large sigma (``B = 6 sigma / a`` for a mean
+``a * sdf``); ``--mesh-file`` takes an ``.npz`` with arrays ``v`` and ``t``.
 """
 
 import argparse
@@ -55,10 +60,35 @@ def benchmark():
               f"{cpu:>7.2f}{ns:>10.0f}{sdf.lipschitz:>11.4f}{err:>10.2e}{err / sdf.spacing:>7.3f}")
 
 
+def band_benchmark(bands, mesh="torus", mesh_file=None, resolution=128):
+    """Print build CPU and wall time of one mesh for each band in ``bands``."""
+    if mesh_file is not None:
+        data = np.load(mesh_file)
+        v, t = data["v"], data["t"]
+    else:
+        m = _test_meshes()
+        v, t = m.torus(1.0, 0.35, 100, 50) if mesh == "torus" else m.notched_cube(2.0, 8)
+    print(f"{'band':>10}{'grid':>14}{'h':>9}{'exact band':>12}{'cpu s':>8}{'wall s':>8}")
+    for band in bands:
+        cpu = time.process_time()
+        sdf = MeshSDF(v, t, resolution=resolution, band=band)
+        cpu = time.process_time() - cpu
+        grid = "x".join(str(n) for n in sdf.shape)
+        print(f"{band:>10.3g}{grid:>14}{sdf.spacing:>9.4f}{sdf.exact_band:>12.4f}{cpu:>8.2f}"
+              f"{sdf.build_seconds:>8.2f}", flush=True)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.parse_args(argv)
-    benchmark()
+    parser.add_argument("--bands", type=lambda text: [float(b) for b in text.split(",")])
+    parser.add_argument("--mesh", choices=("torus", "notched_cube"), default="torus")
+    parser.add_argument("--mesh-file")
+    parser.add_argument("--resolution", type=int, default=128)
+    args = parser.parse_args(argv)
+    if args.bands:
+        band_benchmark(args.bands, args.mesh, args.mesh_file, args.resolution)
+    else:
+        benchmark()
 
 
 if __name__ == "__main__":

@@ -92,24 +92,35 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         cannot create or remove zeros of the mean; as long as ``B`` exceeds
         the band the marcher samples (``Q_eta sigma`` plus its step margin),
         the truncated mean still certifies every long-range step there, so
-        where ``f`` can cross zero is unchanged.
+        where ``f`` can cross zero is unchanged. The grid reaches
+        ``R = min(B, L / 2)`` beyond the mesh's box (``L`` its longest side)
+        and holds exact distances up to ``min(B, 6 h)``, beyond that within
+        ``sqrt(3) h`` above them (``narrow_band``): the build costs the same
+        for any ``B`` at least ``L / 2``.
     workers : processes that compute the distances of the band nodes side by
         side (``gpis_addon.workers``); the grid does not depend on it.
 
     Outside the grid box ``G`` (``x_G`` the closest point of ``G``):
     ``mu(x) = max(I(x_G), b + |x - x_G|)`` with ``b`` the smallest node value
-    on the boundary of ``G`` (``b = B`` for closed meshes, whose boundary
-    nodes are all at distance ``>= B + 2 h``). This is continuous (on the
-    boundary ``I >= b``), positive when ``b > 0``, grows linearly far away,
-    and is Lipschitz with ``max(L_I, 1)``: ``x -> x_G`` is 1-Lipschitz, the
-    maximum of Lipschitz functions keeps the larger constant, and a segment
-    crossing the boundary splits into pieces of each kind.
+    on the boundary of ``G`` (``b = B`` for closed meshes with ``B <= L / 2``,
+    whose boundary nodes are all at distance ``>= B + 2 h``). This is
+    continuous (on the boundary ``I >= b``), positive when ``b > 0``, grows
+    linearly far away, and is Lipschitz with ``max(L_I, 1)``: ``x -> x_G`` is
+    1-Lipschitz, the maximum of Lipschitz functions keeps the larger
+    constant, and a segment crossing the boundary splits into pieces of each
+    kind. For a wide band (``B > L / 2``) this far field stands in for the
+    distance beyond the grid: every path from ``x`` to the mesh crosses the
+    boundary of ``G``, so ``d(x) >= |x - x_G| + min_{boundary} d``, and
+    ``d(x) <= |x - x_G| + d(x_G)``; ``b + |x - x_G|`` stays within the spread of
+    the boundary values (about the mesh's size, plus ``sqrt(3) h``) of ``d``,
+    however far ``x`` is.
 
     Attributes
     ----------
     lipschitz : exact Lipschitz constant of the mean, ``max(L_I, 1)``.
     grid_lipschitz : ``L_I``, the Lipschitz constant of the interpolant.
-    is_closed, sign_rule, band, spacing (``h``), origin, shape, margin.
+    is_closed, sign_rule, band (``B``), reach (``R``), exact_band (``E``),
+    spacing (``h``), origin, shape, margin.
     box : ``(lo, hi)`` corners of the grid box; lo, hi : the mesh's bounding box.
     vertices, triangles : the cleaned mesh (merged vertices, no zero-area
         triangles).
@@ -287,9 +298,11 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
     # -------------------------------------------------------- measurement
 
     def sample_band(self, n_points, seed=0):
-        """Random points within ``B - sqrt(3) h`` of the mesh: a uniform point of
+        """Random points within ``E - sqrt(3) h`` of the mesh (``E = exact_band``,
+        which is ``B`` unless the band is wider than 6 h): a uniform point of
         the surface plus a uniform offset in the ball of that radius. Every
-        corner of their cells is within ``B``, so truncation is inactive there."""
+        corner of their cells is within ``E``, so the nodes there hold exact
+        distances and truncation is inactive."""
         n_points = validation.positive_int("n_points", n_points)
         rng = np.random.default_rng(seed)
         p = self._corners
@@ -301,7 +314,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         surface = p[tri, 0] + r1[:, None] * (p[tri, 1] - p[tri, 0]) + r2[:, None] * (p[tri, 2] - p[tri, 0])
         direction = rng.normal(size=(n_points, 3))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        reach = self.band - np.sqrt(3) * self.spacing
+        reach = self.exact_band - np.sqrt(3) * self.spacing
         radius = reach * rng.random(n_points) ** (1 / 3)
         return surface + radius[:, None] * direction
 

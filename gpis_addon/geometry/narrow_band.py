@@ -1,21 +1,40 @@
 """The narrow-band grid: node layout, band distances by a prism scatter, far signs.
 
 Nodes are spaced ``h`` apart, ``resolution`` nodes along the longest axis of
-the box ``AABB dilated by margin``, with ``margin = B + 2 h`` (so the whole
-band lies inside the grid and every boundary node is at distance ``> B``).
-Exact distances at the nodes within ``B`` of the mesh come from a scatter
-over triangles: triangle ``t`` visits only the nodes of a prism over it that
-provably contains every point whose nearest mesh point lies on ``t``
-(``_normal_cone_angles``, ``_band_distances``), found column by column; on
-smooth meshes each node is visited by O(1) triangles. The nodes it does not
-reach are at distance ``> B`` and take the value ``+-B``. Their sign is
-constant on each 6-connected component of such nodes (two neighbours ``h``
-apart, both at distance ``> B >= 2 h``, are not separated by the surface) and
-is the sign of the bordering band nodes (``pseudonormal``); under the
-``winding`` rule, whose sign may change away from the surface, the winding
-number is evaluated at every node, the crossing counts by one upward scan
-per grid column and the curtain term at O(nodes x boundary edges).
+the box ``AABB dilated by margin``, with ``margin = R + 2 h`` and
+``R = min(B, L / 2)`` (``L`` the mesh's longest side): the grid reaches the
+whole band when it is narrower than half the mesh, and at most half the
+mesh beyond its box otherwise. Beyond the grid box the mean is bounded
+analytically (``MeshSDF``), so a wider band costs no grid nodes.
+
+Exact distances at the nodes within ``E = min(B, 6 h)`` of the mesh come
+from a scatter over triangles: triangle ``t`` visits only the nodes of a prism
+over it that provably contains every point whose nearest mesh point lies on
+``t`` (``_normal_cone_angles``, ``_band_distances``), found column by column;
+on smooth meshes each node is visited by O(1) triangles. Because ``E`` is at
+most 6 grid spacings, the prisms never grow with ``B``: the scatter's work per
+triangle is bounded by ``(size / h + 12)^2 x 13`` nodes whatever the band.
 Band nodes hold exactly ``clamp(exact_value(node), -B, B)``.
+
+The nodes beyond ``E`` (when ``E < B``) take the distance ``d~`` to the
+nearest triangle of their nearest band node, found by an exact Euclidean
+distance transform of the band mask (O(nodes)), then to the triangles their
+six neighbours took when nearer. ``d <= d~ <= d + sqrt(3) h``: ``d~`` is a
+distance to the mesh; and with ``p`` the nearest mesh point of ``x`` at
+distance ``d > E``, the point ``q`` of the segment ``p x`` at distance
+``E - sqrt(3) h / 2`` from ``p`` has a node within ``sqrt(3) h / 2``, which is
+then within ``E`` of the mesh (a band node), so the nearest band node ``n``
+of ``x`` has ``|x - n| <= d - E + sqrt(3) h`` and
+``d~ <= |x - n| + d(n) <= d + sqrt(3) h``. Their values are
+``clamp(+-d~, -B, B)``; with ``E = B`` (narrow bands) they are ``+-B``.
+
+The sign of the nodes beyond ``E`` is constant on each 6-connected component
+of such nodes (two neighbours ``h`` apart, both at distance ``> E >= 2 h``, are
+not separated by the surface) and is the sign of the bordering band nodes
+(``pseudonormal``); under the ``winding`` rule, whose sign may change away
+from the surface, the winding number is evaluated at every node, the
+crossing counts by one upward scan per grid column and the curtain term at
+O(nodes x boundary edges).
 
 ``NarrowBandGrid`` is a part of ``MeshSDF``: it needs the cleaned mesh and
 its per-triangle data (``TriangleDistance``), and for the winding rule the
@@ -41,6 +60,12 @@ MIN_BAND_CELLS = 2.0
 # Margin beyond the band, in grid spacings.
 MARGIN_CELLS = 2.0
 MIN_RESOLUTION = 2 * int(DEFAULT_BAND_CELLS + MARGIN_CELLS) + 8
+# The grid reaches at most this many mesh extents beyond the mesh's box, and
+# exact distances come from the prism scatter at most this many spacings away
+# from the mesh: the build costs no more for a wider band B (module docstring).
+FAR_FIELD_EXTENTS = 0.5
+EXACT_BAND_CELLS = DEFAULT_BAND_CELLS
+_FAR_CHUNK = 1 << 16
 _SCATTER_BUDGET = 1 << 18
 _LIPSCHITZ_SLAB = 16
 
@@ -53,14 +78,16 @@ class NarrowBandGrid:
         free = resolution - 1 - 2 * MARGIN_CELLS
         if band is None:
             h = extent / (free - 2 * DEFAULT_BAND_CELLS)
-            band = DEFAULT_BAND_CELLS * h
+            band = reach = DEFAULT_BAND_CELLS * h
         else:
-            h = (extent + 2 * band) / free
+            reach = min(band, FAR_FIELD_EXTENTS * extent)
+            h = (extent + 2 * reach) / free
             if band < MIN_BAND_CELLS * h:
                 h = extent / (free - 2 * MIN_BAND_CELLS)
-                band = MIN_BAND_CELLS * h
-        self.spacing, self.band = h, float(band)
-        self.margin = self.band + MARGIN_CELLS * h
+                band = reach = MIN_BAND_CELLS * h
+        self.spacing, self.band, self.reach = h, float(band), float(reach)
+        self.exact_band = min(self.band, EXACT_BAND_CELLS * h)
+        self.margin = self.reach + MARGIN_CELLS * h
         size = (self.hi - self.lo) + 2 * self.margin
         shape = np.ceil(size / h - 1e-9).astype(np.int64) + 1
         shape[np.argmax(size)] = resolution
@@ -194,7 +221,7 @@ class NarrowBandGrid:
         triangle holding its nearest point; node minima are a scatter-min.
         Nodes left at ``inf`` or above ``B^2`` are at distance ``> B``.
         """
-        h, B = self.spacing, self.band
+        h, B = self.spacing, self.exact_band
         shape = np.asarray(self.shape)
         p = self._corners
         n = self._normals
@@ -302,15 +329,16 @@ class NarrowBandGrid:
         return z_lo, z_hi, empty
 
     def _sample_grid(self, workers):
-        B = self.band
+        B, E = self.band, self.exact_band
         best, nearest = self._band_distances(workers)
-        band = best <= B * B
+        band = best <= E * E
         flat = np.flatnonzero(band)
         values = np.empty(self.shape)
         d = np.sqrt(best[flat])
+        far_distance = self._far_distances(band, nearest) if E < B else B
         if self.sign_rule == "winding":
             inside = self._grid_winding() > 0.5
-            values[...] = np.where(inside, -B, B)
+            values[...] = np.clip(np.where(inside, -far_distance, far_distance), -B, B)
             values.flat[flat] = np.clip(np.where(inside.flat[flat], -d, d), -B, B)
             return values
         nodes = self._node_points(flat)
@@ -330,8 +358,51 @@ class NarrowBandGrid:
                 m = (labels[far] > 0) & cand[near]
                 votes += np.bincount(labels[far][m], weights=sign[near][m], minlength=n_labels + 1)
         far_sign = np.where(votes < 0, -1.0, 1.0)
-        values[~cand] = B * far_sign[labels[~cand]]
+        if E < B:
+            values[~cand] = far_sign[labels[~cand]] * np.minimum(far_distance[~cand], B)
+        else:
+            values[~cand] = B * far_sign[labels[~cand]]
         return values
+
+    def _far_distances(self, band, nearest):
+        """Distances ``d~`` of the nodes beyond the exact band, on the grid's shape.
+
+        A node ``x`` beyond ``E`` takes the distance to the nearest of a few
+        candidate triangles: that of its nearest band node (exact Euclidean
+        distance transform of the band mask), then those its six neighbours
+        took. The first alone gives ``d(x) <= d~(x) <= d(x) + sqrt(3) h``
+        (module docstring); the neighbours' candidates can only lower ``d~``
+        towards ``d`` and smooth it from node to node. Band nodes hold 0 here;
+        the caller overwrites them.
+        """
+        far = ~band.reshape(self.shape)
+        out = np.zeros(self.shape)
+        if not far.any():
+            return out
+        index = ndimage.distance_transform_edt(far, return_distances=False, return_indices=True)
+        source = np.ravel_multi_index(tuple(index), self.shape)
+        del index
+        triangle = nearest[source]
+        del source
+        far_flat = np.flatnonzero(far)
+        best = np.full(far_flat.size, np.inf)
+        for axis in range(3):
+            for shift in (1, -1):
+                candidate = np.roll(triangle, shift, axis=axis)
+                edge = [slice(None)] * 3
+                edge[axis] = 0 if shift == 1 else -1
+                candidate[tuple(edge)] = triangle[tuple(edge)]
+                self._improve(far_flat, candidate.ravel()[far_flat], best)
+        self._improve(far_flat, triangle.ravel()[far_flat], best)
+        out.flat[far_flat] = np.sqrt(best)
+        return out
+
+    def _improve(self, nodes, candidate, best):
+        """Lower ``best`` (squared distances of ``nodes``) to their ``candidate`` triangles."""
+        for s in range(0, nodes.size, _FAR_CHUNK):
+            part = slice(s, s + _FAR_CHUNK)
+            d2 = self._pair_sqdist(self._node_points(nodes[part]), candidate[part])
+            np.minimum(best[part], d2, out=best[part])
 
     def _grid_lipschitz(self):
         r"""Exact Lipschitz constant of the trilinear interpolant.
