@@ -15,16 +15,30 @@ their names and nothing of Blender is imported.
 Results come back in the order of the inputs whatever the number of
 workers, so a caller that adds them up gets the same floating-point sums
 as a serial run.
+
+Workers never outlive their parent. On Linux each worker asks the kernel
+for ``SIGKILL`` when the thread that started it ends
+(``prctl(PR_SET_PDEATHSIG)``), then checks that its parent is still the one
+that started it (the parent may have died before the request). Elsewhere,
+and on Linux if ``prctl`` is unavailable, a daemon thread in the worker waits
+on the parent's process sentinel (``multiprocessing.parent_process()``,
+a pipe end that becomes readable when the parent ends) and polls
+``getppid``, and ends the worker within half a second of the parent. A
+stopped or failed map terminates the workers still running a piece instead
+of waiting for them.
 """
 
 import collections
 import contextlib
+import ctypes
 import multiprocessing
+import multiprocessing.connection
 import os
 import pickle
 import signal
 import sys
 import tempfile
+import threading
 import types
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -33,6 +47,11 @@ from . import validation
 
 # Pieces handed out ahead of the one being waited for, per worker.
 _AHEAD_PER_WORKER = 8
+# Seconds between two looks at the parent by a worker's watch thread.
+_PARENT_POLL = 0.5
+# Seconds a stopped map gives terminated workers to end before killing them.
+_TERMINATE_GRACE = 2.0
+_PR_SET_PDEATHSIG = 1
 START_METHODS = ("fork", "spawn")
 
 _task = None
@@ -47,7 +66,7 @@ for name, path in stubs:
         sys.modules[name] = package
 with open(task_path, "rb") as task_file:
     task = pickle.load(task_file)
-importlib.import_module(module)._start_worker(task)
+importlib.import_module(module)._start_worker(task, parent)
 """
 
 
@@ -63,11 +82,43 @@ def effective_workers(workers):
     return 1 if multiprocessing.current_process().daemon else workers
 
 
-def _start_worker(task):
+def _start_worker(task, parent):
     global _task
+    _die_with_parent(parent)
     _task = task
     # Ctrl-C reaches the whole process group; the parent alone decides to stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _die_with_parent(parent):
+    """End this worker when process ``parent`` ends (module docstring)."""
+    if sys.platform.startswith("linux") and _parent_death_signal():
+        if os.getppid() != parent:
+            os._exit(1)
+        return
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
+                     name="gpis-parent-watch").start()
+
+
+def _parent_death_signal():
+    """Ask Linux to SIGKILL this process when its parent thread ends; True if done."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch_parent(parent):
+    process = multiprocessing.parent_process()
+    sentinel = process.sentinel if process is not None else None
+    while os.getppid() == parent:
+        if sentinel is not None:
+            if multiprocessing.connection.wait([sentinel], timeout=_PARENT_POLL):
+                break
+        else:
+            threading.Event().wait(_PARENT_POLL)
+    os._exit(1)
 
 
 def _run(piece):
@@ -85,7 +136,8 @@ def _spawn_bootstrap(task_path):
     above = package.split(".")[:-1]
     names = [".".join(above[:k]) for k in range(1, len(above) + 1)]
     stubs = [(name, list(getattr(sys.modules[name], "__path__", []))) for name in names]
-    return _SPAWN_BOOTSTRAP, {"stubs": stubs, "module": __name__, "task_path": task_path}
+    return _SPAWN_BOOTSTRAP, {"stubs": stubs, "module": __name__, "task_path": task_path,
+                              "parent": os.getpid()}
 
 
 @contextlib.contextmanager
@@ -118,8 +170,9 @@ def ordered_map(task, pieces, workers, start_method=None):
     worker processes (``start_method`` ``"fork"`` or ``"spawn"``, default
     ``default_start_method()``), with at most ``8 * workers`` pieces handed
     out ahead. Closing the generator early (a cancelled render) or an
-    exception in a task drops the pieces not started and waits for the ones
-    running (one per worker). A worker that dies (killed, out of memory) or
+    exception in a task drops the pieces not started and terminates the
+    workers still running one (``SIGTERM``, then ``SIGKILL`` after two
+    seconds), so a stop never waits for a long piece. A worker that dies (killed, out of memory) or
     cannot start raises RuntimeError instead of leaving the caller waiting.
     Pieces and results cross a pipe and must be picklable; so must the task
     with ``spawn`` (and not be defined in the caller's main script).
@@ -137,14 +190,16 @@ def ordered_map(task, pieces, workers, start_method=None):
     pieces = iter(pieces)
     with contextlib.ExitStack() as stack:
         if start_method == "fork":
-            initializer, initargs, starts = _start_worker, (task,), contextlib.nullcontext()
+            initializer, initargs = _start_worker, (task, os.getpid())
+            starts = contextlib.nullcontext()
         else:
             initializer, initargs = exec, _spawn_bootstrap(stack.enter_context(_task_file(task)))
             starts = _main_without_file()
         executor = ProcessPoolExecutor(workers,
                                        mp_context=multiprocessing.get_context(start_method),
                                        initializer=initializer, initargs=initargs)
-        stack.callback(executor.shutdown, wait=True, cancel_futures=True)
+        finished = False
+        stack.callback(lambda: _shut_down(executor, finished))
         with starts:  # the first submissions start every worker
             for piece in pieces:
                 pending.append(executor.submit(_run, piece))
@@ -161,3 +216,23 @@ def ordered_map(task, pieces, workers, start_method=None):
                 pending.append(executor.submit(_run, piece))
                 break
             yield result
+        finished = True
+
+
+def _shut_down(executor, finished):
+    """Shut ``executor`` down: a finished map waits for its idle workers; a
+    stopped one drops its queued pieces and terminates the running ones."""
+    if finished:
+        executor.shutdown(wait=True)
+        return
+    processes = list((executor._processes or {}).values())
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(_TERMINATE_GRACE)
+        if process.is_alive():
+            process.kill()
+            process.join()
+    executor.shutdown(wait=True)

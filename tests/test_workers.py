@@ -147,3 +147,97 @@ def test_unknown_start_methods_are_refused():
 def test_bad_worker_counts_are_refused(bad):
     with pytest.raises(ValueError, match="workers"):
         effective_workers(bad)
+
+
+def sleeps_after_the_first(piece):
+    if piece > 0:
+        time.sleep(120)
+    return piece
+
+
+@pytest.mark.parametrize("start_method", AVAILABLE)
+def test_a_stopped_map_terminates_running_workers(start_method):
+    """Closing the map while every worker runs a two-minute piece ends them
+    at once instead of waiting for the pieces."""
+    results = ordered_map(sleeps_after_the_first, range(10), 2, start_method)
+    assert next(results) == 0
+    time.sleep(0.5)  # both workers are inside a long piece
+    started = time.perf_counter()
+    results.close()
+    elapsed = time.perf_counter() - started
+    print(f"stop took {elapsed:.2f} s")
+    assert elapsed < 10.0
+    assert not multiprocessing.active_children()
+
+
+RENDERING_PARENT = """
+import os, sys
+sys.path.insert(0, {root!r})
+import gpis_addon.workers as workers
+if {no_prctl}:
+    workers._parent_death_signal = lambda: False
+from gpis_addon.field import GPIS
+from gpis_addon.geometry.means import SphereSDF
+from gpis_addon.gp.kernels import SquaredExponential
+from gpis_addon.render.camera import Camera
+from gpis_addon.render.passes import render_passes
+import numpy as np
+
+m = np.eye(4)
+m[2, 3] = 5.0
+camera = Camera(matrix_world=m, resolution_x=160, resolution_y=120, lens=50.0,
+                sensor_width=36.0, clip_start=0.1, clip_end=100.0)
+field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.02))
+
+def progress(fraction):
+    print("rendering", flush=True)
+    return True
+
+workers.default_start_method = lambda: {start_method!r}
+render_passes([field], camera, samples=10000, workers=2, progress=progress,
+              max_rays_per_batch=8192)
+"""
+
+
+def _children(pid):
+    found = set()
+    for task in pathlib.Path(f"/proc/{pid}/task").iterdir():
+        found.update(int(c) for c in (task / "children").read_text().split())
+    return found
+
+
+def _alive(pid):
+    try:
+        state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("start_method, no_prctl", [("fork", False), ("spawn", False),
+                                                     ("fork", True)])
+def test_workers_end_when_their_parent_is_killed(tmp_path, start_method, no_prctl):
+    """SIGKILL a process in the middle of a render with 2 workers: 10 s later
+    no worker is alive (by the parent-death signal, or by the watch thread
+    when ``prctl`` is not available)."""
+    script = tmp_path / "parent.py"
+    script.write_text(RENDERING_PARENT.format(root=str(REPO_ROOT), start_method=start_method,
+                                              no_prctl=no_prctl))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert parent.stdout.readline().strip() == "rendering"
+        children = _children(parent.pid)
+        # The resource tracker of spawn is a child too; the workers are the rest.
+        assert len(children) >= 2
+        assert all(_alive(pid) for pid in children)
+        parent.kill()
+        parent.wait(timeout=30)
+        killed = time.perf_counter()
+        while any(_alive(pid) for pid in children) and time.perf_counter() - killed < 10.0:
+            time.sleep(0.1)
+        print(f"workers gone {time.perf_counter() - killed:.2f} s after the parent")
+        assert not any(_alive(pid) for pid in children)
+    finally:
+        parent.kill()
+        parent.wait()
