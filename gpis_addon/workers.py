@@ -56,6 +56,16 @@ START_METHODS = ("fork", "spawn")
 
 _task = None
 
+
+class Stopped(Exception):
+    """A computation stopped because its ``progress(fraction)`` returned False."""
+
+
+def report(progress, fraction):
+    """Call ``progress(fraction)`` (when not None); raise Stopped if it returns False."""
+    if progress is not None and progress(float(fraction)) is False:
+        raise Stopped(f"stopped at {100 * fraction:.0f}%")
+
 # Run by a spawned worker before anything of the core is unpickled.
 _SPAWN_BOOTSTRAP = """
 import importlib, pickle, sys, types

@@ -590,3 +590,49 @@ def test_wide_band_nodes_beyond_the_exact_band_are_within_sqrt3_h(mesh, sign):
     d, value = np.abs(far_exact), np.abs(far_grid)
     assert np.all(value >= np.minimum(d, B) * (1 - 1e-12))
     assert np.all(value <= np.minimum(d + np.sqrt(3) * sdf.spacing, B) * (1 + 1e-12))
+
+
+# --------------------------------------------------------------------------
+# Progress and stop
+
+
+def test_build_reports_progress_up_to_one():
+    v, t = torus(1.0, 0.35, 40, 20)
+    seen = []
+    sdf = MeshSDF(v, t, resolution=32, band=1.0, progress=lambda f: seen.append(f) or True)
+    assert len(seen) >= 3 and seen[-1] == 1.0
+    assert all(0 <= a <= b <= 1 for a, b in zip(seen, seen[1:]))
+    assert np.array_equal(sdf._grid, MeshSDF(v, t, resolution=32, band=1.0)._grid)
+
+
+@pytest.mark.parametrize("workers, sign", [(1, "pseudonormal"), (2, "pseudonormal"), (1, "winding")])
+def test_a_stopped_build_raises_soon_after_the_request(workers, sign):
+    """A stop requested one second into a long build (also with worker
+    processes, and in the winding rule's curtain term) ends it within seconds."""
+    import multiprocessing
+    import threading
+    import time
+
+    from gpis_addon.geometry.mesh_sdf import Stopped
+
+    v, t = torus(1.0, 0.35, 316, 158, u_span=2 * np.pi if sign == "pseudonormal" else 1.9 * np.pi)
+    requested = threading.Event()
+    requested_at = []
+
+    def request():
+        requested_at.append(time.perf_counter())
+        requested.set()
+
+    timer = threading.Timer(1.0, request)
+    timer.start()
+    with pytest.raises(Stopped):
+        try:
+            MeshSDF(v, t, resolution=128, band=3.0, workers=workers,
+                    progress=lambda fraction: not requested.is_set())
+        finally:
+            stopped_at = time.perf_counter()
+            timer.cancel()
+    stop_seconds = stopped_at - requested_at[0]
+    print(f"build stopped {stop_seconds:.2f} s after the request")
+    assert stop_seconds < 10.0
+    assert not multiprocessing.active_children()

@@ -63,14 +63,14 @@ import time
 import numpy as np
 
 from .. import validation
-from ..workers import effective_workers
+from ..workers import Stopped, effective_workers, report
 from .means import Mean
 from .mesh_checks import checked_mesh, cleaned_mesh, is_closed_manifold
 from .narrow_band import DEFAULT_RESOLUTION, MIN_RESOLUTION, NarrowBandGrid
 from .triangle_distance import TriangleDistance
 from .winding import WindingNumber
 
-__all__ = ["DEFAULT_RESOLUTION", "MIN_RESOLUTION", "SIGN_RULES", "MeshSDF"]
+__all__ = ["DEFAULT_RESOLUTION", "MIN_RESOLUTION", "SIGN_RULES", "MeshSDF", "Stopped"]
 
 SIGN_RULES = ("auto", "pseudonormal", "winding")
 _EVAL_CHUNK = 1 << 14
@@ -99,6 +99,9 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         for any ``B`` at least ``L / 2``.
     workers : processes that compute the distances of the band nodes side by
         side (``gpis_addon.workers``); the grid does not depend on it.
+    progress : ``progress(fraction)`` is called about once a second while the
+        grid is built; if it returns ``False`` the build stops and raises
+        ``gpis_addon.workers.Stopped`` (worker processes are terminated).
 
     Outside the grid box ``G`` (``x_G`` the closest point of ``G``):
     ``mu(x) = max(I(x_G), b + |x - x_G|)`` with ``b`` the smallest node value
@@ -129,10 +132,12 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
     """
 
     def __init__(self, vertices, triangles, resolution=DEFAULT_RESOLUTION, sign="auto", band=None,
-                 workers=1):
+                 workers=1, progress=None):
         started = time.perf_counter()
         resolution = validation.positive_int("resolution", resolution, minimum=MIN_RESOLUTION)
         workers = effective_workers(workers)
+        if progress is not None and not callable(progress):
+            raise ValueError("progress must be a callable or None")
         if sign not in SIGN_RULES:
             raise ValueError(f"sign must be one of {SIGN_RULES}, got {sign!r}")
         band = None if band is None else validation.positive_scalar("band", band)
@@ -149,7 +154,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         self._prepare_boundary()
         self._layout_grid(resolution, band)
         self._tree = None
-        self._grid = self._sample_grid(workers)
+        self._grid = self._sample_grid(workers, progress)
         self._flat = self._grid.reshape(-1)
         self.grid_lipschitz = self._grid_lipschitz()
         self.lipschitz = max(self.grid_lipschitz, 1.0)
@@ -158,6 +163,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         self._boundary_min = float(faces.min())
         self.interpolation_error = None
         self.build_seconds = time.perf_counter() - started
+        report(progress, 1.0)
 
     # ---------------------------------------------------------------- setup
 

@@ -47,7 +47,7 @@ from types import SimpleNamespace
 import numpy as np
 from scipy import ndimage
 
-from ..workers import ordered_map
+from ..workers import ordered_map, report
 from .mesh_checks import directed_edges
 from .winding import expand_ranges
 
@@ -66,6 +66,11 @@ MIN_RESOLUTION = 2 * int(DEFAULT_BAND_CELLS + MARGIN_CELLS) + 8
 FAR_FIELD_EXTENTS = 0.5
 EXACT_BAND_CELLS = DEFAULT_BAND_CELLS
 _FAR_CHUNK = 1 << 16
+# Prism columns per piece of the scatter: about a second of work, so that a
+# stop (checked between pieces, also with worker processes) is prompt.
+_PIECE_COLUMNS = 1 << 17
+# Fractions of the build done after the scatter and after the far distances.
+_SCATTER_DONE, _FAR_DONE = 0.7, 0.95
 _SCATTER_BUDGET = 1 << 18
 _LIPSCHITZ_SLAB = 16
 
@@ -96,7 +101,7 @@ class NarrowBandGrid:
         self._axes = [self.origin[k] + h * np.arange(shape[k]) for k in range(3)]
         self.box = (self.origin.copy(), self.origin + (shape - 1) * h)
 
-    def _grid_winding(self):
+    def _grid_winding(self, progress=None):
         """Winding number at every grid node: one upward scan per column."""
         nx, ny, nz = self.shape
         gx, gy = np.meshgrid(self._axes[0], self._axes[1], indexing="ij")
@@ -108,7 +113,7 @@ class NarrowBandGrid:
         count = np.cumsum(acc.reshape(nx * ny, nz)[:, ::-1], axis=1)[:, ::-1].reshape(self.shape)
         if self._boundary_mult.size:
             nodes = self._node_points(np.arange(count.size))
-            count = count - self._curtain_winding(nodes).reshape(self.shape)
+            count = count - self._curtain_winding(nodes, progress).reshape(self.shape)
         return count
 
     # ---------------------------------------------------------------- grid
@@ -207,7 +212,7 @@ class NarrowBandGrid:
         theta = np.maximum(edge_angle.max(1), vertex_angle.max(1))
         return np.minimum(theta * (1 + 1e-9) + 1e-9, half_pi)
 
-    def _band_distances(self, workers):
+    def _band_distances(self, workers, progress=None):
         """Exact squared distance and nearest triangle at every node within B.
 
         Triangle ``t`` visits the nodes of the prism ``{|n_t . (x - a)| <= B,
@@ -252,23 +257,29 @@ class NarrowBandGrid:
                                 out=out, offset=offset, band=B + slack, centre=centre,
                                 reach=reach)
         scatter = functools.partial(self._scatter_part, setup)
-        # Triangles in contiguous parts of equal work, one per worker; a node's
-        # nearest triangle is the last one reaching its minimum, in any split.
-        parts = np.searchsorted(ends, ends[-1] * np.arange(1, workers) / workers, side="right")
+        # Triangles in contiguous parts of equal work, at least one per worker;
+        # a node's nearest triangle is the last one reaching its minimum, in
+        # any split. Each part returns only the nodes it reached.
+        n_parts = max(workers, -(-int(ends[-1]) // _PIECE_COLUMNS))
+        parts = np.searchsorted(ends, ends[-1] * np.arange(1, n_parts) / n_parts, side="right")
         bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
-        best = nearest = None
-        for part_best, part_nearest in ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers):
-            if best is None:
-                best, nearest = part_best, part_nearest
-                continue
-            later = part_best <= best
-            best = np.where(later, part_best, best)
-            nearest = np.where(later, part_nearest, nearest)
+        best = np.full(int(shape.prod()), np.inf)
+        nearest = np.full(best.size, -1, dtype=np.int32)
+        results = ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers)
+        try:
+            for k, (nodes, part_best, part_nearest) in enumerate(results):
+                later = part_best <= best[nodes]
+                best[nodes[later]] = part_best[later]
+                nearest[nodes[later]] = part_nearest[later]
+                report(progress, _SCATTER_DONE * (k + 1) / n_parts)
+        finally:
+            results.close()
         return best, nearest
 
     def _scatter_part(self, setup, part):
         """Node minima (squared distance, nearest triangle) over the triangles
-        ``part = (first, stop)`` (``setup``: the prisms of ``_band_distances``)."""
+        ``part = (first, stop)`` (``setup``: the prisms of ``_band_distances``),
+        as ``(nodes reached, their minima, their nearest triangles)``."""
         first, stop = part
         shape, h, lo, hi, span = setup.shape, setup.h, setup.lo, setup.hi, setup.span
         columns, ends, box_lo, box_hi = setup.columns, setup.ends, setup.box_lo, setup.box_hi
@@ -303,7 +314,8 @@ class NarrowBandGrid:
             won = d2 <= best[node]
             nearest[node[won]] = tri[won]
             first = last
-        return best, nearest
+        reached = np.flatnonzero(best < np.inf)
+        return reached, best[reached], nearest[reached]
 
     @staticmethod
     def _prism_column(tri, x, y, z_lo, z_hi, n, plane, out, offset, B):
@@ -328,16 +340,17 @@ class NarrowBandGrid:
             empty |= (oz == 0) & (c < 0)
         return z_lo, z_hi, empty
 
-    def _sample_grid(self, workers):
+    def _sample_grid(self, workers, progress=None):
+        """The node values; ``progress(fraction) -> False`` raises ``Stopped``."""
         B, E = self.band, self.exact_band
-        best, nearest = self._band_distances(workers)
+        best, nearest = self._band_distances(workers, progress)
         band = best <= E * E
         flat = np.flatnonzero(band)
         values = np.empty(self.shape)
         d = np.sqrt(best[flat])
-        far_distance = self._far_distances(band, nearest) if E < B else B
+        far_distance = self._far_distances(band, nearest, progress) if E < B else B
         if self.sign_rule == "winding":
-            inside = self._grid_winding() > 0.5
+            inside = self._grid_winding(progress) > 0.5
             values[...] = np.clip(np.where(inside, -far_distance, far_distance), -B, B)
             values.flat[flat] = np.clip(np.where(inside.flat[flat], -d, d), -B, B)
             return values
@@ -364,7 +377,7 @@ class NarrowBandGrid:
             values[~cand] = B * far_sign[labels[~cand]]
         return values
 
-    def _far_distances(self, band, nearest):
+    def _far_distances(self, band, nearest, progress=None):
         """Distances ``d~`` of the nodes beyond the exact band, on the grid's shape.
 
         A node ``x`` beyond ``E`` takes the distance to the nearest of a few
@@ -386,20 +399,25 @@ class NarrowBandGrid:
         del source
         far_flat = np.flatnonzero(far)
         best = np.full(far_flat.size, np.inf)
+        candidates = [triangle]
         for axis in range(3):
             for shift in (1, -1):
                 candidate = np.roll(triangle, shift, axis=axis)
                 edge = [slice(None)] * 3
                 edge[axis] = 0 if shift == 1 else -1
                 candidate[tuple(edge)] = triangle[tuple(edge)]
-                self._improve(far_flat, candidate.ravel()[far_flat], best)
-        self._improve(far_flat, triangle.ravel()[far_flat], best)
+                candidates.append(candidate)
+        for k, candidate in enumerate(candidates):
+            fraction = _SCATTER_DONE + (_FAR_DONE - _SCATTER_DONE) * k / len(candidates)
+            self._improve(far_flat, candidate.ravel()[far_flat], best, progress, fraction)
         out.flat[far_flat] = np.sqrt(best)
         return out
 
-    def _improve(self, nodes, candidate, best):
-        """Lower ``best`` (squared distances of ``nodes``) to their ``candidate`` triangles."""
+    def _improve(self, nodes, candidate, best, progress, fraction):
+        """Lower ``best`` (squared distances of ``nodes``) to their ``candidate``
+        triangles; ``report(progress, fraction)`` per chunk."""
         for s in range(0, nodes.size, _FAR_CHUNK):
+            report(progress, fraction)
             part = slice(s, s + _FAR_CHUNK)
             d2 = self._pair_sqdist(self._node_points(nodes[part]), candidate[part])
             np.minimum(best[part], d2, out=best[part])

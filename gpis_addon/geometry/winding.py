@@ -35,7 +35,11 @@ import numpy as np
 from .. import validation
 from .mesh_checks import directed_edges
 from .predicates import CCW_ERRBOUND, orient_sign
+from ..workers import report
 from .triangle_distance import CHUNK
+
+# Fraction of a mesh SDF build done when the grid's curtain term starts.
+_FAR_DONE = 0.95
 
 
 def _curtain_solid_angles(a, b, x):
@@ -96,14 +100,16 @@ class WindingNumber:
         count = np.bincount(line[up], weights=s[up], minlength=len(x))
         return count - self._curtain_winding(x)
 
-    def _curtain_winding(self, x):
-        """``(1 / 4 pi) sum_e m_e Omega_e(x)`` over the boundary edges."""
+    def _curtain_winding(self, x, progress=None):
+        """``(1 / 4 pi) sum_e m_e Omega_e(x)`` over the boundary edges;
+        ``progress(fraction) -> False`` (checked per chunk) raises ``Stopped``."""
         out = np.zeros(len(x))
         n_e = self._boundary_mult.size
         if n_e == 0:
             return out
         step = max(1, (1 << 15) // n_e)
         for s in range(0, len(x), step):
+            report(progress, _FAR_DONE + (1.0 - _FAR_DONE) * s / len(x))
             omega = _curtain_solid_angles(self._boundary_a, self._boundary_b, x[s:s + step].T)
             out[s:s + step] = omega @ self._boundary_mult / (4 * np.pi)
         return out
