@@ -5,6 +5,12 @@ the first crossing of ``f = 0`` along ``o + t d`` for ``t_min <= t <= t_max``.
 ``method="adaptive"`` is the bound-driven marcher with the online sampler,
 ``method="uniform"`` the uniform-grid baseline; both see the same culling
 band, so they can be compared ray for ray.
+
+For Matern 3/2 and 5/2 kernels ``method="adaptive"`` draws with the exact
+state-space sampler (``gpis_addon.marching.markov``) whenever the rays carry
+no memory off the ray: no memory, ``renewal`` or ``renewal+`` (a value and
+a slope on the ray, which become the start state). ``global`` memory, other
+kernels and ``markov=False`` use the online Cholesky sampler.
 """
 
 import time
@@ -13,7 +19,9 @@ import numpy as np
 
 from .. import validation
 from .adaptive import march_adaptive
+from ..gp import markov as state_space
 from ..field import GPIS
+from .markov import march_markov, start_from_memory
 from .memory import HitMemory, RayMemory
 from .normals import conditional_gradient_sample, consistent_normals
 from .uniform import march_uniform
@@ -29,7 +37,9 @@ class MarchResult:
     normals were not asked for), ``n_samples`` (GP samples drawn),
     ``culled`` (no sample needed), ``inconsistent`` (normal fixed, see
     ``gpis_addon.marching.normals``), ``truncated`` (stopped by ``max_samples``),
-    ``pruned`` (conditioning set capped).
+    ``pruned`` (conditioning set capped). ``sampler`` is ``"cholesky"`` (the
+    online sampler), ``"markov"`` (the exact state-space sampler of Matern
+    3/2 and 5/2) or ``"grid"`` (the uniform baseline's joint draws).
     """
 
     def __init__(self, n_rays, method):
@@ -45,6 +55,7 @@ class MarchResult:
         self.determined = 0
         self.wall_time = 0.0
         self.memory = None
+        self.sampler = "grid" if method == "uniform" else "cholesky"
 
     @property
     def hit(self):
@@ -122,7 +133,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192, memory=None, keep_memory=False):
+          batch_size=8192, memory=None, keep_memory=False, markov=True):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -140,6 +151,10 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     ``keep_memory=True`` stores in ``result.memory`` what secondary rays
     need to stay on the realization (``gpis_addon.marching.memory``); ``memory`` (a
     ``RayMemory`` from ``secondary_memory``) conditions the rays on it.
+    ``markov=True`` lets Matern 3/2 and 5/2 rays without off-ray memory use
+    the exact state-space sampler (module docstring; ``n_max`` and
+    ``max_points`` do not apply to it: it needs no conditioning window);
+    ``result.sampler`` says which sampler drew the values.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
@@ -153,12 +168,22 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
             raise ValueError("memory must be a RayMemory with one row per ray")
     if keep_memory:
         result.memory = HitMemory(o.shape[0])
+    start_state = None
+    use_markov = method == "adaptive" and markov and state_space.model_for(field.kernel) is not None
+    if use_markov and memory is not None:
+        start_state = start_from_memory(field.kernel, o, d, tmin, memory)
+        use_markov = start_state is not None
+    result.sampler = "markov" if use_markov else ("cholesky" if method == "adaptive" else "grid")
     for b, lo in enumerate(range(0, o.shape[0], batch_size)):
         sl = slice(lo, min(lo + batch_size, o.shape[0]))
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), b]))
         mem = memory.subset(sl) if memory is not None else None
         want_normals = normals or keep_memory
-        if method == "adaptive":
+        if use_markov:
+            _march_markov_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, want_normals,
+                                floor_fraction, refine_fraction, max_samples, result, sl,
+                                None if start_state is None else start_state.subset(sl))
+        elif method == "adaptive":
             _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, want_normals,
                                   floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem)
         else:
@@ -210,6 +235,52 @@ class _HitRecorder:
             rows = self.offset + np.flatnonzero(hit)
             self.memory_out.hit_residual[rows] = -self.field.mean.value(pos[hit])
             self.memory_out.gp_gradient[rows] = grad - grad_mu
+
+
+class _MarkovHitRecorder(_HitRecorder):
+    """Hits of the state-space marcher: the gradient from the along-ray derivative.
+
+    With ``b = A d`` and ``a = d^T A d``, every value and derivative on the
+    ray has a cross-covariance with ``grad g(x*)`` parallel to ``b``
+    (``Cov(grad g(x), g(x + tau d)) = -(b / a) k_d'(tau)``). Hence
+    ``xi = grad g - (b / a) g'(t*)`` is independent of the ray, and
+
+        grad g(x*) = (b / a) g'(t*) + xi,
+        xi ~ N(0, sigma^2 c_0 (A - b b^T / a))      (c_0 = -phi''(0)),
+
+    drawn as ``sigma sqrt(c_0) (v - b (d . v) / a)`` with ``v = R z``,
+    ``R R^T = A``. For an isotropic kernel ``b / a = d`` and ``xi`` is the
+    prior draw ``N(0, sigma^2 c_0 / l^2 (I - d d^T))`` of the transverse part.
+    """
+
+    def __call__(self, indices, along, slots, n):
+        if self.want_normals:
+            kernel = self.field.kernel
+            d = self.d[indices]
+            b = d @ kernel.precision.T
+            a = np.einsum("ri,ri->r", d, b)
+            root = kernel.rotation @ np.diag(1.0 / kernel.lengthscale)
+            v = self.rng.standard_normal((indices.size, 3)) @ root.T
+            xi = v - b * (np.einsum("ri,ri->r", d, v) / a)[:, None]
+            scale = kernel.sigma * np.sqrt(kernel.curvature)
+            self.gp_gradient[indices] = b * (along / a)[:, None] + scale * xi
+        if self.memory_out is not None:
+            self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)
+
+
+def _march_markov_batch(field, o, d, tmin, tmax, eta, rng, want_normals, floor_fraction,
+                        refine_fraction, max_samples, result, sl, start):
+    recorder = _MarkovHitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
+    state = march_markov(field, o, d, tmin, tmax, eta, rng, floor_fraction=floor_fraction,
+                         refine_fraction=refine_fraction, max_samples=max_samples,
+                         on_hit=recorder if (want_normals or result.memory is not None) else None,
+                         start=start, keep_values=result.memory is not None)
+    result.n_samples[sl] = state.n_samples
+    result.culled[sl] = state.culled
+    result.truncated[sl] = state.truncated
+    result.pruned[sl] = state.pruned
+    result.determined += state.determined
+    recorder.finish(state.t, state.slope, result, sl)
 
 
 def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,

@@ -1,0 +1,306 @@
+"""Exact state-space sampling of Matern 3/2 and 5/2 along rays (method note section 11).
+
+On the line ``o + t d`` a stationary kernel ``k(x, y) = sigma^2 phi(r)`` is
+the 1-D kernel ``k_d(tau) = sigma^2 phi(|tau| sqrt(a))``, ``a = d^T A d``
+(``gpis_addon.gp.kernels``). For Matern nu = p - 1/2 (p = 2: nu = 3/2,
+p = 3: nu = 5/2) that process is Gauss-Markov in the state
+``(g, g', ..., g^(p-1))``, so the values drawn on a ray (the ``f(t_i)`` of
+eq. (1)) can be drawn one step at a time, exactly, in O(1) per sample.
+
+**Scaled state.** With ``lambda = sqrt(2 nu) sqrt(a)`` and
+``s_i = g^(i) / (sigma lambda^i)`` the correlation along the ray is
+``kappa(x) = e^{-x} p_0(x)`` in ``x = lambda |tau|``, with
+``p_0 = 1 + x`` (3/2) or ``1 + x + x^2 / 3`` (5/2), and
+
+    Cov(s_i(t + D), s_j(t)) = K_ij(x) = (-1)^j kappa^(i+j)(x),   x = lambda D,
+    kappa^(n)(x) = e^{-x} p_n(x),   p_{n+1} = p_n' - p_n.
+
+The stationary covariance is ``P = K(0)`` (for 5/2 ``[[1, 0, -1/3],
+[0, 1/3, 0], [-1/3, 0, 1]]``, the method note's ``P`` in scaled units), the
+transition ``A(x) = expm(F D) = K(x) P^{-1}`` (``e^{-x}`` times a polynomial
+matrix) and the process noise ``Q(x) = P - A P A^T = P - e^{-2x} Pi(x)``.
+All coefficients are exact rationals computed here once.
+
+**Short steps.** ``Q`` vanishes like ``x^(2p-1)`` in its smallest direction,
+so ``P - e^{-2x} Pi(x)`` loses every digit when ``x`` is small. Below
+``SERIES_BELOW`` each entry is summed from its Taylor series (exact rational
+coefficients, the cancelling low orders removed), so every entry keeps full
+relative precision down to ``x = 0``. The Cholesky factor of ``Q`` is then
+as accurate as its entries (Cholesky is insensitive to diagonal scaling).
+
+**Nugget discipline.** A pivot below ``PIVOT_FLOOR`` times its diagonal entry
+is a direction the step determines to working precision: its factor column
+is set to zero (no noise is added in it), the counterpart of the Cholesky
+sampler's determined points; such pivots are counted. No nugget is added
+elsewhere: the law is exact, not regularised.
+
+**Bridges.** A probe at ``t`` between two known states ``s_a`` (at ``a``) and
+``s_b`` (at ``b``) is drawn from ``s_t | s_a, s_b``; by the Markov property
+this is the law given every value drawn on the ray outside ``[a, b]`` too.
+With ``A1, Q1`` the step ``a -> t`` and ``A2, Q2`` the step ``t -> b``, in
+information form (no subtraction of covariances):
+
+    J    = Q1^{-1} + A2^T Q2^{-1} A2
+    mean = A1 s_a + J^{-1} A2^T Q2^{-1} (s_b - A2 A1 s_a),   Cov = J^{-1}.
+
+Arrays put the state components first and the rays last: states are
+``(p, R)``, matrices ``(p, p, R)``.
+"""
+
+from fractions import Fraction
+
+import numpy as np
+
+SERIES_BELOW = 0.1
+SERIES_TERMS = 16
+PIVOT_FLOOR = 1e-14
+BRIDGE_MIN_STEP = 1e-8
+
+
+def _poly_derivative(c):
+    return [k * c[k] for k in range(1, len(c))] or [Fraction(0)]
+
+
+def _poly_add(a, b, sign=1):
+    n = max(len(a), len(b))
+    a = a + [Fraction(0)] * (n - len(a))
+    b = b + [Fraction(0)] * (n - len(b))
+    return [x + sign * y for x, y in zip(a, b)]
+
+
+def _poly_mul(a, b):
+    out = [Fraction(0)] * (len(a) + len(b) - 1)
+    for i, x in enumerate(a):
+        for j, y in enumerate(b):
+            out[i + j] += x * y
+    return out
+
+
+def _inverse(m):
+    """Inverse of a small rational matrix by Gauss-Jordan elimination."""
+    n = len(m)
+    aug = [list(row) + [Fraction(int(i == j)) for j in range(n)] for i, row in enumerate(m)]
+    for c in range(n):
+        piv = next(r for r in range(c, n) if aug[r][c] != 0)
+        aug[c], aug[piv] = aug[piv], aug[c]
+        inv = 1 / aug[c][c]
+        aug[c] = [v * inv for v in aug[c]]
+        for r in range(n):
+            if r != c and aug[r][c] != 0:
+                f = aug[r][c]
+                aug[r] = [v - f * w for v, w in zip(aug[r], aug[c])]
+    return [row[n:] for row in aug]
+
+
+def correlation_derivatives(order, n_max):
+    """Exact coefficients of ``p_n`` (``kappa^(n) = e^{-x} p_n``), n = 0..n_max."""
+    p0 = {2: [Fraction(1), Fraction(1)], 3: [Fraction(1), Fraction(1), Fraction(1, 3)]}[order]
+    polys = [p0]
+    for _ in range(n_max):
+        polys.append(_poly_add(_poly_derivative(polys[-1]), polys[-1], -1))
+    return polys
+
+
+class MaternStateSpace:
+    """Constants of the scaled state-space form of Matern ``nu = order - 1/2``."""
+
+    def __init__(self, order):
+        p = int(order)
+        self.order = p
+        self.nu = p - 0.5
+        polys = correlation_derivatives(p, 2 * p - 2)
+        # K_ij(x) = (-1)^j e^{-x} p_{i+j}(x), as polynomial coefficient lists.
+        k_poly = [[[(-1) ** j * c for c in polys[i + j]] for j in range(p)] for i in range(p)]
+        P = [[k_poly[i][j][0] for j in range(p)] for i in range(p)]
+        Pinv = _inverse(P)
+        a_poly = [[[Fraction(0)] for _ in range(p)] for _ in range(p)]
+        for i in range(p):
+            for j in range(p):
+                for m in range(p):
+                    a_poly[i][j] = _poly_add(a_poly[i][j], [c * Pinv[m][j] for c in k_poly[i][m]])
+        # Pi(x) = K(x) P^{-1} K(x)^T (times e^{-2x}).
+        pi_poly = [[[Fraction(0)] for _ in range(p)] for _ in range(p)]
+        for i in range(p):
+            for j in range(p):
+                for m in range(p):
+                    for n in range(p):
+                        if Pinv[m][n] != 0:
+                            term = _poly_mul(k_poly[i][m], k_poly[j][n])
+                            pi_poly[i][j] = _poly_add(pi_poly[i][j], [c * Pinv[m][n] for c in term])
+        # Taylor series of Q(x) = P - e^{-2x} Pi(x).
+        exp2 = [Fraction((-2) ** n, _factorial(n)) for n in range(SERIES_TERMS + 1)]
+        q_series = []
+        for i in range(p):
+            row = []
+            for j in range(p):
+                s = _poly_mul(exp2, pi_poly[i][j])[:SERIES_TERMS + 1]
+                s = [-c for c in s]
+                s[0] += P[i][j]
+                assert s[0] == 0
+                row.append(s)
+            q_series.append(row)
+        self.stationary = np.array([[float(v) for v in row] for row in P])
+        self._a_coef = _coefficients(a_poly)
+        self._pi_coef = _coefficients(pi_poly)
+        self._q_series = _coefficients(q_series)
+        self.stationary_chol = np.linalg.cholesky(self.stationary)
+        # Start states given the first k components: s_U = G_k s_K + C_k z_U.
+        self.start = {}
+        for k in range(p + 1):
+            pk, pu = self.stationary[:k, :k], self.stationary[k:, :k]
+            g = pu @ np.linalg.inv(pk) if k else np.zeros((p - k, 0))
+            cov = self.stationary[k:, k:] - g @ pu.T if k else self.stationary
+            self.start[k] = (g, np.linalg.cholesky(cov) if k < p else np.zeros((0, 0)))
+
+    def rate(self, a):
+        """``lambda = sqrt(2 nu) sqrt(a)`` for direction scales ``a = d^T A d``."""
+        return np.sqrt(2.0 * self.nu * np.asarray(a, dtype=np.float64))
+
+    def transition(self, x):
+        """``A(x) = expm(F D)`` in scaled units, ``(p, p, R)`` for steps ``x = lambda D >= 0``."""
+        return np.exp(-x) * _polyval(self._a_coef, x)
+
+    def noise(self, x):
+        """``Q(x) = P - A P A^T``, ``(p, p, R)``, each entry to full relative precision."""
+        q = self.stationary[:, :, None] - np.exp(-2.0 * x) * _polyval(self._pi_coef, x)
+        small = np.flatnonzero(x < SERIES_BELOW)
+        if small.size:
+            q[:, :, small] = _polyval(self._q_series, x[small])
+        return q
+
+
+def _factorial(n):
+    out = 1
+    for k in range(2, n + 1):
+        out *= k
+    return out
+
+
+def _coefficients(polys):
+    """Nested ``[i][j]`` coefficient lists as a float array ``(p, p, degree + 1)``."""
+    p = len(polys)
+    deg = max(len(polys[i][j]) for i in range(p) for j in range(p))
+    out = np.zeros((p, p, deg))
+    for i in range(p):
+        for j in range(p):
+            out[i, j, :len(polys[i][j])] = [float(c) for c in polys[i][j]]
+    return out
+
+
+def _polyval(coef, x):
+    """Evaluate ``(p, p, deg)`` coefficient arrays at ``x`` (R,) by Horner: ``(p, p, R)``."""
+    out = np.broadcast_to(coef[:, :, -1, None], coef.shape[:2] + x.shape).copy()
+    for k in range(coef.shape[2] - 2, -1, -1):
+        out *= x
+        out += coef[:, :, k, None]
+    return out
+
+
+MODELS = {"matern32": MaternStateSpace(2), "matern52": MaternStateSpace(3)}
+
+
+def model_for(kernel):
+    """The state-space constants of ``kernel``, or None when it has no exact Markov form here."""
+    return MODELS.get(getattr(kernel, "name", None))
+
+
+def cholesky(m):
+    """Lower Cholesky factors of ``(p, p, R)`` PSD matrices; returns ``(L, clamped)``.
+
+    A pivot ``d_j <= PIVOT_FLOOR * m_jj`` (rounding, or a step of zero
+    length) gets a zero column; ``clamped`` counts the matrices with one.
+    """
+    p = m.shape[0]
+    L = np.zeros_like(m)
+    bad = np.zeros(m.shape[2], dtype=bool)
+    for j in range(p):
+        d = m[j, j] - np.sum(L[j, :j] ** 2, axis=0)
+        ok = d > PIVOT_FLOOR * m[j, j]
+        bad |= ~ok
+        ljj = np.sqrt(np.where(ok, d, 0.0))
+        L[j, j] = ljj
+        inv = np.where(ok, 1.0 / np.where(ok, ljj, 1.0), 0.0)
+        for i in range(j + 1, p):
+            L[i, j] = (m[i, j] - np.sum(L[i, :j] * L[j, :j], axis=0)) * inv
+    return L, int(np.count_nonzero(bad))
+
+
+def matvec(m, v):
+    """``(p, p, R) @ (p, R)`` per ray."""
+    return np.einsum("ijr,jr->ir", m, v)
+
+
+def solve_lower(L, b):
+    """``L^{-1} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R)."""
+    x = np.empty_like(b)
+    for i in range(L.shape[0]):
+        x[i] = (b[i] - np.sum(L[i, :i] * x[:i], axis=0)) / L[i, i]
+    return x
+
+
+def solve_upper_t(L, b):
+    """``L^{-T} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R)."""
+    p = L.shape[0]
+    x = np.empty_like(b)
+    for i in range(p - 1, -1, -1):
+        x[i] = (b[i] - np.sum(L[i + 1:, i] * x[i + 1:], axis=0)) / L[i, i]
+    return x
+
+
+def inverse_spd(L):
+    """``(L L^T)^{-1}`` from a lower factor with a non-zero diagonal, ``(p, p, R)``."""
+    p = L.shape[0]
+    eye = np.zeros((p, L.shape[2]))
+    inv_l = np.empty_like(L)
+    for j in range(p):
+        eye[:] = 0.0
+        eye[j] = 1.0
+        inv_l[:, j] = solve_lower(L, eye)
+    return np.einsum("kir,kjr->ijr", inv_l, inv_l)
+
+
+def stationary_draw(model, z):
+    """``s ~ N(0, P)`` from standard normals ``z`` (p, R)."""
+    return model.stationary_chol @ z
+
+
+def start_draw(model, known, z):
+    """A state whose first ``k = known.shape[0]`` components are ``known`` (k, R).
+
+    The others are drawn from their stationary conditional law given them
+    (``z`` (p - k, R) standard normals): renewal memory fixes ``s_0``,
+    renewal+ also ``s_1``.
+    """
+    k = known.shape[0]
+    g, c = model.start[k]
+    return np.concatenate([known, g @ known + c @ z], axis=0)
+
+
+def forward_draw(model, s, x, z):
+    """``s(t + D) ~ N(A(x) s(t), Q(x))``, ``x = lambda D`` (R,), ``z`` (p, R).
+
+    Returns ``(state, clamped)``.
+    """
+    L, clamped = cholesky(model.noise(x))
+    return matvec(model.transition(x), s) + matvec(L, z), clamped
+
+
+def bridge_draw(model, s_a, s_b, x1, x2, z):
+    """``s(t) | s(a), s(b)`` with ``x1 = lambda (t - a)``, ``x2 = lambda (b - t)`` (R,).
+
+    Information form of the module docstring; steps shorter than
+    ``BRIDGE_MIN_STEP`` (in ``x``) are lengthened to it so that ``Q1`` and
+    ``Q2`` stay invertible (a shift of at most 1e-8 / lambda along the ray).
+    Returns ``(state, clamped)``.
+    """
+    x1 = np.maximum(x1, BRIDGE_MIN_STEP)
+    x2 = np.maximum(x2, BRIDGE_MIN_STEP)
+    a1, a2 = model.transition(x1), model.transition(x2)
+    l1, c1 = cholesky(model.noise(x1))
+    l2, c2 = cholesky(model.noise(x2))
+    q1inv, q2inv = inverse_spd(l1), inverse_spd(l2)
+    j = q1inv + np.einsum("kir,klr,ljr->ijr", a2, q2inv, a2)
+    m1 = matvec(a1, s_a)
+    gain_in = np.einsum("kir,kr->ir", a2, matvec(q2inv, s_b - matvec(a2, m1)))
+    lj, cj = cholesky(j)
+    return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), c1 + c2 + cj

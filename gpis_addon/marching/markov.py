@@ -1,0 +1,268 @@
+"""Adaptive marching with exact state-space draws for Matern 3/2 and 5/2 (method note section 11).
+
+The march is that of ``gpis_addon.marching.adaptive``: the same band
+clipping and mean pre-march, the same step ``max(D_long, D_local, floor)``
+from the bounds of eq. (1)-(2), the same Illinois refinement and the same
+stopping rules. Only the draws differ. Along the ray the GP part is
+Gauss-Markov in the state ``(g, g')`` (3/2) or ``(g, g', g'')`` (5/2)
+(``gpis_addon.gp.markov``), so
+
+- a march step from ``t_i`` to ``t_{i+1}`` draws the next state from
+  ``N(A s_i, Q)``: exact given everything drawn before on the ray, O(1) per
+  sample, with no conditioning window and nothing pruned;
+- a refinement probe inside a bracket ``[t_lo, t_hi]`` is a Gaussian bridge
+  between the two bracketing states, which by the Markov property is its law
+  given every value drawn on the ray;
+- at the hit ``t*`` a last bridge gives the along-ray derivative ``g'(t*)``
+  for the normal (``gpis_addon.marching.march``).
+
+A ray may start from a known state: ``StartState`` holds the value (renewal
+memory) and the along-ray slope (renewal+) observed at a point of the ray
+before ``t_min``; the other state components are drawn from their
+conditional law, then the first sample is a forward step.
+"""
+
+import numpy as np
+
+from ..gp import bounds, markov
+from ..geometry.culling import clip_to_band
+from .adaptive import RayState, pre_march
+from .memory import MAX_POINTS
+
+ON_RAY_TOLERANCE = 1e-9
+
+
+class StartState:
+    """Known state components at ``t0`` (R,) per ray: ``known`` (2, R) holds
+    ``g`` and ``g'`` along the ray, ``k`` (R,) how many of them are known
+    (0: stationary start at the first sample)."""
+
+    def __init__(self, t0, known, k):
+        self.t0 = np.asarray(t0, dtype=np.float64)
+        self.known = np.asarray(known, dtype=np.float64)
+        self.k = np.asarray(k, dtype=np.int64)
+
+    def subset(self, index):
+        return StartState(self.t0[index], self.known[:, index], self.k[index])
+
+
+def start_from_memory(kernel, origins, directions, t_min, memory):
+    """``StartState`` of rays whose memory is renewal or renewal+ on the ray itself, else None.
+
+    Accepted per ray: no observation; or a value ``g(x0)`` at a point ``x0 =
+    o + t0 d`` of the ray with ``t0 <= t_min``, optionally followed by the
+    derivative along ``+-d`` at the same point. Anything else (``global``
+    memory, points off the ray, other derivative directions) needs the
+    Cholesky sampler.
+    """
+    n = origins.shape[0]
+    t0 = np.array(t_min, dtype=np.float64, copy=True)
+    known = np.zeros((2, n))
+    count = memory.count
+    if memory.size == 0 or np.any(count > 2):
+        return None
+    scale = np.sqrt(np.linalg.eigvalsh(kernel.precision).max())
+    has = count >= 1
+    rel = memory.points[:, 0] - origins
+    tp = np.einsum("ri,ri->r", rel, directions)
+    off = np.linalg.norm(rel - tp[:, None] * directions, axis=1) * scale
+    ok = ~has | ((off <= ON_RAY_TOLERANCE) & ~memory.is_derivative[:, 0]
+                 & (tp <= t_min + ON_RAY_TOLERANCE / scale))
+    two = count == 2
+    if np.any(two):
+        if memory.size < 2:
+            return None
+        same = np.linalg.norm(memory.points[:, 1] - memory.points[:, 0], axis=1) * scale <= ON_RAY_TOLERANCE
+        cos = np.einsum("ri,ri->r", memory.directions[:, 1], directions)
+        ok &= ~two | (memory.is_derivative[:, 1] & same & (np.abs(cos) >= 1.0 - 1e-12))
+        known[1] = np.where(two, memory.values[:, 1] * np.sign(cos), 0.0)
+    if not np.all(ok):
+        return None
+    t0 = np.where(has, np.minimum(tp, t_min), t0)
+    known[0] = np.where(has, memory.values[:, 0], 0.0)
+    return StartState(t0, known, count)
+
+
+def _initial_state(model, sigma, lam, start, t_cur, rng):
+    """States at ``t_cur``: stationary, or a forward step from each ray's ``StartState``."""
+    p, n = model.order, t_cur.shape[0]
+    z = rng.standard_normal((p, n))
+    if start is None:
+        return markov.stationary_draw(model, z), 0
+    s0 = np.empty((p, n))
+    scaled = start.known / np.array([sigma, 1.0])[:, None]
+    scaled[1] /= sigma * lam
+    for k in np.unique(start.k):
+        rows = np.flatnonzero(start.k == k)
+        s0[:, rows] = markov.start_draw(model, scaled[:k, rows], rng.standard_normal((p - k, rows.size)))
+    with_memory = start.k > 0
+    x = np.where(with_memory, lam * np.maximum(t_cur - start.t0, 0.0), 0.0)
+    stepped, clamped = markov.forward_draw(model, s0, x, z)
+    return np.where(with_memory, stepped, markov.stationary_draw(model, z)), clamped
+
+
+def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fraction=0.1,
+                 refine_fraction=1e-3, max_samples=100000, on_hit=None, start=None,
+                 keep_values=False):
+    """March one batch of Matern 3/2 or 5/2 rays with exact state-space draws. Returns a ``RayState``.
+
+    Arguments as ``march_adaptive``; ``start`` a ``StartState`` or None.
+    ``on_hit(indices, along, slots, n)`` receives, for rays that hit, the
+    GP's along-ray derivative ``g'(t*)`` drawn at the hit given the ray and,
+    with ``keep_values``, the last ``MAX_POINTS`` drawn values as slots
+    ``t``/``y`` (``y = f - mu``) with their count ``n``.
+    """
+    kernel, mean = field.kernel, field.mean
+    model = markov.model_for(kernel)
+    if model is None:
+        raise ValueError(f"kernel {kernel.name} has no state-space form; use march_adaptive")
+    p = model.order
+    n = origins.shape[0]
+    out = RayState(n)
+    lip = float(mean.lipschitz)
+    a = kernel.direction_scale(directions)
+    sqrt_a = np.sqrt(a)
+    sigma = kernel.sigma
+    sqrt_m = np.sqrt(kernel.derivative_bound(directions))
+    q = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip)
+    ceta = bounds.c_eta(eta)
+    band = q * sigma
+    floor = floor_fraction * np.minimum(1.0 / sqrt_a, band / lip)
+    tol = refine_fraction / sqrt_a
+    rate = model.rate(a)
+
+    t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
+    t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
+    out.culled = culled | clipped
+    idx = np.flatnonzero(~out.culled)
+    if idx.size == 0:
+        return out
+
+    o, d = origins[idx], directions[idx]
+    tmax, lam = t_max[idx], rate[idx]
+    fl, tl, bd, sm = floor[idx], tol[idx], band[idx], sqrt_m[idx]
+    t_cur = t_start[idx]
+    mu_cur = mean.value(o + t_cur[:, None] * d)
+    s_cur, determined = _initial_state(model, sigma, lam, None if start is None else start.subset(idx),
+                                       t_cur, rng)
+    f_cur = mu_cur + sigma * s_cur[0]
+    count = np.ones(idx.size, dtype=np.int64)
+    refining = np.zeros(idx.size, dtype=bool)
+    lo_t, lo_f = t_cur.copy(), f_cur.copy()
+    hi_t, hi_f = t_cur.copy(), f_cur.copy()
+    lo_g, hi_g = lo_f.copy(), hi_f.copy()
+    s_lo, s_hi = s_cur.copy(), s_cur.copy()
+    last_side = np.zeros(idx.size, dtype=np.int8)
+    if keep_values:
+        ring_t = np.zeros((idx.size, MAX_POINTS))
+        ring_y = np.zeros((idx.size, MAX_POINTS))
+        ring_t[:, 0], ring_y[:, 0] = t_cur, f_cur - mu_cur
+
+    alive = np.ones(idx.size, dtype=bool)
+    while idx.size:
+        step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)
+        t_march = np.minimum(t_cur + np.maximum(step, fl), tmax)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            width = hi_t - lo_t
+            probe = lo_t + np.clip(lo_g / (lo_g - hi_g), 0.01, 0.99) * width
+        t_next = np.where(refining, probe, t_march)
+        mu_next = mean.value(o + t_next[:, None] * d)
+        fw = np.flatnonzero(alive & ~refining)
+        br = np.flatnonzero(refining)
+        s_next = s_cur.copy()
+        if fw.size:
+            s_next[:, fw], c = markov.forward_draw(
+                model, s_cur[:, fw], lam[fw] * (t_next[fw] - t_cur[fw]), rng.standard_normal((p, fw.size)))
+            determined += c
+        if br.size:
+            s_next[:, br], c = markov.bridge_draw(
+                model, s_lo[:, br], s_hi[:, br], lam[br] * (t_next[br] - lo_t[br]),
+                lam[br] * (hi_t[br] - t_next[br]), rng.standard_normal((p, br.size)))
+            determined += c
+        f_next = mu_next + sigma * s_next[0]
+        if keep_values:
+            col = count % MAX_POINTS
+            rows = np.flatnonzero(alive)
+            ring_t[rows, col[rows]] = t_next[rows]
+            ring_y[rows, col[rows]] = f_next[rows] - mu_next[rows]
+        count += alive
+
+        crossed = alive & ~refining & (np.signbit(f_next) != np.signbit(f_cur))
+        hi_t = np.where(crossed, t_next, hi_t)
+        hi_f = np.where(crossed, f_next, hi_f)
+        lo_t = np.where(crossed, t_cur, lo_t)
+        lo_f = np.where(crossed, f_cur, lo_f)
+        s_hi = np.where(crossed, s_next, s_hi)
+        s_lo = np.where(crossed, s_cur, s_lo)
+        lo_g = np.where(crossed, lo_f, lo_g)
+        hi_g = np.where(crossed, hi_f, hi_g)
+        last_side = np.where(crossed, 0, last_side)
+        probed = alive & refining
+        converged = probed & (np.abs(f_next) * width <= np.abs(hi_f - lo_f) * tl)
+
+        same_as_lo = np.signbit(f_next) == np.signbit(lo_f)
+        move_lo = probed & same_as_lo
+        move_hi = probed & ~same_as_lo
+        lo_t = np.where(move_lo, t_next, lo_t)
+        lo_f = np.where(move_lo, f_next, lo_f)
+        s_lo = np.where(move_lo, s_next, s_lo)
+        hi_t = np.where(move_hi, t_next, hi_t)
+        hi_f = np.where(move_hi, f_next, hi_f)
+        s_hi = np.where(move_hi, s_next, s_hi)
+        hi_g = np.where(move_hi, f_next, np.where(move_lo & (last_side == 1), 0.5 * hi_g, hi_g))
+        lo_g = np.where(move_lo, f_next, np.where(move_hi & (last_side == -1), 0.5 * lo_g, lo_g))
+        last_side = np.where(move_lo, 1, np.where(move_hi, -1, last_side))
+        refining |= crossed
+
+        advanced = alive & ~refining
+        t_cur = np.where(advanced, t_next, t_cur)
+        f_cur = np.where(advanced, f_next, f_cur)
+        mu_cur = np.where(advanced, mu_next, mu_cur)
+        s_cur = np.where(advanced, s_next, s_cur)
+
+        hit = alive & refining & (converged | (hi_t - lo_t <= tl))
+        missed = advanced & (t_cur >= tmax)
+        capped = alive & ~hit & ~missed & (count >= max_samples)
+        done = hit | missed | capped
+        if np.any(done):
+            rows = np.flatnonzero(done)
+            hit_rows = np.flatnonzero(hit)
+            if hit_rows.size:
+                frac = lo_f[hit_rows] / (lo_f[hit_rows] - hi_f[hit_rows])
+                span = hi_t[hit_rows] - lo_t[hit_rows]
+                g = idx[hit_rows]
+                out.t[g] = lo_t[hit_rows] + frac * span
+                out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / span
+                out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
+                if on_hit is not None:
+                    lh = lam[hit_rows]
+                    s_hit, c = markov.bridge_draw(
+                        model, s_lo[:, hit_rows], s_hi[:, hit_rows], lh * frac * span,
+                        lh * (1.0 - frac) * span, rng.standard_normal((p, hit_rows.size)))
+                    determined += c
+                    slots, kept = None, None
+                    if keep_values:
+                        slots = {"t": ring_t[hit_rows], "y": ring_y[hit_rows]}
+                        kept = np.minimum(count[hit_rows], MAX_POINTS)
+                    on_hit(g, sigma * lh * s_hit[1], slots, kept)
+            out.n_samples[idx[rows]] = count[rows]
+            out.truncated[idx[capped]] = True
+            alive &= ~done
+            refining &= ~done
+        n_dead = idx.size - np.count_nonzero(alive)
+        if n_dead == 0 or 4 * n_dead < idx.size:
+            continue
+        keep = alive
+        idx = idx[keep]
+        o, d, tmax, lam = o[keep], d[keep], tmax[keep], lam[keep]
+        fl, tl, bd, sm = fl[keep], tl[keep], bd[keep], sm[keep]
+        t_cur, f_cur, mu_cur, s_cur = t_cur[keep], f_cur[keep], mu_cur[keep], s_cur[:, keep]
+        count, refining = count[keep], refining[keep]
+        lo_t, lo_f, hi_t, hi_f = lo_t[keep], lo_f[keep], hi_t[keep], hi_f[keep]
+        lo_g, hi_g, last_side = lo_g[keep], hi_g[keep], last_side[keep]
+        s_lo, s_hi = s_lo[:, keep], s_hi[:, keep]
+        if keep_values:
+            ring_t, ring_y = ring_t[keep], ring_y[keep]
+        alive = alive[keep]
+    out.determined = determined
+    return out
