@@ -1,0 +1,279 @@
+"""The exact state-space sampler of Matern 3/2 and 5/2 along rays.
+
+References are built here from the kernels' closed forms, independently of
+``gpis_addon.gp.markov``: the joint covariance of values and derivatives on
+a line, ``Cov(g^(i)(s), g^(j)(t)) = (-1)^j k^(i+j)(s - t)``, conditioned
+densely (in 50-digit decimal arithmetic where short steps make float64
+cancel). Statistical checks whiten the draws with the reference moments:
+``u = L_ref^{-1} (s - m_ref)`` must be standard normal, so every mean lies
+within ``Z / sqrt(n)`` and every covariance entry within
+``Z sqrt((1 + delta_ij) / n)`` (``Z = 5``: all comparisons of the file stay
+well below one expected false alarm).
+"""
+
+from decimal import Decimal, getcontext
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from gpis_addon import GPIS, Matern32, Matern52, PlaneSDF, SphereSDF, SquaredExponential, march
+from gpis_addon.gp import markov
+from gpis_addon.marching.march import _MarkovHitRecorder
+from gpis_addon.marching.memory import RayMemory, secondary_memory
+from tests.dense_reference import dense_first_hits
+from tests.test_march_law import MISS, N_RAYS, N_REF, band, case, ks_pvalue
+
+Z = 5.0
+ALPHA = 1e-3
+getcontext().prec = 50
+
+P0 = {2: [Fraction(1), Fraction(1)], 3: [Fraction(1), Fraction(1), Fraction(1, 3)]}
+ROT = np.linalg.qr(np.random.default_rng(5).normal(size=(3, 3)))[0]
+
+
+def kappa_polys(order, n):
+    """``kappa^(m)(x) = e^{-x} p_m(x)`` for the Matern correlation in ``x = lambda tau``."""
+    polys = [P0[order]]
+    for _ in range(n):
+        c = polys[-1]
+        deriv = [k * c[k] for k in range(1, len(c))] + [Fraction(0)]
+        polys.append([a - b for a, b in zip(deriv, c)])
+    return polys
+
+
+def kappa_deriv(order, m, x, exact=False):
+    """``kappa^(m)(|x|) sign(x)^m`` (the correlation is even), float or Decimal."""
+    c = kappa_polys(order, m)[m]
+    if exact:
+        xd = abs(Decimal(repr(float(x))))
+        acc = Decimal(0)
+        for q in reversed(c):
+            acc = acc * xd + Decimal(q.numerator) / Decimal(q.denominator)
+        val = acc * (-xd).exp()
+        return val if (x >= 0 or m % 2 == 0) else -val
+    ax = abs(x)
+    val = sum(float(q) * ax**k for k, q in enumerate(c)) * np.exp(-ax)
+    return val if (x >= 0 or m % 2 == 0) else -val
+
+
+def joint_state_cov(order, times, exact=False):
+    """Covariance of the scaled states ``s_i = g^(i) / (sigma lambda^i)`` at ``times`` (in ``x``)."""
+    p = order
+    n = len(times)
+    cov = [[None] * (n * p) for _ in range(n * p)]
+    for a, ta in enumerate(times):
+        for b, tb in enumerate(times):
+            for i in range(p):
+                for j in range(p):
+                    v = kappa_deriv(order, i + j, ta - tb, exact)
+                    cov[a * p + i][b * p + j] = v * (-1) ** j
+    return cov
+
+
+def dec_solve(m, b):
+    """``m^{-1} b`` in Decimal (Gauss-Jordan, partial pivoting); ``b`` a list of columns."""
+    n = len(m)
+    aug = [list(m[i]) + [col[i] for col in b] for i in range(n)]
+    for c in range(n):
+        piv = max(range(c, n), key=lambda r: abs(aug[r][c]))
+        aug[c], aug[piv] = aug[piv], aug[c]
+        inv = 1 / aug[c][c]
+        aug[c] = [v * inv for v in aug[c]]
+        for r in range(n):
+            if r != c:
+                f = aug[r][c]
+                if f:
+                    aug[r] = [v - f * w for v, w in zip(aug[r], aug[c])]
+    return [[aug[i][n + k] for i in range(n)] for k in range(len(b))]
+
+
+def conditional(cov, target, given, values, exact=True):
+    """Mean and covariance of components ``target`` given ``given = values`` (Decimal or float)."""
+    if exact:
+        s_gg = [[cov[i][j] for j in given] for i in given]
+        cols = [[cov[i][t] for i in given] for t in target]
+        w = dec_solve(s_gg, cols)
+        vals = [Decimal(repr(float(v))) for v in values]
+        mean = [float(sum(wk[i] * vals[i] for i in range(len(given)))) for wk in w]
+        c = [[float(cov[ta][tb] - sum(w[a][i] * cov[given[i]][tb] for i in range(len(given))))
+              for tb in target] for a, ta in enumerate(target)]
+        return np.array(mean), np.array(c)
+    cov = np.array(cov, dtype=float)
+    s_gg = cov[np.ix_(given, given)]
+    s_tg = cov[np.ix_(target, given)]
+    w = np.linalg.solve(s_gg, s_tg.T).T
+    return w @ values, cov[np.ix_(target, target)] - w @ s_tg.T
+
+
+def assert_standard_normal(u, what):
+    """``u`` (k, n) whitened draws: mean 0 and identity covariance within Z standard errors."""
+    k, n = u.shape
+    mean = u.mean(axis=1)
+    assert np.all(np.abs(mean) < Z / np.sqrt(n)), f"{what}: whitened means {mean}"
+    c = np.cov(u)
+    tol = Z * np.sqrt((1.0 + np.eye(k)) / n)
+    assert np.all(np.abs(c - np.eye(k)) < tol), f"{what}: whitened covariance\n{c}"
+
+
+def whiten(s, mean, cov):
+    return np.linalg.solve(np.linalg.cholesky(cov), s - mean[:, None])
+
+
+@pytest.mark.parametrize("kernel_cls,order", [(Matern32, 2), (Matern52, 3)])
+def test_correlation_is_the_kernel_profile(kernel_cls, order):
+    """The references' ``kappa`` is the kernel's ``phi`` in ``x = sqrt(2 nu) r``."""
+    kernel = kernel_cls(1.0, 1.0)
+    r = np.linspace(0.0, 20.0, 41)
+    x = np.sqrt(2.0 * (order - 0.5)) * r
+    assert np.allclose([kappa_deriv(order, 0, v) for v in x], kernel.phi(r), rtol=1e-13, atol=0)
+
+
+STEPS = [0.0, 1e-7, 1e-4, 0.02, 0.0999, 0.1, 0.3, 1.0, 4.0, 40.0, 350.0]
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_transition_and_noise_match_the_exact_conditional(order):
+    """``A = K(x) P^-1`` and ``Q = P - K P^-1 K^T`` entrywise to 1e-9 relative precision,
+    from zero-length steps to steps of 150 lengthscales."""
+    model = markov.MODELS[{2: "matern32", 3: "matern52"}[order]]
+    x = np.array(STEPS)
+    A, Q = model.transition(x), model.noise(x)
+    for k, xk in enumerate(STEPS):
+        cov = joint_state_cov(order, [xk, 0.0], exact=True)
+        p = order
+        a_ref = dec_solve([[cov[p + i][p + j] for j in range(p)] for i in range(p)],
+                          [[cov[m][p + i] for i in range(p)] for m in range(p)])
+        a_ref = np.array([[float(v) for v in col] for col in a_ref])
+        _, q_ref = conditional(cov, list(range(p)), list(range(p, 2 * p)), np.zeros(p))
+        assert np.allclose(A[:, :, k], a_ref, rtol=1e-12, atol=1e-15), (xk, A[:, :, k], a_ref)
+        scale = np.sqrt(np.outer(np.diag(q_ref), np.diag(q_ref)))
+        err = np.abs(Q[:, :, k] - q_ref)
+        assert np.all(err <= 1e-9 * scale + 1e-300), (xk, Q[:, :, k], q_ref)
+
+
+@pytest.mark.parametrize("kernel", [Matern32(0.7, 0.3), Matern52(0.4, [0.2, 0.5, 0.9], rotation=ROT)])
+def test_forward_draws_have_the_kernel_covariance(kernel):
+    """Joint law of ``(g, g', [g''])`` at ``t`` and ``t + D`` for short, medium and very long steps.
+
+    In kernel units the covariance entries are ``k``, ``-k'``, ``k''``, ...
+    at lag ``D``; the draws are also whitened with the exact transition so
+    that steps where the noise is far below sigma are tested as sharply
+    (down to ``x = 1e-3``, where it is ~1e-8 sigma).
+    """
+    model = markov.model_for(kernel)
+    p = model.order
+    d = np.array([0.3, -0.5, 0.81])
+    d /= np.linalg.norm(d)
+    lam = float(model.rate(kernel.direction_scale(d)))
+    rng = np.random.default_rng(7)
+    n = 60_000
+    units = kernel.sigma * lam ** np.arange(p)
+    for step in [1e-6 / lam, 1e-3 / lam, 0.03 / lam, 0.7 / lam, 2.5 / lam, 150.0 * np.sqrt(2 * model.nu) / lam]:
+        x = np.full(n, lam * step)
+        s0 = markov.stationary_draw(model, rng.standard_normal((p, n)))
+        s1, clamped = markov.forward_draw(model, s0, x, rng.standard_normal((p, n)))
+        assert clamped == 0
+        g = np.concatenate([s0 * units[:, None], s1 * units[:, None]])
+        cov = np.array(joint_state_cov(p, [0.0, lam * step]), dtype=float)
+        cov_units = cov * np.outer(np.tile(units, 2), np.tile(units, 2))
+        emp = np.cov(g)
+        se = np.sqrt((np.outer(np.diag(cov_units), np.diag(cov_units)) + cov_units**2) / n)
+        assert np.all(np.abs(emp - cov_units) < Z * se), (step, emp, cov_units)
+        if lam * step < 1e-4:
+            # The innovation is below the rounding of the values themselves
+            # (5e-16 sigma at x = 1e-6 for 5/2): only the joint law above is
+            # observable; the noise there is checked entrywise in
+            # test_transition_and_noise_match_the_exact_conditional.
+            continue
+        exact = joint_state_cov(p, [lam * step, 0.0], exact=True)
+        # Whitened innovation: the conditional law of s1 given s0, per draw.
+        given = list(range(p, 2 * p))
+        mean_w = dec_solve([[exact[i][j] for j in given] for i in given], [[exact[t][i] for i in given] for t in range(p)])
+        w = np.array([[float(v) for v in col] for col in mean_w])
+        _, q_ref = conditional(exact, list(range(p)), given, np.zeros(p))
+        u = whiten(s1 - w @ s0, np.zeros(p), q_ref)
+        assert_standard_normal(u, f"innovation at D = {step:.3g}")
+
+
+BRIDGES = [(0.5, 0.5), (0.01, 0.99), (0.99, 0.01), (1e-4, 2e-3), (3e-3, 1e-5), (2.0, 7.0), (40.0, 0.3)]
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_bridge_draws_have_the_exact_conditional_moments(order):
+    model = markov.MODELS[{2: "matern32", 3: "matern52"}[order]]
+    p = order
+    rng = np.random.default_rng(11)
+    n = 50_000
+    for x1, x2 in BRIDGES:
+        exact = joint_state_cov(p, [x1, 0.0, x1 + x2], exact=True)
+        # Fixed end states drawn from their joint law: s_a stationary, then s_b | s_a.
+        s_a0 = np.linalg.cholesky(np.array(joint_state_cov(p, [0.0]), dtype=float)) @ rng.standard_normal(p)
+        m_b, c_b = conditional(exact, list(range(2 * p, 3 * p)), list(range(p, 2 * p)), s_a0)
+        sa_sb = np.concatenate([s_a0, m_b + np.linalg.cholesky(c_b) @ rng.standard_normal(p)])
+        s_a = np.repeat(sa_sb[:p, None], n, axis=1)
+        s_b = np.repeat(sa_sb[p:, None], n, axis=1)
+        s, clamped = markov.bridge_draw(model, s_a, s_b, np.full(n, x1), np.full(n, x2),
+                                        rng.standard_normal((p, n)))
+        assert clamped == 0 and np.all(np.isfinite(s))
+        mean, cov = conditional(exact, list(range(p)), list(range(p, 3 * p)), sa_sb)
+        assert_standard_normal(whiten(s, mean, cov), f"bridge ({x1}, {x2})")
+
+
+@pytest.mark.parametrize("order,k", [(2, 1), (3, 1), (3, 2)])
+def test_start_states_are_conditioned_on_the_known_components(order, k):
+    model = markov.MODELS[{2: "matern32", 3: "matern52"}[order]]
+    n = 100_000
+    known = np.array([0.8, -0.4])[:k]
+    rng = np.random.default_rng(3)
+    s = markov.start_draw(model, np.repeat(known[:, None], n, axis=1), rng.standard_normal((order - k, n)))
+    assert np.all(s[:k] == known[:, None])
+    cov = joint_state_cov(order, [0.0])
+    mean, c = conditional(cov, list(range(k, order)), list(range(k)), known, exact=False)
+    assert_standard_normal(whiten(s[k:], mean, c), "start state")
+
+
+@pytest.mark.parametrize("kernel", [Matern32(0.5, 0.4), Matern52(0.7, [0.3, 0.6, 0.9], rotation=ROT)])
+def test_normals_have_the_conditional_gradient_moments(kernel):
+    """``grad g(x*)`` given the bracketing states: bridge to ``t*``, then the
+    along-ray derivative plus the independent part ``xi``, against the dense
+    conditional law of the gradient given both states.
+
+    Analytic covariances: ``Cov(grad g(x*)) = sigma^2 c_0 A`` and
+    ``Cov(grad g(x*), g^(j)(x* + tau d)) = -(A d / a) k_d^(j+1)(tau)``
+    (``j`` derivatives along ``d`` of ``sigma^2 phi'(r)/r A (x* - y)``).
+    """
+    model = markov.model_for(kernel)
+    p = model.order
+    d = np.array([0.3, -0.5, 0.81])
+    d /= np.linalg.norm(d)
+    a = float(kernel.direction_scale(d))
+    lam = float(model.rate(a))
+    t_lo, t_hit, t_hi = 0.0, 0.07, 0.16
+    sig = kernel.sigma
+    units = sig * lam ** np.arange(p)
+    # Joint of (s(t_lo), s(t_hi)) and of the gradient at t_hit, in kernel units.
+    x_lo, x_hi = lam * (t_lo - t_hit), lam * (t_hi - t_hit)
+    s_cov = np.array(joint_state_cov(p, [x_lo, x_hi]), dtype=float)
+    b = kernel.precision @ d
+    cross = np.zeros((3, 2 * p))
+    for e, xe in enumerate([x_lo, x_hi]):
+        for j in range(p):
+            # k_d^(j+1)(tau) = sigma^2 lambda^(j+1) kappa^(j+1)(lambda tau); s_j = g^(j) / (sigma lambda^j).
+            kd = sig**2 * lam ** (j + 1) * kappa_deriv(p, j + 1, xe)
+            cross[:, e * p + j] = -(b / a) * kd / units[j]
+    g_cov = kernel.gradient_covariance()
+    rng = np.random.default_rng(2)
+    states = np.linalg.cholesky(s_cov) @ rng.standard_normal(2 * p)
+    w = np.linalg.solve(s_cov, cross.T).T
+    mean, cov = w @ states, g_cov - w @ cross.T
+    n = 200_000
+    s_hit, clamped = markov.bridge_draw(model, np.repeat(states[:p, None], n, axis=1),
+                                        np.repeat(states[p:, None], n, axis=1),
+                                        np.full(n, lam * (t_hit - t_lo)), np.full(n, lam * (t_hi - t_hit)),
+                                        rng.standard_normal((p, n)))
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
+    dd = np.tile(d, (n, 1))
+    rec = _MarkovHitRecorder(field, np.zeros((n, 3)), dd, rng, True, None, 0)
+    rec(np.arange(n), sig * lam * s_hit[1], None, None)
+    assert_standard_normal(whiten(rec.gp_gradient.T, mean, cov), "gradient")
