@@ -277,3 +277,161 @@ def test_normals_have_the_conditional_gradient_moments(kernel):
     rec = _MarkovHitRecorder(field, np.zeros((n, 3)), dd, rng, True, None, 0)
     rec(np.arange(n), sig * lam * s_hit[1], None, None)
     assert_standard_normal(whiten(rec.gp_gradient.T, mean, cov), "gradient")
+
+
+# First-hit laws through ``march``: the state-space path against dense exact references.
+
+MATERN = {"matern32": Matern32, "matern52": Matern52}
+LAW_REGIMES = {"surface": (0.01, 0.3), "medium": (0.15, 0.25), "volumetric": (0.1, 0.1)}
+_LAW_REFS = {}
+
+
+def law_reference(kname, regime, mean_name):
+    key = (kname, regime, mean_name)
+    if key not in _LAW_REFS:
+        kernel = MATERN[kname](*LAW_REGIMES[regime])
+        _, _, _, _, (ta, tb), mu = case(mean_name, kernel)
+        _LAW_REFS[key] = dense_first_hits(kernel, mu, ta, tb, kernel.lengthscale[0] / 50.0, N_REF, seed=17)
+    return _LAW_REFS[key]
+
+
+def march_case(kernel, mean_name, seed=23, **kw):
+    mean, o, d, (t0, t1), _, _ = case(mean_name, kernel)
+    res = march(GPIS(mean, kernel), np.tile(o, (N_RAYS, 1)), np.tile(d, (N_RAYS, 1)), t0, t1,
+                seed=seed, normals=False, **kw)
+    assert res.sampler == "markov"
+    return res
+
+
+@pytest.mark.parametrize("mean_name", ["plane", "sphere"])
+@pytest.mark.parametrize("regime", list(LAW_REGIMES))
+@pytest.mark.parametrize("kname", list(MATERN))
+def test_markov_march_matches_dense_reference(kname, regime, mean_name):
+    kernel = MATERN[kname](*LAW_REGIMES[regime])
+    ref = law_reference(kname, regime, mean_name)
+    res = march_case(kernel, mean_name, eta=1e-3)
+    assert res.n_pruned == 0
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}; hit rate {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+
+
+@pytest.mark.parametrize("kname", list(MATERN))
+def test_markov_march_on_grazing_rays_matches_dense_reference(kname):
+    """Rays passing 0.1 outside a unit sphere through a volumetric band."""
+    kernel = MATERN[kname](0.1, 0.1)
+    impact = 1.1
+    mu = lambda t: np.sqrt(impact**2 + (t - 3.0) ** 2) - 1.0
+    ref = dense_first_hits(kernel, mu, 1.0, 5.0, kernel.lengthscale[0] / 50.0, N_REF, seed=3)
+    field = GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), kernel)
+    res = march(field, np.tile([impact, 0.0, -3.0], (N_RAYS, 1)), np.tile([0.0, 0.0, 1.0], (N_RAYS, 1)),
+                0.0, 6.0, seed=1, normals=False)
+    assert res.sampler == "markov"
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}: hit probability {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+
+
+def long_chord(kernel, chord_lengthscales=120.0):
+    """A plane crossed at a shallow angle: ~``chord_lengthscales`` lengthscales inside the band."""
+    b = band(kernel)
+    l = kernel.lengthscale[0]
+    s = 2.0 * b / (chord_lengthscales * l)
+    h0 = b + 0.05
+    direction = np.array([np.sqrt(1.0 - s * s), 0.0, -s])
+    t_end = (h0 + b) / s
+    return np.array([0.0, 0.0, h0]), direction, (h0 - b) / s, t_end, (lambda t: h0 - s * t)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kname", list(MATERN))
+def test_markov_march_on_long_chords_matches_dense_reference(kname):
+    """Fine fuzz (sigma 0.05, l 0.02) crossed over ~120 lengthscales: the
+    regime where a conditioning window would have to be pruned."""
+    kernel = MATERN[kname](0.05, 0.02)
+    o, d, t_in, t_end, mu = long_chord(kernel)
+    ref = dense_first_hits(kernel, mu, t_in, t_end, kernel.lengthscale[0] / 25.0, N_REF, seed=9)
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
+    res = march(field, np.tile(o, (N_RAYS, 1)), np.tile(d, (N_RAYS, 1)), 0.0, t_end, seed=4,
+                eta=1e-3, normals=False)
+    assert res.sampler == "markov" and res.n_truncated == 0
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}: hit probability {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+
+
+def dense_conditional_first_hits(kernel, mu, t_a, t_b, spacing, y0, y1, n_draws, seed):
+    """Dense reference for a ray ``o + t d`` whose GP is known at ``t = 0``:
+    ``g(0) = y0`` and, unless ``y1`` is None, ``g'(0) = y1``.
+
+    ``Cov(g(t), g(0)) = k_d(t)``, ``Cov(g(t), g'(0)) = k_d'(-t) = -k_d'(t)`` with
+    ``k_d'(tau) = sigma^2 a tau (phi'/r)(|tau| sqrt(a))``, ``Var g'(0) = sigma^2 c_0 a``.
+    """
+    a = 1.0 / kernel.lengthscale[0] ** 2
+    n = int(np.ceil((t_b - t_a) / spacing)) + 1
+    t = np.linspace(t_a, t_b, n)
+    cov = kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) * np.sqrt(a))
+    cross = [kernel.variance * kernel.phi(t * np.sqrt(a))]
+    obs_cov = [[kernel.variance]]
+    values = [y0]
+    if y1 is not None:
+        cross.append(-kernel.variance * a * t * kernel.dphi_over_r(t * np.sqrt(a)))
+        obs_cov = [[kernel.variance, 0.0], [0.0, kernel.variance * kernel.curvature * a]]
+        values.append(y1)
+    cross = np.array(cross).T
+    w = np.linalg.solve(np.array(obs_cov), cross.T).T
+    mean = mu(t) + w @ np.array(values)
+    vals, vecs = np.linalg.eigh(cov - w @ cross.T)
+    factor = vecs * np.sqrt(np.maximum(vals, 0.0))
+    f = mean[:, None] + factor @ np.random.default_rng(seed).standard_normal((n, n_draws))
+    sign = np.signbit(f)
+    change = sign[1:] != sign[:-1]
+    k = np.argmax(change, axis=0)
+    cols = np.arange(n_draws)
+    fa, fb = f[k, cols], f[k + 1, cols]
+    return np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf)
+
+
+@pytest.mark.parametrize("model", ["renewal", "renewal+"])
+@pytest.mark.parametrize("kname", list(MATERN))
+def test_markov_march_from_memory_matches_dense_conditional_reference(kname, model):
+    """A ray leaving a known point: ``f(0) = 0.02`` and, for renewal+, the slope ``g'(0) = 0.5``."""
+    kernel = MATERN[kname](0.1, 0.1)
+    h0, y0, y1 = 0.1, -0.08, (0.5 if model == "renewal+" else None)
+    o, d = np.array([0.0, 0.0, h0]), np.array([0.0, 0.0, -1.0])
+    mu = lambda t: h0 - t
+    t_min, t_end = 1e-3 * kernel.lengthscale[0], h0 + band(kernel) + 0.05
+    ref = dense_conditional_first_hits(kernel, mu, t_min, t_end, kernel.lengthscale[0] / 50.0,
+                                       y0, y1, N_REF, seed=5)
+    count = 2 if y1 is not None else 1
+    memory = RayMemory(np.tile(o, (N_RAYS, 2, 1)), np.tile([y0, y1 or 0.0], (N_RAYS, 1)),
+                       np.tile([False, True], (N_RAYS, 1)), np.tile([np.zeros(3), d], (N_RAYS, 1, 1)),
+                       np.full(N_RAYS, count))
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
+    res = march(field, np.tile(o, (N_RAYS, 1)), np.tile(d, (N_RAYS, 1)), t_min, t_end, seed=8,
+                normals=False, memory=memory)
+    assert res.sampler == "markov"
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}: hit probability {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+    # The memory matters: the unconditioned law differs.
+    free = march(field, np.tile(o, (N_RAYS, 1)), np.tile(d, (N_RAYS, 1)), t_min, t_end, seed=8, normals=False)
+    assert ks_pvalue(free.t, ref) < ALPHA
+
+
+def test_dispatch_global_memory_and_other_kernels_use_the_cholesky_sampler():
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(400, 3))
+    o = 3 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = rng.uniform(-0.3, 0.3, size=(400, 3)) - o
+    sphere = SphereSDF([0.0, 0.0, 0.0], 1.0)
+    matern = GPIS(sphere, Matern52(0.05, 0.3))
+    first = march(matern, o, d, seed=1, keep_memory=True)
+    assert first.sampler == "markov" and first.n_hits == 400
+    assert np.all(first.memory.count > 0)
+    hits = np.flatnonzero(first.hit)
+    new_d = first.normal[hits]
+    for model, expected in [("renewal", "markov"), ("renewal+", "markov"), ("global", "cholesky")]:
+        mem = secondary_memory(first, hits, new_d, model)
+        res = march(matern, first.position[hits], new_d, 1e-3 * 0.3, 2.0, seed=2, memory=mem)
+        assert res.sampler == expected, model
+        assert np.all(np.isfinite(res.normal))
+    assert march(matern, o, d, seed=1, markov=False).sampler == "cholesky"
+    assert march(GPIS(sphere, SquaredExponential(0.05, 0.3)), o, d, seed=1).sampler == "cholesky"
+    assert march(matern, o, d, seed=1, method="uniform").sampler == "grid"
