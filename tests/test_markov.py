@@ -173,7 +173,7 @@ def test_forward_draws_have_the_kernel_covariance(kernel):
         x = np.full(n, lam * step)
         s0 = markov.stationary_draw(model, rng.standard_normal((p, n)))
         s1, clamped = markov.forward_draw(model, s0, x, rng.standard_normal((p, n)))
-        assert clamped == 0
+        assert not np.any(clamped)
         g = np.concatenate([s0 * units[:, None], s1 * units[:, None]])
         cov = np.array(joint_state_cov(p, [0.0, lam * step]), dtype=float)
         cov_units = cov * np.outer(np.tile(units, 2), np.tile(units, 2))
@@ -215,7 +215,7 @@ def test_bridge_draws_have_the_exact_conditional_moments(order):
         s_b = np.repeat(sa_sb[p:, None], n, axis=1)
         s, clamped = markov.bridge_draw(model, s_a, s_b, np.full(n, x1), np.full(n, x2),
                                         rng.standard_normal((p, n)))
-        assert clamped == 0 and np.all(np.isfinite(s))
+        assert not np.any(clamped) and np.all(np.isfinite(s))
         mean, cov = conditional(exact, list(range(p)), list(range(p, 3 * p)), sa_sb)
         assert_standard_normal(whiten(s, mean, cov), f"bridge ({x1}, {x2})")
 

@@ -158,15 +158,37 @@ class MaternStateSpace:
 
     def transition(self, x):
         """``A(x) = expm(F D)`` in scaled units, ``(p, p, R)`` for steps ``x = lambda D >= 0``."""
-        return np.exp(-x) * _polyval(self._a_coef, x)
+        return self.step(x)[0]
 
     def noise(self, x):
         """``Q(x) = P - A P A^T``, ``(p, p, R)``, each entry to full relative precision."""
-        q = self.stationary[:, :, None] - np.exp(-2.0 * x) * _polyval(self._pi_coef, x)
+        return self.step(x)[1]
+
+    def step(self, x):
+        """``(A(x), Q(x))`` together, sharing the powers of ``x`` and ``e^{-x}``."""
+        x = np.asarray(x, dtype=np.float64)
+        p = self.order
+        deg = max(self._a_coef.shape[2], self._pi_coef.shape[2])
+        powers = np.empty((deg, x.shape[0]))
+        powers[0] = 1.0
+        for k in range(1, deg):
+            np.multiply(powers[k - 1], x, out=powers[k])
+        e = np.exp(-x)
+        na, npi = self._a_coef.shape[2], self._pi_coef.shape[2]
+        A = (self._a_coef.reshape(p * p, na) @ powers[:na]).reshape(p, p, -1)
+        A *= e
+        Q = (self._pi_coef.reshape(p * p, npi) @ powers[:npi]).reshape(p, p, -1)
+        Q *= -(e * e)
+        Q += self.stationary[:, :, None]
         small = np.flatnonzero(x < SERIES_BELOW)
         if small.size:
-            q[:, :, small] = _polyval(self._q_series, x[small])
-        return q
+            xs = x[small]
+            sp = np.empty((SERIES_TERMS + 1, small.size))
+            sp[0] = 1.0
+            for k in range(1, SERIES_TERMS + 1):
+                np.multiply(sp[k - 1], xs, out=sp[k])
+            Q[:, :, small] = (self._q_series.reshape(p * p, -1) @ sp).reshape(p, p, -1)
+        return A, Q
 
 
 def _factorial(n):
@@ -187,15 +209,6 @@ def _coefficients(polys):
     return out
 
 
-def _polyval(coef, x):
-    """Evaluate ``(p, p, deg)`` coefficient arrays at ``x`` (R,) by Horner: ``(p, p, R)``."""
-    out = np.broadcast_to(coef[:, :, -1, None], coef.shape[:2] + x.shape).copy()
-    for k in range(coef.shape[2] - 2, -1, -1):
-        out *= x
-        out += coef[:, :, k, None]
-    return out
-
-
 MODELS = {"matern32": MaternStateSpace(2), "matern52": MaternStateSpace(3)}
 
 
@@ -208,33 +221,58 @@ def cholesky(m):
     """Lower Cholesky factors of ``(p, p, R)`` PSD matrices; returns ``(L, clamped)``.
 
     A pivot ``d_j <= PIVOT_FLOOR * m_jj`` (rounding, or a step of zero
-    length) gets a zero column; ``clamped`` counts the matrices with one.
+    length) gets a zero column; ``clamped`` (R,) marks the matrices with one.
     """
     p = m.shape[0]
     L = np.zeros_like(m)
-    bad = np.zeros(m.shape[2], dtype=bool)
+    bad = None
     for j in range(p):
-        d = m[j, j] - np.sum(L[j, :j] ** 2, axis=0)
+        d = m[j, j].copy()
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
         ok = d > PIVOT_FLOOR * m[j, j]
-        bad |= ~ok
+        bad = ~ok if bad is None else bad | ~ok
         ljj = np.sqrt(np.where(ok, d, 0.0))
         L[j, j] = ljj
-        inv = np.where(ok, 1.0 / np.where(ok, ljj, 1.0), 0.0)
+        inv = np.divide(1.0, ljj, out=np.zeros_like(ljj), where=ok)
         for i in range(j + 1, p):
-            L[i, j] = (m[i, j] - np.sum(L[i, :j] * L[j, :j], axis=0)) * inv
-    return L, int(np.count_nonzero(bad))
+            acc = m[i, j].copy()
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc * inv
+    return L, bad
 
 
 def matvec(m, v):
     """``(p, p, R) @ (p, R)`` per ray."""
-    return np.einsum("ijr,jr->ir", m, v)
+    p = m.shape[0]
+    out = m[:, 0] * v[0]
+    for j in range(1, p):
+        out += m[:, j] * v[j]
+    return out
+
+
+def matmul(a, b):
+    """``(p, p, R) @ (p, p, R)`` per ray."""
+    p = a.shape[0]
+    out = a[:, 0, None] * b[0][None]
+    for k in range(1, p):
+        out += a[:, k, None] * b[k][None]
+    return out
+
+
+def transpose(a):
+    return a.transpose(1, 0, 2)
 
 
 def solve_lower(L, b):
     """``L^{-1} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R)."""
     x = np.empty_like(b)
     for i in range(L.shape[0]):
-        x[i] = (b[i] - np.sum(L[i, :i] * x[:i], axis=0)) / L[i, i]
+        acc = b[i].copy()
+        for k in range(i):
+            acc -= L[i, k] * x[k]
+        x[i] = acc / L[i, i]
     return x
 
 
@@ -243,20 +281,25 @@ def solve_upper_t(L, b):
     p = L.shape[0]
     x = np.empty_like(b)
     for i in range(p - 1, -1, -1):
-        x[i] = (b[i] - np.sum(L[i + 1:, i] * x[i + 1:], axis=0)) / L[i, i]
+        acc = b[i].copy()
+        for k in range(i + 1, p):
+            acc -= L[k, i] * x[k]
+        x[i] = acc / L[i, i]
     return x
 
 
 def inverse_spd(L):
-    """``(L L^T)^{-1}`` from a lower factor with a non-zero diagonal, ``(p, p, R)``."""
+    """``(L L^T)^{-1} = L^{-T} L^{-1}`` from a lower factor with a non-zero diagonal, ``(p, p, R)``."""
     p = L.shape[0]
-    eye = np.zeros((p, L.shape[2]))
-    inv_l = np.empty_like(L)
+    inv_l = np.zeros_like(L)
     for j in range(p):
-        eye[:] = 0.0
-        eye[j] = 1.0
-        inv_l[:, j] = solve_lower(L, eye)
-    return np.einsum("kir,kjr->ijr", inv_l, inv_l)
+        inv_l[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, p):
+            acc = L[i, j] * inv_l[j, j]
+            for k in range(j + 1, i):
+                acc = acc + L[i, k] * inv_l[k, j]
+            inv_l[i, j] = -acc / L[i, i]
+    return matmul(transpose(inv_l), inv_l)
 
 
 def stationary_draw(model, z):
@@ -279,10 +322,11 @@ def start_draw(model, known, z):
 def forward_draw(model, s, x, z):
     """``s(t + D) ~ N(A(x) s(t), Q(x))``, ``x = lambda D`` (R,), ``z`` (p, R).
 
-    Returns ``(state, clamped)``.
+    Returns ``(state, clamped)``, ``clamped`` (R,) as in ``cholesky``.
     """
-    L, clamped = cholesky(model.noise(x))
-    return matvec(model.transition(x), s) + matvec(L, z), clamped
+    A, Q = model.step(x)
+    L, clamped = cholesky(Q)
+    return matvec(A, s) + matvec(L, z), clamped
 
 
 def bridge_draw(model, s_a, s_b, x1, x2, z):
@@ -291,16 +335,19 @@ def bridge_draw(model, s_a, s_b, x1, x2, z):
     Information form of the module docstring; steps shorter than
     ``BRIDGE_MIN_STEP`` (in ``x``) are lengthened to it so that ``Q1`` and
     ``Q2`` stay invertible (a shift of at most 1e-8 / lambda along the ray).
-    Returns ``(state, clamped)``.
+    Returns ``(state, clamped)``, ``clamped`` (R,) as in ``cholesky``.
     """
     x1 = np.maximum(x1, BRIDGE_MIN_STEP)
     x2 = np.maximum(x2, BRIDGE_MIN_STEP)
-    a1, a2 = model.transition(x1), model.transition(x2)
-    l1, c1 = cholesky(model.noise(x1))
-    l2, c2 = cholesky(model.noise(x2))
-    q1inv, q2inv = inverse_spd(l1), inverse_spd(l2)
-    j = q1inv + np.einsum("kir,klr,ljr->ijr", a2, q2inv, a2)
+    n = x1.shape[0]
+    a, q = model.step(np.concatenate([x1, x2]))
+    a1, a2 = a[:, :, :n], a[:, :, n:]
+    l12, c12 = cholesky(q)
+    qinv = inverse_spd(l12)
+    q1inv, q2inv = qinv[:, :, :n], qinv[:, :, n:]
+    a2t = transpose(a2)
+    j = q1inv + matmul(a2t, matmul(q2inv, a2))
     m1 = matvec(a1, s_a)
-    gain_in = np.einsum("kir,kr->ir", a2, matvec(q2inv, s_b - matvec(a2, m1)))
+    gain_in = matvec(a2t, matvec(q2inv, s_b - matvec(a2, m1)))
     lj, cj = cholesky(j)
-    return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), c1 + c2 + cj
+    return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), c12[:n] | c12[n:] | cj

@@ -98,7 +98,8 @@ def _initial_state(model, sigma, lam, start, t_cur, rng):
     with_memory = start.k > 0
     x = np.where(with_memory, lam * np.maximum(t_cur - start.t0, 0.0), 0.0)
     stepped, clamped = markov.forward_draw(model, s0, x, z)
-    return np.where(with_memory, stepped, markov.stationary_draw(model, z)), clamped
+    return (np.where(with_memory, stepped, markov.stationary_draw(model, z)),
+            int(np.count_nonzero(clamped & with_memory)))
 
 
 def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fraction=0.1,
@@ -167,18 +168,17 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
             probe = lo_t + np.clip(lo_g / (lo_g - hi_g), 0.01, 0.99) * width
         t_next = np.where(refining, probe, t_march)
         mu_next = mean.value(o + t_next[:, None] * d)
-        fw = np.flatnonzero(alive & ~refining)
+        # Every row steps forward (rows that refine or are done only waste
+        # arithmetic, which is cheaper than gathering the others); refining
+        # rows are then redrawn as bridges.
         br = np.flatnonzero(refining)
-        s_next = s_cur.copy()
-        if fw.size:
-            s_next[:, fw], c = markov.forward_draw(
-                model, s_cur[:, fw], lam[fw] * (t_next[fw] - t_cur[fw]), rng.standard_normal((p, fw.size)))
-            determined += c
+        s_next, c = markov.forward_draw(model, s_cur, lam * (t_next - t_cur), rng.standard_normal((p, idx.size)))
+        determined += int(np.count_nonzero(c & alive & ~refining))
         if br.size:
             s_next[:, br], c = markov.bridge_draw(
                 model, s_lo[:, br], s_hi[:, br], lam[br] * (t_next[br] - lo_t[br]),
                 lam[br] * (hi_t[br] - t_next[br]), rng.standard_normal((p, br.size)))
-            determined += c
+            determined += int(np.count_nonzero(c))
         f_next = mu_next + sigma * s_next[0]
         if keep_values:
             col = count % MAX_POINTS
@@ -239,7 +239,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
                     s_hit, c = markov.bridge_draw(
                         model, s_lo[:, hit_rows], s_hi[:, hit_rows], lh * frac * span,
                         lh * (1.0 - frac) * span, rng.standard_normal((p, hit_rows.size)))
-                    determined += c
+                    determined += int(np.count_nonzero(c))
                     slots, kept = None, None
                     if keep_values:
                         slots = {"t": ring_t[hit_rows], "y": ring_y[hit_rows]}
