@@ -24,9 +24,9 @@ from scipy import stats
 
 from .gp import bounds
 from .field import GPIS
-from .gp.kernels import SquaredExponential
+from .gp.kernels import Matern52, SquaredExponential
 from .marching.march import march
-from .geometry.means import SphereSDF
+from .geometry.means import PlaneSDF, SphereSDF
 
 CASES = {
     "surface (sigma 0.01, l 0.3)": (0.01, 0.3),
@@ -106,6 +106,8 @@ def main(argv=None):
     parser.add_argument("--max-n", type=int, default=512)
     parser.add_argument("--memory-rays", type=int, default=0,
                         help="also march this many rays with n_max = 16 and report peak memory")
+    parser.add_argument("--markov", action=argparse.BooleanOptionalAction, default=True,
+                        help="add the Matern 5/2 rows (exact state-space sampler), in CPU time")
     args = parser.parse_args(argv)
 
     header = ("| method                       |   rays | samp/ray | Msamp/s | krays/s  | wall (s) | KS D   | KS p  |\n"
@@ -155,6 +157,120 @@ def main(argv=None):
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         print(f"\n{args.memory_rays} rays, n_max=16: {wall:.1f} s, "
               f"{res.total_samples / wall / 1e6:.2f} M samples/s, peak RSS {peak:.2f} GiB")
+
+    if args.markov:
+        markov_rows(args.rays, args.sweep_rays, args.reference)
+
+
+def _cpu_run(field, o, d, t0, t1, ref, **kw):
+    """One march timed in CPU seconds (``time.process_time``), with its KS test."""
+    start = time.process_time()
+    res = march(field, o, d, t0, t1, seed=7, **kw)
+    cpu = time.process_time() - start
+    stat, p = ks(res.t, ref)
+    return {"rays": o.shape[0], "spr": res.total_samples / o.shape[0], "cpu": cpu,
+            "sps": res.total_samples / cpu, "ks": stat, "p": p, "sampler": res.sampler}
+
+
+def _cpu_fmt(name, r, n_rays):
+    return (f"| {name:<34} | {r['sampler']:<8} | {r['rays']:>6} | {r['spr']:>8.1f} | {r['sps'] / 1e6:>7.2f} | "
+            f"{r['cpu'] * n_rays / r['rays']:>8.2f} | {r['ks']:.4f} | {r['p']:.3f} |")
+
+
+CPU_HEADER = ("| method                             | sampler  |   rays | samp/ray | Msamp/s | cpu (s)  | KS D   | KS p  |\n"
+              "|------------------------------------|----------|--------|----------|---------|----------|--------|-------|")
+
+LONG_CHORD = (0.05, 0.02, 150.0)
+
+
+def long_chord_case(sigma, l, chord):
+    """A plane crossed at a shallow angle so that ~``chord`` lengthscales of the ray lie in the band."""
+    alpha = bounds.C1 * np.sqrt(sigma**2 * Matern52.curvature) / l
+    band = float(bounds.q_eta(1e-12, alpha)) * sigma
+    s = 2.0 * band / (chord * l)
+    h0 = band + 0.05
+    direction = np.array([np.sqrt(1.0 - s * s), 0.0, -s])
+    return np.array([0.0, 0.0, h0]), direction, (h0 - band) / s, (h0 + band) / s, (lambda t: h0 - s * t)
+
+
+def markov_rows(n_rays, sweep_rays, n_ref):
+    """Matern 5/2 through the exact state-space sampler against the Cholesky sampler and uniform.
+
+    All rows of a table are measured in one process, back to back, in CPU
+    time. First the canonical cases (unit sphere, impact 0.5); then a long
+    chord: fine fuzz (sigma 0.05, l 0.02) over a plane crossed at a shallow
+    angle, ~150 lengthscales inside the band, where uniform is swept over
+    N and ``segment_length`` and the fastest setting whose first-hit law
+    matches the dense reference (KS p > 0.01) is "best uniform".
+    """
+    summary = []
+    for case, (sigma, l) in CASES.items():
+        kernel = Matern52(sigma, l)
+        field = GPIS(SphereSDF([0, 0, 0], 1.0), kernel)
+        ref = dense_reference(kernel, n_ref)
+        o, d = rays(n_rays)
+        print(f"\n### Matern 5/2, {case}: {n_rays} rays, CPU time\n")
+        print(CPU_HEADER)
+        mk = _cpu_run(field, o, d, 0.0, 3.0, ref, method="adaptive", eta=1e-3)
+        print(_cpu_fmt("adaptive eta=1e-3", mk, n_rays))
+        ch = _cpu_run(field, o, d, 0.0, 3.0, ref, method="adaptive", eta=1e-3, markov=False)
+        print(_cpu_fmt("adaptive eta=1e-3, markov=False", ch, n_rays))
+        u32 = _cpu_run(field, o, d, 0.0, 3.0, ref, method="uniform", n_steps=32)
+        print(_cpu_fmt("uniform N=32", u32, n_rays))
+        summary.append(f"| {case} | {mk['sps'] / 1e6:.2f} | {ch['sps'] / 1e6:.2f} | {ch['cpu'] / mk['cpu']:.1f} |")
+    print("\n### Matern 5/2 canonical cases: state-space against Cholesky sampler (same run)\n")
+    print("| case | Markov Msamp/s | Cholesky Msamp/s | CPU ratio |\n|---|---|---|---|")
+    for line in summary:
+        print(line)
+
+    sigma, l, chord = LONG_CHORD
+    kernel = Matern52(sigma, l)
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
+    origin, direction, t_in, t_end, mu = long_chord_case(sigma, l, chord)
+    t = np.arange(t_in, t_end, l / 25.0)
+    cov = kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) / l)
+    vals, vecs = np.linalg.eigh(cov)
+    factor = vecs * np.sqrt(np.maximum(vals, 0.0))
+    rng = np.random.default_rng(17)
+    ref = []
+    for lo in range(0, n_ref, 2000):
+        m = min(2000, n_ref - lo)
+        f = mu(t)[:, None] + factor @ rng.standard_normal((t.size, m))
+        change = np.signbit(f[1:]) != np.signbit(f[:-1])
+        k = np.argmax(change, axis=0)
+        cols = np.arange(m)
+        fa, fb = f[k, cols], f[k + 1, cols]
+        ref.append(np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf))
+    ref = np.concatenate(ref)
+    o, d = np.tile(origin, (n_rays, 1)), np.tile(direction, (n_rays, 1))
+    print(f"\n### Matern 5/2 long chord (sigma {sigma}, l {l}, ~{chord:.0f} l in the band): "
+          f"{n_rays} rays, CPU time scaled to them\n")
+    print(CPU_HEADER)
+    mk = _cpu_run(field, o, d, 0.0, t_end, ref, method="adaptive", eta=1e-3)
+    print(_cpu_fmt("adaptive eta=1e-3", mk, n_rays))
+    ch = _cpu_run(field, o[:sweep_rays], d[:sweep_rays], 0.0, t_end, ref, method="adaptive", eta=1e-3,
+                  markov=False)
+    print(_cpu_fmt("adaptive eta=1e-3, markov=False", ch, n_rays))
+    best = None
+    for seg in (5.0, 10.0, 20.0):
+        for n in (8, 16, 32, 64):
+            # Every setting that could win is tested on all the rays, so that the
+            # KS test has the same power as for adaptive; N = 64 (O(N^3) per
+            # segment) only on the sweep's subset.
+            m = n_rays if n <= 32 else sweep_rays
+            r = _cpu_run(field, o[:m], d[:m], 0.0, t_end, ref, method="uniform",
+                         n_steps=n, segment_length=seg * l)
+            print(_cpu_fmt(f"uniform N={n} segment={seg:g} l", r, n_rays))
+            cost = r["cpu"] / r["rays"]
+            if r["p"] > 0.01 and (best is None or cost < best[0]):
+                best = (cost, n, seg)
+    if best is None:
+        print("\nno uniform setting of the sweep matched the reference (KS p > 0.01)")
+    else:
+        cost, n, seg = best
+        print(f"\nbest uniform at equal accuracy: N={n}, segment {seg:g} l; CPU per ray "
+              f"{cost * 1e6:.1f} us against {mk['cpu'] / mk['rays'] * 1e6:.1f} us for adaptive (state-space): "
+              f"{cost / (mk['cpu'] / mk['rays']):.1f}x")
 
 
 if __name__ == "__main__":
