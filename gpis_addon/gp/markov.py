@@ -1,0 +1,353 @@
+"""Exact state-space sampling of Matern 3/2 and 5/2 along rays (method note section 11).
+
+On the line ``o + t d`` a stationary kernel ``k(x, y) = sigma^2 phi(r)`` is
+the 1-D kernel ``k_d(tau) = sigma^2 phi(|tau| sqrt(a))``, ``a = d^T A d``
+(``gpis_addon.gp.kernels``). For Matern nu = p - 1/2 (p = 2: nu = 3/2,
+p = 3: nu = 5/2) that process is Gauss-Markov in the state
+``(g, g', ..., g^(p-1))``, so the values drawn on a ray (the ``f(t_i)`` of
+eq. (1)) can be drawn one step at a time, exactly, in O(1) per sample.
+
+**Scaled state.** With ``lambda = sqrt(2 nu) sqrt(a)`` and
+``s_i = g^(i) / (sigma lambda^i)`` the correlation along the ray is
+``kappa(x) = e^{-x} p_0(x)`` in ``x = lambda |tau|``, with
+``p_0 = 1 + x`` (3/2) or ``1 + x + x^2 / 3`` (5/2), and
+
+    Cov(s_i(t + D), s_j(t)) = K_ij(x) = (-1)^j kappa^(i+j)(x),   x = lambda D,
+    kappa^(n)(x) = e^{-x} p_n(x),   p_{n+1} = p_n' - p_n.
+
+The stationary covariance is ``P = K(0)`` (for 5/2 ``[[1, 0, -1/3],
+[0, 1/3, 0], [-1/3, 0, 1]]``, the method note's ``P`` in scaled units), the
+transition ``A(x) = expm(F D) = K(x) P^{-1}`` (``e^{-x}`` times a polynomial
+matrix) and the process noise ``Q(x) = P - A P A^T = P - e^{-2x} Pi(x)``.
+All coefficients are exact rationals computed here once.
+
+**Short steps.** ``Q`` vanishes like ``x^(2p-1)`` in its smallest direction,
+so ``P - e^{-2x} Pi(x)`` loses every digit when ``x`` is small. Below
+``SERIES_BELOW`` each entry is summed from its Taylor series (exact rational
+coefficients, the cancelling low orders removed), so every entry keeps full
+relative precision down to ``x = 0``. The Cholesky factor of ``Q`` is then
+as accurate as its entries (Cholesky is insensitive to diagonal scaling).
+
+**Nugget discipline.** A pivot below ``PIVOT_FLOOR`` times its diagonal entry
+is a direction the step determines to working precision: its factor column
+is set to zero (no noise is added in it), the counterpart of the Cholesky
+sampler's determined points; such pivots are counted. No nugget is added
+elsewhere: the law is exact, not regularised.
+
+**Bridges.** A probe at ``t`` between two known states ``s_a`` (at ``a``) and
+``s_b`` (at ``b``) is drawn from ``s_t | s_a, s_b``; by the Markov property
+this is the law given every value drawn on the ray outside ``[a, b]`` too.
+With ``A1, Q1`` the step ``a -> t`` and ``A2, Q2`` the step ``t -> b``, in
+information form (no subtraction of covariances):
+
+    J    = Q1^{-1} + A2^T Q2^{-1} A2
+    mean = A1 s_a + J^{-1} A2^T Q2^{-1} (s_b - A2 A1 s_a),   Cov = J^{-1}.
+
+Arrays put the state components first and the rays last: states are
+``(p, R)``, matrices ``(p, p, R)``.
+"""
+
+from fractions import Fraction
+
+import numpy as np
+
+SERIES_BELOW = 0.1
+SERIES_TERMS = 16
+PIVOT_FLOOR = 1e-14
+BRIDGE_MIN_STEP = 1e-8
+
+
+def _poly_derivative(c):
+    return [k * c[k] for k in range(1, len(c))] or [Fraction(0)]
+
+
+def _poly_add(a, b, sign=1):
+    n = max(len(a), len(b))
+    a = a + [Fraction(0)] * (n - len(a))
+    b = b + [Fraction(0)] * (n - len(b))
+    return [x + sign * y for x, y in zip(a, b)]
+
+
+def _poly_mul(a, b):
+    out = [Fraction(0)] * (len(a) + len(b) - 1)
+    for i, x in enumerate(a):
+        for j, y in enumerate(b):
+            out[i + j] += x * y
+    return out
+
+
+def _inverse(m):
+    """Inverse of a small rational matrix by Gauss-Jordan elimination."""
+    n = len(m)
+    aug = [list(row) + [Fraction(int(i == j)) for j in range(n)] for i, row in enumerate(m)]
+    for c in range(n):
+        piv = next(r for r in range(c, n) if aug[r][c] != 0)
+        aug[c], aug[piv] = aug[piv], aug[c]
+        inv = 1 / aug[c][c]
+        aug[c] = [v * inv for v in aug[c]]
+        for r in range(n):
+            if r != c and aug[r][c] != 0:
+                f = aug[r][c]
+                aug[r] = [v - f * w for v, w in zip(aug[r], aug[c])]
+    return [row[n:] for row in aug]
+
+
+def correlation_derivatives(order, n_max):
+    """Exact coefficients of ``p_n`` (``kappa^(n) = e^{-x} p_n``), n = 0..n_max."""
+    p0 = {2: [Fraction(1), Fraction(1)], 3: [Fraction(1), Fraction(1), Fraction(1, 3)]}[order]
+    polys = [p0]
+    for _ in range(n_max):
+        polys.append(_poly_add(_poly_derivative(polys[-1]), polys[-1], -1))
+    return polys
+
+
+class MaternStateSpace:
+    """Constants of the scaled state-space form of Matern ``nu = order - 1/2``."""
+
+    def __init__(self, order):
+        p = int(order)
+        self.order = p
+        self.nu = p - 0.5
+        polys = correlation_derivatives(p, 2 * p - 2)
+        # K_ij(x) = (-1)^j e^{-x} p_{i+j}(x), as polynomial coefficient lists.
+        k_poly = [[[(-1) ** j * c for c in polys[i + j]] for j in range(p)] for i in range(p)]
+        P = [[k_poly[i][j][0] for j in range(p)] for i in range(p)]
+        Pinv = _inverse(P)
+        a_poly = [[[Fraction(0)] for _ in range(p)] for _ in range(p)]
+        for i in range(p):
+            for j in range(p):
+                for m in range(p):
+                    a_poly[i][j] = _poly_add(a_poly[i][j], [c * Pinv[m][j] for c in k_poly[i][m]])
+        # Pi(x) = K(x) P^{-1} K(x)^T (times e^{-2x}).
+        pi_poly = [[[Fraction(0)] for _ in range(p)] for _ in range(p)]
+        for i in range(p):
+            for j in range(p):
+                for m in range(p):
+                    for n in range(p):
+                        if Pinv[m][n] != 0:
+                            term = _poly_mul(k_poly[i][m], k_poly[j][n])
+                            pi_poly[i][j] = _poly_add(pi_poly[i][j], [c * Pinv[m][n] for c in term])
+        # Taylor series of Q(x) = P - e^{-2x} Pi(x).
+        exp2 = [Fraction((-2) ** n, _factorial(n)) for n in range(SERIES_TERMS + 1)]
+        q_series = []
+        for i in range(p):
+            row = []
+            for j in range(p):
+                s = _poly_mul(exp2, pi_poly[i][j])[:SERIES_TERMS + 1]
+                s = [-c for c in s]
+                s[0] += P[i][j]
+                assert s[0] == 0
+                row.append(s)
+            q_series.append(row)
+        self.stationary = np.array([[float(v) for v in row] for row in P])
+        self._a_coef = _coefficients(a_poly)
+        self._pi_coef = _coefficients(pi_poly)
+        self._q_series = _coefficients(q_series)
+        self.stationary_chol = np.linalg.cholesky(self.stationary)
+        # Start states given the first k components: s_U = G_k s_K + C_k z_U.
+        self.start = {}
+        for k in range(p + 1):
+            pk, pu = self.stationary[:k, :k], self.stationary[k:, :k]
+            g = pu @ np.linalg.inv(pk) if k else np.zeros((p - k, 0))
+            cov = self.stationary[k:, k:] - g @ pu.T if k else self.stationary
+            self.start[k] = (g, np.linalg.cholesky(cov) if k < p else np.zeros((0, 0)))
+
+    def rate(self, a):
+        """``lambda = sqrt(2 nu) sqrt(a)`` for direction scales ``a = d^T A d``."""
+        return np.sqrt(2.0 * self.nu * np.asarray(a, dtype=np.float64))
+
+    def transition(self, x):
+        """``A(x) = expm(F D)`` in scaled units, ``(p, p, R)`` for steps ``x = lambda D >= 0``."""
+        return self.step(x)[0]
+
+    def noise(self, x):
+        """``Q(x) = P - A P A^T``, ``(p, p, R)``, each entry to full relative precision."""
+        return self.step(x)[1]
+
+    def step(self, x):
+        """``(A(x), Q(x))`` together, sharing the powers of ``x`` and ``e^{-x}``."""
+        x = np.asarray(x, dtype=np.float64)
+        p = self.order
+        deg = max(self._a_coef.shape[2], self._pi_coef.shape[2])
+        powers = np.empty((deg, x.shape[0]))
+        powers[0] = 1.0
+        for k in range(1, deg):
+            np.multiply(powers[k - 1], x, out=powers[k])
+        e = np.exp(-x)
+        na, npi = self._a_coef.shape[2], self._pi_coef.shape[2]
+        A = (self._a_coef.reshape(p * p, na) @ powers[:na]).reshape(p, p, -1)
+        A *= e
+        Q = (self._pi_coef.reshape(p * p, npi) @ powers[:npi]).reshape(p, p, -1)
+        Q *= -(e * e)
+        Q += self.stationary[:, :, None]
+        small = np.flatnonzero(x < SERIES_BELOW)
+        if small.size:
+            xs = x[small]
+            sp = np.empty((SERIES_TERMS + 1, small.size))
+            sp[0] = 1.0
+            for k in range(1, SERIES_TERMS + 1):
+                np.multiply(sp[k - 1], xs, out=sp[k])
+            Q[:, :, small] = (self._q_series.reshape(p * p, -1) @ sp).reshape(p, p, -1)
+        return A, Q
+
+
+def _factorial(n):
+    out = 1
+    for k in range(2, n + 1):
+        out *= k
+    return out
+
+
+def _coefficients(polys):
+    """Nested ``[i][j]`` coefficient lists as a float array ``(p, p, degree + 1)``."""
+    p = len(polys)
+    deg = max(len(polys[i][j]) for i in range(p) for j in range(p))
+    out = np.zeros((p, p, deg))
+    for i in range(p):
+        for j in range(p):
+            out[i, j, :len(polys[i][j])] = [float(c) for c in polys[i][j]]
+    return out
+
+
+MODELS = {"matern32": MaternStateSpace(2), "matern52": MaternStateSpace(3)}
+
+
+def model_for(kernel):
+    """The state-space constants of ``kernel``, or None when it has no exact Markov form here."""
+    return MODELS.get(getattr(kernel, "name", None))
+
+
+def cholesky(m):
+    """Lower Cholesky factors of ``(p, p, R)`` PSD matrices; returns ``(L, clamped)``.
+
+    A pivot ``d_j <= PIVOT_FLOOR * m_jj`` (rounding, or a step of zero
+    length) gets a zero column; ``clamped`` (R,) marks the matrices with one.
+    """
+    p = m.shape[0]
+    L = np.zeros_like(m)
+    bad = None
+    for j in range(p):
+        d = m[j, j].copy()
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        ok = d > PIVOT_FLOOR * m[j, j]
+        bad = ~ok if bad is None else bad | ~ok
+        ljj = np.sqrt(np.where(ok, d, 0.0))
+        L[j, j] = ljj
+        inv = np.divide(1.0, ljj, out=np.zeros_like(ljj), where=ok)
+        for i in range(j + 1, p):
+            acc = m[i, j].copy()
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc * inv
+    return L, bad
+
+
+def matvec(m, v):
+    """``(p, p, R) @ (p, R)`` per ray."""
+    p = m.shape[0]
+    out = m[:, 0] * v[0]
+    for j in range(1, p):
+        out += m[:, j] * v[j]
+    return out
+
+
+def matmul(a, b):
+    """``(p, p, R) @ (p, p, R)`` per ray."""
+    p = a.shape[0]
+    out = a[:, 0, None] * b[0][None]
+    for k in range(1, p):
+        out += a[:, k, None] * b[k][None]
+    return out
+
+
+def transpose(a):
+    return a.transpose(1, 0, 2)
+
+
+def solve_lower(L, b):
+    """``L^{-1} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R)."""
+    x = np.empty_like(b)
+    for i in range(L.shape[0]):
+        acc = b[i].copy()
+        for k in range(i):
+            acc -= L[i, k] * x[k]
+        x[i] = acc / L[i, i]
+    return x
+
+
+def solve_upper_t(L, b):
+    """``L^{-T} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R)."""
+    p = L.shape[0]
+    x = np.empty_like(b)
+    for i in range(p - 1, -1, -1):
+        acc = b[i].copy()
+        for k in range(i + 1, p):
+            acc -= L[k, i] * x[k]
+        x[i] = acc / L[i, i]
+    return x
+
+
+def inverse_spd(L):
+    """``(L L^T)^{-1} = L^{-T} L^{-1}`` from a lower factor with a non-zero diagonal, ``(p, p, R)``."""
+    p = L.shape[0]
+    inv_l = np.zeros_like(L)
+    for j in range(p):
+        inv_l[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, p):
+            acc = L[i, j] * inv_l[j, j]
+            for k in range(j + 1, i):
+                acc = acc + L[i, k] * inv_l[k, j]
+            inv_l[i, j] = -acc / L[i, i]
+    return matmul(transpose(inv_l), inv_l)
+
+
+def stationary_draw(model, z):
+    """``s ~ N(0, P)`` from standard normals ``z`` (p, R)."""
+    return model.stationary_chol @ z
+
+
+def start_draw(model, known, z):
+    """A state whose first ``k = known.shape[0]`` components are ``known`` (k, R).
+
+    The others are drawn from their stationary conditional law given them
+    (``z`` (p - k, R) standard normals): renewal memory fixes ``s_0``,
+    renewal+ also ``s_1``.
+    """
+    k = known.shape[0]
+    g, c = model.start[k]
+    return np.concatenate([known, g @ known + c @ z], axis=0)
+
+
+def forward_draw(model, s, x, z):
+    """``s(t + D) ~ N(A(x) s(t), Q(x))``, ``x = lambda D`` (R,), ``z`` (p, R).
+
+    Returns ``(state, clamped)``, ``clamped`` (R,) as in ``cholesky``.
+    """
+    A, Q = model.step(x)
+    L, clamped = cholesky(Q)
+    return matvec(A, s) + matvec(L, z), clamped
+
+
+def bridge_draw(model, s_a, s_b, x1, x2, z):
+    """``s(t) | s(a), s(b)`` with ``x1 = lambda (t - a)``, ``x2 = lambda (b - t)`` (R,).
+
+    Information form of the module docstring; steps shorter than
+    ``BRIDGE_MIN_STEP`` (in ``x``) are lengthened to it so that ``Q1`` and
+    ``Q2`` stay invertible (a shift of at most 1e-8 / lambda along the ray).
+    Returns ``(state, clamped)``, ``clamped`` (R,) as in ``cholesky``.
+    """
+    x1 = np.maximum(x1, BRIDGE_MIN_STEP)
+    x2 = np.maximum(x2, BRIDGE_MIN_STEP)
+    n = x1.shape[0]
+    a, q = model.step(np.concatenate([x1, x2]))
+    a1, a2 = a[:, :, :n], a[:, :, n:]
+    l12, c12 = cholesky(q)
+    qinv = inverse_spd(l12)
+    q1inv, q2inv = qinv[:, :, :n], qinv[:, :, n:]
+    a2t = transpose(a2)
+    j = q1inv + matmul(a2t, matmul(q2inv, a2))
+    m1 = matvec(a1, s_a)
+    gain_in = matvec(a2t, matvec(q2inv, s_b - matvec(a2, m1)))
+    lj, cj = cholesky(j)
+    return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), c12[:n] | c12[n:] | cj
