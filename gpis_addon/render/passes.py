@@ -369,7 +369,7 @@ def _passes_from(acc, names, samples_done, height, width):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None, workers=1):
+                  march_options=None, shading=None, workers=1, on_sample=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -387,7 +387,12 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     dropped; ``cancelled`` is then True). A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
-    (``gpis_addon.workers``); the passes do not depend on it. Returns a
+    (``gpis_addon.workers``); the passes do not depend on it.
+    ``on_sample(samples_done, counts, passes)`` is called whenever a camera
+    sample of every pixel is finished, with the counters of ``stats`` so far
+    and ``passes()``, which returns (during the call) the passes of the ``samples_done``
+    samples: since sample ``k`` does not depend on how many follow, they
+    equal those of ``render_passes(..., samples=samples_done)``. Returns a
     ``RenderResult``; see the module docstring for the passes and for how
     the result is made independent of the batch size.
     """
@@ -402,6 +407,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                                                  minimum=RAYS_PER_TILE)
     if progress is not None and not callable(progress):
         raise ValueError("progress must be a callable or None")
+    if on_sample is not None and not callable(on_sample):
+        raise ValueError("on_sample must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
     needed = estimated_memory(camera, names, len(fields), workers)
@@ -444,6 +451,9 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                 total.add(current)
                 current.clear()
                 samples_done += 1
+                if on_sample is not None:
+                    on_sample(samples_done, dict(total.counts), functools.partial(
+                        _passes_from, total, names, samples_done, H, W))
             if u in batch_ends and progress is not None and u < len(units) - 1 \
                     and progress(rays_done / (samples * n_pixels)) is False:
                 cancelled = True
