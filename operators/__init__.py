@@ -12,6 +12,7 @@ def _modules():
     """The operator modules, in registration order (one import line each)."""
     from . import properties
     from . import render_operator
+    from . import engine
     from . import sample_mesh
     from . import panels
     from . import study_operator

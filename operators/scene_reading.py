@@ -184,6 +184,8 @@ def read_gpis_objects(scene, view_layer, depsgraph):
     for obj in scene.objects:
         if not obj.gpis.enabled or not _renderable(obj, view_layer):
             continue
+        if depsgraph.mode == "RENDER":  # not flushed back to the originals: read its frame
+            obj = obj.evaluated_get(depsgraph)
         if obj.type != "MESH":
             raise SceneError(f"GPIS object '{obj.name}' is not a mesh "
                              f"(it is a {obj.type.lower()} object)")
