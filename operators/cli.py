@@ -3,6 +3,7 @@
 Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.cli render scene.blend --out frame.exr [--samples 64] ...
+    .venv/bin/python -m operators.cli render scene.blend --out frames/f_####.exr --frames 1:48
 
 Blender (the ``bpy`` module) starts with a private, temporary user folder;
 the extension is enabled from this source tree through a local extension
@@ -10,6 +11,13 @@ repository, the file is opened, the options given override the scene's GPIS
 render settings, and ``bpy.ops.gpis.render_passes`` renders and writes the
 multilayer OpenEXR file.  One line is printed: size, samples, time, output.
 The exit status is 1 when the operator reports an error.
+
+``--frame N`` and ``--frames A:B`` (inclusive) render those frames as the
+GPIS render engine does: the scene is evaluated at each frame and the seed
+is the frame's (``operators.engine.frame_seed``), so frame ``N`` equals the
+engine's render of it.  The ``#`` characters of ``--out`` become the frame
+number, zero-padded to their count; a range needs them.  One line is
+printed per frame.
 """
 
 import argparse
@@ -58,6 +66,28 @@ def _resolution(text):
     if width < 1 or height < 1:
         raise argparse.ArgumentTypeError(f"expected positive sizes, got {text!r}")
     return width, height
+
+
+def _frame_range(text):
+    try:
+        first, last = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FIRST:LAST, got {text!r}") from None
+    if last < first:
+        raise argparse.ArgumentTypeError(f"the last frame comes before the first in {text!r}")
+    return range(first, last + 1)
+
+
+def frame_output(path, frame):
+    """``path`` with its last run of ``#`` replaced by ``frame``, zero-padded to its length
+    (as Blender numbers its output files); unchanged without ``#``."""
+    end = path.rfind("#")
+    if end < 0:
+        return path
+    start = end
+    while start > 0 and path[start - 1] == "#":
+        start -= 1
+    return f"{path[:start]}{frame:0{end + 1 - start}d}{path[end + 1:]}"
 
 
 def add_render_overrides(parser):
@@ -148,30 +178,47 @@ def render(args):
         print(f"error: {args.blend}: no such file", file=sys.stderr)
         return 1
     out = os.path.abspath(args.out)
+    frames = [args.frame] if args.frame is not None else args.frames
     bpy, user_resources = start_blender()
     try:
         with blender_log_silenced(not args.verbose):
             bpy.ops.wm.open_mainfile(filepath=blend)
         scene = bpy.context.scene
         apply_render_overrides(scene, args)
-        scene.gpis_render.output_path = out
-        start = time.perf_counter()
-        try:
-            with blender_log_silenced(not args.verbose):
-                bpy.ops.gpis.render_passes()
-        except RuntimeError as exc:
-            print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
-            return 1
-        elapsed = time.perf_counter() - start
-        attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
-        settings = scene.gpis_render
-        width = scene.render.resolution_x * scene.render.resolution_percentage // 100
-        height = scene.render.resolution_y * scene.render.resolution_percentage // 100
-        print(f"{args.blend}: {width}x{height}, {attributes['gpis/samples']} samples per pixel, "
-              f"{settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
+        if frames is None:
+            return render_frame(bpy, args, scene, out, args.blend)
+        frame_seed = extension_module("operators.engine").frame_seed
+        seed = scene.gpis_render.seed
+        for frame in frames:
+            scene.frame_set(frame)
+            scene.gpis_render.seed = frame_seed(seed, frame)
+            status = render_frame(bpy, args, scene, frame_output(out, frame),
+                                  f"{args.blend} frame {frame}")
+            if status:
+                return status
         return 0
     finally:
         shutil.rmtree(user_resources, ignore_errors=True)
+
+
+def render_frame(bpy, args, scene, out, label):
+    """Render the scene's current frame into ``out``; print one line, return the exit status."""
+    scene.gpis_render.output_path = out
+    start = time.perf_counter()
+    try:
+        with blender_log_silenced(not args.verbose):
+            bpy.ops.gpis.render_passes()
+    except RuntimeError as exc:
+        print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
+        return 1
+    elapsed = time.perf_counter() - start
+    attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
+    settings = scene.gpis_render
+    width = scene.render.resolution_x * scene.render.resolution_percentage // 100
+    height = scene.render.resolution_y * scene.render.resolution_percentage // 100
+    print(f"{label}: {width}x{height}, {attributes['gpis/samples']} samples per pixel, "
+          f"{settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
+    return 0
 
 
 def build_parser():
@@ -183,12 +230,21 @@ def build_parser():
     render_parser.add_argument("--out", required=True, help="the multilayer OpenEXR file to write")
     render_parser.add_argument("--verbose", action="store_true",
                                help="show Blender's own log lines and the operator's report")
+    frames = render_parser.add_mutually_exclusive_group()
+    frames.add_argument("--frame", type=int,
+                        help="render this frame, with the seed the GPIS engine gives it")
+    frames.add_argument("--frames", type=_frame_range, metavar="FIRST:LAST",
+                        help="render these frames (inclusive) into --out, whose # become "
+                             "the frame number")
     add_render_overrides(render_parser)
     return parser
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.frames is not None and len(args.frames) > 1 and "#" not in args.out:
+        parser.error("--frames needs # in --out for the frame number (e.g. frame_####.exr)")
     return render(args)
 
 
