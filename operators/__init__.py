@@ -2,7 +2,10 @@
 
 Every module imported in ``_modules`` defines ``CLASSES``, the Blender classes
 it registers, in order; modules are registered in import order and
-unregistered in reverse.  They are imported when the extension registers, not
+unregistered in reverse.  A module may also define ``register_properties`` /
+``unregister_properties`` (run after its classes are registered / before
+they are unregistered) and ``register_extras`` / ``unregister_extras``
+(other changes to Blender, run after those).  They are imported when the extension registers, not
 when this package is imported, so that ``python -m operators.cli`` can prepare
 Blender's environment before anything imports ``bpy``.
 """
@@ -27,12 +30,16 @@ def register():
             bpy.utils.register_class(cls)
         if hasattr(module, "register_properties"):
             module.register_properties()
+        if hasattr(module, "register_extras"):
+            module.register_extras()
 
 
 def unregister():
     import bpy
 
     for module in reversed(_modules()):
+        if hasattr(module, "unregister_extras"):
+            module.unregister_extras()
         if hasattr(module, "unregister_properties"):
             module.unregister_properties()
         for cls in reversed(module.CLASSES):

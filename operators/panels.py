@@ -1,8 +1,54 @@
-"""Panels: GPIS settings in the Object tab, the renderer in the Render tab."""
+"""Panels: GPIS settings in the Object tab, the renderer in the Render tab.
+
+The Render and View Layer panels show under the GPIS render engine only;
+Object > GPIS shows under every engine, since its settings and the bake
+operators work whatever renders the scene.  Blender's own panels show for
+an engine listed in their ``COMPAT_ENGINES``: ``register_extras`` adds GPIS
+to those of the panels that apply to it (``engine_panels``).
+"""
 
 import bpy
 
+from .engine import ENGINE_ID
 from .properties import PASS_PROPERTIES
+
+# Blender panels open to its own renderer (BLENDER_RENDER) that do not apply
+# to GPIS, by name prefix: materials and textures (GPIS has its own colour and
+# surface), particles, Grease Pencil, Freestyle, Simplify, stereo views and
+# the light preview (GPIS renders no previews).
+FOREIGN_PANEL_PREFIXES = (
+    "MATERIAL_PT_", "EEVEE_", "TEXTURE_PT_", "PARTICLE_PT_", "RENDER_PT_gpencil",
+    "RENDER_PT_grease_pencil", "RENDER_PT_freestyle", "VIEWLAYER_PT_freestyle",
+    "RENDER_PT_simplify", "RENDER_PT_stereoscopy", "DATA_PT_camera_stereoscopy",
+    "RENDER_PT_output_views", "DATA_PT_preview",
+)
+_opened = []  # the COMPAT_ENGINES sets GPIS was added to
+
+
+def _gpis_only(cls):
+    """A panel shown under the GPIS engine only."""
+    cls.COMPAT_ENGINES = {ENGINE_ID}
+    cls.poll = classmethod(lambda c, context: context.engine in c.COMPAT_ENGINES)
+    return cls
+
+
+def engine_panels():
+    """Blender's panels GPIS is added to: those open to BLENDER_RENDER, but the foreign ones."""
+    return [p for p in bpy.types.Panel.__subclasses__()
+            if "BLENDER_RENDER" in getattr(p, "COMPAT_ENGINES", ())
+            and not p.__name__.startswith(FOREIGN_PANEL_PREFIXES)]
+
+
+def register_extras():
+    for panel in engine_panels():
+        if ENGINE_ID not in panel.COMPAT_ENGINES:
+            panel.COMPAT_ENGINES.add(ENGINE_ID)
+            _opened.append(panel.COMPAT_ENGINES)
+
+
+def unregister_extras():
+    while _opened:
+        _opened.pop().discard(ENGINE_ID)
 
 
 def _inactive_unless(layout, used):
@@ -52,8 +98,9 @@ class OBJECT_PT_gpis(bpy.types.Panel):
         layout.operator("gpis.sample_mesh", icon="MESH_ICOSPHERE")
 
 
+@_gpis_only
 class RENDER_PT_gpis(bpy.types.Panel):
-    """Render properties > GPIS: marching method, samples, passes, output."""
+    """Render properties > GPIS: marching method, samples, baked passes, output."""
 
     bl_label = "GPIS"
     bl_space_type = "PROPERTIES"
@@ -80,7 +127,7 @@ class RENDER_PT_gpis(bpy.types.Panel):
         col.prop(render, "threads_mode", text="Processes")
         _inactive_unless(col, render.threads_mode == "FIXED").prop(render, "threads")
 
-        col = layout.column(heading="Passes", align=True)
+        col = layout.column(heading="Baked Passes", align=True)
         for _, prop in PASS_PROPERTIES:
             col.prop(settings, prop)
 
@@ -96,4 +143,31 @@ class RENDER_PT_gpis(bpy.types.Panel):
         layout.operator("gpis.render_passes", icon="RENDER_STILL")
 
 
-CLASSES = (OBJECT_PT_gpis, RENDER_PT_gpis)
+@_gpis_only
+class VIEWLAYER_PT_gpis_passes(bpy.types.Panel):
+    """View Layer properties > Passes: what F12 writes into the Render Result."""
+
+    bl_label = "Passes"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "view_layer"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        view_layer = context.view_layer
+        settings = context.scene.gpis_render
+        col = layout.column(heading="Data", align=True)
+        col.prop(view_layer, "use_pass_z")
+        col.prop(view_layer, "use_pass_normal")
+        col.prop(view_layer, "use_pass_position")
+        col = layout.column(heading="GPIS", align=True)
+        col.prop(settings, "pass_combined", text="Shaded Combined")
+        col.prop(settings, "pass_samples", text="GPIS Samples")
+        col.prop(settings, "pass_combined_error", text="GPIS Combined Error")
+        if not settings.pass_combined:
+            layout.label(text="Combined shows the coverage (Alpha) in white", icon="INFO")
+
+
+CLASSES = (OBJECT_PT_gpis, RENDER_PT_gpis, VIEWLAYER_PT_gpis_passes)

@@ -231,7 +231,7 @@ class GPIS_OT_render_passes(JobOperator, bpy.types.Operator):
 
     bl_idname = "gpis.render_passes"
     bl_label = "Render GPIS Passes"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     _running = False
 

@@ -206,7 +206,7 @@ class GPIS_OT_error_report(JobOperator, bpy.types.Operator):
 
     bl_idname = "gpis.error_report"
     bl_label = "GPIS Error Report"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     _running = False
 
