@@ -108,7 +108,14 @@ def read_camera(scene, depsgraph):
 
 
 def _world_mesh(obj, depsgraph):
-    """World-space vertices (V, 3) and triangles (T, 3) of the evaluated mesh."""
+    """World-space vertices (V, 3) and triangles (T, 3) of the evaluated mesh.
+
+    A transform ``M`` with ``det M < 0`` (a mirror: an odd number of negative
+    scales, or a shear through a flat state) turns the mesh inside out: the
+    face normal ``(b - a) x (c - a)`` of a local triangle maps to
+    ``det(M) M^-T n``, pointing inward.  Such triangles are rewound
+    (``a, c, b``) so that the world-space winding keeps the outward normals the
+    signed distance's sign rules rely on."""
     evaluated = obj.evaluated_get(depsgraph)
     mesh = evaluated.to_mesh()
     try:
@@ -122,7 +129,10 @@ def _world_mesh(obj, depsgraph):
         evaluated.to_mesh_clear()
     matrix = np.array(evaluated.matrix_world, dtype=np.float64)
     vertices = local.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
-    return vertices, triangles.reshape(-1, 3).astype(np.int64)
+    triangles = triangles.reshape(-1, 3).astype(np.int64)
+    if np.linalg.det(matrix[:3, :3]) < 0.0:
+        triangles = triangles[:, ::-1].copy()
+    return vertices, triangles
 
 
 def _check_mesh(name, vertices, triangles):
@@ -138,10 +148,19 @@ def _check_mesh(name, vertices, triangles):
 
 
 def _rotation(obj):
-    """Orthonormal world rotation of the object: the polar factor ``U V^T`` of its
-    3x3 matrix ``U S V^T`` (scale and shear removed), exact in float64."""
+    """Proper world rotation of the object's axes: the polar factor ``Q = U V^T``
+    of its 3x3 matrix ``M = U S V^T`` (scale and shear removed), negated when
+    ``det M < 0``.
+
+    For ``M = R diag(s)`` (rotation ``R``, scales ``s``) ``Q = R diag(sign s)``:
+    column ``i`` is the object's axis ``i`` up to its sign.  A mirror makes
+    ``Q`` improper; ``-Q`` is then a rotation (``det(-Q) = -det Q`` in 3D) whose
+    columns are still those axes, so an anisotropic kernel's precision
+    ``R diag(l^-2) R^T``, blind to the columns' signs, measures each
+    lengthscale along its own local axis in mirrored objects too."""
     u, _, vt = np.linalg.svd(np.array(obj.matrix_world, dtype=np.float64)[:3, :3])
-    return u @ vt
+    rotation = u @ vt
+    return -rotation if np.linalg.det(rotation) < 0.0 else rotation
 
 
 def read_kernel(obj, settings):
