@@ -6,6 +6,14 @@ name, so a script or an operator can tell the user exactly what is wrong.
 
 import numpy as np
 
+# Blender stores an infinite float property as the largest float32, FLT_MAX.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+# Magnitudes of a prior's settings (sigma, lengthscales, alpha, mean scale and
+# offset) lie in [1 / MAX_SETTING, MAX_SETTING]: a product or quotient of up to
+# ten of them, as the kernels' derivatives (sigma^2 / l^4) and the SDF band
+# ((6 sigma - b) / a) form, then stays within 1e300, finite in float64.
+MAX_SETTING = 1e30
+
 
 def positive_scalar(name, value):
     """Return ``value`` as a float, requiring it to be finite and > 0."""
@@ -27,6 +35,30 @@ def finite_scalar(name, value):
     if not np.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return v
+
+
+def _setting_magnitude(name, v, value):
+    if abs(v) >= FLOAT32_MAX:
+        raise ValueError(f"{name} must be finite, got {value!r} "
+                         "(Blender's infinity, FLT_MAX)")
+    if abs(v) > MAX_SETTING:
+        raise ValueError(f"{name} must be at most {MAX_SETTING:g} in magnitude, got {value!r}")
+    return v
+
+
+def setting_positive(name, value):
+    """A prior's positive setting: ``positive_scalar`` in ``[1/MAX_SETTING, MAX_SETTING]``.
+
+    FLT_MAX, Blender's stored infinity, is refused as infinite."""
+    v = _setting_magnitude(name, positive_scalar(name, value), value)
+    if v < 1.0 / MAX_SETTING:
+        raise ValueError(f"{name} must be at least {1.0 / MAX_SETTING:g}, got {value!r}")
+    return v
+
+
+def setting_finite(name, value):
+    """A prior's signed setting: ``finite_scalar`` of magnitude at most MAX_SETTING."""
+    return _setting_magnitude(name, finite_scalar(name, value), value)
 
 
 def open_unit_interval(name, value):

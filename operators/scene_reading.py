@@ -7,13 +7,13 @@ without touching Blender data.  Every problem raises :class:`SceneError`
 with a message naming the object or setting, before anything is created.
 """
 
-import math
 import os
 from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
+from ..gpis_addon import validation
 from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.gp.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
 from ..gpis_addon.render.materials import Material
@@ -76,17 +76,19 @@ class RenderOptions:
 
 
 def _positive(owner, label, value):
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise SceneError(f"{owner}: {label} must be a positive number, got {value!r}")
-    return value
+    """``validation.setting_positive``, its error worded for ``owner``'s ``label``."""
+    try:
+        return validation.setting_positive(label, value)
+    except ValueError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
 
 
 def _finite(owner, label, value):
-    value = float(value)
-    if not math.isfinite(value):
-        raise SceneError(f"{owner}: {label} must be a finite number, got {value!r}")
-    return value
+    """``validation.setting_finite``, its error worded for ``owner``'s ``label``."""
+    try:
+        return validation.setting_finite(label, value)
+    except ValueError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
 
 
 def read_camera(scene, depsgraph):
@@ -175,11 +177,11 @@ def read_kernel(obj, settings):
         lengthscale = _positive(owner, "Lengthscale", settings.lengthscale)
         rotation = None
     kernel_class = KERNELS[settings.kernel]
+    extra = ()
+    if kernel_class is RationalQuadratic:
+        extra = (_positive(owner, "Alpha", settings.rq_alpha),)
     try:
-        if kernel_class is RationalQuadratic:
-            alpha = _positive(owner, "Alpha", settings.rq_alpha)
-            return kernel_class(sigma, lengthscale, alpha, rotation=rotation)
-        return kernel_class(sigma, lengthscale, rotation=rotation)
+        return kernel_class(sigma, lengthscale, *extra, rotation=rotation)
     except ValueError as exc:
         raise SceneError(f"{owner}: {exc}") from None
 
@@ -230,9 +232,10 @@ def read_render_options(settings, workers=1):
     """``render_passes`` options from ``Scene.gpis_render``, with ``workers``
     processes (``read_workers``)."""
     owner = "GPIS render settings"
-    eta = float(settings.eta)   # the adaptive step bounds; the culling band of both methods
-    if not (math.isfinite(eta) and 0.0 < eta < 1.0):
-        raise SceneError(f"{owner}: Eta must lie strictly between 0 and 1, got {eta!r}")
+    try:  # the adaptive step bounds; the culling band of both methods
+        eta = validation.open_unit_interval("Eta", settings.eta)
+    except ValueError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
     passes = settings.enabled_passes()
     if not passes:
         raise SceneError(f"{owner}: no pass is selected "

@@ -149,8 +149,8 @@ class AffineMean(Mean):
         if not isinstance(inner, Mean):
             raise ValueError("inner must be a Mean")
         self.inner = inner
-        self.scale = validation.positive_scalar("scale", scale)
-        self.offset = validation.finite_scalar("offset", offset)
+        self.scale = validation.setting_positive("scale", scale)
+        self.offset = validation.setting_finite("offset", offset)
         self.lipschitz = self.scale * inner.lipschitz
 
     def value(self, x):

@@ -37,14 +37,14 @@ class Kernel:
     curvature = np.inf
 
     def __init__(self, sigma, lengthscale, rotation=None):
-        self.sigma = validation.positive_scalar("sigma", sigma)
+        self.sigma = validation.setting_positive("sigma", sigma)
         ls = np.asarray(lengthscale, dtype=np.float64)
         if ls.ndim == 0:
             ls = np.full(3, float(ls))
         if ls.shape != (3,):
             raise ValueError(f"lengthscale must be a number or 3 numbers, got shape {ls.shape}")
         for value in ls:
-            validation.positive_scalar("lengthscale", value)
+            validation.setting_positive("lengthscale", value)
         self.lengthscale = ls
         if rotation is None:
             rot = np.eye(3)
@@ -164,7 +164,7 @@ class RationalQuadratic(Kernel):
 
     def __init__(self, sigma, lengthscale, alpha=1.0, rotation=None):
         super().__init__(sigma, lengthscale, rotation)
-        self.alpha = validation.positive_scalar("alpha", alpha)
+        self.alpha = validation.setting_positive("alpha", alpha)
 
     def phi(self, r):
         return (1.0 + r * r / (2.0 * self.alpha)) ** (-self.alpha)
