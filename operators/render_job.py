@@ -7,6 +7,7 @@ object's prior is ``f = a * sdf + b + g`` with ``sdf`` the signed distance of
 its world-space mesh on a grid (``MeshSDF``), truncated at ``sdf_band``.
 """
 
+import os
 import threading
 from dataclasses import dataclass, field
 
@@ -18,6 +19,7 @@ from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
     check_memory,
+    prepare_folder,
     read_camera,
     read_gpis_objects,
     read_output_path,
@@ -72,6 +74,7 @@ class RenderJob(StatusText):
     sdf_resolution: int
     output_path: object       # absolute path or None
     shading: object = None    # gpis_addon.render.integrator.Shading when a Combined pass is rendered
+    created_folders: tuple = ()  # folders made for the output (scene_reading.prepare_folder)
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -118,4 +121,8 @@ def read_job(context):
     shading = None
     if any(name in SHADED_PASSES for name in options.passes):
         shading = read_shading(scene, context.view_layer, depsgraph, objects)
-    return RenderJob(camera, objects, options, sdf_resolution, output_path, shading)
+    created = ()
+    if output_path is not None:  # last: nothing is created when another check fails
+        created = prepare_folder("GPIS render settings", os.path.dirname(output_path))
+    return RenderJob(camera, objects, options, sdf_resolution, output_path, shading,
+                     created_folders=created)

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..gpis_addon.render.exr import write_multilayer_exr
 from .render_job import read_job
-from .scene_reading import SceneError
+from .scene_reading import SceneError, remove_created
 
 IMAGE_PREFIX = "GPIS "
 # Passes holding colour-like data; the others are data (Non-Color).
@@ -148,6 +148,7 @@ class JobOperator:
     _running = False  # one job of each kind at a time
 
     def _failed(self, job, error):
+        remove_created(getattr(job, "created_folders", ()))
         if isinstance(error, SceneError):
             self.report({"ERROR"}, str(error))
         else:
@@ -156,6 +157,7 @@ class JobOperator:
 
     def _on_cancel(self, job):
         """Blender ended the operator before the job finished."""
+        remove_created(getattr(job, "created_folders", ()))
 
     def execute(self, context):
         job = self._read(context)
@@ -253,6 +255,7 @@ class GPIS_OT_render_passes(JobOperator, bpy.types.Operator):
         try:
             level, message = store_result(job, result, elapsed)
         except OutputError as exc:
+            remove_created(job.created_folders)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         self.report({level}, message)

@@ -219,6 +219,9 @@ def read_job(context, operator):
         raise SceneError(f"GPIS render settings: SDF Resolution {sdf_resolution} needs "
                          f"{job.sdf_bytes / 2**30:.1f} GiB, more than the limit of "
                          f"{scene_reading.MEMORY_LIMIT_BYTES / 2**30:.0f} GiB")
+    if directory is not None:  # last: nothing is created when another check fails
+        created = scene_reading.prepare_folder("GPIS sample mesh", directory)
+        job.created_directory = created[0] if created else None
     return job
 
 
@@ -228,7 +231,11 @@ def volume_directory(path):
     if not path:
         raise SceneError("GPIS sample mesh: Volume Folder is empty")
     path = scene_reading.absolute_path("GPIS sample mesh", path, "the Volume Folder")
-    scene_reading.require_creatable("GPIS sample mesh", path)
+    parent = path
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"GPIS sample mesh: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
     return path
 
 

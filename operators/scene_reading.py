@@ -8,6 +8,7 @@ with a message naming the object or setting, before anything is created.
 """
 
 import os
+import tempfile
 from dataclasses import dataclass
 
 import bpy
@@ -271,19 +272,45 @@ def absolute_path(owner, text, what):
     return os.path.abspath(bpy.path.abspath(text))
 
 
-def require_creatable(owner, folder):
-    """``folder`` must exist or be creatable: its nearest existing ancestor is a writable folder."""
+def prepare_folder(owner, folder):
+    """Create ``folder`` (with its missing parents) and write and delete a temporary
+    file in it, so that a render never starts for a file it cannot write.
+
+    Returns the folders created, outermost first (``remove_created`` removes
+    them again if the job then fails); nothing is left behind on error.
+    """
+    missing = []
     parent = folder
     while not os.path.isdir(parent):
         if os.path.exists(parent):
             raise SceneError(f"{owner}: '{parent}' is not a folder")
+        missing.append(parent)
         parent = os.path.dirname(parent)
-    if not os.access(parent, os.W_OK):
-        raise SceneError(f"{owner}: cannot write into '{parent}'")
+    created = tuple(reversed(missing))
+    try:
+        os.makedirs(folder, exist_ok=True)
+        handle, probe = tempfile.mkstemp(prefix=".gpis-write-test-", dir=folder)
+        os.close(handle)
+        os.remove(probe)
+    except OSError as exc:
+        remove_created(created)
+        raise SceneError(f"{owner}: cannot write into '{folder}' "
+                         f"({exc.strerror or exc})") from None
+    return created
+
+
+def remove_created(folders):
+    """Remove the folders ``prepare_folder`` created, innermost first, if still empty."""
+    for folder in reversed(folders):
+        try:
+            os.rmdir(folder)
+        except OSError:
+            return
 
 
 def read_output_path(settings):
-    """Absolute output path, or None for no file; the folder must exist or be creatable."""
+    """Absolute output path ending in ``.exr`` (added when missing), or None for
+    no file.  Its folder is checked by ``prepare_folder`` once all else is read."""
     path = settings.output_path.strip()
     if not path:
         return None
@@ -291,5 +318,13 @@ def read_output_path(settings):
     path = absolute_path(owner, path, "the output path")
     if os.path.isdir(path):
         raise SceneError(f"{owner}: the output path '{path}' is a folder")
-    require_creatable(owner, os.path.dirname(path))
+    if not path.lower().endswith(".exr"):
+        path += ".exr"
+    if os.path.isdir(path):
+        raise SceneError(f"{owner}: the output path '{path}' is a folder")
+    parent = os.path.dirname(path)
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"{owner}: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
     return path

@@ -36,7 +36,7 @@ from .properties import _BLEND_RELATIVE_PATH
 from .render_operator import GPIS_OT_render_passes, JobOperator
 from .scene_lighting import read_shading
 from .scene_reading import (SceneError, absolute_path, check_memory, read_camera,
-                            read_gpis_objects, require_creatable)
+                            read_gpis_objects, prepare_folder)
 
 REPORT_PROPERTY = "gpis_error_report"
 PLOT_IMAGE = "GPIS Error Report"
@@ -87,7 +87,11 @@ def read_output_dir(text):
     path = absolute_path(OWNER, text, "the output folder")
     if os.path.exists(path) and not os.path.isdir(path):
         raise SceneError(f"{OWNER}: the output folder '{path}' is a file")
-    require_creatable(OWNER, path)
+    parent = path
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"{OWNER}: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
     return path
 
 
@@ -144,8 +148,9 @@ def read_study_job(context, props):
     check_memory(camera, study.study_passes(shading is not None), sdf_resolution, len(objects))
     title = (f"{os.path.basename(bpy.data.filepath) or scene.name}: "
              f"{', '.join(o.name for o in objects)}, {camera.width} x {camera.height}")
+    created = prepare_folder(OWNER, output_dir)  # last: nothing is created on another error
     return StudyJob(camera, objects, None, sdf_resolution, None, shading, study_options=options,
-                    output_dir=output_dir, title=title)
+                    output_dir=output_dir, title=title, created_folders=created)
 
 
 def bake_plot(rgba):
