@@ -3,6 +3,22 @@
 import bpy
 
 from .properties import PASS_PROPERTIES
+from .scene_reading import boundary_edge_count
+
+# Evaluated mesh (pointer, loop and edge counts) -> its boundary edges: panels
+# redraw often, the count changes only with the mesh.
+_BOUNDARY_EDGES = {}
+
+
+def evaluated_boundary_edges(obj):
+    """Boundary edges of ``obj``'s evaluated mesh (after modifiers), as the render reads it."""
+    mesh = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+    key = (mesh.as_pointer(), len(mesh.loops), len(mesh.edges))
+    if key not in _BOUNDARY_EDGES:
+        if len(_BOUNDARY_EDGES) > 64:
+            _BOUNDARY_EDGES.clear()
+        _BOUNDARY_EDGES[key] = boundary_edge_count(mesh)
+    return _BOUNDARY_EDGES[key]
 
 
 def _inactive_unless(layout, used):
@@ -34,6 +50,13 @@ class OBJECT_PT_gpis(bpy.types.Panel):
         layout.use_property_split = True
         layout.use_property_decorate = False
         layout.active = settings.enabled
+
+        boundary_edges = evaluated_boundary_edges(context.object)
+        if boundary_edges:
+            col = layout.column()
+            col.label(text=f"Not closed: {boundary_edges} boundary "
+                           f"edge{'s' if boundary_edges != 1 else ''}", icon="ERROR")
+            col.label(text="its inside is only approximately defined")
 
         col = layout.column()
         col.prop(settings, "kernel")

@@ -83,6 +83,11 @@ class RenderJob(StatusText):
         """Worker processes of the SDF grids and the render (1 for a study)."""
         return self.options.workers if self.options is not None else 1
 
+    @property
+    def warnings(self):
+        """The user's warnings about the scene (open meshes), reported when the job starts."""
+        return [obj.warning for obj in self.objects if obj.warning is not None]
+
     def build_fields(self):
         """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
         fields = []

@@ -104,8 +104,9 @@ def store_result(job, result, elapsed):
     done = f"{result.samples_done}/{job.options.samples} samples"
     where = f" -> {job.output_path}" if job.output_path else ""
     stopped = " (stopped early)" if result.cancelled else ""
-    level = "WARNING" if result.cancelled else "INFO"
-    return level, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}"
+    warnings = "".join(f"; {warning}" for warning in job.warnings)
+    level = "WARNING" if result.cancelled or warnings else "INFO"
+    return level, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}{warnings}"
 
 
 class Worker:
@@ -159,8 +160,14 @@ class JobOperator:
         """Blender ended the operator before the job finished."""
         remove_created(getattr(job, "created_folders", ()))
 
-    def execute(self, context):
+    def _read_and_warn(self, context):
         job = self._read(context)
+        for warning in getattr(job, "warnings", ()):
+            self.report({"WARNING"}, warning)
+        return job
+
+    def execute(self, context):
+        job = self._read_and_warn(context)
         if job is None:
             return {"CANCELLED"}
         start = time.perf_counter()
@@ -173,7 +180,7 @@ class JobOperator:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        job = self._read(context)
+        job = self._read_and_warn(context)
         if job is None:
             return {"CANCELLED"}
         self._worker = Worker(job)

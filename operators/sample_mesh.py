@@ -93,9 +93,11 @@ def read_active_gpis_object(context):
     kernel = scene_reading.read_kernel(obj, settings)
     mean_scale = scene_reading._positive(owner, "Mean Scale", settings.mean_scale)
     mean_offset = scene_reading._finite(owner, "Mean Offset", settings.mean_offset)
-    vertices, triangles = scene_reading._world_mesh(obj, context.evaluated_depsgraph_get())
+    vertices, triangles, boundary_edges = scene_reading._world_mesh(
+        obj, context.evaluated_depsgraph_get())
     scene_reading._check_mesh(obj.name, vertices, triangles)
-    return scene_reading.GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset)
+    return scene_reading.GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset,
+                                    boundary_edges=boundary_edges)
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,11 @@ class BakeJob(StatusText):
     written: list = field(default_factory=list)   # paths of the .vdb files written
     created_directory: object = None              # the folder this job created, if any
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @property
+    def warnings(self):
+        """The user's warnings about the source mesh, reported when the bake starts."""
+        return [self.source.warning] if self.source.warning is not None else []
 
     @property
     def keep_volume(self):

@@ -37,6 +37,9 @@ RENDER_FIELDS = ("resolution_x", "resolution_y", "resolution_percentage",
 MEMORY_LIMIT_BYTES = 4 * 2**30
 # Bytes per pixel of each baked image (float32 RGBA).
 BYTES_PER_IMAGE_PIXEL = 16
+# A mesh is flat when its vertices lie this close to one plane, relative to its
+# extent: float32 coordinates of a rotated plane scatter by ~1e-7.
+FLAT_TOLERANCE = 1e-6
 # Bytes per SDF grid node: float64 distance (and a float64 copy while built).
 BYTES_PER_SDF_NODE = 16
 
@@ -56,6 +59,29 @@ class GPISObject:
     mean_scale: float
     mean_offset: float
     material: object = None  # a gpis_addon.render.materials.Material (the Combined pass)
+    boundary_edges: int = 0  # edges of the evaluated mesh used by exactly one face
+
+    @property
+    def warning(self):
+        """The user's warning about this object's mesh, or None."""
+        return open_mesh_warning(self.name, self.boundary_edges)
+
+
+def open_mesh_warning(name, boundary_edges):
+    """Warning text for a mesh with ``boundary_edges`` > 0 (not closed), else None."""
+    if boundary_edges == 0:
+        return None
+    return (f"GPIS object '{name}' is not closed: {boundary_edges} boundary "
+            f"edge{'s' if boundary_edges != 1 else ''} (used by one face); its inside is "
+            "only approximately defined (generalized winding number)")
+
+
+def boundary_edge_count(mesh):
+    """Edges of ``mesh`` used by exactly one face: 0 for a closed mesh."""
+    edge_of_loop = np.empty(len(mesh.loops), dtype=np.int64)
+    mesh.loops.foreach_get("edge_index", edge_of_loop)
+    uses = np.bincount(edge_of_loop, minlength=len(mesh.edges))
+    return int(np.count_nonzero(uses == 1))
 
 
 @dataclass(frozen=True)
@@ -111,7 +137,8 @@ def read_camera(scene, depsgraph):
 
 
 def _world_mesh(obj, depsgraph):
-    """World-space vertices (V, 3) and triangles (T, 3) of the evaluated mesh.
+    """World-space vertices (V, 3), triangles (T, 3) and the number of boundary
+    edges (``boundary_edge_count``) of the evaluated mesh.
 
     A transform ``M`` with ``det M < 0`` (a mirror: an odd number of negative
     scales, or a shear through a flat state) turns the mesh inside out: the
@@ -128,6 +155,7 @@ def _world_mesh(obj, depsgraph):
         mesh.vertices.foreach_get("co", local)
         triangles = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
         mesh.loop_triangles.foreach_get("vertices", triangles)
+        boundary_edges = boundary_edge_count(mesh)
     finally:
         evaluated.to_mesh_clear()
     matrix = np.array(evaluated.matrix_world, dtype=np.float64)
@@ -135,7 +163,7 @@ def _world_mesh(obj, depsgraph):
     triangles = triangles.reshape(-1, 3).astype(np.int64)
     if np.linalg.det(matrix[:3, :3]) < 0.0:
         triangles = triangles[:, ::-1].copy()
-    return vertices, triangles
+    return vertices, triangles, boundary_edges
 
 
 def _check_mesh(name, vertices, triangles):
@@ -148,6 +176,15 @@ def _check_mesh(name, vertices, triangles):
     extent = float(np.max(np.ptp(vertices[np.unique(triangles)], axis=0)))
     if not extent > 0.0 or not np.max(area) > 1e-12 * extent**2:
         raise SceneError(f"GPIS object '{name}': the mesh is degenerate (all faces have zero area)")
+    # Flat: every vertex within float32 rounding (FLAT_TOLERANCE of the extent)
+    # of the least-squares plane, the eigenvector of the smallest eigenvalue of
+    # the vertices' scatter matrix.  Such a mesh encloses no volume.
+    used = vertices[np.unique(triangles)]
+    centred = used - used.mean(axis=0)
+    normal = np.linalg.eigh(centred.T @ centred)[1][:, 0]
+    if np.max(np.abs(centred @ normal)) <= FLAT_TOLERANCE * extent:
+        raise SceneError(f"GPIS object '{name}': the mesh is flat (all its vertices lie in one "
+                         "plane), so it encloses no volume; give it thickness (Solidify)")
 
 
 def _rotation(obj):
@@ -214,10 +251,10 @@ def read_gpis_objects(scene, view_layer, depsgraph):
         owner = f"GPIS object '{obj.name}'"
         mean_scale = _positive(owner, "Mean Scale", settings.mean_scale)
         mean_offset = _finite(owner, "Mean Offset", settings.mean_offset)
-        vertices, triangles = _world_mesh(obj, depsgraph)
+        vertices, triangles, boundary_edges = _world_mesh(obj, depsgraph)
         _check_mesh(obj.name, vertices, triangles)
         objects.append(GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset,
-                                  read_material(obj, settings)))
+                                  read_material(obj, settings), boundary_edges))
     if not objects:
         raise SceneError(f"Scene '{scene.name}' has no renderable object with GPIS enabled "
                          "(Object properties > GPIS)")

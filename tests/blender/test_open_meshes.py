@@ -1,0 +1,142 @@
+"""Open and flat meshes: a warning naming the open object, a refusal for a flat one.
+
+An open mesh (edges used by one face only) has no well-defined inside: the
+render signs it by its generalized winding number, and the report and the
+object panel say so, naming the object and its boundary edges counted on the
+evaluated mesh (after modifiers).  A flat mesh (all vertices in one plane)
+encloses no volume and is refused by name.
+"""
+
+import importlib
+import types
+
+import bpy
+import numpy as np
+import pytest
+
+import blender_scenes
+
+CUBE = [(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]
+# The cube's faces (outward), the top (z = 1) last.
+CUBE_FACES = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+
+
+def _gpis_mesh(name, vertices, faces, rotation=(0.0, 0.0, 0.0)):
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(vertices, [], faces)
+    mesh.update()
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.rotation_euler = rotation
+    obj.gpis.enabled = True
+    obj.gpis.sigma = 0.02
+    obj.gpis.lengthscale = 0.3
+    bpy.context.view_layer.update()
+    return obj
+
+
+@pytest.fixture
+def scene(empty_file):
+    blender_scenes.add_camera(location=(0.0, 0.0, 7.0), resolution=(8, 6))
+    blender_scenes.set_render(samples=1, sdf_resolution=32)
+    return bpy.context.scene
+
+
+class _Layout:
+    """Stands in for ``UILayout``: records the labels drawn."""
+
+    def __init__(self, labels):
+        self.labels = labels
+
+    def label(self, text="", **_):
+        self.labels.append(text)
+
+    def column(self, **_):
+        return _Layout(self.labels)
+
+    row = column
+
+    def prop(self, *_, **__):
+        pass
+
+    operator = prop
+
+
+def _panel_labels(extension, obj):
+    panels = importlib.import_module(extension + ".operators.panels")
+    labels = []
+    panels.OBJECT_PT_gpis.draw(types.SimpleNamespace(layout=_Layout(labels)),
+                               types.SimpleNamespace(object=obj, scene=bpy.context.scene))
+    return labels
+
+
+def test_open_box_warns_in_the_report_and_the_panel(scene, extension, capfd):
+    box = _gpis_mesh("Box", CUBE, CUBE_FACES[:-1])
+    capfd.readouterr()
+    assert bpy.ops.gpis.render_passes() == {"FINISHED"}
+    out = capfd.readouterr().out
+    warning = "GPIS object 'Box' is not closed: 4 boundary edges"
+    assert f"Warning: {warning}" in out
+    assert out.count(warning) == 2    # when the render starts, and in its summary
+    assert any("Not closed: 4 boundary edges" in label for label in _panel_labels(extension, box))
+    # What the warning is about: seen from above, the winding number puts a lid
+    # at the open top (depth 6), where Cycles sees the inner bottom (depth 8).
+    depth = np.empty(8 * 6 * 4, dtype=np.float32)
+    bpy.data.images["GPIS Depth"].pixels.foreach_get(depth)
+    centre = depth.reshape(6, 8, 4)[2:4, 3:5, 0]
+    assert np.all(np.abs(centre - 6.0) < 0.2), centre
+
+
+def test_boundary_edges_are_counted_after_modifiers(scene, extension, capfd):
+    box = _gpis_mesh("Box", CUBE, CUBE_FACES[:-1])
+    box.modifiers.new("Subdivision", "SUBSURF").levels = 1
+    bpy.context.view_layer.update()
+    assert any("Not closed: 8 boundary edges" in label for label in _panel_labels(extension, box))
+    capfd.readouterr()
+    bpy.ops.gpis.render_passes()
+    assert "GPIS object 'Box' is not closed: 8 boundary edges" in capfd.readouterr().out
+    # Solidify closes it: no warning any more.
+    box.modifiers.new("Solidify", "SOLIDIFY").thickness = 0.1
+    bpy.context.view_layer.update()
+    assert not any("Not closed" in label for label in _panel_labels(extension, box))
+    bpy.ops.gpis.render_passes()
+    assert "not closed" not in capfd.readouterr().out
+
+
+def test_closed_mesh_does_not_warn(scene, extension, capfd):
+    cube = _gpis_mesh("Cube", CUBE, CUBE_FACES)
+    capfd.readouterr()
+    bpy.ops.gpis.render_passes()
+    assert "Warning" not in capfd.readouterr().out
+    assert not any("Not closed" in label for label in _panel_labels(extension, cube))
+
+
+def test_sample_mesh_warns_about_an_open_source(scene, capfd):
+    box = _gpis_mesh("Box", CUBE, CUBE_FACES[:-1])
+    bpy.context.view_layer.objects.active = box
+    capfd.readouterr()
+    bpy.ops.gpis.sample_mesh(resolution=8)
+    assert "Warning: GPIS object 'Box' is not closed: 4 boundary edges" in capfd.readouterr().out
+
+
+@pytest.mark.parametrize("rotation", [(0.0, 0.0, 0.0), (0.7, -0.4, 1.3)])
+def test_single_quad_is_refused_as_flat(scene, rotation):
+    _gpis_mesh("Quad", [(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], [(0, 1, 2, 3)],
+               rotation=rotation)
+    before = len(bpy.data.images)
+    with pytest.raises(RuntimeError, match=r"^Error: GPIS object 'Quad': the mesh is flat"):
+        bpy.ops.gpis.render_passes()
+    assert len(bpy.data.images) == before
+
+
+def test_two_sided_quad_is_refused_as_flat(scene):
+    """Closed (every edge used twice) yet without volume."""
+    _gpis_mesh("Card", [(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)],
+               [(0, 1, 2, 3), (3, 2, 1, 0)])
+    with pytest.raises(RuntimeError, match=r"'Card': the mesh is flat"):
+        bpy.ops.gpis.render_passes()
+
+
+def test_thin_but_not_flat_box_renders(scene):
+    _gpis_mesh("Slab", [(x, y, 1e-3 * z) for x, y, z in CUBE], CUBE_FACES)
+    assert bpy.ops.gpis.render_passes() == {"FINISHED"}
