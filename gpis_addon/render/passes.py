@@ -12,6 +12,8 @@ first crossings. Per pixel, over the ``S`` camera samples finished:
   end is);
 - ``Normal`` (3): world-space unit normal averaged over the hits (the mean
   is not renormalised, as Cycles accumulates its Normal pass); 0 without hit;
+  facing the camera, as Cycles turns a back-facing hit's normal (a ray
+  starting inside an object meets its surface from behind);
 - ``Position`` (3): world-space hit position averaged over the hits; 0
   without hit;
 - ``Samples`` (1): GP samples drawn for the pixel, summed over its camera
@@ -299,7 +301,10 @@ def _render_tile(fields, camera, names, seed, march_args, shading, piece):
         depth[hit] = camera.planar_depth(best_position[hit])
         sums["Depth"] = depth[:, None]
     if "Normal" in names:
-        sums["Normal"] = best_normal
+        # As Cycles' Normal pass: a back-facing hit (grad f . d > 0, from a ray
+        # starting inside the object) reports the normal turned to face the ray.
+        back = np.einsum("ij,ij->i", best_normal, directions) > 0.0
+        sums["Normal"] = np.where(back[:, None], -best_normal, best_normal)
     if "Position" in names:
         sums["Position"] = best_position
     if "Samples" in names:

@@ -18,7 +18,8 @@ projected with Blender's own ``world_to_camera_view`` it must fall inside
 its pixel, and Cycles' passes are looked up there in a reference rendered
 at 8x the resolution with 1 sample and a 0.01 px filter (pixel centres):
 Depth bilinearly, Normal at the nearest reference pixel.  Both meshes are
-flat shaded, so Cycles' Normal pass is the face normal.
+flat shaded, so Cycles' Normal pass is the face normal, turned to face the
+camera where the ray meets the face from behind.
 """
 
 import importlib
@@ -114,6 +115,14 @@ def exact_cell_plane(point, sdf, a, b, c):
     return normal[nearest[0]] if inside.all() and same_plane else None
 
 
+def ray_direction(camera, point):
+    """Direction of the camera ray through world point ``point``."""
+    matrix = np.array(camera.matrix_world.normalized())
+    if camera.data.type == "ORTHO":
+        return -matrix[:3, 2]
+    return np.asarray(point, dtype=np.float64) - matrix[:3, 3]
+
+
 def reference_block(x, y):
     """Rows, columns and weights of the 2x2 reference pixels around ``(x, y)``."""
     gx, gy = x - 0.5, y - 0.5
@@ -177,6 +186,9 @@ def compare_with_cycles(extension, obj, tmp_path):
             plane = exact_cell_plane(position[j, i].astype(np.float64), sdf, a, b, c)
             if plane is None:
                 continue
+            # Cycles turns a back-facing hit's normal towards the ray (a camera inside).
+            if plane @ ray_direction(camera, position[j, i]) > 0.0:
+                plane = -plane
             # Cycles must see that face around the sample too: a nearer part of
             # the mesh grazed by the ray (where the interpolant rounds an edge)
             # is not an exact cell.
