@@ -7,13 +7,14 @@ without touching Blender data.  Every problem raises :class:`SceneError`
 with a message naming the object or setting, before anything is created.
 """
 
-import math
 import os
+import tempfile
 from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
+from ..gpis_addon import validation
 from ..gpis_addon.limits import MEMORY_LIMIT
 from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.gp.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
@@ -37,6 +38,9 @@ RENDER_FIELDS = ("resolution_x", "resolution_y", "resolution_percentage",
 MEMORY_LIMIT_BYTES = MEMORY_LIMIT
 # Bytes per pixel of each baked image (float32 RGBA).
 BYTES_PER_IMAGE_PIXEL = 16
+# A mesh is flat when its vertices lie this close to one plane, relative to its
+# extent: float32 coordinates of a rotated plane scatter by ~1e-7.
+FLAT_TOLERANCE = 1e-6
 # Bytes per SDF grid node: float64 distance (and a float64 copy while built).
 BYTES_PER_SDF_NODE = 16
 
@@ -56,6 +60,29 @@ class GPISObject:
     mean_scale: float
     mean_offset: float
     material: object = None  # a gpis_addon.render.materials.Material (the Combined pass)
+    boundary_edges: int = 0  # edges of the evaluated mesh used by exactly one face
+
+    @property
+    def warning(self):
+        """The user's warning about this object's mesh, or None."""
+        return open_mesh_warning(self.name, self.boundary_edges)
+
+
+def open_mesh_warning(name, boundary_edges):
+    """Warning text for a mesh with ``boundary_edges`` > 0 (not closed), else None."""
+    if boundary_edges == 0:
+        return None
+    return (f"GPIS object '{name}' is not closed: {boundary_edges} boundary "
+            f"edge{'s' if boundary_edges != 1 else ''} (used by one face); its inside is "
+            "only approximately defined (generalized winding number)")
+
+
+def boundary_edge_count(mesh):
+    """Edges of ``mesh`` used by exactly one face: 0 for a closed mesh."""
+    edge_of_loop = np.empty(len(mesh.loops), dtype=np.int64)
+    mesh.loops.foreach_get("edge_index", edge_of_loop)
+    uses = np.bincount(edge_of_loop, minlength=len(mesh.edges))
+    return int(np.count_nonzero(uses == 1))
 
 
 @dataclass(frozen=True)
@@ -77,17 +104,19 @@ class RenderOptions:
 
 
 def _positive(owner, label, value):
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise SceneError(f"{owner}: {label} must be a positive number, got {value!r}")
-    return value
+    """``validation.setting_positive``, its error worded for ``owner``'s ``label``."""
+    try:
+        return validation.setting_positive(label, value)
+    except ValueError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
 
 
 def _finite(owner, label, value):
-    value = float(value)
-    if not math.isfinite(value):
-        raise SceneError(f"{owner}: {label} must be a finite number, got {value!r}")
-    return value
+    """``validation.setting_finite``, its error worded for ``owner``'s ``label``."""
+    try:
+        return validation.setting_finite(label, value)
+    except ValueError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
 
 
 def read_camera(scene, depsgraph):
@@ -109,7 +138,15 @@ def read_camera(scene, depsgraph):
 
 
 def _world_mesh(obj, depsgraph):
-    """World-space vertices (V, 3) and triangles (T, 3) of the evaluated mesh."""
+    """World-space vertices (V, 3), triangles (T, 3) and the number of boundary
+    edges (``boundary_edge_count``) of the evaluated mesh.
+
+    A transform ``M`` with ``det M < 0`` (a mirror: an odd number of negative
+    scales, or a shear through a flat state) turns the mesh inside out: the
+    face normal ``(b - a) x (c - a)`` of a local triangle maps to
+    ``det(M) M^-T n``, pointing inward.  Such triangles are rewound
+    (``a, c, b``) so that the world-space winding keeps the outward normals the
+    signed distance's sign rules rely on."""
     evaluated = obj.evaluated_get(depsgraph)
     mesh = evaluated.to_mesh()
     try:
@@ -119,11 +156,15 @@ def _world_mesh(obj, depsgraph):
         mesh.vertices.foreach_get("co", local)
         triangles = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
         mesh.loop_triangles.foreach_get("vertices", triangles)
+        boundary_edges = boundary_edge_count(mesh)
     finally:
         evaluated.to_mesh_clear()
     matrix = np.array(evaluated.matrix_world, dtype=np.float64)
     vertices = local.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
-    return vertices, triangles.reshape(-1, 3).astype(np.int64)
+    triangles = triangles.reshape(-1, 3).astype(np.int64)
+    if np.linalg.det(matrix[:3, :3]) < 0.0:
+        triangles = triangles[:, ::-1].copy()
+    return vertices, triangles, boundary_edges
 
 
 def _check_mesh(name, vertices, triangles):
@@ -136,13 +177,31 @@ def _check_mesh(name, vertices, triangles):
     extent = float(np.max(np.ptp(vertices[np.unique(triangles)], axis=0)))
     if not extent > 0.0 or not np.max(area) > 1e-12 * extent**2:
         raise SceneError(f"GPIS object '{name}': the mesh is degenerate (all faces have zero area)")
+    # Flat: every vertex within float32 rounding (FLAT_TOLERANCE of the extent)
+    # of the least-squares plane, the eigenvector of the smallest eigenvalue of
+    # the vertices' scatter matrix.  Such a mesh encloses no volume.
+    used = vertices[np.unique(triangles)]
+    centred = used - used.mean(axis=0)
+    normal = np.linalg.eigh(centred.T @ centred)[1][:, 0]
+    if np.max(np.abs(centred @ normal)) <= FLAT_TOLERANCE * extent:
+        raise SceneError(f"GPIS object '{name}': the mesh is flat (all its vertices lie in one "
+                         "plane), so it encloses no volume; give it thickness (Solidify)")
 
 
 def _rotation(obj):
-    """Orthonormal world rotation of the object: the polar factor ``U V^T`` of its
-    3x3 matrix ``U S V^T`` (scale and shear removed), exact in float64."""
+    """Proper world rotation of the object's axes: the polar factor ``Q = U V^T``
+    of its 3x3 matrix ``M = U S V^T`` (scale and shear removed), negated when
+    ``det M < 0``.
+
+    For ``M = R diag(s)`` (rotation ``R``, scales ``s``) ``Q = R diag(sign s)``:
+    column ``i`` is the object's axis ``i`` up to its sign.  A mirror makes
+    ``Q`` improper; ``-Q`` is then a rotation (``det(-Q) = -det Q`` in 3D) whose
+    columns are still those axes, so an anisotropic kernel's precision
+    ``R diag(l^-2) R^T``, blind to the columns' signs, measures each
+    lengthscale along its own local axis in mirrored objects too."""
     u, _, vt = np.linalg.svd(np.array(obj.matrix_world, dtype=np.float64)[:3, :3])
-    return u @ vt
+    rotation = u @ vt
+    return -rotation if np.linalg.det(rotation) < 0.0 else rotation
 
 
 def read_kernel(obj, settings):
@@ -157,11 +216,11 @@ def read_kernel(obj, settings):
         lengthscale = _positive(owner, "Lengthscale", settings.lengthscale)
         rotation = None
     kernel_class = KERNELS[settings.kernel]
+    extra = ()
+    if kernel_class is RationalQuadratic:
+        extra = (_positive(owner, "Alpha", settings.rq_alpha),)
     try:
-        if kernel_class is RationalQuadratic:
-            alpha = _positive(owner, "Alpha", settings.rq_alpha)
-            return kernel_class(sigma, lengthscale, alpha, rotation=rotation)
-        return kernel_class(sigma, lengthscale, rotation=rotation)
+        return kernel_class(sigma, lengthscale, *extra, rotation=rotation)
     except ValueError as exc:
         raise SceneError(f"{owner}: {exc}") from None
 
@@ -195,10 +254,10 @@ def read_gpis_objects(scene, view_layer, depsgraph):
         owner = f"GPIS object '{obj.name}'"
         mean_scale = _positive(owner, "Mean Scale", settings.mean_scale)
         mean_offset = _finite(owner, "Mean Offset", settings.mean_offset)
-        vertices, triangles = _world_mesh(obj, depsgraph)
+        vertices, triangles, boundary_edges = _world_mesh(obj, depsgraph)
         _check_mesh(obj.name, vertices, triangles)
         objects.append(GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset,
-                                  read_material(obj, settings)))
+                                  read_material(obj, settings), boundary_edges))
     if not objects:
         raise SceneError(f"Scene '{scene.name}' has no renderable object with GPIS enabled "
                          "(Object properties > GPIS)")
@@ -214,9 +273,10 @@ def read_render_options(settings, workers=1):
     """``render_passes`` options from ``Scene.gpis_render``, with ``workers``
     processes (``read_workers``)."""
     owner = "GPIS render settings"
-    eta = float(settings.eta)   # the adaptive step bounds; the culling band of both methods
-    if not (math.isfinite(eta) and 0.0 < eta < 1.0):
-        raise SceneError(f"{owner}: Eta must lie strictly between 0 and 1, got {eta!r}")
+    try:  # the adaptive step bounds; the culling band of both methods
+        eta = validation.open_unit_interval("Eta", settings.eta)
+    except ValueError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
     passes = settings.enabled_passes()
     if not passes:
         raise SceneError(f"{owner}: no pass is selected "
@@ -252,19 +312,45 @@ def absolute_path(owner, text, what):
     return os.path.abspath(bpy.path.abspath(text))
 
 
-def require_creatable(owner, folder):
-    """``folder`` must exist or be creatable: its nearest existing ancestor is a writable folder."""
+def prepare_folder(owner, folder):
+    """Create ``folder`` (with its missing parents) and write and delete a temporary
+    file in it, so that a render never starts for a file it cannot write.
+
+    Returns the folders created, outermost first (``remove_created`` removes
+    them again if the job then fails); nothing is left behind on error.
+    """
+    missing = []
     parent = folder
     while not os.path.isdir(parent):
         if os.path.exists(parent):
             raise SceneError(f"{owner}: '{parent}' is not a folder")
+        missing.append(parent)
         parent = os.path.dirname(parent)
-    if not os.access(parent, os.W_OK):
-        raise SceneError(f"{owner}: cannot write into '{parent}'")
+    created = tuple(reversed(missing))
+    try:
+        os.makedirs(folder, exist_ok=True)
+        handle, probe = tempfile.mkstemp(prefix=".gpis-write-test-", dir=folder)
+        os.close(handle)
+        os.remove(probe)
+    except OSError as exc:
+        remove_created(created)
+        raise SceneError(f"{owner}: cannot write into '{folder}' "
+                         f"({exc.strerror or exc})") from None
+    return created
+
+
+def remove_created(folders):
+    """Remove the folders ``prepare_folder`` created, innermost first, if still empty."""
+    for folder in reversed(folders):
+        try:
+            os.rmdir(folder)
+        except OSError:
+            return
 
 
 def read_output_path(settings):
-    """Absolute output path, or None for no file; the folder must exist or be creatable."""
+    """Absolute output path ending in ``.exr`` (added when missing), or None for
+    no file.  Its folder is checked by ``prepare_folder`` once all else is read."""
     path = settings.output_path.strip()
     if not path:
         return None
@@ -272,5 +358,13 @@ def read_output_path(settings):
     path = absolute_path(owner, path, "the output path")
     if os.path.isdir(path):
         raise SceneError(f"{owner}: the output path '{path}' is a folder")
-    require_creatable(owner, os.path.dirname(path))
+    if not path.lower().endswith(".exr"):
+        path += ".exr"
+    if os.path.isdir(path):
+        raise SceneError(f"{owner}: the output path '{path}' is a folder")
+    parent = os.path.dirname(path)
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"{owner}: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
     return path

@@ -12,6 +12,8 @@ first crossings. Per pixel, over the ``S`` camera samples finished:
   end is);
 - ``Normal`` (3): world-space unit normal averaged over the hits (the mean
   is not renormalised, as Cycles accumulates its Normal pass); 0 without hit;
+  facing the camera, as Cycles turns a back-facing hit's normal (a ray
+  starting inside an object meets its surface from behind);
 - ``Position`` (3): world-space hit position averaged over the hits; 0
   without hit;
 - ``Samples`` (1): GP samples drawn for the pixel, summed over its camera
@@ -199,7 +201,13 @@ def _render_tile(scene, camera, names, seed, march_args, shading, piece):
     depth = np.zeros(n)
     if "Depth" in names:
         depth[hit] = camera.planar_depth(hits.position[hit])
-    values = RayValues(hit, depth, hits.position, hits.normal, gp_samples, radiance)
+    normal = hits.normal
+    if "Normal" in names:
+        # As Cycles' Normal pass: a back-facing hit (grad f . d > 0, from a ray
+        # starting inside the object) reports the normal turned to face the ray.
+        back = np.einsum("ij,ij->i", normal, directions) > 0.0
+        normal = np.where(back[:, None], -normal, normal)
+    values = RayValues(hit, depth, hits.position, normal, gp_samples, radiance)
     counts["rays"] = n
     counts["hits"] = int(np.count_nonzero(hit))
     counts["gp_samples"] = int(gp_samples.sum())
@@ -320,8 +328,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                 current.clear()
                 samples_done += 1
                 if on_sample is not None:
-                    on_sample(samples_done, dict(total.counts), functools.partial(
-                        _passes_from, total, names, samples_done, H, W))
+                    on_sample(samples_done, dict(total.counts),
+                              functools.partial(total.passes, samples_done, H, W))
             if u in batch_ends and progress is not None and u < len(units) - 1 \
                     and progress(rays_done / (samples * n_pixels)) is False:
                 cancelled = True
