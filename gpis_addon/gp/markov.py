@@ -140,9 +140,11 @@ class MaternStateSpace:
                 row.append(s)
             q_series.append(row)
         self.stationary = np.array([[float(v) for v in row] for row in P])
-        self._a_coef = _coefficients(a_poly)
-        self._pi_coef = _coefficients(pi_poly)
-        self._q_series = _coefficients(q_series)
+        self._rows, self._cols = np.tril_indices(p)
+        self._a_coef = _coefficients(a_poly).reshape(p * p, -1)
+        self._pi_low = _coefficients(pi_poly)[self._rows, self._cols]
+        self._q_low = _coefficients(q_series)[self._rows, self._cols]
+        self._p_low = self.stationary[self._rows, self._cols]
         self.stationary_chol = np.linalg.cholesky(self.stationary)
         # Start states given the first k components: s_U = G_k s_K + C_k z_U.
         self.start = {}
@@ -162,24 +164,29 @@ class MaternStateSpace:
 
     def noise(self, x):
         """``Q(x) = P - A P A^T``, ``(p, p, R)``, each entry to full relative precision."""
-        return self.step(x)[1]
+        q = self.step(x)[1]
+        for i in range(self.order):
+            for j in range(i + 1, self.order):
+                q[i, j] = q[j, i]
+        return q
 
     def step(self, x):
-        """``(A(x), Q(x))`` together, sharing the powers of ``x`` and ``e^{-x}``."""
+        """``(A(x), Q(x))`` sharing the powers of ``x`` and ``e^{-x}``; only the
+        lower triangle of ``Q`` is filled (all that ``cholesky`` reads)."""
         x = np.asarray(x, dtype=np.float64)
         p = self.order
-        deg = max(self._a_coef.shape[2], self._pi_coef.shape[2])
+        deg = max(self._a_coef.shape[1], self._pi_low.shape[1])
         powers = np.empty((deg, x.shape[0]))
         powers[0] = 1.0
         for k in range(1, deg):
             np.multiply(powers[k - 1], x, out=powers[k])
         e = np.exp(-x)
-        na, npi = self._a_coef.shape[2], self._pi_coef.shape[2]
-        A = (self._a_coef.reshape(p * p, na) @ powers[:na]).reshape(p, p, -1)
+        A = self._a_coef @ powers[:self._a_coef.shape[1]]
         A *= e
-        Q = (self._pi_coef.reshape(p * p, npi) @ powers[:npi]).reshape(p, p, -1)
-        Q *= -(e * e)
-        Q += self.stationary[:, :, None]
+        low = self._pi_low @ powers[:self._pi_low.shape[1]]
+        e *= e
+        low *= e
+        np.subtract(self._p_low[:, None], low, out=low)
         small = np.flatnonzero(x < SERIES_BELOW)
         if small.size:
             xs = x[small]
@@ -187,8 +194,10 @@ class MaternStateSpace:
             sp[0] = 1.0
             for k in range(1, SERIES_TERMS + 1):
                 np.multiply(sp[k - 1], xs, out=sp[k])
-            Q[:, :, small] = (self._q_series.reshape(p * p, -1) @ sp).reshape(p, p, -1)
-        return A, Q
+            low[:, small] = self._q_low @ sp
+        Q = np.zeros((p, p, x.shape[0]))
+        Q[self._rows, self._cols] = low
+        return A.reshape(p, p, -1), Q
 
 
 def _factorial(n):
@@ -218,7 +227,8 @@ def model_for(kernel):
 
 
 def cholesky(m):
-    """Lower Cholesky factors of ``(p, p, R)`` PSD matrices; returns ``(L, clamped)``.
+    """Lower Cholesky factors of ``(p, p, R)`` PSD matrices (lower triangle read);
+    returns ``(L, clamped)``.
 
     A pivot ``d_j <= PIVOT_FLOOR * m_jj`` (rounding, or a step of zero
     length) gets a zero column; ``clamped`` (R,) marks the matrices with one.
@@ -232,15 +242,27 @@ def cholesky(m):
             d -= L[j, k] * L[j, k]
         ok = d > PIVOT_FLOOR * m[j, j]
         bad = ~ok if bad is None else bad | ~ok
-        ljj = np.sqrt(np.where(ok, d, 0.0))
-        L[j, j] = ljj
-        inv = np.divide(1.0, ljj, out=np.zeros_like(ljj), where=ok)
-        for i in range(j + 1, p):
-            acc = m[i, j].copy()
-            for k in range(j):
-                acc -= L[i, k] * L[j, k]
-            L[i, j] = acc * inv
+        np.sqrt(d, out=L[j, j], where=ok)
+        if j + 1 < p:
+            inv = np.divide(1.0, L[j, j], out=np.zeros_like(d), where=ok)
+            for i in range(j + 1, p):
+                acc = m[i, j].copy()
+                for k in range(j):
+                    acc -= L[i, k] * L[j, k]
+                np.multiply(acc, inv, out=L[i, j])
     return L, bad
+
+
+def lower_matvec(L, v):
+    """``L @ v`` per ray for lower-triangular ``(p, p, R)``."""
+    p = L.shape[0]
+    out = np.empty_like(v)
+    for i in range(p):
+        acc = L[i, 0] * v[0]
+        for k in range(1, i + 1):
+            acc += L[i, k] * v[k]
+        out[i] = acc
+    return out
 
 
 def matvec(m, v):
@@ -326,7 +348,9 @@ def forward_draw(model, s, x, z):
     """
     A, Q = model.step(x)
     L, clamped = cholesky(Q)
-    return matvec(A, s) + matvec(L, z), clamped
+    out = matvec(A, s)
+    out += lower_matvec(L, z)
+    return out, clamped
 
 
 def bridge_draw(model, s_a, s_b, x1, x2, z):
