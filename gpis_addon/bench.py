@@ -201,7 +201,8 @@ def markov_rows(n_rays, sweep_rays, n_ref):
     chord: fine fuzz (sigma 0.05, l 0.02) over a plane crossed at a shallow
     angle, ~150 lengthscales inside the band, where uniform is swept over
     N and ``segment_length`` and the fastest setting whose first-hit law
-    matches the dense reference (KS p > 0.01) is "best uniform".
+    matches the dense reference (KS p > 0.01, on ``sweep_rays`` rays like
+    the adaptive row it is compared with) is "best uniform".
     """
     summary = []
     for case, (sigma, l) in CASES.items():
@@ -248,18 +249,17 @@ def markov_rows(n_rays, sweep_rays, n_ref):
     print(CPU_HEADER)
     mk = _cpu_run(field, o, d, 0.0, t_end, ref, method="adaptive", eta=1e-3)
     print(_cpu_fmt("adaptive eta=1e-3", mk, n_rays))
-    ch = _cpu_run(field, o[:sweep_rays], d[:sweep_rays], 0.0, t_end, ref, method="adaptive", eta=1e-3,
-                  markov=False)
+    # The equal-accuracy comparison runs every method on the same number of
+    # rays, so that each KS test has the same power.
+    o, d = o[:sweep_rays], d[:sweep_rays]
+    mk_sweep = _cpu_run(field, o, d, 0.0, t_end, ref, method="adaptive", eta=1e-3)
+    print(_cpu_fmt("adaptive eta=1e-3", mk_sweep, n_rays))
+    ch = _cpu_run(field, o, d, 0.0, t_end, ref, method="adaptive", eta=1e-3, markov=False)
     print(_cpu_fmt("adaptive eta=1e-3, markov=False", ch, n_rays))
     best = None
     for seg in (5.0, 10.0, 20.0):
         for n in (8, 16, 32, 64):
-            # Every setting that could win is tested on all the rays, so that the
-            # KS test has the same power as for adaptive; N = 64 (O(N^3) per
-            # segment) only on the sweep's subset.
-            m = n_rays if n <= 32 else sweep_rays
-            r = _cpu_run(field, o[:m], d[:m], 0.0, t_end, ref, method="uniform",
-                         n_steps=n, segment_length=seg * l)
+            r = _cpu_run(field, o, d, 0.0, t_end, ref, method="uniform", n_steps=n, segment_length=seg * l)
             print(_cpu_fmt(f"uniform N={n} segment={seg:g} l", r, n_rays))
             cost = r["cpu"] / r["rays"]
             if r["p"] > 0.01 and (best is None or cost < best[0]):
@@ -268,9 +268,9 @@ def markov_rows(n_rays, sweep_rays, n_ref):
         print("\nno uniform setting of the sweep matched the reference (KS p > 0.01)")
     else:
         cost, n, seg = best
-        print(f"\nbest uniform at equal accuracy: N={n}, segment {seg:g} l; CPU per ray "
-              f"{cost * 1e6:.1f} us against {mk['cpu'] / mk['rays'] * 1e6:.1f} us for adaptive (state-space): "
-              f"{cost / (mk['cpu'] / mk['rays']):.1f}x")
+        print(f"\nbest uniform at equal accuracy ({sweep_rays} rays each): N={n}, segment {seg:g} l; "
+              f"CPU per ray {cost * 1e6:.1f} us against {mk['cpu'] / mk['rays'] * 1e6:.1f} us for adaptive "
+              f"(state-space, KS p = {mk_sweep['p']:.3f} on the same rays): {cost / (mk['cpu'] / mk['rays']):.1f}x")
 
 
 if __name__ == "__main__":
