@@ -435,3 +435,16 @@ def test_dispatch_global_memory_and_other_kernels_use_the_cholesky_sampler():
     assert march(matern, o, d, seed=1, markov=False).sampler == "cholesky"
     assert march(GPIS(sphere, SquaredExponential(0.05, 0.3)), o, d, seed=1).sampler == "cholesky"
     assert march(matern, o, d, seed=1, method="uniform").sampler == "grid"
+
+
+def test_markov_march_with_an_anisotropic_kernel_matches_dense_reference():
+    """A rotated anisotropic Matern 5/2: the ray sees the 1-D Matern with ``l_d = 1 / sqrt(d^T A d)``."""
+    kernel = Matern52(0.1, [0.06, 0.12, 0.25], rotation=ROT)
+    mean, o, d, (t0, t1), (ta, tb), mu = case("sphere", Matern52(0.1, 0.06))
+    a = float(kernel.direction_scale(d))
+    ref = dense_first_hits(kernel, mu, ta - 0.3, tb, 1.0 / (50.0 * np.sqrt(a)), N_REF, seed=21, a=a)
+    res = march(GPIS(mean, kernel), np.tile(o, (N_RAYS, 1)), np.tile(d, (N_RAYS, 1)), t0, t1,
+                seed=6, normals=False)
+    assert res.sampler == "markov"
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}; hit rate {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
