@@ -59,8 +59,10 @@ def start_from_memory(kernel, origins, directions, t_min, memory):
     t0 = np.array(t_min, dtype=np.float64, copy=True)
     known = np.zeros((2, n))
     count = memory.count
-    if memory.size == 0 or np.any(count > 2):
+    if np.any(count > 2):
         return None
+    if memory.size == 0:
+        return StartState(t0, known, np.zeros(n, dtype=np.int64))
     scale = np.sqrt(np.linalg.eigvalsh(kernel.precision).max())
     has = count >= 1
     rel = memory.points[:, 0] - origins
