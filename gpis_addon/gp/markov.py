@@ -41,7 +41,10 @@ With ``A1, Q1`` the step ``a -> t`` and ``A2, Q2`` the step ``t -> b``, in
 information form (no subtraction of covariances):
 
     J    = Q1^{-1} + A2^T Q2^{-1} A2
-    mean = A1 s_a + J^{-1} A2^T Q2^{-1} (s_b - A2 A1 s_a),   Cov = J^{-1}.
+    mean = A1 s_a + J^{-1} A2^T Q2^{-1} (s_b - A2 A1 s_a),   Cov = J^{-1},
+
+formed from the factors ``Q1 = L1 L1^T``, ``Q2 = L2 L2^T`` as
+``J = W^T W + V^T V`` with ``W = L1^{-1}``, ``V = L2^{-1} A2``.
 
 Arrays put the state components first and the rays last: states are
 ``(p, R)``, matrices ``(p, p, R)``.
@@ -274,19 +277,6 @@ def matvec(m, v):
     return out
 
 
-def matmul(a, b):
-    """``(p, p, R) @ (p, p, R)`` per ray."""
-    p = a.shape[0]
-    out = a[:, 0, None] * b[0][None]
-    for k in range(1, p):
-        out += a[:, k, None] * b[k][None]
-    return out
-
-
-def transpose(a):
-    return a.transpose(1, 0, 2)
-
-
 def solve_lower(L, b):
     """``L^{-1} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R)."""
     x = np.empty_like(b)
@@ -310,8 +300,8 @@ def solve_upper_t(L, b):
     return x
 
 
-def inverse_spd(L):
-    """``(L L^T)^{-1} = L^{-T} L^{-1}`` from a lower factor with a non-zero diagonal, ``(p, p, R)``."""
+def lower_inverse(L):
+    """``L^{-1}`` of lower-triangular ``(p, p, R)`` factors with a non-zero diagonal."""
     p = L.shape[0]
     inv_l = np.zeros_like(L)
     for j in range(p):
@@ -321,7 +311,7 @@ def inverse_spd(L):
             for k in range(j + 1, i):
                 acc = acc + L[i, k] * inv_l[k, j]
             inv_l[i, j] = -acc / L[i, i]
-    return matmul(transpose(inv_l), inv_l)
+    return inv_l
 
 
 def stationary_draw(model, z):
@@ -363,15 +353,30 @@ def bridge_draw(model, s_a, s_b, x1, x2, z):
     """
     x1 = np.maximum(x1, BRIDGE_MIN_STEP)
     x2 = np.maximum(x2, BRIDGE_MIN_STEP)
-    n = x1.shape[0]
+    n, p = x1.shape[0], model.order
     a, q = model.step(np.concatenate([x1, x2]))
     a1, a2 = a[:, :, :n], a[:, :, n:]
     l12, c12 = cholesky(q)
-    qinv = inverse_spd(l12)
-    q1inv, q2inv = qinv[:, :, :n], qinv[:, :, n:]
-    a2t = transpose(a2)
-    j = q1inv + matmul(a2t, matmul(q2inv, a2))
+    l1, l2 = l12[:, :, :n], l12[:, :, n:]
+    # With W1 = L1^{-1} and V = L2^{-1} A2: J = W1^T W1 + V^T V (lower triangle).
+    w1 = lower_inverse(l1)
+    v = np.stack([solve_lower(l2, a2[:, j]) for j in range(p)], axis=1)
+    j = np.zeros((p, p, n))
+    for r in range(p):
+        for c in range(r + 1):
+            acc = v[0, r] * v[0, c]
+            for k in range(1, p):
+                acc += v[k, r] * v[k, c]
+            for k in range(r, p):
+                acc += w1[k, r] * w1[k, c]
+            j[r, c] = acc
     m1 = matvec(a1, s_a)
-    gain_in = matvec(a2t, matvec(q2inv, s_b - matvec(a2, m1)))
+    y = solve_lower(l2, s_b - matvec(a2, m1))
+    gain_in = np.empty_like(y)
+    for r in range(p):
+        acc = v[0, r] * y[0]
+        for k in range(1, p):
+            acc += v[k, r] * y[k]
+        gain_in[r] = acc
     lj, cj = cholesky(j)
     return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), c12[:n] | c12[n:] | cj
