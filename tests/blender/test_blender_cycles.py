@@ -138,7 +138,7 @@ def bilinear(image, x, y):
                  + block[1, 0] * (1 - fx) * fy + block[1, 1] * fx * fy)
 
 
-def compare_with_cycles(extension, obj, tmp_path):
+def compare_with_cycles(extension, obj, tmp_path, method="ADAPTIVE"):
     render_job = importlib.import_module(extension + ".operators.render_job")
     scene = bpy.context.scene
     camera = scene.camera
@@ -146,7 +146,7 @@ def compare_with_cycles(extension, obj, tmp_path):
     obj.gpis.sigma = SIGMA
     blender_scenes.set_render(samples=1, passes=("Alpha", "Depth", "Normal", "Position"),
                               output_path=str(tmp_path / "gpis.exr"),
-                              sdf_resolution=SDF_RESOLUTION)
+                              sdf_resolution=SDF_RESOLUTION, method=method)
     bpy.ops.gpis.render_passes()
     gpis = read_exr(tmp_path / "gpis.exr")
     alpha = gpis["ViewLayer.Alpha.A"]

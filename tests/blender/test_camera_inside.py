@@ -40,8 +40,15 @@ def test_cycles_normal_pass_faces_a_camera_inside(empty_file, tmp_path):
     assert np.all(normal.reshape(-1, 3) @ forward < 0.0)
 
 
-def test_camera_inside_sphere_matches_cycles(extension, empty_file, tmp_path):
+@pytest.mark.parametrize("method", ["ADAPTIVE", "UNIFORM"])
+def test_camera_inside_sphere_matches_cycles(extension, empty_file, tmp_path, method):
     sphere = _inside_scene()
-    compare_with_cycles(extension, sphere, tmp_path)
+    # The uniform grid t0 + (k + u) h, k < N, never samples the last (1 - u) h
+    # of a ray's band interval; at sigma 1e-6 the band box ends about one SDF
+    # cell beyond the surface, so with N = 32 a few rays in a thousand (inside
+    # or outside alike) step past their crossing.  N = 256 makes the gap
+    # smaller than a cell for every ray here.
+    bpy.context.scene.gpis_render.n_steps = 256
+    compare_with_cycles(extension, sphere, tmp_path, method=method)
     alpha = read_exr(tmp_path / "gpis.exr")["ViewLayer.Alpha.A"]
     assert np.all(alpha == 1.0)

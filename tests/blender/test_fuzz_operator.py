@@ -283,18 +283,27 @@ def run_case(seed, capfd):
 
 def test_fuzz_operator(extension, empty_file, capfd):
     start = time.perf_counter()
-    outcomes = {"finished": 0, "refused": 0}
+    outcomes = {"finished": 0, "refused": 0, "failed": 0}
     refusals = set()
+    failures = []
     for seed in range(FIRST_SEED, FIRST_SEED + CASES):
-        kind, detail = run_case(seed, capfd)
+        try:
+            kind, detail = run_case(seed, capfd)
+        except AssertionError as exc:  # every case runs; all failures are listed at the end
+            kind = "failed"
+            failures.append(str(exc).splitlines()[0])
         outcomes[kind] += 1
         if kind == "refused":
             refusals.add(re.sub(r"'[^']*'", "'...'", detail))
     elapsed = time.perf_counter() - start
     with capfd.disabled():
-        print(f"\nfuzz: {CASES} cases ({outcomes['finished']} finished, "
-              f"{outcomes['refused']} refused) in {elapsed:.1f} s")
+        print(f"\nfuzz: {CASES} cases (seeds {FIRST_SEED}..{FIRST_SEED + CASES - 1}: "
+              f"{outcomes['finished']} finished, {outcomes['refused']} refused, "
+              f"{outcomes['failed']} failed) in {elapsed:.1f} s")
         for refusal in sorted(refusals):
-            print("  " + refusal)
+            print("  refused: " + refusal)
+        for failure in failures:
+            print("  FAILED: " + failure)
+    assert not failures, failures
     # Both outcomes occur in the fixed sample, so it exercises both paths.
     assert outcomes["finished"] > 0 and outcomes["refused"] > 0
