@@ -233,16 +233,12 @@ def read_job(context, operator):
 
 
 def volume_directory(path):
-    """Absolute folder for kept .vdb files; it must exist or be creatable."""
+    """Absolute folder for kept .vdb files, a folder or none yet (``prepare_folder`` tests it)."""
     path = path.strip()
     if not path:
         raise SceneError("GPIS sample mesh: Volume Folder is empty")
     path = scene_reading.absolute_path("GPIS sample mesh", path, "the Volume Folder")
-    parent = path
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"GPIS sample mesh: '{parent}' is not a folder")
-        parent = os.path.dirname(parent)
+    scene_reading.require_no_file_in_the_way("GPIS sample mesh", path)
     return path
 
 

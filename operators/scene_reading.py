@@ -141,10 +141,10 @@ def _world_mesh(obj, depsgraph):
     edges (``boundary_edge_count``) of the evaluated mesh.
 
     A transform ``M`` with ``det M < 0`` (a mirror: an odd number of negative
-    scales, or a shear through a flat state) turns the mesh inside out: the
+    scales, with or without a parent's shear) turns the mesh inside out: the
     face normal ``(b - a) x (c - a)`` of a local triangle maps to
     ``det(M) M^-T n``, pointing inward.  Such triangles are rewound
-    (``a, c, b``) so that the world-space winding keeps the outward normals the
+    (``c, b, a``) so that the world-space winding keeps the outward normals the
     signed distance's sign rules rely on."""
     evaluated = obj.evaluated_get(depsgraph)
     mesh = evaluated.to_mesh()
@@ -309,6 +309,15 @@ def absolute_path(owner, text, what):
     return os.path.abspath(bpy.path.abspath(text))
 
 
+def require_no_file_in_the_way(owner, folder):
+    """``folder`` exists or could be made: no file stands where one of its folders would."""
+    parent = folder
+    while not os.path.isdir(parent):
+        if os.path.exists(parent):
+            raise SceneError(f"{owner}: '{parent}' is not a folder")
+        parent = os.path.dirname(parent)
+
+
 def prepare_folder(owner, folder):
     """Create ``folder`` (with its missing parents) and write and delete a temporary
     file in it, so that a render never starts for a file it cannot write.
@@ -359,9 +368,5 @@ def read_output_path(settings):
         path += ".exr"
     if os.path.isdir(path):
         raise SceneError(f"{owner}: the output path '{path}' is a folder")
-    parent = os.path.dirname(path)
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"{owner}: '{parent}' is not a folder")
-        parent = os.path.dirname(parent)
+    require_no_file_in_the_way(owner, os.path.dirname(path))
     return path

@@ -36,7 +36,8 @@ from .properties import _BLEND_RELATIVE_PATH
 from .render_operator import GPIS_OT_render_passes, JobOperator
 from .scene_lighting import read_shading
 from .scene_reading import (SceneError, absolute_path, check_memory, read_camera,
-                            read_gpis_objects, prepare_folder)
+                            read_gpis_objects, prepare_folder,
+                            require_no_file_in_the_way)
 
 REPORT_PROPERTY = "gpis_error_report"
 PLOT_IMAGE = "GPIS Error Report"
@@ -80,18 +81,14 @@ def _numbers(label, text, kind):
 
 
 def read_output_dir(text):
-    """Absolute output folder; it must be a folder or creatable in a writable one."""
+    """Absolute output folder, a folder or none yet (``prepare_folder`` makes and tests it)."""
     text = text.strip()
     if not text:
         raise SceneError(f"{OWNER}: the output folder is empty")
     path = absolute_path(OWNER, text, "the output folder")
     if os.path.exists(path) and not os.path.isdir(path):
         raise SceneError(f"{OWNER}: the output folder '{path}' is a file")
-    parent = path
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"{OWNER}: '{parent}' is not a folder")
-        parent = os.path.dirname(parent)
+    require_no_file_in_the_way(OWNER, path)
     return path
 
 
