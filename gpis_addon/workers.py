@@ -40,6 +40,7 @@ import sys
 import tempfile
 import threading
 import types
+import concurrent.futures
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -52,6 +53,8 @@ _PARENT_POLL = 0.5
 # Seconds a stopped map gives terminated workers to end before killing them.
 _TERMINATE_GRACE = 2.0
 _PR_SET_PDEATHSIG = 1
+# Seconds between two calls of should_stop while waiting for a worker.
+_STOP_POLL = 0.25
 START_METHODS = ("fork", "spawn")
 
 _task = None
@@ -173,7 +176,7 @@ def _main_without_file():
         sys.modules["__main__"] = main
 
 
-def ordered_map(task, pieces, workers, start_method=None):
+def ordered_map(task, pieces, workers, start_method=None, should_stop=None):
     """Yield ``task(piece)`` for each of ``pieces`` (an iterable, read lazily), in order.
 
     With ``effective_workers(workers) > 1`` the calls run in that many
@@ -186,14 +189,20 @@ def ordered_map(task, pieces, workers, start_method=None):
     cannot start raises RuntimeError instead of leaving the caller waiting.
     Pieces and results cross a pipe and must be picklable; so must the task
     with ``spawn`` (and not be defined in the caller's main script).
+    ``should_stop()`` (no argument, True to stop) is called before each piece
+    and, while waiting for a worker, every ``0.25`` s; when it returns True the
+    map raises ``Stopped`` (and terminates its workers).
     """
     workers = effective_workers(workers)
     if start_method is None:
         start_method = default_start_method()
     if start_method not in START_METHODS:
         raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
+    if should_stop is not None and not callable(should_stop):
+        raise ValueError("should_stop must be a callable or None")
     if workers == 1:
         for piece in pieces:
+            _check_stop(should_stop)
             yield task(piece)
         return
     pending = collections.deque()
@@ -217,7 +226,7 @@ def ordered_map(task, pieces, workers, start_method=None):
                     break
         while pending:
             try:
-                result = pending.popleft().result()
+                result = _result(pending.popleft(), should_stop)
             except BrokenProcessPool:
                 raise RuntimeError(f"a worker process of the {workers} ended abruptly or could "
                                    "not start (killed, out of memory?); try fewer processes"
@@ -227,6 +236,21 @@ def ordered_map(task, pieces, workers, start_method=None):
                 break
             yield result
         finished = True
+
+
+def _check_stop(should_stop):
+    if should_stop is not None and should_stop():
+        raise Stopped("stopped on request")
+
+
+def _result(future, should_stop):
+    """The result of ``future``, checking ``should_stop`` while waiting."""
+    while True:
+        _check_stop(should_stop)
+        try:
+            return future.result(timeout=None if should_stop is None else _STOP_POLL)
+        except concurrent.futures.TimeoutError:
+            continue
 
 
 def _shut_down(executor, finished):

@@ -13,7 +13,9 @@ from dataclasses import dataclass, field
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION, MeshSDF
+from ..gpis_addon.render.cost import check_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
+from ..gpis_addon.workers import Stopped
 from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
@@ -32,6 +34,8 @@ MAX_SDF_RESOLUTION = 1024
 # crossings of g below -6 sigma at about exp(-18) / (2 pi) ~ 2.4e-9 per
 # lengthscale of ray: none in a render.
 BAND_SIGMAS = 6.0
+# A render estimated to take longer than this is refused before it starts.
+MAX_RENDER_SECONDS = 3600.0
 
 
 def read_sdf_resolution(settings):
@@ -80,25 +84,54 @@ class RenderJob(StatusText):
         """Worker processes of the SDF grids and the render (1 for a study)."""
         return self.options.workers if self.options is not None else 1
 
-    def build_fields(self):
-        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
+    def build_fields(self, progress=None):
+        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError,
+        and so does a stop (``progress(fraction) -> False``) during a build."""
         fields = []
         for k, obj in enumerate(self.objects):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj), workers=self.workers)
+                              band=sdf_band(obj), workers=self.workers, progress=progress)
             except ValueError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
+            except Stopped:
+                raise SceneError(f"GPIS render stopped while building the signed distance of "
+                                 f"'{obj.name}'") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
         return fields
 
+    def check_cost(self, fields):
+        """The render's estimated cost (``gpis_addon.render.cost``); SceneError
+        naming the setting to change when it is above ``MAX_RENDER_SECONDS``."""
+        options = self.options
+        try:
+            return check_render_cost(fields, self.camera, options.samples, MAX_RENDER_SECONDS,
+                                     method=options.method, eta=options.eta,
+                                     n_steps=options.n_steps, workers=options.workers)
+        except ValueError as exc:
+            names = ", ".join(f"'{obj.name}'" for obj in self.objects)
+            raise SceneError(f"GPIS object {names}: {exc}") from None
+
     def run(self, progress=None):
-        """Build the fields and render; ``progress(fraction) -> False`` stops early."""
-        fields = self.build_fields()
-        self.set_status("marching")
+        """Build the fields, check the cost and render; ``progress(fraction) -> False``
+        stops early (between pieces of about a second in every phase)."""
+        last = [0.0]
+
+        def tracked(fraction):
+            last[0] = fraction
+            return progress(fraction)
+
+        def should_stop():
+            return progress(last[0]) is False
+
+        fields = self.build_fields(tracked if progress is not None else None)
+        self.set_status("estimating the cost")
+        cost = self.check_cost(fields)
+        self.set_status(f"marching ({cost.describe()})")
         try:
             return render_passes(fields, self.camera, progress=progress, shading=self.shading,
+                                 should_stop=should_stop if progress is not None else None,
                                  **self.options.as_kwargs())
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None

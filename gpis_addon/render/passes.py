@@ -369,7 +369,7 @@ def _passes_from(acc, names, samples_done, height, width):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None, workers=1):
+                  march_options=None, shading=None, workers=1, should_stop=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -384,7 +384,10 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     pass); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
     passes of the camera samples finished by then (an unfinished sample is
-    dropped; ``cancelled`` is then True). A render whose estimated memory
+    dropped; ``cancelled`` is then True). ``should_stop()`` (no argument, True
+    to stop) stops the same way but is asked before every tile, and every
+    0.25 s while worker processes march (they are then terminated), so a
+    stop does not wait for the end of a batch. A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
     (``gpis_addon.workers``); the passes do not depend on it. Returns a
@@ -402,6 +405,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                                                  minimum=RAYS_PER_TILE)
     if progress is not None and not callable(progress):
         raise ValueError("progress must be a callable or None")
+    if should_stop is not None and not callable(should_stop):
+        raise ValueError("should_stop must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
     needed = estimated_memory(camera, names, len(fields), workers)
@@ -432,7 +437,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     task = functools.partial(_render_tile, fields, camera, names, seed, march_args, shading)
     results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
-                                         workers)
+                                         workers, should_stop=should_stop)
     try:
         for u, ((s, t), tile_sums) in enumerate(zip(units, results)):
             tile = tiles[t]
@@ -451,6 +456,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         else:
             if progress is not None:
                 progress(1.0)
+    except workers_module.Stopped:
+        cancelled = True
     finally:
         results.close()
 

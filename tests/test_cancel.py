@@ -1,0 +1,75 @@
+"""Stopping on request: the time from the request to the stop, measured and
+bounded, for the render loop, in process and with worker processes. The
+mesh SDF build has its own in tests/test_mesh_sdf.py."""
+
+import multiprocessing
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from gpis_addon.field import GPIS
+from gpis_addon.geometry.means import SphereSDF
+from gpis_addon.gp.kernels import SquaredExponential
+from gpis_addon.render.camera import Camera
+from gpis_addon.render.passes import render_passes
+
+STOP_BOUND = 10.0
+
+
+def camera(width, height):
+    m = np.eye(4)
+    m[2, 3] = 5.0
+    return Camera(matrix_world=m, resolution_x=width, resolution_y=height, lens=50.0,
+                  sensor_width=36.0, clip_start=0.1, clip_end=100.0)
+
+
+class StopLater:
+    """``should_stop`` that turns True ``delay`` seconds after it is first asked."""
+
+    def __init__(self, delay):
+        self.delay = delay
+        self.requested_at = None
+        self._timer = None
+
+    def __call__(self):
+        if self._timer is None:
+            self._timer = threading.Timer(self.delay, self._request)
+            self._timer.start()
+        return self.requested_at is not None
+
+    def _request(self):
+        self.requested_at = time.perf_counter()
+
+    def seconds_since_request(self):
+        return time.perf_counter() - self.requested_at
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_render_stops_within_a_tile_of_the_request(workers):
+    """A render of many one-batch samples stops between tiles, not only after a
+    whole batch of 65536 rays: the request comes 1 s in, the render returns
+    its finished samples soon after."""
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.05))
+    stop = StopLater(1.0)
+    result = render_passes([field], camera(256, 256), samples=64, workers=workers,
+                           should_stop=stop)
+    elapsed = stop.seconds_since_request()
+    print(f"render with {workers} worker(s) stopped {elapsed:.2f} s after the request")
+    assert result.cancelled and result.samples_done < 64
+    assert elapsed < STOP_BOUND
+    assert not multiprocessing.active_children()
+
+
+def test_a_stop_before_any_tile_returns_an_empty_cancelled_render():
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.3))
+    result = render_passes([field], camera(32, 24), samples=2, should_stop=lambda: True)
+    assert result.cancelled and result.samples_done == 0
+    assert np.all(result.passes["Alpha"] == 0)
+
+
+def test_should_stop_must_be_callable():
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.3))
+    with pytest.raises(ValueError, match="^should_stop"):
+        render_passes([field], camera(8, 8), should_stop=True)
