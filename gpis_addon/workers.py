@@ -29,6 +29,7 @@ of waiting for them.
 """
 
 import collections
+import concurrent.futures
 import contextlib
 import ctypes
 import multiprocessing
@@ -40,7 +41,6 @@ import sys
 import tempfile
 import threading
 import types
-import concurrent.futures
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 

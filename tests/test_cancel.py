@@ -73,3 +73,17 @@ def test_should_stop_must_be_callable():
     field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.3))
     with pytest.raises(ValueError, match="^should_stop"):
         render_passes([field], camera(8, 8), should_stop=True)
+
+
+def test_render_stops_inside_a_long_tile():
+    """One tile of 8190 rays with a short lengthscale takes over two minutes
+    to march; a stop requested 1 s in ends it inside the march."""
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.2, 0.01))
+    stop = StopLater(1.0)
+    started = time.perf_counter()
+    result = render_passes([field], camera(90, 91), samples=1, should_stop=stop)
+    elapsed = stop.seconds_since_request()
+    print(f"tile march stopped {elapsed:.2f} s after the request "
+          f"({time.perf_counter() - started:.2f} s in)")
+    assert result.cancelled and result.samples_done == 0
+    assert elapsed < STOP_BOUND

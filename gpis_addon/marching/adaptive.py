@@ -38,6 +38,7 @@ import numpy as np
 from ..gp import bounds
 from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
+from ..workers import Stopped
 
 
 class RayState:
@@ -84,13 +85,14 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
 
 def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
                    floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
-                   max_points=96, on_hit=None, memory=None):
+                   max_points=96, on_hit=None, memory=None, should_stop=None):
     """March one batch of rays adaptively. Returns a ``RayState``.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of hit rays (for normals and memory), in groups, just before their
     rows leave the working set. ``memory`` (a ``RayMemory``) conditions each
-    ray on observations before it starts.
+    ray on observations before it starts. ``should_stop()`` is asked before
+    every step of the batch; True raises ``gpis_addon.workers.Stopped``.
     """
     kernel, mean = field.kernel, field.mean
     n = origins.shape[0]
@@ -143,6 +145,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
             on_hit(g, slots, sampler.chol[rows, :m, :m], sampler.w[rows, :m], sampler.n[rows], out.t[g])
 
     while idx.size:
+        if should_stop is not None and should_stop():
+            raise Stopped("march stopped on request")
         step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)
         t_march = np.minimum(t_cur + np.maximum(step, fl), tmax)
         with np.errstate(invalid="ignore", divide="ignore"):

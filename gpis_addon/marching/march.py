@@ -122,7 +122,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192, memory=None, keep_memory=False):
+          batch_size=8192, memory=None, keep_memory=False, should_stop=None):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -140,6 +140,8 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     ``keep_memory=True`` stores in ``result.memory`` what secondary rays
     need to stay on the realization (``gpis_addon.marching.memory``); ``memory`` (a
     ``RayMemory`` from ``secondary_memory``) conditions the rays on it.
+    ``should_stop()`` (adaptive only) is asked before every step; True raises
+    ``gpis_addon.workers.Stopped``.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
@@ -160,7 +162,8 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         want_normals = normals or keep_memory
         if method == "adaptive":
             _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, want_normals,
-                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem)
+                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem,
+                                  should_stop)
         else:
             _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
                                  segment_length, result, sl, mem)
@@ -213,12 +216,12 @@ class _HitRecorder:
 
 
 def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
-                          refine_fraction, max_samples, max_points, result, sl, memory):
+                          refine_fraction, max_samples, max_points, result, sl, memory, should_stop=None):
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     state = march_adaptive(field, o, d, tmin, tmax, eta, rng, n_max=n_max,
                            floor_fraction=floor_fraction, refine_fraction=refine_fraction,
                            max_samples=max_samples, max_points=max_points, on_hit=recorder,
-                           memory=memory)
+                           memory=memory, should_stop=should_stop)
     result.n_samples[sl] = state.n_samples
     result.culled[sl] = state.culled
     result.truncated[sl] = state.truncated

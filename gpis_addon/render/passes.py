@@ -385,9 +385,10 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     called, and if it returns ``False`` the render stops and returns the
     passes of the camera samples finished by then (an unfinished sample is
     dropped; ``cancelled`` is then True). ``should_stop()`` (no argument, True
-    to stop) stops the same way but is asked before every tile, and every
-    0.25 s while worker processes march (they are then terminated), so a
-    stop does not wait for the end of a batch. A render whose estimated memory
+    to stop) stops the same way but is asked before every tile and, in
+    process, before every step of the adaptive march (every 0.25 s while
+    worker processes march; they are then terminated), so a stop does not
+    wait for the end of a batch, nor of a tile. A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
     (``gpis_addon.workers``); the passes do not depend on it. Returns a
@@ -419,6 +420,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
+    if should_stop is not None and workers == 1:
+        march_args["should_stop"] = should_stop  # stops inside a tile's march
     extra_counts = shading.count_keys if shading is not None else ()
 
     H, W = camera.height, camera.width
