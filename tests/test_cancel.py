@@ -87,3 +87,27 @@ def test_render_stops_inside_a_long_tile():
           f"({time.perf_counter() - started:.2f} s in)")
     assert result.cancelled and result.samples_done == 0
     assert elapsed < STOP_BOUND
+
+
+class SlowSphere(SphereSDF):
+    """A sphere's mean that takes 0.5 s per call, as a large mesh grid would."""
+
+    def value(self, x):
+        time.sleep(0.5)
+        return super().value(x)
+
+
+def test_realization_prepare_stops_between_slabs():
+    from gpis_addon.realization.grid import RealizationSampler
+    from gpis_addon.workers import Stopped
+
+    field = GPIS(SlowSphere((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.1))
+    sampler = RealizationSampler(field, resolution=96)
+    stop = StopLater(1.0)
+    with pytest.raises(Stopped):
+        sampler.prepare(should_stop=stop)
+    elapsed = stop.seconds_since_request()
+    print(f"realization prepare stopped {elapsed:.2f} s after the request")
+    assert elapsed < STOP_BOUND
+    with pytest.raises(ValueError, match="^should_stop"):
+        sampler.prepare(should_stop=1)

@@ -52,6 +52,7 @@ import scipy.fft
 from scipy.stats import norm
 
 from .. import validation
+from ..workers import Stopped
 
 DEFAULT_RESOLUTION = 64
 NODES_PER_LENGTHSCALE = 4
@@ -199,7 +200,12 @@ def _torus_ladder(shape, correlation_range, budget):
     return ladder
 
 
-def _wrapped_covariance(kernel, torus, spacing):
+def _check_stop(should_stop):
+    if should_stop is not None and should_stop():
+        raise Stopped("realization sampling stopped on request")
+
+
+def _wrapped_covariance(kernel, torus, spacing, should_stop=None):
     """``c(j) = k(h j~)`` on the torus.
 
     Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``; the other half
@@ -214,6 +220,7 @@ def _wrapped_covariance(kernel, torus, spacing):
     slab = max(1, _CHUNK_POINTS // (torus[1] * torus[2]))
     dyz = np.stack(np.meshgrid(offsets[1], offsets[2], indexing="ij"), axis=-1)
     for start in range(0, half, slab):
+        _check_stop(should_stop)
         x = offsets[0][start:min(start + slab, half)]
         delta = np.empty((x.size, torus[1], torus[2], 3))
         delta[..., 0] = x[:, None, None]
@@ -235,9 +242,9 @@ def _half_spectrum_weights(m_last):
     return w
 
 
-def _spectrum(kernel, torus, spacing):
+def _spectrum(kernel, torus, spacing, should_stop=None):
     """Eigenvalues of the torus covariance (half spectrum) and their clipped weight."""
-    c = _wrapped_covariance(kernel, torus, spacing)
+    c = _wrapped_covariance(kernel, torus, spacing, should_stop)
     lam = scipy.fft.rfftn(c, workers=-1).real
     del c
     weights = _half_spectrum_weights(torus[2])
@@ -299,13 +306,22 @@ class RealizationSampler:
         self.estimated_bytes = grid_bytes + _torus_bytes(self._ladder[-1])
         self._prepared = False
 
-    def prepare(self):
-        """Evaluate the mean on the grid and factor the torus covariance (once)."""
+    def prepare(self, should_stop=None):
+        """Evaluate the mean on the grid and factor the torus covariance (once).
+
+        ``should_stop()`` (no argument) is asked between slabs of the mean and
+        of the covariance and between tori; True raises
+        ``gpis_addon.workers.Stopped`` (the FFTs themselves run to their end).
+        """
         if self._prepared:
             return
-        self._mean_grid = self._evaluate_mean()
+        if should_stop is not None and not callable(should_stop):
+            raise ValueError("should_stop must be a callable or None")
+        self._mean_grid = self._evaluate_mean(should_stop)
         for torus in self._ladder:
-            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0])
+            _check_stop(should_stop)
+            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0],
+                                                         should_stop)
             if not significant:
                 break
         np.maximum(lam, 0.0, out=lam)
@@ -314,13 +330,14 @@ class RealizationSampler:
         self.clipped_weight = clipped_weight
         self._prepared = True
 
-    def _evaluate_mean(self):
+    def _evaluate_mean(self, should_stop=None):
         nx, ny, nz = self.shape
         axes = [self.origin[a] + self.spacing[a] * np.arange(n) for a, n in enumerate(self.shape)]
         yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 2)
         out = np.empty(self.shape)
         slab = max(1, _CHUNK_POINTS // (ny * nz))
         for start in range(0, nx, slab):
+            _check_stop(should_stop)
             x = axes[0][start:start + slab]
             points = np.empty((x.size, ny * nz, 3))
             points[..., 0] = x[:, None]
