@@ -53,6 +53,26 @@ def sdf_band(obj):
     return band if band > 0.0 else None
 
 
+class _ProgressRelay:
+    """One ``progress(fraction) -> False`` callback for every phase of a job:
+    the bar stays at 0 while the SDF grids are built, follows the render, and
+    ``should_stop`` asks it again at the last fraction reported."""
+
+    def __init__(self, progress):
+        self.progress = progress
+        self.last = 0.0
+
+    def building(self, fraction):
+        return self.progress(0.0)
+
+    def marching(self, fraction):
+        self.last = fraction
+        return self.progress(fraction)
+
+    def should_stop(self):
+        return self.progress(self.last) is False
+
+
 class StatusText:
     """The job's status line, written by the worker thread and read by the UI.
 
@@ -116,23 +136,15 @@ class RenderJob(StatusText):
     def run(self, progress=None):
         """Build the fields, check the cost and render; ``progress(fraction) -> False``
         stops early (between pieces of about a second in every phase)."""
-        last = [0.0]
-
-        def tracked(fraction):
-            last[0] = fraction
-            return progress(fraction)
-
-        def should_stop():
-            return progress(last[0]) is False
-
-        fields = self.build_fields(tracked if progress is not None else None)
+        relay = _ProgressRelay(progress) if progress is not None else None
+        fields = self.build_fields(relay.building if relay else None)
         self.set_status("estimating the cost")
         cost = self.check_cost(fields)
         self.set_status(f"marching ({cost.describe()})")
         try:
-            return render_passes(fields, self.camera, progress=progress, shading=self.shading,
-                                 should_stop=should_stop if progress is not None else None,
-                                 **self.options.as_kwargs())
+            return render_passes(fields, self.camera, progress=relay.marching if relay else None,
+                                 should_stop=relay.should_stop if relay else None,
+                                 shading=self.shading, **self.options.as_kwargs())
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
 

@@ -31,7 +31,15 @@ def test_worker_stopped_early_keeps_the_finished_samples(extension, empty_file, 
     render = importlib.import_module(extension + ".gpis_addon.render.passes")
     job = _job(extension, tmp_path)
     worker = operator.Worker(job)
-    worker.cancel_requested = True  # Esc before the first batch ends
+    progress = worker._progress
+
+    def escape_when_the_first_batch_ends(fraction):
+        # Esc is seen at once in every phase, so it is pressed once 4 samples are done.
+        if fraction >= 0.5:
+            worker.cancel_requested = True
+        return progress(fraction)
+
+    worker._progress = escape_when_the_first_batch_ends
     worker.thread.start()
     worker.thread.join(timeout=600)
     assert not worker.thread.is_alive()
