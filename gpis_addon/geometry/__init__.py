@@ -1,2 +1,5 @@
-"""The GP's mean: analytic signed distances, the mesh signed distance grid
-and the band culling that clips rays to where the surface can be."""
+"""The GP's mean: analytic signed distances (``means``), the mesh signed
+distance grid (``mesh_sdf``, built from ``mesh_checks``, ``predicates``,
+``triangle_distance``, ``winding`` and ``narrow_band``; timed by ``bench``)
+and the band culling that clips rays to where the surface can be
+(``culling``)."""
