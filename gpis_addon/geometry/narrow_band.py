@@ -213,7 +213,8 @@ class NarrowBandGrid:
         return np.minimum(theta * (1 + 1e-9) + 1e-9, half_pi)
 
     def _band_distances(self, workers, progress=None):
-        """Exact squared distance and nearest triangle at every node within B.
+        """Exact squared distance and nearest triangle at every node within
+        ``E = exact_band`` (written ``B`` below).
 
         Triangle ``t`` visits the nodes of the prism ``{|n_t . (x - a)| <= B,
         u_k . (x - v_k) <= delta_t}`` (``u_k`` the outward in-plane edge
@@ -225,6 +226,7 @@ class NarrowBandGrid:
         edges. Every node within ``B`` of the mesh is thus visited by a
         triangle holding its nearest point; node minima are a scatter-min.
         Nodes left at ``inf`` or above ``B^2`` are at distance ``> B``.
+        ``progress(fraction) -> False`` (checked between parts) raises ``Stopped``.
         """
         h, B = self.spacing, self.exact_band
         shape = np.asarray(self.shape)
