@@ -133,7 +133,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192, memory=None, keep_memory=False, markov=True):
+          batch_size=8192, memory=None, keep_memory=False, markov=True, should_stop=None):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -155,6 +155,8 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     the exact state-space sampler (module docstring; ``n_max`` and
     ``max_points`` do not apply to it: it needs no conditioning window);
     ``result.sampler`` says which sampler drew the values.
+    ``should_stop()`` (adaptive only) is asked before every step; True raises
+    ``gpis_addon.workers.Stopped``.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
@@ -185,7 +187,8 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
                                 None if start_state is None else start_state.subset(sl))
         elif method == "adaptive":
             _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, want_normals,
-                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem)
+                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem,
+                                  should_stop)
         else:
             _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
                                  segment_length, result, sl, mem)
@@ -284,12 +287,12 @@ def _march_markov_batch(field, o, d, tmin, tmax, eta, rng, want_normals, floor_f
 
 
 def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
-                          refine_fraction, max_samples, max_points, result, sl, memory):
+                          refine_fraction, max_samples, max_points, result, sl, memory, should_stop=None):
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     state = march_adaptive(field, o, d, tmin, tmax, eta, rng, n_max=n_max,
                            floor_fraction=floor_fraction, refine_fraction=refine_fraction,
                            max_samples=max_samples, max_points=max_points, on_hit=recorder,
-                           memory=memory)
+                           memory=memory, should_stop=should_stop)
     result.n_samples[sl] = state.n_samples
     result.culled[sl] = state.culled
     result.truncated[sl] = state.truncated

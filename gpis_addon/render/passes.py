@@ -244,7 +244,8 @@ def _batches(samples, tiles, max_rays):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None, workers=1, on_sample=None):
+                  march_options=None, shading=None, workers=1, on_sample=None,
+                  should_stop=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -259,7 +260,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     pass); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
     passes of the camera samples finished by then (an unfinished sample is
-    dropped; ``cancelled`` is then True). A render whose estimated memory
+    dropped; ``cancelled`` is then True). ``should_stop()`` (no argument, True
+    to stop) stops the same way but is asked before every tile and, in
+    process, before every step of the adaptive march (every 0.25 s while
+    worker processes march; they are then terminated), so a stop does not
+    wait for the end of a batch, nor of a tile. A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
     (``gpis_addon.workers``); the passes do not depend on it.
@@ -285,6 +290,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise ValueError("progress must be a callable or None")
     if on_sample is not None and not callable(on_sample):
         raise ValueError("on_sample must be a callable or None")
+    if should_stop is not None and not callable(should_stop):
+        raise ValueError("should_stop must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
     needed = estimated_memory(camera, names, len(fields), workers)
@@ -297,6 +304,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
+    if should_stop is not None and workers == 1:
+        march_args["should_stop"] = should_stop  # stops inside a tile's march
     extra_counts = shading.count_keys if shading is not None else ()
 
     H, W = camera.height, camera.width
@@ -315,7 +324,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading)
     results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
-                                         workers)
+                                         workers, should_stop=should_stop)
     try:
         for u, ((s, t), tile_sums) in enumerate(zip(units, results)):
             tile = tiles[t]
@@ -337,6 +346,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         else:
             if progress is not None:
                 progress(1.0)
+    except workers_module.Stopped:
+        cancelled = True
     finally:
         results.close()
 
