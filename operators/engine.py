@@ -1,5 +1,7 @@
 """The GPIS render engine: F12, Render Animation and the compositor.
 
+(Rendered viewport shading: ``engine_viewport``.)
+
 ``GPISRenderEngine.render(depsgraph)`` renders one frame of one view layer
 through the same core as the ``gpis.render_passes`` operator
 (``gpis_addon.render.passes.render_passes``): the scene is read from the
@@ -134,15 +136,18 @@ def empty_passes(names, height, width):
     return passes
 
 
-def read_engine_job(depsgraph):
+def read_engine_job(depsgraph, camera=None, workers=None):
     """The ``RenderJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
     problem): the readers of ``render_job.read_job`` on the evaluated scene, with the
-    passes of the view layer and the seed of the frame, and no output file."""
+    passes of the view layer and the seed of the frame, and no output file.
+    ``camera`` (a core ``Camera``) and ``workers`` replace the scene camera and
+    its Performance > Threads when given (the viewport's view, one process)."""
     scene = depsgraph.scene_eval
     view_layer = depsgraph.view_layer
     settings = scene.gpis_render
-    camera = read_camera(scene, depsgraph)
-    options = read_render_options(settings, read_workers(scene))
+    if camera is None:
+        camera = read_camera(scene, depsgraph)
+    options = read_render_options(settings, read_workers(scene) if workers is None else workers)
     options = replace(options, passes=core_passes(settings, view_layer),
                       seed=frame_seed(options.seed, scene.frame_current))
     sdf_resolution = read_sdf_resolution(settings)
@@ -265,6 +270,16 @@ class GPISRenderEngine(bpy.types.RenderEngine):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
+        self._viewport = None   # engine_viewport.ViewportSession of a 3D view
+        self._texture = None    # engine_viewport.DrawnTexture last drawn
+
+    def __del__(self):
+        try:
+            viewport = self._viewport
+        except (AttributeError, ReferenceError):  # never set, or Blender's side is gone
+            return
+        if viewport is not None:
+            viewport.free()
 
     def update_render_passes(self, scene=None, renderlayer=None):
         for p in engine_passes(scene.gpis_render, renderlayer):
@@ -289,6 +304,20 @@ class GPISRenderEngine(bpy.types.RenderEngine):
             self.report({"ERROR"}, str(exc))
         except Exception as exc:  # reported, not lost in Blender's log
             self.report({"ERROR"}, f"GPIS render failed: {exc!r}")
+
+    def view_update(self, context, depsgraph):
+        from . import engine_viewport
+
+        if self._viewport is None:
+            self._viewport = engine_viewport.ViewportSession()
+        self._viewport.update(depsgraph, engine_viewport.view_key(context.region,
+                                                                  context.region_data))
+
+    def view_draw(self, context, depsgraph):
+        from . import engine_viewport
+
+        if self._viewport is not None:
+            self._texture = engine_viewport.draw(self, self._viewport, self._texture, context)
 
 
 CLASSES = (GPISRenderEngine,)
