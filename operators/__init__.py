@@ -16,6 +16,7 @@ def _modules():
     from . import properties
     from . import render_operator
     from . import engine
+    from . import engine_composite
     from . import sample_mesh
     from . import panels
     from . import study_operator

@@ -96,6 +96,7 @@ class OBJECT_PT_gpis(bpy.types.Panel):
         layout.prop(settings, "surface")
         _inactive_unless(layout, settings.surface == "MIX").prop(settings, "mirror_mix")
         layout.operator("gpis.sample_mesh", icon="MESH_ICOSPHERE")
+        layout.operator("gpis.composite_setup", icon="NODE_COMPOSITING")
 
 
 @_gpis_only

@@ -31,15 +31,17 @@ def module(extension, name):
     return importlib.import_module(f"{extension}.{name}")
 
 
-def read_exr(path):
+def read_exr(path, layer="ViewLayer"):
     """Pass name -> float32 (H, W, C), row 0 = bottom, of a multilayer EXR written by
-    Blender (Render Result: ``ViewLayer.<pass>.<channel>``; File Output node:
-    ``<pass>.<channel>``, or ``<pass>`` for a colour socket)."""
+    Blender (Render Result: ``<layer>.<pass>.<channel>``, other layers skipped;
+    File Output node: ``<pass>.<channel>``, or ``<pass>`` for a colour socket)."""
     passes = {}
     with OpenEXR.File(str(path), separate_channels=True) as exr:
         for part in exr.parts:
             for name, channel in part.channels.items():
                 pieces = name.split(".")
+                if len(pieces) == 3 and pieces[0] != layer:
+                    continue
                 pass_name = pieces[1] if len(pieces) == 3 else pieces[0]
                 letter = pieces[-1] if len(pieces) > 1 else "?"
                 passes.setdefault(pass_name, []).append(

@@ -1,0 +1,145 @@
+"""``gpis.composite_setup``: GPIS objects composited into a Cycles (or EEVEE) render.
+
+One click sets the scene up so that F12 and Render Animation give the
+scene's own render with its GPIS objects in it, occluding and occluded
+correctly by depth:
+
+- a companion scene ``<scene> GPIS``, rendered by the GPIS engine, holds
+  the scene's GPIS objects, camera and lights (linked, not copied: edits
+  apply to both) and its world; its GPIS render settings, size and frame
+  range are copied from the scene;
+- in the scene itself, the GPIS objects' meshes are made invisible to
+  camera, shadow and bounce rays, so that only their GPIS rendering shows;
+- both view layers get the Z pass, and the scene's compositor shows, per
+  pixel, the GPIS image over the scene's render where the GPIS hit is the
+  nearer, and the scene's render elsewhere (:func:`composite_tree`).
+
+Occlusion is thus per pixel: where a mesh of the scene is nearer than the
+GPIS hit, the mesh shows; where the GPIS hit is nearer, the GPIS object
+shows, over the scene by its coverage.  GPIS objects cast no shadow on the
+meshes and the meshes none on them.
+"""
+
+import bpy
+
+from .engine import ENGINE_ID
+
+COMPANION_SUFFIX = " GPIS"
+TREE_NAME = "GPIS Composite"
+# Ray visibilities a GPIS object's mesh loses in the scene (Cycles' Object > Visibility > Ray).
+HIDDEN_RAYS = ("visible_camera", "visible_diffuse", "visible_glossy", "visible_transmission",
+               "visible_volume_scatter", "visible_shadow")
+RENDER_COPIED = ("resolution_x", "resolution_y", "resolution_percentage", "pixel_aspect_x",
+                 "pixel_aspect_y", "fps", "fps_base", "threads_mode", "threads")
+SCENE_COPIED = ("frame_start", "frame_end", "frame_step", "frame_current")
+
+
+def _copy_properties(source, target):
+    """Every writable property of a property group (``Scene.gpis_render``)."""
+    for prop in source.bl_rna.properties:
+        if prop.identifier != "rna_type" and not prop.is_readonly:
+            setattr(target, prop.identifier, getattr(source, prop.identifier))
+
+
+def gpis_objects(scene):
+    return [obj for obj in scene.objects if obj.type == "MESH" and obj.gpis.enabled]
+
+
+def companion_scene(scene):
+    """The companion scene of ``scene``, made (or refreshed) with its GPIS objects."""
+    name = scene.name + COMPANION_SUFFIX
+    companion = bpy.data.scenes.get(name) or bpy.data.scenes.new(name)
+    companion.render.engine = ENGINE_ID
+    for attr in RENDER_COPIED:
+        setattr(companion.render, attr, getattr(scene.render, attr))
+    for attr in SCENE_COPIED:
+        setattr(companion, attr, getattr(scene, attr))
+    _copy_properties(scene.gpis_render, companion.gpis_render)
+    companion.world = scene.world
+    linked = set(companion.collection.objects)
+    for obj in gpis_objects(scene) + [o for o in scene.objects if o.type == "LIGHT"]:
+        if obj not in linked:
+            companion.collection.objects.link(obj)
+    if scene.camera is not None and scene.camera not in linked:
+        companion.collection.objects.link(scene.camera)
+    companion.camera = scene.camera
+    companion.view_layers[0].use_pass_z = True
+    return companion
+
+
+def composite_tree(scene, companion):
+    """The scene's compositor: where the GPIS hit is nearer than the scene's own
+    render, the GPIS image over it (premultiplied, ``gpis + own (1 - alpha)``), else
+    the scene's render.
+
+    Render Layers (scene) and Render Layers (companion) -> Alpha Over (the GPIS
+    image over the scene's) and Z Combine (choosing, by the two Depth passes,
+    between the scene's render and that Alpha Over) -> the composite output.
+    Z Combine's own *Use Alpha* is not used: it weighs the nearer image by its
+    alpha once more, which darkens premultiplied edges.
+    """
+    tree = bpy.data.node_groups.new(TREE_NAME, "CompositorNodeTree")
+    tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    nodes, links = tree.nodes, tree.links
+    own = nodes.new("CompositorNodeRLayers")
+    own.scene = scene
+    own.location = (-500, 200)
+    gpis = nodes.new("CompositorNodeRLayers")
+    gpis.scene = companion
+    gpis.location = (-500, -200)
+    over = nodes.new("CompositorNodeAlphaOver")
+    over.location = (-150, -100)
+    links.new(own.outputs["Image"], over.inputs["Background"])
+    links.new(gpis.outputs["Image"], over.inputs["Foreground"])
+    combine = nodes.new("CompositorNodeZcombine")
+    combine.inputs["Use Alpha"].default_value = False
+    combine.inputs["Anti-Alias"].default_value = False
+    combine.location = (100, 0)
+    links.new(own.outputs["Image"], combine.inputs["A"])
+    links.new(own.outputs["Depth"], combine.inputs["Depth A"])
+    links.new(over.outputs["Image"], combine.inputs["B"])
+    links.new(gpis.outputs["Depth"], combine.inputs["Depth B"])
+    output = nodes.new("NodeGroupOutput")
+    output.location = (350, 0)
+    links.new(combine.outputs["Result"], output.inputs["Image"])
+    scene.compositing_node_group = tree
+    return tree
+
+
+class GPIS_OT_composite_setup(bpy.types.Operator):
+    """Composite the GPIS objects into this scene's render by depth (a companion
+    scene rendered by GPIS, a Z Combine compositor tree)"""
+
+    bl_idname = "gpis.composite_setup"
+    bl_label = "Set Up GPIS Composite"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        scene = context.scene
+        if scene is None or scene.render.engine == ENGINE_ID:
+            cls.poll_message_set("Render the scene with another engine (Cycles, EEVEE) first")
+            return False
+        return True
+
+    def execute(self, context):
+        scene = context.scene
+        objects = gpis_objects(scene)
+        if not objects:
+            self.report({"ERROR"}, f"Scene '{scene.name}' has no mesh with GPIS enabled")
+            return {"CANCELLED"}
+        if scene.camera is None:
+            self.report({"ERROR"}, f"Scene '{scene.name}' has no active camera")
+            return {"CANCELLED"}
+        companion = companion_scene(scene)
+        for obj in objects:
+            for attr in HIDDEN_RAYS:
+                setattr(obj, attr, False)
+        context.view_layer.use_pass_z = True
+        composite_tree(scene, companion)
+        self.report({"INFO"}, f"GPIS: {len(objects)} object(s) rendered in scene "
+                              f"'{companion.name}', composited by depth")
+        return {"FINISHED"}
+
+
+CLASSES = (GPIS_OT_composite_setup,)

@@ -1,0 +1,100 @@
+"""A GPIS sphere composited into a Cycles render by ``gpis.composite_setup``.
+
+Cube A stands in front of the sphere's left part, cube B behind its right
+part; both emit a flat colour so that one Cycles sample with a tiny filter
+gives exact pixels.  The composite must be, per pixel, the GPIS render of
+the companion scene over the Cycles render (premultiplied) where the GPIS
+depth is the nearer, and the Cycles render elsewhere, each read from its
+own F12 render.  Cube
+pixels in front of the sphere then show the cube, and sphere pixels in
+front of cube B show the sphere.
+"""
+
+import bpy
+import numpy as np
+import pytest
+
+import blender_scenes
+from test_blender_engine import read_exr, use_multilayer_exr
+
+OpenEXR = pytest.importorskip("OpenEXR")
+
+SIZE = (24, 16)
+
+
+def emitting_cube(name, size, location, color):
+    bpy.ops.mesh.primitive_cube_add(size=size, location=location)
+    cube = bpy.context.active_object
+    cube.name = name
+    material = bpy.data.materials.new(name)
+    tree = material.node_tree
+    tree.nodes.clear()
+    emission = tree.nodes.new("ShaderNodeEmission")
+    emission.inputs["Color"].default_value = (*color, 1.0)
+    output = tree.nodes.new("ShaderNodeOutputMaterial")
+    tree.links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    cube.data.materials.append(material)
+    return cube
+
+
+@pytest.fixture
+def scene(empty_file, tmp_path):
+    blender_scenes.add_camera(location=(0.0, -6.0, 0.0), resolution=SIZE)
+    blender_scenes.add_gpis_uv_sphere(radius=1.0, sigma=0.01, lengthscale=0.3)
+    blender_scenes.set_render(samples=2, seed=1, sdf_resolution=40, passes=("Alpha",))
+    emitting_cube("Front", 0.8, (-0.6, -1.6, 0.0), (1.0, 0.0, 0.0))
+    emitting_cube("Back", 1.2, (1.0, 1.4, 0.3), (0.0, 1.0, 0.0))
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples = 1
+    scene.cycles.device = "CPU"
+    scene.cycles.use_denoising = False
+    scene.cycles.filter_width = 0.01
+    scene.render.threads_mode = "FIXED"
+    scene.render.threads = 1
+    use_multilayer_exr(scene.render.image_settings)
+    return scene
+
+
+def test_the_composite_is_the_depth_combination_of_cycles_and_gpis(scene, tmp_path):
+    bpy.ops.gpis.composite_setup()
+    companion = bpy.data.scenes[scene.name + " GPIS"]
+    sphere = bpy.data.objects["Sphere"]
+    assert companion.render.engine == "GPIS" and companion.camera == scene.camera
+    assert set(companion.objects) == {sphere, scene.camera}
+    assert not sphere.visible_camera and not sphere.visible_shadow
+
+    scene.render.filepath = str(tmp_path / "main.exr")
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    use_multilayer_exr(companion.render.image_settings)
+    companion.render.filepath = str(tmp_path / "gpis.exr")
+    bpy.ops.render.render(write_still=True, scene=companion.name)
+
+    composite = read_exr(tmp_path / "main.exr", layer="Composite")["Combined"]
+    main = read_exr(tmp_path / "main.exr")
+    gpis = read_exr(tmp_path / "gpis.exr")
+    cycles, cycles_depth = main["Combined"], main["Depth"][..., 0]
+    gpis_image, gpis_depth = gpis["Combined"], gpis["Depth"][..., 0]
+
+    gpis_nearer = gpis_depth < cycles_depth
+    over = gpis_image + cycles * (1.0 - gpis_image[..., 3:])
+    expected = np.where(gpis_nearer[..., None], over, cycles)
+    np.testing.assert_allclose(composite, expected, atol=1e-4)
+
+    red, green = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    sphere_hit = gpis_image[..., 3] == 1.0
+    front = np.all(np.abs(cycles[..., :3] - red) < 1e-4, axis=-1)
+    back = np.all(np.abs(cycles[..., :3] - green) < 1e-4, axis=-1)
+    cube_in_front = front & sphere_hit
+    sphere_in_front = back & sphere_hit
+    assert cube_in_front.sum() >= 4 and sphere_in_front.sum() >= 4
+    assert np.all(np.abs(composite[cube_in_front][:, :3] - red) < 1e-4)
+    assert np.all(np.abs(composite[sphere_in_front][:, :3] - 1.0) < 1e-4)
+
+
+def test_the_setup_needs_gpis_objects_and_another_engine(scene):
+    bpy.data.objects["Sphere"].gpis.enabled = False
+    with pytest.raises(RuntimeError, match="no mesh with GPIS enabled"):
+        bpy.ops.gpis.composite_setup()
+    scene.render.engine = "GPIS"
+    assert not bpy.ops.gpis.composite_setup.poll()
