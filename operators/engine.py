@@ -12,9 +12,9 @@ without any other thread touching Blender data.  After every finished
 sample the passes of the samples so far are written into the Render Result,
 so the Image Editor fills in progressively.  Esc (``test_break``) is checked
 before each object's signed distance grid and after every tile of
-``RAYS_PER_TILE`` rays (the smallest batch ``render_passes`` takes; one
-tile per call keeps the wait short); it stops the render there, and the
-finished samples stay in the Render Result.
+``RAYS_PER_TILE`` camera rays (the smallest batch ``render_passes`` takes,
+which keeps the wait short); it stops the render there, and the finished
+samples stay in the Render Result.
 
 The seed of frame ``n`` is :func:`frame_seed` of the scene's GPIS seed and
 ``n``: the frames of an animation are independent realizations, and a frame
@@ -33,7 +33,7 @@ one and by the GPIS render settings otherwise:
 """
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import bpy
 import numpy as np
@@ -74,12 +74,15 @@ def frame_seed(seed, frame):
     return int(ss.generate_state(1, dtype=np.uint32)[0] >> np.uint32(1))
 
 
+@dataclass(frozen=True)
 class EnginePass:
     """A pass of the Render Result: Blender's name, channel ids and socket type,
     and the GPIS core pass it shows."""
 
-    def __init__(self, name, chan_id, kind, core):
-        self.name, self.chan_id, self.kind, self.core = name, chan_id, kind, core
+    name: str
+    chan_id: str
+    kind: str
+    core: str
 
     @property
     def channels(self):
@@ -90,7 +93,8 @@ COMBINED = EnginePass("Combined", "RGBA", "COLOR", "Combined")
 # Passes after Combined: (pass, whether the scene and view layer ask for it).
 OPTIONAL_PASSES = (
     (EnginePass("Depth", "Z", "VALUE", "Depth"), lambda settings, layer: layer.use_pass_z),
-    (EnginePass("Normal", "XYZ", "VECTOR", "Normal"), lambda settings, layer: layer.use_pass_normal),
+    (EnginePass("Normal", "XYZ", "VECTOR", "Normal"),
+     lambda settings, layer: layer.use_pass_normal),
     (EnginePass("Position", "XYZ", "VECTOR", "Position"),
      lambda settings, layer: layer.use_pass_position),
     (EnginePass("GPIS Samples", "X", "VALUE", "Samples"),
@@ -118,7 +122,7 @@ def core_passes(settings, view_layer):
 def result_pixels(engine_pass, passes):
     """The (W*H, channels) float32 rows of ``engine_pass`` from the core ``passes``
     (row 0 at the bottom in both)."""
-    if engine_pass is COMBINED and "Combined" not in passes:
+    if engine_pass == COMBINED and "Combined" not in passes:
         alpha = passes["Alpha"].reshape(-1, 1)
         return np.ascontiguousarray(np.repeat(alpha, 4, axis=1), dtype=np.float32)
     array = passes[engine_pass.core]

@@ -10,7 +10,6 @@ compositor File Output node; both must equal the reference bit for bit
 """
 
 import importlib
-import os
 
 import bpy
 import numpy as np

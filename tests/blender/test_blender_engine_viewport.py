@@ -12,7 +12,6 @@ import importlib
 import bpy
 import numpy as np
 import pytest
-from mathutils import Matrix
 
 import blender_scenes
 
