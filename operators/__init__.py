@@ -5,9 +5,10 @@ it registers, in order; modules are registered in import order and
 unregistered in reverse.  A module may also define ``register_properties`` /
 ``unregister_properties`` (run after its classes are registered / before
 they are unregistered) and ``register_extras`` / ``unregister_extras``
-(other changes to Blender, run after those).  They are imported when the extension registers, not
-when this package is imported, so that ``python -m operators.cli`` can prepare
-Blender's environment before anything imports ``bpy``.
+(other changes to Blender, run after those).  They are imported when the
+extension registers, not when this package is imported, so that ``python -m
+operators.cli`` can prepare Blender's environment before anything imports
+``bpy``.
 """
 
 

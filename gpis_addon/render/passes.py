@@ -390,11 +390,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     (``gpis_addon.workers``); the passes do not depend on it.
     ``on_sample(samples_done, counts, passes)`` is called whenever a camera
     sample of every pixel is finished, with the counters of ``stats`` so far
-    and ``passes()``, which returns (during the call) the passes of the ``samples_done``
-    samples: since sample ``k`` does not depend on how many follow, they
-    equal those of ``render_passes(..., samples=samples_done)``. Returns a
-    ``RenderResult``; see the module docstring for the passes and for how
-    the result is made independent of the batch size.
+    and ``passes()``, which returns (during the call) the passes of the
+    ``samples_done`` samples: since sample ``k`` does not depend on how many
+    follow, they equal those of ``render_passes(..., samples=samples_done)``.
+    Returns a ``RenderResult``; see the module docstring for the passes and
+    for how the result is made independent of the batch size.
     """
     start = time.perf_counter()
     fields = checked_fields(fields)
