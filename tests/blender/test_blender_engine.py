@@ -279,3 +279,26 @@ def test_esc_while_building_the_fields_stops_before_marching(extension, scene, e
     still = read_exr(scene.render.filepath)
     assert not still["Combined"].any() and not still["Normal"].any()
     assert np.all(still["Depth"] == np.float32(passes.BACKGROUND_DEPTH))
+
+
+def test_each_view_layer_gets_its_own_passes(extension, scene):
+    first = bpy.context.view_layer
+    first.use_pass_normal = first.use_pass_position = False
+    second = scene.view_layers.new("Second")
+    second.use_pass_z = False
+    second.use_pass_normal = True
+    scene.gpis_render.pass_samples = False
+    bpy.ops.render.render(write_still=True)
+    layers = {name: read_exr(scene.render.filepath, layer=name)
+              for name in (first.name, second.name)}
+    assert set(layers[first.name]) == {"Combined", "Depth"}
+    assert set(layers[second.name]) == {"Combined", "Normal"}
+    # each layer is the core's render of its own passes (sampling normals
+    # draws more GP values, so the two realizations differ)
+    for layer, name in ((first.name, "Depth"), (second.name, "Normal")):
+        blender_scenes.set_render(samples=SAMPLES, seed=SEED, sdf_resolution=SDF_RESOLUTION,
+                                  passes=("Alpha", name))
+        ref = reference(extension, scene, FRAME, ("Alpha", name))
+        np.testing.assert_array_equal(layers[layer]["Combined"],
+                                      np.repeat(ref.passes["Alpha"], 4, axis=2), err_msg=layer)
+        np.testing.assert_array_equal(layers[layer][name], ref.passes[name], err_msg=layer)
