@@ -10,7 +10,8 @@ which equals a render of that many samples.  ``view_draw`` only draws the
 latest buffer with the ``gpu`` module and asks for the next redraw while the
 worker runs.  A changed view (navigating, resizing) restarts the
 accumulation with the fields already built; a changed scene (the next
-``view_update``) reads it again and rebuilds them.  A worker whose view or
+``view_update``) is read again, and only the fields of objects whose mesh,
+kernel or mean changed are built again.  A worker whose view or
 scene is gone is stopped (after its current tile of rays) and its buffer
 dropped.  The worker touches no Blender data.
 """
@@ -69,6 +70,40 @@ def viewport_camera(view_matrix, window_matrix, width, height):
                   clip_start=near, clip_end=near + depth, **common)
 
 
+def _same_values(a, b):
+    """``a == b`` for plain values, numpy arrays and objects of them (kernels)."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, np.ndarray):
+        return a.shape == b.shape and bool(np.array_equal(a, b))
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same_values(x, y) for x, y in zip(a, b))
+    if hasattr(a, "__dict__"):
+        return _same_values(sorted(vars(a).items()), sorted(vars(b).items()))
+    return a == b
+
+
+def reusable_fields(old_job, old_fields, job):
+    """The fields of ``old_job`` that ``job`` can keep, one entry per object of
+    ``job`` (None: to build): an object with the same name, mesh, kernel and mean
+    at the same SDF Resolution has the same field."""
+    if old_job is None or old_fields is None or old_job.sdf_resolution != job.sdf_resolution:
+        return [None] * len(job.objects)
+    kept = []
+    for obj in job.objects:
+        match = None
+        for old, field in zip(old_job.objects, old_fields):
+            if field is not None and _same_values(
+                    (old.name, old.vertices, old.triangles, old.kernel, old.mean_scale,
+                     old.mean_offset),
+                    (obj.name, obj.vertices, obj.triangles, obj.kernel, obj.mean_scale,
+                     obj.mean_offset)):
+                match = field
+                break
+        kept.append(match)
+    return kept
+
+
 def display_pixels(passes):
     """The flat float32 RGBA rows (row 0 at the bottom) the viewport draws: the
     Render Result's Combined of the core ``passes``."""
@@ -78,8 +113,9 @@ def display_pixels(passes):
 class PreviewWorker:
     """Renders a job's samples one after the other in a thread.
 
-    ``fields`` already built for the job's scene may be given; otherwise the
-    thread builds them (and keeps them in ``fields`` once all are built).
+    ``fields`` (one per object of the job, None for one to build) may hold
+    fields already built; the thread builds the others and keeps them all in
+    ``fields``.
     ``latest()`` is ``(samples_done, display_pixels)`` of the samples
     finished so far (``(0, None)`` before the first); ``stop()`` ends the
     thread after its current tile of rays and waits for it.
@@ -87,7 +123,7 @@ class PreviewWorker:
 
     def __init__(self, job, fields=None):
         self.job = job
-        self.fields = fields
+        self.fields = list(fields) if fields is not None else [None] * len(job.objects)
         self.error = None
         self._samples_done = 0
         self._pixels = None
@@ -115,13 +151,11 @@ class PreviewWorker:
     def _run(self):
         job = self.job
         try:
-            if self.fields is None:
-                fields = []
-                for obj in job.objects:
+            for k, obj in enumerate(job.objects):
+                if self.fields[k] is None:
                     if self._stop.is_set():
                         return
-                    fields += replace(job, objects=[obj]).build_fields()
-                self.fields = fields
+                    self.fields[k] = replace(job, objects=[obj]).build_fields()[0]
             render_passes(self.fields, job.camera, progress=lambda _: not self._stop.is_set(),
                           on_sample=self._on_sample, shading=job.shading,
                           max_rays_per_batch=RAYS_PER_TILE, **job.options.as_kwargs())
@@ -153,26 +187,38 @@ class ViewportSession:
         self.worker = None
 
     def update(self, depsgraph, view):
-        """Read the scene again (main thread) and restart with new fields."""
+        """Read the scene again (main thread) and restart, keeping the fields of
+        the objects that did not change (``reusable_fields``)."""
         self.view = view
+        old_job = self.job
+        old_fields = self.worker.fields if self.worker is not None else None
+        if self.worker is not None:
+            self.worker.stop()
         try:
             self.job = read_engine_job(depsgraph, camera=viewport_camera(*view), workers=1)
             self.error = None
         except (SceneError, ValueError) as exc:
             self.job, self.error = None, exc
-        self._restart(keep_fields=False)
+        fields = None
+        if self.job is not None:
+            fields = reusable_fields(old_job, old_fields, self.job)
+        self._start(fields)
 
     def set_view(self, view):
         """Follow the view; a changed one restarts the samples (True), keeping the fields."""
         if view == self.view:
             return False
         self.view = view
+        fields = None
+        if self.worker is not None:
+            self.worker.stop()
+            fields = self.worker.fields
         if self.job is not None:
             try:
                 self.job = replace(self.job, camera=viewport_camera(*view))
             except ValueError as exc:
                 self.job, self.error = None, exc
-        self._restart(keep_fields=True)
+        self._start(fields)
         return True
 
     def latest(self):
@@ -201,12 +247,8 @@ class ViewportSession:
             self.worker.stop()
             self.worker = None
 
-    def _restart(self, keep_fields):
-        fields = None
-        if self.worker is not None:
-            self.worker.stop()
-            if keep_fields:
-                fields = self.worker.fields
+    def _start(self, fields):
+        """A worker for the current job (none without one), with ``fields`` kept."""
         self.worker = None
         if self.job is not None:
             self.worker = PreviewWorker(self.job, fields).start()

@@ -134,7 +134,7 @@ def test_a_new_view_restarts_with_the_same_fields_and_drops_the_old_buffer(exten
     assert session.set_view(moved)
     second = session.worker
     assert second is not first and not first.running
-    assert second.fields is first.fields and built == [1]
+    assert all(a is b for a, b in zip(second.fields, first.fields)) and built == [1]
     second.thread.join()
     samples_done, pixels, width, height = session.latest()
     assert samples_done == 3 and (width, height) == SIZE
@@ -142,6 +142,43 @@ def test_a_new_view_restarts_with_the_same_fields_and_drops_the_old_buffer(exten
     assert session.status() == "GPIS preview | Sample 3/3"
     session.free()
     assert session.worker is None and session.latest() == (0, None, 0, 0)
+
+
+def test_reading_the_scene_again_rebuilds_only_the_changed_fields(extension, scene,
+                                                                 monkeypatch):
+    viewport = module(extension, "engine_viewport")
+    render_job = importlib.import_module(f"{extension}.operators.render_job")
+    built = []
+    build_fields = render_job.RenderJob.build_fields
+
+    def counted(self):
+        built.extend(obj.name for obj in self.objects)
+        return build_fields(self)
+
+    monkeypatch.setattr(render_job.RenderJob, "build_fields", counted)
+    blender_scenes.add_gpis_torus(location=(1.5, 1.0, 0.0), sigma=0.05)
+    session = viewport.ViewportSession()
+    _, view = preview_job(extension, scene)
+
+    def update():
+        session.update(bpy.context.evaluated_depsgraph_get(), view)
+        session.worker.thread.join()
+        assert session.worker.error is None and session.latest()[0] == 3
+        return session.worker.fields
+
+    fields = update()
+    assert sorted(built) == ["Sphere", "Torus"]
+    bpy.data.objects["Sphere"].gpis.color = (0.1, 0.9, 0.2)  # shading only
+    again = update()
+    assert sorted(built) == ["Sphere", "Torus"]
+    assert all(a is b for a, b in zip(fields, again))
+    torus = bpy.data.objects["Torus"]
+    torus.gpis.sigma = 0.07
+    bpy.context.view_layer.update()
+    changed = update()
+    assert sorted(built) == ["Sphere", "Torus", "Torus"]
+    assert changed[0] is fields[0] and changed[1] is not fields[1]
+    session.free()
 
 
 def test_a_scene_error_shows_in_the_status_and_stops_the_preview(extension, scene):
