@@ -43,7 +43,7 @@ results are added in the same order).
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -52,6 +52,7 @@ from .. import workers as workers_module
 from .camera import Camera
 from ..field import GPIS
 from .integrator import Shading, joined_results, shade_rays
+from .materials import Material
 from ..marching.march import march
 
 PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples", "Combined", "CombinedError")
@@ -154,6 +155,19 @@ def _checked_shading(shading, names, fields):
     return shading
 
 
+def _checked_holdouts(holdouts, n_fields):
+    """``holdouts`` as a frozenset of field indices."""
+    try:
+        indices = frozenset(holdouts)
+    except TypeError:
+        raise ValueError(f"holdouts must be a collection of field indices, got {holdouts!r}"
+                         ) from None
+    for k in indices:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < n_fields:
+            raise ValueError(f"holdouts: {k!r} is not the index of one of the {n_fields} fields")
+    return indices
+
+
 def checked_fields(fields):
     """``fields`` as a non-empty list of ``GPIS`` (one is accepted alone); ValueError otherwise."""
     if isinstance(fields, GPIS):
@@ -246,11 +260,12 @@ class _TileSums:
     march_time: float
 
 
-def _render_tile(fields, camera, names, seed, march_args, shading, piece):
+def _render_tile(fields, camera, names, seed, march_args, shading, holdouts, piece):
     """March the tiles of ``piece = (px, py, sample, tile)`` (jittered pixel
     positions of consecutive tiles from ``tile`` on, of one sample) against
     every object (one march per tile and object), shade them together when
-    ``shading`` is given, and return their ``_TileSums``."""
+    ``shading`` is given, and return their ``_TileSums``; a ray whose nearest
+    hit is on a field of ``holdouts`` counts as a miss."""
     px, py, sample, tile = piece
     origins, directions, t_min, t_max = camera.rays(px, py)
     n = origins.shape[0]
@@ -258,6 +273,7 @@ def _render_tile(fields, camera, names, seed, march_args, shading, piece):
     best_position = np.zeros((n, 3))
     best_normal = np.zeros((n, 3))
     best_inconsistent = np.zeros(n, dtype=bool)
+    best_holdout = np.zeros(n, dtype=bool)
     gp_samples = np.zeros(n)
     counts = dict.fromkeys(("culled", "truncated", "pruned"), 0)
     march_time = 0.0
@@ -277,11 +293,14 @@ def _render_tile(fields, camera, names, seed, march_args, shading, piece):
         best_position[nearer] = r.position[nearer]
         best_normal[nearer] = r.normal[nearer]
         best_inconsistent[nearer] = r.inconsistent[nearer]
+        best_holdout[nearer] = k in holdouts
         gp_samples += r.n_samples
         counts["culled"] += r.n_culled
         counts["truncated"] += r.n_truncated
         counts["pruned"] += r.n_pruned
-    hit = np.isfinite(best_t)
+    hit = np.isfinite(best_t) & ~best_holdout
+    best_position[~hit] = 0.0
+    best_normal[~hit] = 0.0
     sums = {}
     if shading is not None:
         start = time.perf_counter()
@@ -369,7 +388,7 @@ def _passes_from(acc, names, samples_done, height, width):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None, workers=1, on_sample=None):
+                  march_options=None, shading=None, workers=1, on_sample=None, holdouts=()):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -393,6 +412,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     and ``passes()``, which returns (during the call) the passes of the
     ``samples_done`` samples: since sample ``k`` does not depend on how many
     follow, they equal those of ``render_passes(..., samples=samples_done)``.
+    ``holdouts`` are the indices of fields that only hide the others: a ray
+    whose nearest hit is on one of them counts as a miss in every pass (no
+    coverage, Depth, Normal or Position, and no radiance in Combined: they
+    are shaded black, so they absorb light and cast shadows); their GP
+    samples count in Samples and ``gp_samples``.
     Returns a ``RenderResult``; see the module docstring for the passes and
     for how the result is made independent of the batch size.
     """
@@ -417,7 +441,12 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
             f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
             "lower the resolution percentage or raise memory_limit")
+    holdouts = _checked_holdouts(holdouts, len(fields))
     shading = _checked_shading(shading, names, fields)
+    if shading is not None and holdouts:
+        shading = replace(shading, materials=[
+            Material((0.0, 0.0, 0.0)) if k in holdouts else m
+            for k, m in enumerate(shading.materials)])
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
@@ -437,7 +466,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batches = list(_batches(samples, tiles, max_rays_per_batch))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
-    task = functools.partial(_render_tile, fields, camera, names, seed, march_args, shading)
+    task = functools.partial(_render_tile, fields, camera, names, seed, march_args, shading,
+                             holdouts)
     results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
                                          workers)
     try:
