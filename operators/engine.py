@@ -44,10 +44,16 @@ from ..gpis_addon.render.passes import (
     RAYS_PER_TILE,
     render_passes,
 )
+from ..gpis_addon.gp.kernels import SquaredExponential
+from ..gpis_addon.render.materials import Material
 from .render_job import RenderJob, read_sdf_resolution
 from .scene_lighting import read_shading
 from .scene_reading import (
+    GPISObject,
     SceneError,
+    _check_mesh,
+    _renderable,
+    _world_mesh,
     check_memory,
     read_camera,
     read_gpis_objects,
@@ -63,6 +69,11 @@ FRAME_STREAM = 3
 FRAME_MODULUS = 2**32
 # Share of the progress bar taken by the signed distance grids.
 SDF_SHARE = 0.1
+# A holdout is the zero set of its mesh's signed distance plus a GP of this
+# sigma and lengthscale (fractions of the mesh's extent): a surface with
+# sigma practically 0, located to the SDF grid's accuracy.
+HOLDOUT_SIGMA = 1e-4
+HOLDOUT_LENGTHSCALE = 0.05
 
 
 def frame_seed(seed, frame):
@@ -140,10 +151,52 @@ def empty_passes(names, height, width):
     return passes
 
 
+@dataclass
+class EngineJob(RenderJob):
+    """A ``RenderJob`` with ``holdouts``: the indices of its objects that only hide
+    the others (``render_passes(holdouts=...)``)."""
+
+    holdouts: frozenset = frozenset()
+
+    def render_kwargs(self):
+        """``render_passes`` keywords besides the fields, camera and callbacks."""
+        return dict(shading=self.shading, holdouts=self.holdouts, **self.options.as_kwargs())
+
+
+def _holdout_collections(layer_collection, inherited=False):
+    """The collections marked Holdout in a view layer (a child inherits it)."""
+    holdout = inherited or layer_collection.holdout
+    if holdout:
+        yield layer_collection.collection
+    for child in layer_collection.children:
+        if not child.exclude:
+            yield from _holdout_collections(child, holdout)
+
+
+def read_holdouts(view_layer, depsgraph):
+    """The renderable meshes without GPIS in the view layer's Holdout collections,
+    as ``GPISObject`` holdouts: their own surface (``HOLDOUT_SIGMA``), black."""
+    seen, holdouts = set(), []
+    for collection in _holdout_collections(view_layer.layer_collection):
+        for obj in collection.all_objects:
+            if (obj.name in seen or obj.type != "MESH" or obj.gpis.enabled
+                    or not _renderable(obj, view_layer)):
+                continue
+            seen.add(obj.name)
+            vertices, triangles = _world_mesh(obj, depsgraph)
+            _check_mesh(obj.name, vertices, triangles)
+            extent = float(np.max(np.ptp(vertices, axis=0)))
+            kernel = SquaredExponential(HOLDOUT_SIGMA * extent, HOLDOUT_LENGTHSCALE * extent)
+            holdouts.append(GPISObject(obj.name, vertices, triangles, kernel, 1.0, 0.0,
+                                       Material((0.0, 0.0, 0.0))))
+    return holdouts
+
+
 def read_engine_job(depsgraph, camera=None, workers=None):
     """The ``RenderJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
     problem): the readers of ``render_job.read_job`` on the evaluated scene, with the
-    passes of the view layer and the seed of the frame, and no output file.
+    passes of the view layer, the seed of the frame, no output file, and the
+    meshes of the view layer's Holdout collections as holdouts (``read_holdouts``).
     ``camera`` (a core ``Camera``) and ``workers`` replace the scene camera and
     its Performance > Threads when given (the viewport's view, one process)."""
     scene = depsgraph.scene_eval
@@ -156,11 +209,14 @@ def read_engine_job(depsgraph, camera=None, workers=None):
                       seed=frame_seed(options.seed, scene.frame_current))
     sdf_resolution = read_sdf_resolution(settings)
     objects = read_gpis_objects(scene, view_layer, depsgraph)
+    holdouts = read_holdouts(view_layer, depsgraph)
+    objects += holdouts
     check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers)
     shading = None
     if settings.pass_combined or settings.pass_combined_error:
         shading = read_shading(scene, view_layer, depsgraph, objects)
-    return RenderJob(camera, objects, options, sdf_resolution, None, shading)
+    return EngineJob(camera, objects, options, sdf_resolution, None, shading,
+                     holdouts=frozenset(range(len(objects) - len(holdouts), len(objects))))
 
 
 def _duration(seconds):
@@ -198,9 +254,8 @@ class FrameRender:
         self.march_start = time.perf_counter()
         try:
             result = render_passes(fields, job.camera, progress=self._progress,
-                                   on_sample=self._on_sample, shading=job.shading,
-                                   max_rays_per_batch=RAYS_PER_TILE,
-                                   **job.options.as_kwargs())
+                                   on_sample=self._on_sample, max_rays_per_batch=RAYS_PER_TILE,
+                                   **job.render_kwargs())
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
         if result.samples_done == 0 or result.samples_done != self.samples_done:

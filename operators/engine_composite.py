@@ -7,17 +7,20 @@ correctly by depth:
 - a companion scene ``<scene> GPIS``, rendered by the GPIS engine, holds
   the scene's GPIS objects, camera and lights (linked, not copied: edits
   apply to both) and its world; its GPIS render settings, size and frame
-  range are copied from the scene;
+  range are copied from the scene; the scene's other meshes are linked into
+  its collection ``<scene> GPIS Holdouts``, marked Holdout in its view
+  layer, so that they hide the GPIS objects behind them (``engine.read_holdouts``);
 - in the scene itself, the GPIS objects' meshes are made invisible to
   camera, shadow and bounce rays, so that only their GPIS rendering shows;
 - both view layers get the Z pass, and the scene's compositor shows, per
   pixel, the GPIS image over the scene's render where the GPIS hit is the
   nearer, and the scene's render elsewhere (:func:`composite_tree`).
 
-Occlusion is thus per pixel: where a mesh of the scene is nearer than the
-GPIS hit, the mesh shows; where the GPIS hit is nearer, the GPIS object
-shows, over the scene by its coverage.  GPIS objects cast no shadow on the
-meshes and the meshes none on them.
+Where a mesh of the scene is in front of a GPIS object, the holdout leaves
+no GPIS coverage and the mesh shows; where a GPIS object is in front, it
+shows, over the scene by its coverage.  The meshes shadow the GPIS objects
+in a shaded Combined pass (holdouts are black and cast shadows); GPIS
+objects cast no shadow on the meshes.
 """
 
 import bpy
@@ -25,6 +28,7 @@ import bpy
 from .engine import ENGINE_ID
 
 COMPANION_SUFFIX = " GPIS"
+HOLDOUTS_SUFFIX = " Holdouts"
 TREE_NAME = "GPIS Composite"
 # Ray visibilities a GPIS object's mesh loses in the scene (Cycles' Object > Visibility > Ray).
 HIDDEN_RAYS = ("visible_camera", "visible_diffuse", "visible_glossy", "visible_transmission",
@@ -63,7 +67,18 @@ def companion_scene(scene):
     if scene.camera is not None and scene.camera not in linked:
         companion.collection.objects.link(scene.camera)
     companion.camera = scene.camera
-    companion.view_layers[0].use_pass_z = True
+    view_layer = companion.view_layers[0]
+    view_layer.use_pass_z = True
+    holdouts = bpy.data.collections.get(name + HOLDOUTS_SUFFIX)
+    if holdouts is None:
+        holdouts = bpy.data.collections.new(name + HOLDOUTS_SUFFIX)
+    if holdouts.name not in companion.collection.children:
+        companion.collection.children.link(holdouts)
+    held = set(holdouts.objects)
+    for obj in scene.objects:
+        if obj.type == "MESH" and not obj.gpis.enabled and obj not in held:
+            holdouts.objects.link(obj)
+    view_layer.layer_collection.children[holdouts.name].holdout = True
     return companion
 
 

@@ -157,8 +157,8 @@ class PreviewWorker:
                         return
                     self.fields[k] = replace(job, objects=[obj]).build_fields()[0]
             render_passes(self.fields, job.camera, progress=lambda _: not self._stop.is_set(),
-                          on_sample=self._on_sample, shading=job.shading,
-                          max_rays_per_batch=RAYS_PER_TILE, **job.options.as_kwargs())
+                          on_sample=self._on_sample, max_rays_per_batch=RAYS_PER_TILE,
+                          **job.render_kwargs())
         except Exception as exc:  # shown by the next draw
             self.error = exc
 

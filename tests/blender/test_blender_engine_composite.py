@@ -61,7 +61,11 @@ def test_the_composite_is_the_depth_combination_of_cycles_and_gpis(scene, tmp_pa
     companion = bpy.data.scenes[scene.name + " GPIS"]
     sphere = bpy.data.objects["Sphere"]
     assert companion.render.engine == "GPIS" and companion.camera == scene.camera
-    assert set(companion.objects) == {sphere, scene.camera}
+    cubes = {bpy.data.objects["Front"], bpy.data.objects["Back"]}
+    assert set(companion.objects) == {sphere, scene.camera} | cubes
+    holdouts = bpy.data.collections[companion.name + " Holdouts"]
+    assert set(holdouts.objects) == cubes
+    assert companion.view_layers[0].layer_collection.children[holdouts.name].holdout
     assert not sphere.visible_camera and not sphere.visible_shadow
 
     scene.render.filepath = str(tmp_path / "main.exr")
@@ -85,7 +89,17 @@ def test_the_composite_is_the_depth_combination_of_cycles_and_gpis(scene, tmp_pa
     sphere_hit = gpis_image[..., 3] == 1.0
     front = np.all(np.abs(cycles[..., :3] - red) < 1e-4, axis=-1)
     back = np.all(np.abs(cycles[..., :3] - green) < 1e-4, axis=-1)
-    cube_in_front = front & sphere_hit
+    # the Front cube is a holdout: no GPIS coverage inside its silhouette (at
+    # its edges, jittered GPIS samples may pass beside it; Cycles samples the
+    # pixel centre)
+    inside = front.copy()
+    inside[1:-1, 1:-1] &= (front[:-2, 1:-1] & front[2:, 1:-1] & front[1:-1, :-2]
+                           & front[1:-1, 2:])
+    inside[[0, -1]] = inside[:, [0, -1]] = False
+    covered = gpis_image[..., 3] > 0
+    assert inside.sum() >= 4 and not np.any(covered & inside)
+    sphere_hit = gpis_image[..., 3] == 1.0
+    cube_in_front = inside
     sphere_in_front = back & sphere_hit
     assert cube_in_front.sum() >= 4 and sphere_in_front.sum() >= 4
     assert np.all(np.abs(composite[cube_in_front][:, :3] - red) < 1e-4)
