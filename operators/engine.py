@@ -348,12 +348,14 @@ class GPISRenderEngine(bpy.types.RenderEngine):
         scene = depsgraph.scene_eval
         layer = depsgraph.view_layer
         try:
+            if scene.render.use_border:
+                raise SceneError("GPIS renders whole frames: turn off Output properties > "
+                                 "Format > Render Region")
             job = read_engine_job(depsgraph)
             if (job.camera.width, job.camera.height) != (self.resolution_x, self.resolution_y):
                 raise SceneError(f"GPIS renders whole frames: {job.camera.width} x "
                                  f"{job.camera.height} pixels, but Blender asks for "
-                                 f"{self.resolution_x} x {self.resolution_y} (turn off "
-                                 "Render Region or Crop to Render Region)")
+                                 f"{self.resolution_x} x {self.resolution_y}")
             result_passes = engine_passes(scene.gpis_render, layer)
             for p in result_passes:
                 if p.name not in BUILTIN_PASSES:

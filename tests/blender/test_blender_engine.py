@@ -210,6 +210,10 @@ def test_f12_shaded_combined_and_its_error_equal_the_core(extension, scene):
 
 
 def test_scene_errors_are_reported(scene):
+    scene.render.use_border = True
+    with pytest.raises(RuntimeError, match="GPIS renders whole frames"):
+        bpy.ops.render.render(write_still=True)
+    scene.render.use_border = False
     for obj in scene.objects:
         obj.gpis.enabled = False
     with pytest.raises(RuntimeError, match="no renderable object with GPIS enabled"):
