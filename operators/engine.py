@@ -193,7 +193,7 @@ def read_holdouts(view_layer, depsgraph):
 
 
 def read_engine_job(depsgraph, camera=None, workers=None):
-    """The ``RenderJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
+    """The ``EngineJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
     problem): the readers of ``render_job.read_job`` on the evaluated scene, with the
     passes of the view layer, the seed of the frame, no output file, and the
     meshes of the view layer's Holdout collections as holdouts (``read_holdouts``).
