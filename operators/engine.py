@@ -11,7 +11,8 @@ are built, and the camera samples are marched in the render thread itself,
 without any other thread touching Blender data.  After every finished
 sample the passes of the samples so far are written into the Render Result,
 so the Image Editor fills in progressively.  Esc (``test_break``) is checked
-before each object's signed distance grid and after every tile of
+before each object's signed distance grid, between the pieces of its
+band distances (``MeshSDF(cancel=...)``), and after every tile of
 ``RAYS_PER_TILE`` camera rays (the smallest batch ``render_passes`` takes,
 which keeps the wait short); it stops the render there, and the finished
 samples stay in the Render Result.
@@ -44,6 +45,7 @@ from ..gpis_addon.render.passes import (
     RAYS_PER_TILE,
     render_passes,
 )
+from ..gpis_addon.geometry.mesh_sdf import BuildCancelled
 from ..gpis_addon.gp.kernels import SquaredExponential
 from ..gpis_addon.render.materials import Material
 from .render_job import RenderJob, read_sdf_resolution
@@ -248,7 +250,10 @@ class FrameRender:
         for k, obj in enumerate(job.objects):
             if not self._sdf_progress(k):
                 return self._stopped_before_marching()
-            fields += replace(job, objects=[obj]).build_fields()
+            try:
+                fields += replace(job, objects=[obj]).build_fields(cancel=self.stopped)
+            except BuildCancelled:
+                return self._stopped_before_marching()
         if not self._sdf_progress(len(job.objects)):
             return self._stopped_before_marching()
         self.march_start = time.perf_counter()

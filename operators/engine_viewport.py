@@ -21,6 +21,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..gpis_addon.geometry.mesh_sdf import BuildCancelled
 from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.render.passes import RAYS_PER_TILE, render_passes
 from .engine import COMBINED, read_engine_job, result_pixels
@@ -155,10 +156,13 @@ class PreviewWorker:
                 if self.fields[k] is None:
                     if self._stop.is_set():
                         return
-                    self.fields[k] = replace(job, objects=[obj]).build_fields()[0]
+                    self.fields[k] = replace(job, objects=[obj]).build_fields(
+                        cancel=self._stop.is_set)[0]
             render_passes(self.fields, job.camera, progress=lambda _: not self._stop.is_set(),
                           on_sample=self._on_sample, max_rays_per_batch=RAYS_PER_TILE,
                           **job.render_kwargs())
+        except BuildCancelled:  # stopped: the view or the scene changed
+            pass
         except Exception as exc:  # shown by the next draw
             self.error = exc
 

@@ -80,14 +80,15 @@ class RenderJob(StatusText):
         """Worker processes of the SDF grids and the render (1 for a study)."""
         return self.options.workers if self.options is not None else 1
 
-    def build_fields(self):
-        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
+    def build_fields(self, cancel=None):
+        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError.
+        ``cancel`` goes to ``MeshSDF`` (``BuildCancelled`` when it returns True)."""
         fields = []
         for k, obj in enumerate(self.objects):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj), workers=self.workers)
+                              band=sdf_band(obj), workers=self.workers, cancel=cancel)
             except ValueError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))

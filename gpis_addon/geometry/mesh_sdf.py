@@ -143,6 +143,9 @@ _CHUNK = 1 << 13
 _WORKERS = 2
 _MAX_SAMPLES = 4_000_000
 _SCATTER_BUDGET = 1 << 18
+# With ``cancel``, the band distances are split into this many parts per worker
+# process, so that ``cancel`` is asked between parts of a fraction of a second.
+_CANCEL_PARTS_PER_WORKER = 16
 _EVAL_CHUNK = 1 << 14
 _LIPSCHITZ_SLAB = 16
 
@@ -415,6 +418,10 @@ def notched_cube(size=2.0, subdivisions=1, center=(0.0, 0.0, 0.0)):
 # --------------------------------------------------------------------------
 
 
+class BuildCancelled(Exception):
+    """``MeshSDF``'s ``cancel`` asked to stop building the grid."""
+
+
 class MeshSDF(Mean):
     """Trilinearly interpolated, truncated signed distance to a triangle mesh.
 
@@ -434,6 +441,10 @@ class MeshSDF(Mean):
         where ``f`` can cross zero is unchanged.
     workers : processes that compute the distances of the band nodes side by
         side (``gpis_addon.workers``); the grid does not depend on it.
+    cancel : None, or a callable asked (in the calling process) between
+        pieces of the band distances, the bulk of the work; when it returns
+        True the construction raises ``BuildCancelled``. The grid does not
+        depend on it.
 
     Outside the grid box ``G`` (``x_G`` the closest point of ``G``):
     ``mu(x) = max(I(x_G), b + |x - x_G|)`` with ``b`` the smallest node value
@@ -457,13 +468,15 @@ class MeshSDF(Mean):
     """
 
     def __init__(self, vertices, triangles, resolution=DEFAULT_RESOLUTION, sign="auto", band=None,
-                 workers=1):
+                 workers=1, cancel=None):
         started = time.perf_counter()
         resolution = validation.positive_int("resolution", resolution, minimum=MIN_RESOLUTION)
         workers = effective_workers(workers)
         if sign not in SIGN_RULES:
             raise ValueError(f"sign must be one of {SIGN_RULES}, got {sign!r}")
         band = None if band is None else validation.positive_scalar("band", band)
+        if cancel is not None and not callable(cancel):
+            raise ValueError("cancel must be a callable or None")
         v, t = _cleaned_mesh(*_checked_mesh(vertices, triangles))
         self.vertices, self.triangles = v, t
         self.is_closed = _is_closed_manifold(t, len(v))
@@ -477,7 +490,7 @@ class MeshSDF(Mean):
         self._prepare_boundary()
         self._layout_grid(resolution, band)
         self._tree = None
-        self._grid = self._sample_grid(workers)
+        self._grid = self._sample_grid(workers, cancel)
         self._flat = self._grid.reshape(-1)
         self.grid_lipschitz = self._grid_lipschitz()
         self.lipschitz = max(self.grid_lipschitz, 1.0)
@@ -899,7 +912,7 @@ class MeshSDF(Mean):
         theta = np.maximum(edge_angle.max(1), vertex_angle.max(1))
         return np.minimum(theta * (1 + 1e-9) + 1e-9, half_pi)
 
-    def _band_distances(self, workers):
+    def _band_distances(self, workers, cancel=None):
         """Exact squared distance and nearest triangle at every node within B.
 
         Triangle ``t`` visits the nodes of the prism ``{|n_t . (x - a)| <= B,
@@ -939,23 +952,34 @@ class MeshSDF(Mean):
         offset = (out * p).sum(2) + delta[:, None]
         plane = (n * p[:, 0]).sum(1)
         ends = np.cumsum(columns)
+        # One process asks ``cancel`` between its chunks (setup.cancel); worker
+        # processes never call it: the parent asks between their parts.
         setup = SimpleNamespace(shape=shape, h=h, lo=lo, hi=hi, span=span, columns=columns,
                                 ends=ends, box_lo=box_lo, box_hi=box_hi, n=n, plane=plane,
                                 out=out, offset=offset, band=B + slack, centre=centre,
-                                reach=reach)
+                                reach=reach, cancel=cancel if effective_workers(workers) == 1
+                                else None)
         scatter = functools.partial(self._scatter_part, setup)
-        # Triangles in contiguous parts of equal work, one per worker; a node's
+        # Triangles in contiguous parts of equal work, one per worker (or
+        # _CANCEL_PARTS_PER_WORKER per worker with ``cancel``); a node's
         # nearest triangle is the last one reaching its minimum, in any split.
-        parts = np.searchsorted(ends, ends[-1] * np.arange(1, workers) / workers, side="right")
+        n_parts = workers * (_CANCEL_PARTS_PER_WORKER if setup.cancel is None and cancel else 1)
+        parts = np.searchsorted(ends, ends[-1] * np.arange(1, n_parts) / n_parts, side="right")
         bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
         best = nearest = None
-        for part_best, part_nearest in ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers):
-            if best is None:
-                best, nearest = part_best, part_nearest
-                continue
-            later = part_best <= best
-            best = np.where(later, part_best, best)
-            nearest = np.where(later, part_nearest, nearest)
+        results = ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers)
+        try:
+            for part_best, part_nearest in results:
+                if cancel is not None and cancel():
+                    raise BuildCancelled("the signed distance grid was cancelled")
+                if best is None:
+                    best, nearest = part_best, part_nearest
+                    continue
+                later = part_best <= best
+                best = np.where(later, part_best, best)
+                nearest = np.where(later, part_nearest, nearest)
+        finally:
+            results.close()  # a cancel drops the parts not started
         return best, nearest
 
     def _scatter_part(self, setup, part):
@@ -969,6 +993,8 @@ class MeshSDF(Mean):
         best = np.full(int(shape.prod()), np.inf)
         nearest = np.full(best.size, -1, dtype=np.int32)
         while first < stop:
+            if setup.cancel is not None and setup.cancel():
+                raise BuildCancelled("the signed distance grid was cancelled")
             done = ends[first - 1] if first else 0
             last = max(int(np.searchsorted(ends, done + _SCATTER_BUDGET // 8, side="right")),
                        first + 1)
@@ -1020,9 +1046,9 @@ class MeshSDF(Mean):
             empty |= (oz == 0) & (c < 0)
         return z_lo, z_hi, empty
 
-    def _sample_grid(self, workers):
+    def _sample_grid(self, workers, cancel=None):
         B = self.band
-        best, nearest = self._band_distances(workers)
+        best, nearest = self._band_distances(workers, cancel)
         band = best <= B * B
         flat = np.flatnonzero(band)
         values = np.empty(self.shape)

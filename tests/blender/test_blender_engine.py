@@ -224,15 +224,15 @@ def test_scene_errors_are_reported(scene):
 def esc(extension, monkeypatch):
     """Esc is pressed when ``stop(state)`` is first true (``FrameRender.stopped``,
     Blender's ``test_break``, then returns True); ``state`` counts the fields
-    built, the samples written and the checks from the first True on."""
+    built, the samples written, the checks, and the checks from the first True on."""
     engine = module(extension, "operators.engine")
     render_job = module(extension, "operators.render_job")
-    state = {"fields": 0, "samples": 0, "calls_after_break": 0, "stop": None}
+    state = {"fields": 0, "samples": 0, "checks": 0, "calls_after_break": 0, "stop": None}
     build_fields = render_job.RenderJob.build_fields
     on_sample = engine.FrameRender._on_sample
 
-    def counted_build(self):
-        fields = build_fields(self)
+    def counted_build(self, cancel=None):
+        fields = build_fields(self, cancel=cancel)
         state["fields"] += len(fields)
         return fields
 
@@ -241,6 +241,7 @@ def esc(extension, monkeypatch):
         on_sample(self, samples_done, counts, passes)
 
     def stopped(self):
+        state["checks"] += 1
         if state["calls_after_break"] or state["stop"](state):
             state["calls_after_break"] += 1
             return True
@@ -306,3 +307,11 @@ def test_each_view_layer_gets_its_own_passes(extension, scene):
         np.testing.assert_array_equal(layers[layer]["Combined"],
                                       np.repeat(ref.passes["Alpha"], 4, axis=2), err_msg=layer)
         np.testing.assert_array_equal(layers[layer][name], ref.passes[name], err_msg=layer)
+
+
+def test_esc_inside_a_signed_distance_grid_stops_it(extension, scene, esc):
+    # check 1 comes before the first grid, check 2 from inside MeshSDF
+    esc["stop"] = lambda state: state["checks"] >= 2
+    bpy.ops.render.render(write_still=True)
+    assert esc["fields"] == 0 and esc["samples"] == 0 and esc["calls_after_break"] == 1
+    assert not read_exr(scene.render.filepath)["Combined"].any()

@@ -115,9 +115,9 @@ def test_a_new_view_restarts_with_the_same_fields_and_drops_the_old_buffer(exten
     built = []
     build_fields = render_job.RenderJob.build_fields
 
-    def counted(self):
+    def counted(self, cancel=None):
         built.append(len(self.objects))
-        return build_fields(self)
+        return build_fields(self, cancel=cancel)
 
     monkeypatch.setattr(render_job.RenderJob, "build_fields", counted)
     session = viewport.ViewportSession()
@@ -151,9 +151,9 @@ def test_reading_the_scene_again_rebuilds_only_the_changed_fields(extension, sce
     built = []
     build_fields = render_job.RenderJob.build_fields
 
-    def counted(self):
+    def counted(self, cancel=None):
         built.extend(obj.name for obj in self.objects)
-        return build_fields(self)
+        return build_fields(self, cancel=cancel)
 
     monkeypatch.setattr(render_job.RenderJob, "build_fields", counted)
     blender_scenes.add_gpis_torus(location=(1.5, 1.0, 0.0), sigma=0.05)
