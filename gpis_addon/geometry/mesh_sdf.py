@@ -963,7 +963,8 @@ class MeshSDF(Mean):
         # Triangles in contiguous parts of equal work, one per worker (or
         # _CANCEL_PARTS_PER_WORKER per worker with ``cancel``); a node's
         # nearest triangle is the last one reaching its minimum, in any split.
-        n_parts = workers * (_CANCEL_PARTS_PER_WORKER if setup.cancel is None and cancel else 1)
+        asked_between_parts = cancel is not None and setup.cancel is None
+        n_parts = workers * (_CANCEL_PARTS_PER_WORKER if asked_between_parts else 1)
         parts = np.searchsorted(ends, ends[-1] * np.arange(1, n_parts) / n_parts, side="right")
         bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
         best = nearest = None
