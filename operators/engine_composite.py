@@ -7,7 +7,8 @@ correctly by depth:
 - a companion scene ``<scene> GPIS``, rendered by the GPIS engine, holds
   the scene's GPIS objects, camera and lights (linked, not copied: edits
   apply to both) and its world; its GPIS render settings, size and frame
-  range are copied from the scene; the scene's other meshes are linked into
+  range are copied from the scene, and it follows the scene's current frame
+  (``follow_frame``); the scene's other meshes are linked into
   its collection ``<scene> GPIS Holdouts``, marked Holdout in its view
   layer, so that they hide the GPIS objects behind them (``engine.read_holdouts``);
 - in the scene itself, the GPIS objects' meshes are made invisible to
@@ -29,6 +30,8 @@ from .engine import ENGINE_ID
 
 COMPANION_SUFFIX = " GPIS"
 HOLDOUTS_SUFFIX = " Holdouts"
+# Custom property of a companion scene: the name of the scene it follows.
+COMPANION_OF = "gpis_companion_of"
 TREE_NAME = "GPIS Composite"
 # Ray visibilities a GPIS object's mesh loses in the scene (Cycles' Object > Visibility > Ray).
 HIDDEN_RAYS = ("visible_camera", "visible_diffuse", "visible_glossy", "visible_transmission",
@@ -53,6 +56,7 @@ def companion_scene(scene):
     """The companion scene of ``scene``, made (or refreshed) with its GPIS objects."""
     name = scene.name + COMPANION_SUFFIX
     companion = bpy.data.scenes.get(name) or bpy.data.scenes.new(name)
+    companion[COMPANION_OF] = scene.name
     companion.render.engine = ENGINE_ID
     for attr in RENDER_COPIED:
         setattr(companion.render, attr, getattr(scene.render, attr))
@@ -119,6 +123,25 @@ def composite_tree(scene, companion):
     links.new(combine.outputs["Result"], output.inputs["Image"])
     scene.compositing_node_group = tree
     return tree
+
+
+@bpy.app.handlers.persistent
+def follow_frame(scene, depsgraph=None):
+    """``frame_change_pre``: a companion scene renders the frame of its scene
+    (Blender renders another scene's Render Layers at that scene's own frame)."""
+    for other in bpy.data.scenes:
+        if other.get(COMPANION_OF) == scene.name and other.frame_current != scene.frame_current:
+            other.frame_current = scene.frame_current
+
+
+def register_extras():
+    if follow_frame not in bpy.app.handlers.frame_change_pre:
+        bpy.app.handlers.frame_change_pre.append(follow_frame)
+
+
+def unregister_extras():
+    while follow_frame in bpy.app.handlers.frame_change_pre:
+        bpy.app.handlers.frame_change_pre.remove(follow_frame)
 
 
 class GPIS_OT_composite_setup(bpy.types.Operator):

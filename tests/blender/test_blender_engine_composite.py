@@ -112,3 +112,35 @@ def test_the_setup_needs_gpis_objects_and_another_engine(scene):
         bpy.ops.gpis.composite_setup()
     scene.render.engine = "GPIS"
     assert not bpy.ops.gpis.composite_setup.poll()
+
+
+def test_render_animation_composites_each_frame_of_the_companion(scene, tmp_path):
+    sphere = bpy.data.objects["Sphere"]
+    for frame, x in ((1, -0.6), (2, 0.6)):
+        sphere.location.x = x
+        sphere.keyframe_insert("location", index=0, frame=frame)
+    scene.frame_start, scene.frame_end = 1, 2
+    scene.frame_set(1)
+    bpy.ops.gpis.composite_setup()
+    companion = bpy.data.scenes[scene.name + " GPIS"]
+    scene.render.filepath = str(tmp_path / "main_#")
+    bpy.ops.render.render(animation=True, scene=scene.name)
+    use_multilayer_exr(companion.render.image_settings)
+    composites = []
+    for frame in (1, 2):
+        scene.frame_set(frame)  # the companion follows
+        assert companion.frame_current == frame
+        companion.render.filepath = str(tmp_path / f"gpis_{frame}.exr")
+        bpy.ops.render.render(write_still=True, scene=companion.name)
+        main = read_exr(tmp_path / f"main_{frame}.exr")
+        gpis = read_exr(tmp_path / f"gpis_{frame}.exr")
+        composite = read_exr(tmp_path / f"main_{frame}.exr", layer="Composite")["Combined"]
+        over = gpis["Combined"] + main["Combined"] * (1.0 - gpis["Combined"][..., 3:])
+        nearer = gpis["Depth"][..., 0] < main["Depth"][..., 0]
+        np.testing.assert_allclose(composite, np.where(nearer[..., None], over, main["Combined"]),
+                                   atol=1e-4, err_msg=str(frame))
+        composites.append(gpis["Combined"][..., 3])
+    # the sphere moved between the frames
+    columns = np.arange(SIZE[0])
+    centroids = [np.sum(a.sum(axis=0) * columns) / a.sum() for a in composites]
+    assert centroids[0] < centroids[1] - 2
