@@ -1,5 +1,7 @@
 """The GPIS render engine: F12, Render Animation and the compositor.
 
+(Rendered viewport shading: ``engine_viewport``.)
+
 ``GPISRenderEngine.render(depsgraph)`` renders one frame of one view layer
 through the same core as the ``gpis.render_passes`` operator
 (``gpis_addon.render.passes.render_passes``): the scene is read from the
@@ -9,10 +11,11 @@ are built, and the camera samples are marched in the render thread itself,
 without any other thread touching Blender data.  After every finished
 sample the passes of the samples so far are written into the Render Result,
 so the Image Editor fills in progressively.  Esc (``test_break``) is checked
-before each object's signed distance grid and after every tile of
-``RAYS_PER_TILE`` rays (the smallest batch ``render_passes`` takes; one
-tile per call keeps the wait short); it stops the render there, and the
-finished samples stay in the Render Result.
+before each object's signed distance grid, between the pieces of its
+band distances (``MeshSDF(progress=...)``), and after every tile of
+``RAYS_PER_TILE`` camera rays (the smallest batch ``render_passes`` takes,
+which keeps the wait short); it stops the render there, and the finished
+samples stay in the Render Result.
 
 The seed of frame ``n`` is :func:`frame_seed` of the scene's GPIS seed and
 ``n``: the frames of an animation are independent realizations, and a frame
@@ -31,7 +34,7 @@ one and by the GPIS render settings otherwise:
 """
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import bpy
 import numpy as np
@@ -42,10 +45,16 @@ from ..gpis_addon.render.passes import (
     RAYS_PER_TILE,
     render_passes,
 )
-from .render_job import RenderJob, read_sdf_resolution
+from ..gpis_addon.gp.kernels import SquaredExponential
+from ..gpis_addon.render.materials import Material
+from .render_job import BuildStopped, RenderJob, read_sdf_resolution
 from .scene_lighting import read_shading
 from .scene_reading import (
+    GPISObject,
     SceneError,
+    _check_mesh,
+    _renderable,
+    _world_mesh,
     check_memory,
     read_camera,
     read_gpis_objects,
@@ -61,6 +70,11 @@ FRAME_STREAM = 3
 FRAME_MODULUS = 2**32
 # Share of the progress bar taken by the signed distance grids.
 SDF_SHARE = 0.1
+# A holdout is the zero set of its mesh's signed distance plus a GP of this
+# sigma and lengthscale (fractions of the mesh's extent): a surface with
+# sigma practically 0, located to the SDF grid's accuracy.
+HOLDOUT_SIGMA = 1e-4
+HOLDOUT_LENGTHSCALE = 0.05
 
 
 def frame_seed(seed, frame):
@@ -72,12 +86,15 @@ def frame_seed(seed, frame):
     return int(ss.generate_state(1, dtype=np.uint32)[0] >> np.uint32(1))
 
 
+@dataclass(frozen=True)
 class EnginePass:
     """A pass of the Render Result: Blender's name, channel ids and socket type,
     and the GPIS core pass it shows."""
 
-    def __init__(self, name, chan_id, kind, core):
-        self.name, self.chan_id, self.kind, self.core = name, chan_id, kind, core
+    name: str
+    chan_id: str
+    kind: str
+    core: str
 
     @property
     def channels(self):
@@ -88,7 +105,8 @@ COMBINED = EnginePass("Combined", "RGBA", "COLOR", "Combined")
 # Passes after Combined: (pass, whether the scene and view layer ask for it).
 OPTIONAL_PASSES = (
     (EnginePass("Depth", "Z", "VALUE", "Depth"), lambda settings, layer: layer.use_pass_z),
-    (EnginePass("Normal", "XYZ", "VECTOR", "Normal"), lambda settings, layer: layer.use_pass_normal),
+    (EnginePass("Normal", "XYZ", "VECTOR", "Normal"),
+     lambda settings, layer: layer.use_pass_normal),
     (EnginePass("Position", "XYZ", "VECTOR", "Position"),
      lambda settings, layer: layer.use_pass_position),
     (EnginePass("GPIS Samples", "X", "VALUE", "Samples"),
@@ -116,7 +134,7 @@ def core_passes(settings, view_layer):
 def result_pixels(engine_pass, passes):
     """The (W*H, channels) float32 rows of ``engine_pass`` from the core ``passes``
     (row 0 at the bottom in both)."""
-    if engine_pass is COMBINED and "Combined" not in passes:
+    if engine_pass == COMBINED and "Combined" not in passes:
         alpha = passes["Alpha"].reshape(-1, 1)
         return np.ascontiguousarray(np.repeat(alpha, 4, axis=1), dtype=np.float32)
     array = passes[engine_pass.core]
@@ -134,24 +152,72 @@ def empty_passes(names, height, width):
     return passes
 
 
-def read_engine_job(depsgraph):
-    """The ``RenderJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
+@dataclass
+class EngineJob(RenderJob):
+    """A ``RenderJob`` with ``holdouts``: the indices of its objects that only hide
+    the others (``render_passes(holdouts=...)``)."""
+
+    holdouts: frozenset = frozenset()
+
+    def render_kwargs(self):
+        """``render_passes`` keywords besides the fields, camera and callbacks."""
+        return dict(shading=self.shading, holdouts=self.holdouts, **self.options.as_kwargs())
+
+
+def _holdout_collections(layer_collection, inherited=False):
+    """The collections marked Holdout in a view layer (a child inherits it)."""
+    holdout = inherited or layer_collection.holdout
+    if holdout:
+        yield layer_collection.collection
+    for child in layer_collection.children:
+        if not child.exclude:
+            yield from _holdout_collections(child, holdout)
+
+
+def read_holdouts(view_layer, depsgraph):
+    """The renderable meshes without GPIS in the view layer's Holdout collections,
+    as ``GPISObject`` holdouts: their own surface (``HOLDOUT_SIGMA``), black."""
+    seen, holdouts = set(), []
+    for collection in _holdout_collections(view_layer.layer_collection):
+        for obj in collection.all_objects:
+            if (obj.name in seen or obj.type != "MESH" or obj.gpis.enabled
+                    or not _renderable(obj, view_layer)):
+                continue
+            seen.add(obj.name)
+            vertices, triangles = _world_mesh(obj, depsgraph)
+            _check_mesh(obj.name, vertices, triangles)
+            extent = float(np.max(np.ptp(vertices, axis=0)))
+            kernel = SquaredExponential(HOLDOUT_SIGMA * extent, HOLDOUT_LENGTHSCALE * extent)
+            holdouts.append(GPISObject(obj.name, vertices, triangles, kernel, 1.0, 0.0,
+                                       Material((0.0, 0.0, 0.0))))
+    return holdouts
+
+
+def read_engine_job(depsgraph, camera=None, workers=None):
+    """The ``EngineJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
     problem): the readers of ``render_job.read_job`` on the evaluated scene, with the
-    passes of the view layer and the seed of the frame, and no output file."""
+    passes of the view layer, the seed of the frame, no output file, and the
+    meshes of the view layer's Holdout collections as holdouts (``read_holdouts``).
+    ``camera`` (a core ``Camera``) and ``workers`` replace the scene camera and
+    its Performance > Threads when given (the viewport's view, one process)."""
     scene = depsgraph.scene_eval
     view_layer = depsgraph.view_layer
     settings = scene.gpis_render
-    camera = read_camera(scene, depsgraph)
-    options = read_render_options(settings, read_workers(scene))
+    if camera is None:
+        camera = read_camera(scene, depsgraph)
+    options = read_render_options(settings, read_workers(scene) if workers is None else workers)
     options = replace(options, passes=core_passes(settings, view_layer),
                       seed=frame_seed(options.seed, scene.frame_current))
     sdf_resolution = read_sdf_resolution(settings)
     objects = read_gpis_objects(scene, view_layer, depsgraph)
+    holdouts = read_holdouts(view_layer, depsgraph)
+    objects += holdouts
     check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers)
     shading = None
     if settings.pass_combined or settings.pass_combined_error:
         shading = read_shading(scene, view_layer, depsgraph, objects)
-    return RenderJob(camera, objects, options, sdf_resolution, None, shading)
+    return EngineJob(camera, objects, options, sdf_resolution, None, shading,
+                     holdouts=frozenset(range(len(objects) - len(holdouts), len(objects))))
 
 
 def _duration(seconds):
@@ -183,15 +249,18 @@ class FrameRender:
         for k, obj in enumerate(job.objects):
             if not self._sdf_progress(k):
                 return self._stopped_before_marching()
-            fields += replace(job, objects=[obj]).build_fields()
+            try:
+                fields += replace(job, objects=[obj]).build_fields(
+                    progress=lambda _: not self.stopped())
+            except BuildStopped:
+                return self._stopped_before_marching()
         if not self._sdf_progress(len(job.objects)):
             return self._stopped_before_marching()
         self.march_start = time.perf_counter()
         try:
             result = render_passes(fields, job.camera, progress=self._progress,
-                                   on_sample=self._on_sample, shading=job.shading,
-                                   max_rays_per_batch=RAYS_PER_TILE,
-                                   **job.options.as_kwargs())
+                                   on_sample=self._on_sample, max_rays_per_batch=RAYS_PER_TILE,
+                                   **job.render_kwargs())
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
         if result.samples_done == 0 or result.samples_done != self.samples_done:
@@ -265,6 +334,16 @@ class GPISRenderEngine(bpy.types.RenderEngine):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
+        self._viewport = None   # engine_viewport.ViewportSession of a 3D view
+        self._texture = None    # engine_viewport.DrawnTexture last drawn
+
+    def __del__(self):
+        try:
+            viewport = self._viewport
+        except (AttributeError, ReferenceError):  # never set, or Blender's side is gone
+            return
+        if viewport is not None:
+            viewport.free()
 
     def update_render_passes(self, scene=None, renderlayer=None):
         for p in engine_passes(scene.gpis_render, renderlayer):
@@ -274,12 +353,14 @@ class GPISRenderEngine(bpy.types.RenderEngine):
         scene = depsgraph.scene_eval
         layer = depsgraph.view_layer
         try:
+            if scene.render.use_border:
+                raise SceneError("GPIS renders whole frames: turn off Output properties > "
+                                 "Format > Render Region")
             job = read_engine_job(depsgraph)
             if (job.camera.width, job.camera.height) != (self.resolution_x, self.resolution_y):
                 raise SceneError(f"GPIS renders whole frames: {job.camera.width} x "
                                  f"{job.camera.height} pixels, but Blender asks for "
-                                 f"{self.resolution_x} x {self.resolution_y} (turn off "
-                                 "Render Region or Crop to Render Region)")
+                                 f"{self.resolution_x} x {self.resolution_y}")
             result_passes = engine_passes(scene.gpis_render, layer)
             for p in result_passes:
                 if p.name not in BUILTIN_PASSES:
@@ -289,6 +370,20 @@ class GPISRenderEngine(bpy.types.RenderEngine):
             self.report({"ERROR"}, str(exc))
         except Exception as exc:  # reported, not lost in Blender's log
             self.report({"ERROR"}, f"GPIS render failed: {exc!r}")
+
+    def view_update(self, context, depsgraph):
+        from . import engine_viewport
+
+        if self._viewport is None:
+            self._viewport = engine_viewport.ViewportSession()
+        self._viewport.update(depsgraph, engine_viewport.view_key(context.region,
+                                                                  context.region_data))
+
+    def view_draw(self, context, depsgraph):
+        from . import engine_viewport
+
+        if self._viewport is not None:
+            self._texture = engine_viewport.draw(self, self._viewport, self._texture, context)
 
 
 CLASSES = (GPISRenderEngine,)

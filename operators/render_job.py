@@ -55,6 +55,10 @@ def sdf_band(obj):
     return band if band > 0.0 else None
 
 
+class BuildStopped(SceneError):
+    """The user stopped the job while a signed distance grid was being built."""
+
+
 class _ProgressRelay:
     """One ``progress(fraction) -> False`` callback for every phase of a job:
     the bar stays at 0 while the SDF grids are built, follows the render, and
@@ -124,8 +128,8 @@ class RenderJob(StatusText):
             except ValueError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             except Stopped:
-                raise SceneError(f"GPIS render stopped while building the signed distance of "
-                                 f"'{obj.name}'") from None
+                raise BuildStopped(f"GPIS render stopped while building the signed distance of "
+                                   f"'{obj.name}'") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
         return fields
 

@@ -45,7 +45,7 @@ results are added in the same order).
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -56,6 +56,7 @@ from .camera import Camera
 from .film import (BACKGROUND_DEPTH, PASS_CHANNELS, PASSES, SHADED_PASSES, Film, RayValues,
                    checked_passes, ray_sums, summed_values_per_pixel)
 from .integrator import Shading, shade_rays
+from .materials import Material
 from .scene import Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
@@ -138,6 +139,19 @@ def _checked_shading(shading, names, fields):
     return shading
 
 
+def _checked_holdouts(holdouts, n_fields):
+    """``holdouts`` as a frozenset of field indices."""
+    try:
+        indices = frozenset(holdouts)
+    except TypeError:
+        raise ValueError(f"holdouts must be a collection of field indices, got {holdouts!r}"
+                         ) from None
+    for k in indices:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < n_fields:
+            raise ValueError(f"holdouts: {k!r} is not the index of one of the {n_fields} fields")
+    return indices
+
+
 def estimated_memory(camera, passes, n_objects=1, workers=1):
     """Bytes the render keeps in memory for ``camera``'s image (an estimate).
 
@@ -174,11 +188,12 @@ class _TileSums:
     march_time: float
 
 
-def _render_tile(scene, camera, names, seed, march_args, shading, piece):
+def _render_tile(scene, camera, names, seed, march_args, shading, holdouts, piece):
     """March the tiles of ``piece = (px, py, sample, tile)`` (jittered pixel
     positions of consecutive tiles from ``tile`` on, of one sample) against
     the ``scene`` (one march per tile and object), shade them together when
-    ``shading`` is given, and return their ``_TileSums``."""
+    ``shading`` is given, and return their ``_TileSums``; a ray whose nearest
+    hit is on a field of ``holdouts`` counts as a miss."""
     px, py, sample, tile = piece
     origins, directions, t_min, t_max = camera.rays(px, py)
     n = origins.shape[0]
@@ -188,7 +203,8 @@ def _render_tile(scene, camera, names, seed, march_args, shading, piece):
         keep_memory=shading is not None and shading.needs_memory, **march_args)
     counts = {key: sum(getattr(r, f"n_{key}") for r in hits.results)
               for key in ("culled", "truncated", "pruned")}
-    hit = hits.hit
+    hit = hits.hit & ~np.isin(hits.obj, list(holdouts))
+    position = np.where(hit[:, None], hits.position, 0.0)
     radiance = None
     if shading is not None:
         start = time.perf_counter()
@@ -200,14 +216,14 @@ def _render_tile(scene, camera, names, seed, march_args, shading, piece):
         counts.update(shading_counts)
     depth = np.zeros(n)
     if "Depth" in names:
-        depth[hit] = camera.planar_depth(hits.position[hit])
-    normal = hits.normal
+        depth[hit] = camera.planar_depth(position[hit])
+    normal = np.where(hit[:, None], hits.normal, 0.0)
     if "Normal" in names:
         # As Cycles' Normal pass: a back-facing hit (grad f . d > 0, from a ray
         # starting inside the object) reports the normal turned to face the ray.
         back = np.einsum("ij,ij->i", normal, directions) > 0.0
         normal = np.where(back[:, None], -normal, normal)
-    values = RayValues(hit, depth, hits.position, normal, gp_samples, radiance)
+    values = RayValues(hit, depth, position, normal, gp_samples, radiance)
     counts["rays"] = n
     counts["hits"] = int(np.count_nonzero(hit))
     counts["gp_samples"] = int(gp_samples.sum())
@@ -245,7 +261,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
                   march_options=None, shading=None, workers=1, on_sample=None,
-                  should_stop=None):
+                  should_stop=None, holdouts=()):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -270,11 +286,16 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     (``gpis_addon.workers``); the passes do not depend on it.
     ``on_sample(samples_done, counts, passes)`` is called whenever a camera
     sample of every pixel is finished, with the counters of ``stats`` so far
-    and ``passes()``, which returns (during the call) the passes of the ``samples_done``
-    samples: since sample ``k`` does not depend on how many follow, they
-    equal those of ``render_passes(..., samples=samples_done)``. Returns a
-    ``RenderResult``; see the module docstring for the passes and for how
-    the result is made independent of the batch size.
+    and ``passes()``, which returns (during the call) the passes of the
+    ``samples_done`` samples: since sample ``k`` does not depend on how many
+    follow, they equal those of ``render_passes(..., samples=samples_done)``.
+    ``holdouts`` are the indices of fields that only hide the others: a ray
+    whose nearest hit is on one of them counts as a miss in every pass (no
+    coverage, Depth, Normal or Position, and no radiance in Combined: they
+    are shaded black, so they absorb light and cast shadows); their GP
+    samples count in Samples and ``gp_samples``.
+    Returns a ``RenderResult``; see the module docstring for the passes and
+    for how the result is made independent of the batch size.
     """
     start = time.perf_counter()
     scene = Scene(fields)
@@ -300,7 +321,12 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
             f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
             "lower the resolution percentage or raise memory_limit")
+    holdouts = _checked_holdouts(holdouts, len(fields))
     shading = _checked_shading(shading, names, fields)
+    if shading is not None and holdouts:
+        shading = replace(shading, materials=[
+            Material((0.0, 0.0, 0.0)) if k in holdouts else m
+            for k, m in enumerate(shading.materials)])
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
@@ -322,7 +348,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batches = list(_batches(samples, tiles, max_rays_per_batch))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
-    task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading)
+    task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading,
+                             holdouts)
     results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
                                          workers, should_stop=should_stop)
     try:

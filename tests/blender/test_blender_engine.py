@@ -10,7 +10,6 @@ compositor File Output node; both must equal the reference bit for bit
 """
 
 import importlib
-import os
 
 import bpy
 import numpy as np
@@ -31,15 +30,17 @@ def module(extension, name):
     return importlib.import_module(f"{extension}.{name}")
 
 
-def read_exr(path):
+def read_exr(path, layer="ViewLayer"):
     """Pass name -> float32 (H, W, C), row 0 = bottom, of a multilayer EXR written by
-    Blender (Render Result: ``ViewLayer.<pass>.<channel>``; File Output node:
-    ``<pass>.<channel>``, or ``<pass>`` for a colour socket)."""
+    Blender (Render Result: ``<layer>.<pass>.<channel>``, other layers skipped;
+    File Output node: ``<pass>.<channel>``, or ``<pass>`` for a colour socket)."""
     passes = {}
     with OpenEXR.File(str(path), separate_channels=True) as exr:
         for part in exr.parts:
             for name, channel in part.channels.items():
                 pieces = name.split(".")
+                if len(pieces) == 3 and pieces[0] != layer:
+                    continue
                 pass_name = pieces[1] if len(pieces) == 3 else pieces[0]
                 letter = pieces[-1] if len(pieces) > 1 else "?"
                 passes.setdefault(pass_name, []).append(
@@ -209,6 +210,10 @@ def test_f12_shaded_combined_and_its_error_equal_the_core(extension, scene):
 
 
 def test_scene_errors_are_reported(scene):
+    scene.render.use_border = True
+    with pytest.raises(RuntimeError, match="GPIS renders whole frames"):
+        bpy.ops.render.render(write_still=True)
+    scene.render.use_border = False
     for obj in scene.objects:
         obj.gpis.enabled = False
     with pytest.raises(RuntimeError, match="no renderable object with GPIS enabled"):
@@ -219,15 +224,15 @@ def test_scene_errors_are_reported(scene):
 def esc(extension, monkeypatch):
     """Esc is pressed when ``stop(state)`` is first true (``FrameRender.stopped``,
     Blender's ``test_break``, then returns True); ``state`` counts the fields
-    built, the samples written and the checks from the first True on."""
+    built, the samples written, the checks, and the checks from the first True on."""
     engine = module(extension, "operators.engine")
     render_job = module(extension, "operators.render_job")
-    state = {"fields": 0, "samples": 0, "calls_after_break": 0, "stop": None}
+    state = {"fields": 0, "samples": 0, "checks": 0, "calls_after_break": 0, "stop": None}
     build_fields = render_job.RenderJob.build_fields
     on_sample = engine.FrameRender._on_sample
 
-    def counted_build(self):
-        fields = build_fields(self)
+    def counted_build(self, progress=None):
+        fields = build_fields(self, progress=progress)
         state["fields"] += len(fields)
         return fields
 
@@ -236,6 +241,7 @@ def esc(extension, monkeypatch):
         on_sample(self, samples_done, counts, passes)
 
     def stopped(self):
+        state["checks"] += 1
         if state["calls_after_break"] or state["stop"](state):
             state["calls_after_break"] += 1
             return True
@@ -278,3 +284,34 @@ def test_esc_while_building_the_fields_stops_before_marching(extension, scene, e
     still = read_exr(scene.render.filepath)
     assert not still["Combined"].any() and not still["Normal"].any()
     assert np.all(still["Depth"] == np.float32(passes.BACKGROUND_DEPTH))
+
+
+def test_each_view_layer_gets_its_own_passes(extension, scene):
+    first = bpy.context.view_layer
+    first.use_pass_normal = first.use_pass_position = False
+    second = scene.view_layers.new("Second")
+    second.use_pass_z = False
+    second.use_pass_normal = True
+    scene.gpis_render.pass_samples = False
+    bpy.ops.render.render(write_still=True)
+    layers = {name: read_exr(scene.render.filepath, layer=name)
+              for name in (first.name, second.name)}
+    assert set(layers[first.name]) == {"Combined", "Depth"}
+    assert set(layers[second.name]) == {"Combined", "Normal"}
+    # each layer is the core's render of its own passes (sampling normals
+    # draws more GP values, so the two realizations differ)
+    for layer, name in ((first.name, "Depth"), (second.name, "Normal")):
+        blender_scenes.set_render(samples=SAMPLES, seed=SEED, sdf_resolution=SDF_RESOLUTION,
+                                  passes=("Alpha", name))
+        ref = reference(extension, scene, FRAME, ("Alpha", name))
+        np.testing.assert_array_equal(layers[layer]["Combined"],
+                                      np.repeat(ref.passes["Alpha"], 4, axis=2), err_msg=layer)
+        np.testing.assert_array_equal(layers[layer][name], ref.passes[name], err_msg=layer)
+
+
+def test_esc_inside_a_signed_distance_grid_stops_it(extension, scene, esc):
+    # check 1 comes before the first grid, check 2 from inside MeshSDF
+    esc["stop"] = lambda state: state["checks"] >= 2
+    bpy.ops.render.render(write_still=True)
+    assert esc["fields"] == 0 and esc["samples"] == 0 and esc["calls_after_break"] == 1
+    assert not read_exr(scene.render.filepath)["Combined"].any()
