@@ -259,8 +259,10 @@ def _shut_down(executor, finished):
     if finished:
         executor.shutdown(wait=True)
         return
-    processes = list((executor._processes or {}).values())
+    processes = set((executor._processes or {}).values())
     executor.shutdown(wait=False, cancel_futures=True)
+    # A worker the pool started while it was being shut down is ended too.
+    processes |= set((executor._processes or {}).values())
     for process in processes:
         if process.is_alive():
             process.terminate()

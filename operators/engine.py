@@ -184,12 +184,12 @@ def read_holdouts(view_layer, depsgraph):
                     or not _renderable(obj, view_layer)):
                 continue
             seen.add(obj.name)
-            vertices, triangles = _world_mesh(obj, depsgraph)
+            vertices, triangles, boundary_edges = _world_mesh(obj, depsgraph)
             _check_mesh(obj.name, vertices, triangles)
             extent = float(np.max(np.ptp(vertices, axis=0)))
             kernel = SquaredExponential(HOLDOUT_SIGMA * extent, HOLDOUT_LENGTHSCALE * extent)
             holdouts.append(GPISObject(obj.name, vertices, triangles, kernel, 1.0, 0.0,
-                                       Material((0.0, 0.0, 0.0))))
+                                       Material((0.0, 0.0, 0.0)), boundary_edges))
     return holdouts
 
 
