@@ -122,3 +122,24 @@ def test_dense_smooth_sequences_keep_their_law():
     p1, p2 = (exact.min(axis=0) < 0).mean(), (online.min(axis=0) < 0).mean()
     se = np.sqrt(p1 * (1 - p1) * 2 / n_draws)
     assert abs(p1 - p2) < 5 * se, (p1, p2)
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential(0.6, 0.3), Matern52(1.1, 0.2),
+                                    RationalQuadratic(0.9, 0.25, alpha=0.7)])
+def test_evictions_of_random_points_keep_the_cholesky_factor(kernel):
+    """Points in random order, many evictions each: the updated factor is the Cholesky
+    factor of the kept points' K + nugget, to rounding relative to sigma."""
+    rng = np.random.default_rng(11)
+    R, n, n_max = 30, 40, 7
+    t = rng.uniform(0.0, 3.0, (R, n))
+    mu = rng.normal(size=(R, n))
+    s = OnlineSampler(kernel, along_z(R), n_max=n_max, tau=0.0)
+    vals = np.stack([s.draw(t[:, i], mu[:, i], rng.standard_normal(R)) for i in range(n)], axis=1)
+    sqrt_a = 1.0 / kernel.lengthscale[0]
+    for r in range(R):
+        tr = s.t[r, :n_max]
+        assert np.array_equal(tr, t[r, -n_max:])
+        L = np.linalg.cholesky(gram(kernel, tr, sqrt_a, s.nugget))
+        assert np.allclose(s.chol[r, :n_max, :n_max], L, rtol=0, atol=1e-9 * kernel.sigma)
+        assert np.allclose(s.chol[r, :n_max, :n_max] @ s.w[r, :n_max], vals[r, -n_max:] - mu[r, -n_max:],
+                           rtol=0, atol=1e-9 * kernel.sigma)

@@ -29,15 +29,9 @@ set: it is determined by the others to a standard deviation below
 
 **Pruning** (seed section 2, eq. (3)-(4), approximate). With ``n_max`` set,
 adding a point beyond ``n_max`` evicts the oldest one. Writing
-``L = [[a, 0], [l, L3]]``, the remaining points have factor ``L' = L3 C`` with
-``C C^T = I + p p^T``, ``p = L3^{-1} l`` (the rank-1 update of eq. (4)). The
-Cholesky factor of ``I + p p^T`` is explicit: with ``s_0 = 1``,
-``s_i = 1 + sum_{k<=i} p_k^2``,
-
-    C_ii = sqrt(s_i / s_{i-1}),   C_ij = p_i p_j / sqrt(s_{j-1} s_j)  (i > j)
-
-and ``C x = b`` is solved by ``x_i = (b_i - p_i T_i / s_{i-1}) / C_ii`` with the
-running sum ``T_i = sum_{j<i} p_j b_j``; ``w' = C^{-1} (p w_1 + w_3)``.
+``L = [[a, 0], [x, L3]]``, the remaining points have the factor ``L3'`` with
+``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)): a rank-1 Cholesky update, done by
+Givens rotations in O(n^2) (see ``OnlineSampler._evict_oldest``).
 
 **Memory** (method note section 7). Rays that leave a hit start conditioned
 on observations of the realization they leave (``gpis_addon.marching.memory``): values
@@ -289,24 +283,39 @@ class OnlineSampler:
         return k
 
     def _evict_oldest(self, rows):
-        """Remove the first conditioning point of ``rows`` (eq. (3)-(4))."""
+        """Remove the first conditioning point of ``rows`` by a rank-1 update (eq. (3)-(4)).
+
+        With ``L = [[a, 0], [x, L3]]`` and ``w = [w_1, w_3]``, the kept points
+        have the factor ``L3'`` with ``L3' L3'^T = L3 L3^T + x x^T``. Givens
+        rotations ``G_k`` of column ``k`` of ``L3`` against ``x`` (the
+        classical ``cholupdate``, method note section 11) give ``[L3, x] Q =
+        [L3', 0]`` with ``Q`` orthogonal; since ``y_3 = L3 w_3 + x w_1``, the
+        new residuals are the leading part of ``Q^T [w_3; w_1]``: the same
+        rotations applied to ``(w_3k, w_1)``. O(n^2) per evicted point.
+        """
         chol = self.chol[rows]
         cap = self.capacity
+        x = chol[:, 1:, 0].copy()
         l3 = chol[:, 1:, 1:]
-        p = solve_lower(l3, chol[:, 1:, 0], cap - 1)
-        s = 1.0 + np.cumsum(p * p, axis=1)
-        s_prev = np.concatenate([np.ones((rows.size, 1)), s[:, :-1]], axis=1)
-        diag = np.sqrt(s / s_prev)
-        c = np.tril(p[:, :, None] * (p / np.sqrt(s_prev * s))[:, None, :], -1)
-        c[:, np.arange(cap - 1), np.arange(cap - 1)] = diag
-        new_chol = np.broadcast_to(np.eye(cap), (rows.size, cap, cap)).copy()
-        new_chol[:, :-1, :-1] = np.matmul(l3, c)
         w = self.w[rows]
-        b = p * w[:, :1] + w[:, 1:]
-        pb = p * b
-        run = np.cumsum(pb, axis=1) - pb
+        w1 = w[:, 0].copy()
+        w3 = w[:, 1:]
+        for k in range(cap - 1):
+            lkk = l3[:, k, k]
+            xk = x[:, k]
+            r = np.hypot(lkk, xk)
+            c, s = lkk / r, xk / r
+            col = l3[:, k + 1:, k].copy()
+            l3[:, k + 1:, k] = c[:, None] * col + s[:, None] * x[:, k + 1:]
+            x[:, k + 1:] = c[:, None] * x[:, k + 1:] - s[:, None] * col
+            l3[:, k, k] = r
+            w3k = w3[:, k].copy()
+            w3[:, k] = c * w3k + s * w1
+            w1 = c * w1 - s * w3k
+        new_chol = np.broadcast_to(np.eye(cap), (rows.size, cap, cap)).copy()
+        new_chol[:, :-1, :-1] = l3
         new_w = np.zeros_like(w)
-        new_w[:, :-1] = (b - p * run / s_prev) / diag
+        new_w[:, :-1] = w3
         self.chol[rows] = new_chol
         self.w[rows] = new_w
         for name, values in self.slots.items():
