@@ -33,6 +33,15 @@ adding a point beyond ``n_max`` evicts the oldest one. Writing
 ``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)): a rank-1 Cholesky update, done by
 Givens rotations in O(n^2) (see ``OnlineSampler._evict_oldest``).
 
+**Layout.** Rays are on the last axis: the factors of all rays are one
+``(C, C, R)`` array, residuals and slots ``(C, R)``. Row ``j`` of every
+factor is then one contiguous ``(j, R)`` block, and the forward substitution
+is ``C`` reductions over such blocks (measured 3-6x faster than rays first at
+n = 8..32). Past each ray's ``n`` points the factor is the identity and the
+residuals are zero. The capacity ``C`` doubles when a ray fills it and is
+halved only when the working set is compacted (``keep``), so neither copies
+whole factors on every draw.
+
 **Memory** (method note section 7). Rays that leave a hit start conditioned
 on observations of the realization they leave (``gpis_addon.marching.memory``): values
 ``g(x_k)`` and at most one directional derivative ``u . grad g(x_k)`` at
@@ -48,22 +57,32 @@ e_k`` (``e_k`` orthogonal to ``d``), its covariance with a value at
 import numpy as np
 
 SLOT_FIELDS = ("t", "y")
+MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
+VECTOR_FIELDS = ("e", "u")
 
 
 def solve_lower(chol, b, m):
-    """``x = L^{-1} b`` for the leading ``m`` rows, by forward substitution (batched).
+    """``x = L^{-1} b`` for the leading ``m`` rows, by forward substitution (batched, rays last).
 
-    ``chol`` (R, C, C) lower triangular, ``b`` (R, >=m) or (R, >=m, k); the
-    result has ``b``'s shape and is zero past row ``m``.
+    ``chol`` (C, C, R) lower triangular, ``b`` (C', R) or (C', k, R) with
+    ``C' >= m``; the result has ``b``'s shape and is zero past row ``m``.
     """
     x = np.zeros(b.shape)
+    vector = b.ndim == 3
     for j in range(m):
-        acc = b[:, j] - (np.einsum("ri,ri...->r...", chol[:, j, :j], x[:, :j]) if j else 0.0)
-        x[:, j] = acc / (chol[:, j, j] if b.ndim == 2 else chol[:, j, j, None])
+        if j == 0:
+            acc = b[0]
+        elif vector:
+            acc = b[j] - np.einsum("ir,ikr->kr", chol[j, :j], x[:j])
+        else:
+            acc = b[j] - np.einsum("ir,ir->r", chol[j, :j], x[:j])
+        x[j] = acc / chol[j, j]
     return x
 
 
-MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
+def rays_last(chol):
+    """A rays-first factor ``(R, C, C)`` as the contiguous rays-last ``(C, C, R)`` of ``solve_lower``."""
+    return np.ascontiguousarray(np.moveaxis(chol, 0, 2))
 
 
 class OnlineSampler:
@@ -76,7 +95,9 @@ class OnlineSampler:
     keeps ``t`` (position along the ray) and ``y`` (the residual value
     ``f - mu``, or the derivative residual for a derivative slot); with
     ``memory=True`` also the off-ray geometry of observations (see module
-    docstring).
+    docstring). The state is kept rays last (``factor`` (C, C, R), ``whitened``
+    (C, R), ``slots[name]`` (C, R) or (C, R, 3)); ``chol``, ``w`` and ``t``
+    are rays-first views of it.
     """
 
     def __init__(self, kernel, directions, n_max=None, max_points=96, tau=1e-8, capacity=8,
@@ -94,51 +115,74 @@ class OnlineSampler:
         r = self.sqrt_a.shape[0]
         cap = min(max(int(capacity), 2), self.limit + 1)
         fields = SLOT_FIELDS + (MEMORY_FIELDS if self.memory else ())
-        self.slots = {name: np.zeros((r, cap, 3) if name in ("e", "u") else (r, cap),
+        self.slots = {name: np.zeros((cap, r, 3) if name in VECTOR_FIELDS else (cap, r),
                                      dtype=bool if name == "deriv" else np.float64)
                       for name in fields}
-        self.chol = np.broadcast_to(np.eye(cap), (r, cap, cap)).copy()
-        self.w = np.zeros((r, cap))
+        self.factor = np.zeros((cap, cap, r))
+        self.factor[np.arange(cap), np.arange(cap)] = 1.0
+        self.whitened = np.zeros((cap, r))
         self.n = np.zeros(r, dtype=np.int64)
         self.pruned = np.zeros(r, dtype=bool)
         self.determined = 0
 
     @property
     def t(self):
-        return self.slots["t"]
+        """Slot positions, rays first (R, C) (a view)."""
+        return self.slots["t"].T
+
+    @property
+    def chol(self):
+        """The factors, rays first (R, C, C) (a view)."""
+        return np.moveaxis(self.factor, 2, 0)
+
+    @property
+    def w(self):
+        """The whitened residuals, rays first (R, C) (a view)."""
+        return self.whitened.T
 
     @property
     def capacity(self):
-        return self.w.shape[1]
+        return self.whitened.shape[0]
 
-    def _resize(self, new_cap, rows=slice(None)):
-        """Keep ``rows`` (an index, default all) and make the capacity ``new_cap``.
+    @property
+    def n_rays(self):
+        return self.n.shape[0]
 
-        The factor is padded with the identity past each row's points, so a
-        smaller capacity (still above every row's count) is a slice, and a
-        larger one adds identity rows.
+    def state(self, rows, m):
+        """Slots, factor, residuals and counts of ``rows``, rays first, leading ``m`` slots (copies)."""
+        slots = {name: np.moveaxis(values[:m, rows], 0, 1) for name, values in self.slots.items()}
+        chol = np.moveaxis(self.factor[:m, :m, rows], 2, 0)
+        return slots, chol, self.whitened[:m, rows].T, self.n[rows]
+
+    def _resize(self, new_cap, rows=None):
+        """Keep the rays ``rows`` (an index or mask, default all) and make the capacity ``new_cap``.
+
+        Past each ray's points the factor is the identity, so a smaller
+        capacity (still above every count) is a slice and a larger one pads
+        with identity rows.
         """
         cap = self.capacity
         keep = min(cap, new_cap)
+        pick = (lambda a: a[:keep]) if rows is None else (lambda a: a[:keep, rows])
         for name, old in self.slots.items():
-            new = old[rows, :keep]
+            new = pick(old)
             if new_cap > cap:
-                new = np.concatenate([new, np.zeros((new.shape[0], new_cap - cap) + old.shape[2:],
-                                                    dtype=old.dtype)], axis=1)
+                pad = np.zeros((new_cap - cap,) + new.shape[1:], dtype=old.dtype)
+                new = np.concatenate([new, pad], axis=0)
             self.slots[name] = new
-        chol = self.chol[rows, :keep, :keep]
-        w = self.w[rows, :keep]
+        factor = self.factor[:keep, :keep] if rows is None else self.factor[:keep, :keep, rows]
+        w = pick(self.whitened)
         if new_cap > cap:
-            grown = np.zeros((chol.shape[0], new_cap, new_cap))
-            grown[:, :cap, :cap] = chol
+            grown = np.zeros((new_cap, new_cap, factor.shape[2]))
+            grown[:cap, :cap] = factor
             pad = np.arange(cap, new_cap)
-            grown[:, pad, pad] = 1.0
-            chol = grown
-            w = np.concatenate([w, np.zeros((w.shape[0], new_cap - cap))], axis=1)
-        self.chol, self.w = chol, w
+            grown[pad, pad] = 1.0
+            factor = grown
+            w = np.concatenate([w, np.zeros((new_cap - cap, w.shape[1]))], axis=0)
+        self.factor, self.whitened = np.ascontiguousarray(factor), np.ascontiguousarray(w)
 
     def keep(self, mask):
-        """Drop the rays where ``mask`` is False (finished rays); shrink the capacity if it can."""
+        """Drop the rays where ``mask`` is False (finished rays); halve the capacity if it can."""
         self.n = self.n[mask]
         self.pruned = self.pruned[mask]
         self.sqrt_a = self.sqrt_a[mask]
@@ -150,50 +194,50 @@ class OnlineSampler:
 
     def covariance_to(self, t_new, m=None):
         """Covariances of the values at ``t_new`` with the first ``m`` slots (default all),
-        zero in the padding (R, m)."""
-        cap = self.capacity if m is None else m
-        tau = self.slots["t"][:, :cap] - t_new[:, None]
+        zero in the padding (m, R)."""
+        m = self.capacity if m is None else m
+        tau = self.slots["t"][:m] - t_new
         if not self.memory:
-            k = self.variance * self.phi(np.abs(tau) * self.sqrt_a[:, None])
+            k = self.variance * self.phi(np.abs(tau) * self.sqrt_a)
         else:
-            sl = {name: values[:, :cap] for name, values in self.slots.items()}
-            r = np.sqrt(np.maximum(self.a[:, None] * tau * tau + 2.0 * tau * sl["b"] + sl["c"], 0.0))
+            sl = {name: values[:m] for name, values in self.slots.items()}
+            r = np.sqrt(np.maximum(self.a * tau * tau + 2.0 * tau * sl["b"] + sl["c"], 0.0))
             k = self.variance * self.phi(r)
             if np.any(sl["deriv"]):
-                rows, cols = np.nonzero(sl["deriv"])
-                rr = r[rows, cols]
-                k[rows, cols] = (self.variance * self.kernel.dphi_over_r(rr)
-                                 * (tau[rows, cols] * sl["p"][rows, cols] + sl["q"][rows, cols]))
-        k[np.arange(cap)[None, :] >= self.n[:, None]] = 0.0
+                cols, rows = np.nonzero(sl["deriv"])
+                rr = r[cols, rows]
+                k[cols, rows] = (self.variance * self.kernel.dphi_over_r(rr)
+                                 * (tau[cols, rows] * sl["p"][cols, rows] + sl["q"][cols, rows]))
+        k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
 
     def conditional(self, t_new, mu_new):
-        """Conditional mean, variance and ``v = L^{-1} k`` of the values at ``t_new``.
+        """Conditional mean, variance and ``v = L^{-1} k`` ((m, R), ``m = max(n)``) at ``t_new``.
 
-        Only the leading ``m = max(n)`` rows are solved: past them the
-        covariances are zero and ``v`` vanishes.
+        Past a ray's own count its covariances are zero, and so is ``v``.
         """
         m = int(self.n.max(initial=0))
-        k = np.zeros(self.w.shape)
-        if m:
-            k[:, :m] = self.covariance_to(t_new, m)
-        v = solve_lower(self.chol, k, m)
-        mean = mu_new + np.einsum("ri,ri->r", v[:, :m], self.w[:, :m])
-        var = self.variance * (1.0 + self.nugget) - np.einsum("ri,ri->r", v[:, :m], v[:, :m])
+        if not m:
+            return mu_new.copy(), np.full(mu_new.shape, self.variance * (1.0 + self.nugget)), np.zeros((0,) + mu_new.shape)
+        v = solve_lower(self.factor, self.covariance_to(t_new, m), m)
+        mean = mu_new + np.einsum("ir,ir->r", v, self.whitened[:m])
+        var = self.variance * (1.0 + self.nugget) - np.einsum("ir,ir->r", v, v)
         return mean, var, v
 
     def _append(self, add, v, s, z, fields):
-        """Grow the factor by the row ``[v^T, s]`` on the rows ``add`` (see module docstring)."""
+        """Grow the factor by the row ``[v^T, s]`` on the rays ``add`` (see module docstring)."""
         rows = np.flatnonzero(add)
         if rows.size == 0:
             return
         idx = self.n[rows]
-        new_row = v[rows].copy()
-        new_row[np.arange(rows.size), idx] = s[rows]
-        self.chol[rows, idx, :] = new_row
-        self.w[rows, idx] = z[rows]
+        m = v.shape[0]
+        if m:
+            self.factor[idx, :m, rows] = v[:, rows].T
+        self.factor[idx, idx, rows] = s[rows]
+        self.whitened[idx, rows] = z[rows]
         for name, values in fields.items():
-            self.slots[name][rows, idx] = values[rows]
+            values_rows = values[rows]
+            self.slots[name][idx, rows] = values_rows
         self.n[rows] += 1
         over = rows[self.n[rows] > self.limit]
         if over.size:
@@ -254,32 +298,33 @@ class OnlineSampler:
             prior = (1.0 + self.nugget) * np.where(
                 is_deriv, self.variance * kern.curvature * np.einsum("ri,ij,rj->r", u, A, u), self.variance)
             self._ensure_room()
-            kv = self._covariance_of_observation(x, is_deriv, u, origins, present)
-            v = solve_lower(self.chol, kv, int(self.n.max(initial=0)))
-            var = prior - np.einsum("ri,ri->r", v, v)
+            m = int(self.n.max(initial=0))
+            kv = self._covariance_of_observation(x, is_deriv, u, origins, present, m)
+            v = solve_lower(self.factor, kv, m)
+            var = prior - np.einsum("ir,ir->r", v, v)
             add = present & (var > self.tau * prior)
             s = np.sqrt(np.where(add, var, 1.0))
-            z = (memory.values[:, k] - np.einsum("ri,ri->r", v, self.w)) / s
+            z = (memory.values[:, k] - np.einsum("ir,ir->r", v, self.whitened[:m])) / s
             self._append(add, v, s, z, {"t": t_k, "y": memory.values[:, k], "b": b, "c": c, "p": p, "q": q,
                                         "deriv": is_deriv, "e": e, "u": u})
 
-    def _covariance_of_observation(self, x, is_deriv, u, origins, present):
-        """Covariance of a new observation at ``x`` (value, or ``u . grad g``) with the slots (R, C)."""
+    def _covariance_of_observation(self, x, is_deriv, u, origins, present, m):
+        """Covariance of a new observation at ``x`` (value, or ``u . grad g``) with the first ``m`` slots (m, R)."""
         kern = self.kernel
         A = kern.precision
-        sl = self.slots
+        sl = {name: values[:m] for name, values in self.slots.items()}
         # Slot positions in world space.
-        pts = origins[:, None, :] + sl["t"][..., None] * self.directions[:, None, :] + sl["e"]
-        delta = pts - x[:, None, :]
-        r = np.sqrt(np.maximum(np.einsum("rci,ij,rcj->rc", delta, A, delta), 0.0))
+        pts = origins[None] + sl["t"][..., None] * self.directions[None] + sl["e"]
+        delta = pts - x[None]
+        r = np.sqrt(np.maximum(np.einsum("cri,ij,crj->cr", delta, A, delta), 0.0))
         k = self.variance * kern.phi(r)
         if np.any(is_deriv):
             # Cov(u . grad g(x), g(x_j)) = sigma^2 phi'(r)/r u^T A (x - x_j).
-            uad = np.einsum("ri,ij,rcj->rc", u, A, -delta)
-            k = np.where(is_deriv[:, None], self.variance * kern.dphi_over_r(r) * uad, k)
-        if np.any(sl["deriv"][present]):
+            uad = np.einsum("ri,ij,crj->cr", u, A, -delta)
+            k = np.where(is_deriv, self.variance * kern.dphi_over_r(r) * uad, k)
+        if np.any(sl["deriv"][:, present]):
             raise ValueError("a ray's memory may hold at most one derivative observation, and it comes last")
-        k[np.arange(self.capacity)[None, :] >= self.n[:, None]] = 0.0
+        k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
 
     def _evict_oldest(self, rows):
@@ -291,37 +336,49 @@ class OnlineSampler:
         classical ``cholupdate``, method note section 11) give ``[L3, x] Q =
         [L3', 0]`` with ``Q`` orthogonal; since ``y_3 = L3 w_3 + x w_1``, the
         new residuals are the leading part of ``Q^T [w_3; w_1]``: the same
-        rotations applied to ``(w_3k, w_1)``. O(n^2) per evicted point.
+        rotations applied to ``(w_3k, w_1)``. O(n^2) per evicted point. Rays
+        with fewer points than the largest count meet identity padding, where
+        ``x_k = 0`` and the rotation is the identity.
         """
-        chol = self.chol[rows]
-        cap = self.capacity
-        x = chol[:, 1:, 0].copy()
-        l3 = chol[:, 1:, 1:]
-        w = self.w[rows]
-        w1 = w[:, 0].copy()
-        w3 = w[:, 1:]
-        for k in range(cap - 1):
-            lkk = l3[:, k, k]
-            xk = x[:, k]
+        m = int(self.n[rows].max())
+        every = rows.size == self.n_rays
+        factor = self.factor[:m, :m] if every else self.factor[:m, :m, rows]
+        w = self.whitened[:m] if every else self.whitened[:m, rows]
+        x = factor[1:, 0].copy()
+        w1 = w[0].copy()
+        l3 = factor[1:, 1:]
+        w3 = w[1:]
+        for k in range(m - 1):
+            lkk = l3[k, k]
+            xk = x[k]
             r = np.hypot(lkk, xk)
             c, s = lkk / r, xk / r
-            col = l3[:, k + 1:, k].copy()
-            l3[:, k + 1:, k] = c[:, None] * col + s[:, None] * x[:, k + 1:]
-            x[:, k + 1:] = c[:, None] * x[:, k + 1:] - s[:, None] * col
-            l3[:, k, k] = r
-            w3k = w3[:, k].copy()
-            w3[:, k] = c * w3k + s * w1
+            col = l3[k + 1:, k].copy()
+            l3[k + 1:, k] = c * col + s * x[k + 1:]
+            x[k + 1:] = c * x[k + 1:] - s * col
+            l3[k, k] = r
+            w3k = w3[k].copy()
+            w3[k] = c * w3k + s * w1
             w1 = c * w1 - s * w3k
-        new_chol = np.broadcast_to(np.eye(cap), (rows.size, cap, cap)).copy()
-        new_chol[:, :-1, :-1] = l3
+        shifted = np.zeros_like(factor)
+        shifted[:-1, :-1] = l3
+        shifted[-1, -1] = 1.0
         new_w = np.zeros_like(w)
-        new_w[:, :-1] = w3
-        self.chol[rows] = new_chol
-        self.w[rows] = new_w
-        for name, values in self.slots.items():
-            shifted = values[rows]
-            shifted[:, :-1] = shifted[:, 1:]
-            shifted[:, -1] = 0
-            values[rows] = shifted
+        new_w[:-1] = w3
+        if every:
+            self.factor[:m, :m] = shifted
+            self.whitened[:m] = new_w
+        else:
+            self.factor[:m, :m, rows] = shifted
+            self.whitened[:m, rows] = new_w
+        for values in self.slots.values():
+            if every:
+                values[:m - 1] = values[1:m].copy()
+                values[m - 1] = 0
+            else:
+                part = values[:m, rows]
+                part[:-1] = part[1:]
+                part[-1] = 0
+                values[:m, rows] = part
         self.n[rows] -= 1
         self.pruned[rows] = True

@@ -139,8 +139,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
         if on_hit is not None:
             g = idx[rows]
             m = max(int(sampler.n[rows].max()), 1)
-            slots = {name: values[rows, :m] for name, values in sampler.slots.items()}
-            on_hit(g, slots, sampler.chol[rows, :m, :m], sampler.w[rows, :m], sampler.n[rows], out.t[g])
+            on_hit(g, *sampler.state(rows, m), out.t[g])
 
     while idx.size:
         step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)

@@ -25,7 +25,7 @@ the ray is counted.
 
 import numpy as np
 
-from ..gp.sampler import solve_lower
+from ..gp.sampler import rays_last, solve_lower
 
 
 def slot_cross_covariance(kernel, directions, t_hit, slots, n):
@@ -71,12 +71,12 @@ def conditional_gradient_sample(kernel, directions, t_hit, slots, chol, w, n, z)
         r = np.abs(lag) * np.sqrt(kernel.direction_scale(directions))[:, None]
         gamma = kernel.variance * kernel.dphi_over_r(r) * lag
         gamma[np.arange(lag.shape[1])[None, :] >= n[:, None]] = 0.0
-        pg = solve_lower(chol, gamma, gamma.shape[1])
+        pg = solve_lower(rays_last(chol), np.ascontiguousarray(gamma.T), gamma.shape[1]).T
         mean = np.einsum("ri,ri->r", pg, w)[:, None] * ad
         reduction = np.einsum("ri,ri->r", pg, pg)[:, None, None] * (ad[:, :, None] * ad[:, None, :])
     else:
         cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
-        p = solve_lower(chol, cross, cross.shape[1])
+        p = np.moveaxis(solve_lower(rays_last(chol), np.moveaxis(cross, 0, 2), cross.shape[1]), 2, 0)
         mean = np.einsum("rik,ri->rk", p, w)
         reduction = np.einsum("rik,ril->rkl", p, p)
     cov = kernel.gradient_covariance()[None] - reduction

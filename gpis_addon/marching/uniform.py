@@ -99,8 +99,7 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
             f = np.stack([sampler.draw(ts[:, k], mu[:, k], z[:, k]) for k in range(n_steps)], axis=1)
 
             def state(hit_rows):
-                slots = {name: values[hit_rows] for name, values in sampler.slots.items()}
-                return slots, sampler.chol[hit_rows], sampler.w[hit_rows], sampler.n[hit_rows]
+                return sampler.state(hit_rows, sampler.capacity)
         else:
             lag = np.abs(ts[:, :, None] - ts[:, None, :]) * sqrt_a[rows, None, None]
             factor = joint_factor(kernel.variance * kernel.phi(lag), tau, kernel.variance)
