@@ -155,42 +155,38 @@ class OnlineSampler:
         return slots, chol, self.whitened[:m, rows].T, self.n[rows]
 
     def _resize(self, new_cap, rows=None):
-        """Keep the rays ``rows`` (an index or mask, default all) and make the capacity ``new_cap``.
+        """Keep the rays ``rows`` (an index, default all) and make the capacity ``new_cap``.
 
-        Past each ray's points the factor is the identity, so a smaller
-        capacity (still above every count) is a slice and a larger one pads
-        with identity rows.
+        Only the leading ``m x m`` block (``m`` the largest count) holds data;
+        the rest of a factor is the identity. So the new arrays are allocated
+        as zeros with a unit diagonal and only that block is copied: a
+        compaction costs O(m^2) per kept ray, whatever the capacity was.
         """
-        cap = self.capacity
-        keep = min(cap, new_cap)
-        pick = (lambda a: a[:keep]) if rows is None else (lambda a: a[:keep, rows])
+        m = int(self.n.max(initial=0))
+        r = self.n_rays
+        pick = (lambda a: a[:m]) if rows is None else (lambda a: a[:m, rows])
         for name, old in self.slots.items():
-            new = pick(old)
-            if new_cap > cap:
-                pad = np.zeros((new_cap - cap,) + new.shape[1:], dtype=old.dtype)
-                new = np.concatenate([new, pad], axis=0)
+            new = np.zeros((new_cap, r) + old.shape[2:], dtype=old.dtype)
+            new[:m] = pick(old)
             self.slots[name] = new
-        factor = self.factor[:keep, :keep] if rows is None else self.factor[:keep, :keep, rows]
-        w = pick(self.whitened)
-        if new_cap > cap:
-            grown = np.zeros((new_cap, new_cap, factor.shape[2]))
-            grown[:cap, :cap] = factor
-            pad = np.arange(cap, new_cap)
-            grown[pad, pad] = 1.0
-            factor = grown
-            w = np.concatenate([w, np.zeros((new_cap - cap, w.shape[1]))], axis=0)
-        self.factor, self.whitened = np.ascontiguousarray(factor), np.ascontiguousarray(w)
+        factor = np.zeros((new_cap, new_cap, r))
+        factor[np.arange(new_cap), np.arange(new_cap)] = 1.0
+        factor[:m, :m] = self.factor[:m, :m] if rows is None else self.factor[:m, :m, rows]
+        w = np.zeros((new_cap, r))
+        w[:m] = pick(self.whitened)
+        self.factor, self.whitened = factor, w
 
     def keep(self, mask):
-        """Drop the rays where ``mask`` is False (finished rays); halve the capacity if it can."""
-        self.n = self.n[mask]
-        self.pruned = self.pruned[mask]
-        self.sqrt_a = self.sqrt_a[mask]
-        self.a = self.a[mask]
-        self.directions = self.directions[mask]
+        """Drop the rays where ``mask`` is False (finished rays); shrink the capacity if it can."""
+        rows = np.flatnonzero(mask)
+        self.n = self.n[rows]
+        self.pruned = self.pruned[rows]
+        self.sqrt_a = self.sqrt_a[rows]
+        self.a = self.a[rows]
+        self.directions = self.directions[rows]
         need = int(self.n.max(initial=0)) + 1
         cap = self.capacity
-        self._resize(max(8, need) if 2 * need <= cap and cap > 8 else cap, mask)
+        self._resize(max(8, need) if 2 * need <= cap and cap > 8 else cap, rows)
 
     def covariance_to(self, t_new, m=None):
         """Covariances of the values at ``t_new`` with the first ``m`` slots (default all),
