@@ -66,7 +66,7 @@ def test_near_determined_points_are_not_added():
     f0 = s.draw(np.full(4, 1e-7), np.zeros(4), rng.standard_normal(4))
     assert np.all(s.n == 1) and s.determined == 4
     mean, var, _ = s.conditional(np.full(4, 1e-7), np.zeros(4))
-    assert np.allclose(f0, mean) and np.all(var < s.tau * kernel.variance)
+    assert np.allclose(f0, mean) and np.all(var < s.determined_tol * kernel.variance)
 
 
 @pytest.mark.parametrize("n_max", [2, 5, 16])
@@ -133,7 +133,7 @@ def test_evictions_of_random_points_keep_the_cholesky_factor(kernel):
     R, n, n_max = 30, 40, 7
     t = rng.uniform(0.0, 3.0, (R, n))
     mu = rng.normal(size=(R, n))
-    s = OnlineSampler(kernel, along_z(R), n_max=n_max, tau=0.0)
+    s = OnlineSampler(kernel, along_z(R), n_max=n_max, determined_tol=0.0)
     vals = np.stack([s.draw(t[:, i], mu[:, i], rng.standard_normal(R)) for i in range(n)], axis=1)
     sqrt_a = 1.0 / kernel.lengthscale[0]
     for r in range(R):

@@ -22,10 +22,10 @@ kernels (squared exponential above all) make ``K`` so ill-conditioned along
 densely sampled rays that rounding inflated the conditional variances and
 measurably biased the first-hit law of long grazing rays (a fixed sequence
 of 167 points on a grazing ray: P(f < 0 somewhere) 0.83 against 0.58 exact;
-with the nugget 0.57). If ``var < tau * k(0)`` (default ``tau = 1e-8``) the
+with the nugget 0.57). If ``var < determined_tol * k(0)`` (default 1e-8) the
 value is set to its conditional mean and *not* added to the conditioning
 set: it is determined by the others to a standard deviation below
-``sqrt(tau) * sigma`` (1e-4 sigma).
+``sqrt(determined_tol) * sigma`` (1e-4 sigma).
 
 **Pruning** (seed section 2, eq. (3)-(4), approximate). With ``n_max`` set,
 adding a point beyond ``n_max`` evicts the oldest one. Writing
@@ -33,25 +33,32 @@ adding a point beyond ``n_max`` evicts the oldest one. Writing
 ``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)): a rank-1 Cholesky update, done by
 Givens rotations in O(n^2) (see ``OnlineSampler._evict_oldest``).
 
+**Correlation window** (approximate, the default of ``march``). With
+``window = rho``, before each draw the oldest points whose correlation with
+the new position is below ``rho`` are evicted the same way. The conditioning
+set then spans a fixed number of lengthscales behind the current position,
+whatever the ray's length, so the cost per sample is bounded. ``window=None``
+keeps every point (up to ``max_points``), which is exact.
+
 **Layout.** Rays are on the last axis: the factors of all rays are one
 ``(C, C, R)`` array, residuals and slots ``(C, R)``. Row ``j`` of every
 factor is then one contiguous ``(j, R)`` block, and the forward substitution
 is ``C`` reductions over such blocks (measured 3-6x faster than rays first at
 n = 8..32). Past each ray's ``n`` points the factor is the identity and the
 residuals are zero. The capacity ``C`` doubles when a ray fills it and is
-halved only when the working set is compacted (``keep``), so neither copies
-whole factors on every draw.
+the working set is compacted in place (``keep``), so neither copies whole
+factors on every draw.
 
 **Memory** (method note section 7). Rays that leave a hit start conditioned
 on observations of the realization they leave (``gpis_addon.marching.memory``): values
 ``g(x_k)`` and at most one directional derivative ``u . grad g(x_k)`` at
 points off the ray. Writing each observation point as ``x_k = o + t_k d +
 e_k`` (``e_k`` orthogonal to ``d``), its covariance with a value at
-``o + t d`` needs only scalars per slot: with ``tau = t_k - t``,
-``r^2 = a tau^2 + 2 tau (d^T A e_k) + e_k^T A e_k`` and
+``o + t d`` needs only scalars per slot: with the lag ``s = t_k - t``,
+``r^2 = a s^2 + 2 s (d^T A e_k) + e_k^T A e_k`` and
 
     Cov(g(x_k), g(x))            = sigma^2 phi(r)
-    Cov(u . grad g(x_k), g(x))   = sigma^2 (phi'(r)/r) (tau u^T A d + u^T A e_k).
+    Cov(u . grad g(x_k), g(x))   = sigma^2 (phi'(r)/r) (s u^T A d + u^T A e_k).
 """
 
 import numpy as np
@@ -100,17 +107,18 @@ class OnlineSampler:
     are rays-first views of it.
     """
 
-    def __init__(self, kernel, directions, n_max=None, max_points=96, tau=1e-8, capacity=8,
-                 memory=False, nugget=1e-10):
+    def __init__(self, kernel, directions, n_max=None, max_points=96, determined_tol=1e-8, capacity=8,
+                 memory=False, nugget=1e-10, window=None):
         self.kernel = kernel
         self.phi = kernel.phi
         self.variance = float(kernel.variance)
         self.directions = np.asarray(directions, dtype=np.float64)
         self.a = kernel.direction_scale(self.directions)
         self.sqrt_a = np.sqrt(self.a)
-        self.tau = float(tau)
+        self.determined_tol = float(determined_tol)
         self.nugget = float(nugget)
         self.limit = int(n_max) if n_max is not None else int(max_points)
+        self.window = None if window is None else float(window)
         self.memory = bool(memory)
         r = self.sqrt_a.shape[0]
         cap = min(max(int(capacity), 2), self.limit + 1)
@@ -177,33 +185,45 @@ class OnlineSampler:
         self.factor, self.whitened = factor, w
 
     def keep(self, mask):
-        """Drop the rays where ``mask`` is False (finished rays); shrink the capacity if it can."""
-        rows = np.flatnonzero(mask)
+        """Keep the rays selected by ``mask`` (a mask or an index), in place.
+
+        The kept rays' leading ``m x m`` blocks (``m`` the largest count of
+        all rays, so that every column is the identity past it) are gathered
+        into the first columns, and the arrays become views of those columns:
+        no new factor is allocated.
+        """
+        rows = np.flatnonzero(mask) if np.asarray(mask).dtype == bool else np.asarray(mask)
+        m = int(self.n.max(initial=0))
+        k = rows.size
+        for name, values in self.slots.items():
+            values[:m, :k] = values[:m, rows]
+            self.slots[name] = values[:, :k]
+        self.factor[:m, :m, :k] = self.factor[:m, :m, rows]
+        self.factor = self.factor[:, :, :k]
+        self.whitened[:m, :k] = self.whitened[:m, rows]
+        self.whitened = self.whitened[:, :k]
         self.n = self.n[rows]
         self.pruned = self.pruned[rows]
         self.sqrt_a = self.sqrt_a[rows]
         self.a = self.a[rows]
         self.directions = self.directions[rows]
-        need = int(self.n.max(initial=0)) + 1
-        cap = self.capacity
-        self._resize(max(8, need) if 2 * need <= cap and cap > 8 else cap, rows)
 
     def covariance_to(self, t_new, m=None):
         """Covariances of the values at ``t_new`` with the first ``m`` slots (default all),
         zero in the padding (m, R)."""
         m = self.capacity if m is None else m
-        tau = self.slots["t"][:m] - t_new
+        lag = self.slots["t"][:m] - t_new
         if not self.memory:
-            k = self.variance * self.phi(np.abs(tau) * self.sqrt_a)
+            k = self.variance * self.phi(np.abs(lag) * self.sqrt_a)
         else:
             sl = {name: values[:m] for name, values in self.slots.items()}
-            r = np.sqrt(np.maximum(self.a * tau * tau + 2.0 * tau * sl["b"] + sl["c"], 0.0))
+            r = np.sqrt(np.maximum(self.a * lag * lag + 2.0 * lag * sl["b"] + sl["c"], 0.0))
             k = self.variance * self.phi(r)
             if np.any(sl["deriv"]):
                 cols, rows = np.nonzero(sl["deriv"])
                 rr = r[cols, rows]
                 k[cols, rows] = (self.variance * self.kernel.dphi_over_r(rr)
-                                 * (tau[cols, rows] * sl["p"][cols, rows] + sl["q"][cols, rows]))
+                                 * (lag[cols, rows] * sl["p"][cols, rows] + sl["q"][cols, rows]))
         k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
 
@@ -248,9 +268,11 @@ class OnlineSampler:
 
         Rows where ``active`` is False are computed but leave the state as is.
         """
+        if self.window is not None:
+            self._evict_outside_window(t_new, active)
         self._ensure_room()
         mean, var, v = self.conditional(t_new, mu_new)
-        add = var > self.tau * self.variance
+        add = var > self.determined_tol * self.variance
         if active is not None:
             self.determined += int(np.count_nonzero(~add & active))
             add &= active
@@ -271,7 +293,7 @@ class OnlineSampler:
         """Condition every ray on its memory observations (``gpis_addon.marching.memory.RayMemory``).
 
         Observations are added in order; one that the previous ones determine
-        (conditional variance below ``tau`` of its prior variance) is skipped
+        (conditional variance below ``determined_tol`` of its prior variance) is skipped
         like a determined sample.
         """
         if not self.memory:
@@ -298,7 +320,7 @@ class OnlineSampler:
             kv = self._covariance_of_observation(x, is_deriv, u, origins, present, m)
             v = solve_lower(self.factor, kv, m)
             var = prior - np.einsum("ir,ir->r", v, v)
-            add = present & (var > self.tau * prior)
+            add = present & (var > self.determined_tol * prior)
             s = np.sqrt(np.where(add, var, 1.0))
             z = (memory.values[:, k] - np.einsum("ir,ir->r", v, self.whitened[:m])) / s
             self._append(add, v, s, z, {"t": t_k, "y": memory.values[:, k], "b": b, "c": c, "p": p, "q": q,
@@ -322,6 +344,25 @@ class OnlineSampler:
             raise ValueError("a ray's memory may hold at most one derivative observation, and it comes last")
         k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
+
+    def _evict_outside_window(self, t_new, active):
+        """Evict, oldest first, the points whose correlation with ``t_new`` is below ``window``.
+
+        The correlation is ``phi(|t_new - t_1| sqrt(a))``, ``t_1`` the oldest
+        slot's position along the ray (for an observation off the ray, its
+        projection, whose correlation is the larger). Points are evicted
+        while the oldest one is outside the window, at least two kept.
+        """
+        for _ in range(self.capacity):
+            if not np.any(self.n > 2):
+                return
+            far = (self.n > 2) & (self.phi(np.abs(t_new - self.slots["t"][0]) * self.sqrt_a) < self.window)
+            if active is not None:
+                far &= active
+            rows = np.flatnonzero(far)
+            if rows.size == 0:
+                return
+            self._evict_oldest(rows)
 
     def _evict_oldest(self, rows):
         """Remove the first conditioning point of ``rows`` by a rank-1 update (eq. (3)-(4)).

@@ -29,7 +29,8 @@ Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.gp.bounds``):
    them is found, not necessarily the first: the same floor error as above.
 
 All rays of a batch advance together; finished rays are dropped from the
-working set every iteration. ``max_samples`` caps the GP samples of a ray:
+working set once a quarter of them are done, all arrays at once
+(``RayArrays.take``). ``max_samples`` caps the GP samples of a ray:
 a ray that reaches it stops as a miss and is counted in ``truncated``.
 """
 
@@ -40,8 +41,11 @@ from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
 
 
-class RayState:
-    """Per-ray outputs of a march over one batch of rays."""
+DEFAULT_WINDOW = None
+
+
+class BatchResult:
+    """Per-ray outputs of a march over one batch of rays (both marchers)."""
 
     def __init__(self, n):
         self.t = np.full(n, np.inf)
@@ -52,6 +56,21 @@ class RayState:
         self.slope = np.zeros(n)
         self.side = np.zeros(n)
         self.determined = 0
+
+
+class RayArrays:
+    """Named per-ray arrays of a working set, all indexed by ray along their first axis.
+
+    ``take(keep)`` keeps the rays selected by ``keep`` (a mask or an index) in
+    every array at once.
+    """
+
+    def __init__(self, **arrays):
+        self.__dict__.update(arrays)
+
+    def take(self, keep):
+        for name, values in vars(self).items():
+            setattr(self, name, values[keep])
 
 
 def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_iterations=512):
@@ -84,17 +103,19 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
 
 def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
                    floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
-                   max_points=96, on_hit=None, memory=None):
-    """March one batch of rays adaptively. Returns a ``RayState``.
+                   max_points=96, on_hit=None, memory=None, window=DEFAULT_WINDOW):
+    """March one batch of rays adaptively. Returns a ``BatchResult``.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of hit rays (for normals and memory), in groups, just before their
     rows leave the working set. ``memory`` (a ``RayMemory``) conditions each
-    ray on observations before it starts.
+    ray on observations before it starts. ``window`` is the sampler's
+    correlation window (``None``: exact conditioning, see
+    ``gpis_addon.gp.sampler``).
     """
     kernel, mean = field.kernel, field.mean
     n = origins.shape[0]
-    out = RayState(n)
+    out = BatchResult(n)
     lip = float(mean.lipschitz)
     a = kernel.direction_scale(directions)
     sqrt_a = np.sqrt(a)
@@ -113,109 +134,100 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     if idx.size == 0:
         return out
 
-    o, d = origins[idx], directions[idx]
     sampler = OnlineSampler(kernel, directions[idx], n_max=n_max, max_points=max_points,
-                            memory=memory is not None)
+                            memory=memory is not None, window=window)
     if memory is not None:
         sampler.observe(origins[idx], memory.subset(idx))
-    tmax = t_max[idx]
-    fl, tl, bd, sm = floor[idx], tol[idx], band[idx], sqrt_m[idx]
+    o, d = origins[idx], directions[idx]
     t_cur = t_start[idx]
     mu_cur = mean.value(o + t_cur[:, None] * d)
     f_cur = sampler.draw(t_cur, mu_cur, rng.standard_normal(idx.size))
-    count = np.ones(idx.size, dtype=np.int64)
-    refining = np.zeros(idx.size, dtype=bool)
-    lo_t, lo_f = t_cur.copy(), f_cur.copy()
-    hi_t, hi_f = t_cur.copy(), f_cur.copy()
-    lo_g, hi_g = lo_f.copy(), hi_f.copy()
-    last_side = np.zeros(idx.size, dtype=np.int8)
-
-    alive = np.ones(idx.size, dtype=bool)
+    # Per-ray constants of the step bound (``D_long = (|mu| - Q sigma) / Lambda``,
+    # ``D_local = |f| / (Lambda + C_eta sqrt(M))``) are computed once here.
+    rays = RayArrays(
+        index=idx, o=o, d=d, t_max=t_max[idx], floor=floor[idx], tol=tol[idx], band=band[idx],
+        local_rate=lip + ceta * sqrt_m[idx],
+        t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
+        count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
+        lo_t=t_cur.copy(), lo_f=f_cur.copy(), hi_t=t_cur.copy(), hi_f=f_cur.copy(),
+        lo_g=f_cur.copy(), hi_g=f_cur.copy(), last_side=np.zeros(idx.size, dtype=np.int64),
+        alive=np.ones(idx.size, dtype=bool))
     # Hit rays keep their rows (untouched) until the next compaction, so their
     # conditioning states are handed to ``on_hit`` together, just before it.
     pending = []
 
     def report_hits(rows):
         if on_hit is not None:
-            g = idx[rows]
+            g = rays.index[rows]
             m = max(int(sampler.n[rows].max()), 1)
             on_hit(g, *sampler.state(rows, m), out.t[g])
 
-    while idx.size:
-        step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)
-        t_march = np.minimum(t_cur + np.maximum(step, fl), tmax)
+    while rays.index.size:
+        w = rays
+        # Eq. (1) for f(t_i) of either sign: the long-range step uses sign(f) mu.
+        signed_mu = np.where(w.f_cur >= 0.0, w.mu_cur, -w.mu_cur)
+        step = np.maximum(np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate), w.floor)
+        t_march = np.minimum(w.t_cur + step, w.t_max)
         with np.errstate(invalid="ignore", divide="ignore"):
-            width = hi_t - lo_t
-            probe = lo_t + np.clip(lo_g / (lo_g - hi_g), 0.01, 0.99) * width
-        t_next = np.where(refining, probe, t_march)
-        mu_next = mean.value(o + t_next[:, None] * d)
-        f_next = sampler.draw(t_next, mu_next, rng.standard_normal(idx.size), alive)
-        count += alive
+            width = w.hi_t - w.lo_t
+            probe = w.lo_t + np.clip(w.lo_g / (w.lo_g - w.hi_g), 0.01, 0.99) * width
+        t_next = np.where(w.refining, probe, t_march)
+        mu_next = mean.value(w.o + t_next[:, None] * w.d)
+        f_next = sampler.draw(t_next, mu_next, rng.standard_normal(t_next.size), w.alive)
+        w.count += w.alive
 
-        crossed = alive & ~refining & (np.signbit(f_next) != np.signbit(f_cur))
-        hi_t = np.where(crossed, t_next, hi_t)
-        hi_f = np.where(crossed, f_next, hi_f)
-        lo_t = np.where(crossed, t_cur, lo_t)
-        lo_f = np.where(crossed, f_cur, lo_f)
-        lo_g = np.where(crossed, lo_f, lo_g)
-        hi_g = np.where(crossed, hi_f, hi_g)
-        last_side = np.where(crossed, 0, last_side)
-        probed = alive & refining
-        converged = probed & (np.abs(f_next) * width <= np.abs(hi_f - lo_f) * tl)
+        sign_next = np.signbit(f_next)
+        marching = w.alive & ~w.refining
+        crossed = marching & (sign_next != np.signbit(w.f_cur))
+        probed = w.alive & w.refining
+        converged = probed & (np.abs(f_next) * width <= np.abs(w.hi_f - w.lo_f) * w.tol)
+        move_lo = probed & (sign_next == np.signbit(w.lo_f))
+        move_hi = probed & ~move_lo
+        # A new bracket [t_cur, t_next]; or Illinois: the end that stays is halved in weight.
+        w.lo_t = np.where(crossed, w.t_cur, np.where(move_lo, t_next, w.lo_t))
+        w.lo_f = np.where(crossed, w.f_cur, np.where(move_lo, f_next, w.lo_f))
+        w.hi_t = np.where(crossed | move_hi, t_next, w.hi_t)
+        w.hi_f = np.where(crossed | move_hi, f_next, w.hi_f)
+        w.hi_g = np.where(crossed | move_hi, f_next, np.where(move_lo & (w.last_side == 1), 0.5 * w.hi_g, w.hi_g))
+        w.lo_g = np.where(crossed, w.f_cur, np.where(move_lo, f_next,
+                                                      np.where(move_hi & (w.last_side == -1), 0.5 * w.lo_g, w.lo_g)))
+        w.last_side = np.where(move_lo, 1, np.where(move_hi, -1, np.where(crossed, 0, w.last_side)))
+        w.refining |= crossed
 
-        same_as_lo = np.signbit(f_next) == np.signbit(lo_f)
-        move_lo = alive & refining & same_as_lo
-        move_hi = alive & refining & ~same_as_lo
-        lo_t = np.where(move_lo, t_next, lo_t)
-        lo_f = np.where(move_lo, f_next, lo_f)
-        hi_t = np.where(move_hi, t_next, hi_t)
-        hi_f = np.where(move_hi, f_next, hi_f)
-        hi_g = np.where(move_hi, f_next, np.where(move_lo & (last_side == 1), 0.5 * hi_g, hi_g))
-        lo_g = np.where(move_lo, f_next, np.where(move_hi & (last_side == -1), 0.5 * lo_g, lo_g))
-        last_side = np.where(move_lo, 1, np.where(move_hi, -1, last_side))
-        refining |= crossed
+        advanced = marching & ~crossed
+        w.t_cur = np.where(advanced, t_next, w.t_cur)
+        w.f_cur = np.where(advanced, f_next, w.f_cur)
+        w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
 
-        advanced = alive & ~refining
-        t_cur = np.where(advanced, t_next, t_cur)
-        f_cur = np.where(advanced, f_next, f_cur)
-        mu_cur = np.where(advanced, mu_next, mu_cur)
-
-        hit = alive & refining & (converged | (hi_t - lo_t <= tl))
-        missed = advanced & (t_cur >= tmax)
-        capped = alive & ~hit & ~missed & (count >= max_samples)
+        hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= w.tol))
+        missed = advanced & (w.t_cur >= w.t_max)
+        capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
         done = hit | missed | capped
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)
             if hit_rows.size:
-                frac = lo_f[hit_rows] / (lo_f[hit_rows] - hi_f[hit_rows])
-                g = idx[hit_rows]
-                out.t[g] = lo_t[hit_rows] + frac * (hi_t[hit_rows] - lo_t[hit_rows])
-                out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / (hi_t[hit_rows] - lo_t[hit_rows])
-                out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
+                lo_t, lo_f, hi_t, hi_f = w.lo_t[hit_rows], w.lo_f[hit_rows], w.hi_t[hit_rows], w.hi_f[hit_rows]
+                g = w.index[hit_rows]
+                out.t[g] = lo_t + lo_f / (lo_f - hi_f) * (hi_t - lo_t)
+                out.slope[g] = (hi_f - lo_f) / (hi_t - lo_t)
+                out.side[g] = np.where(lo_f > 0, 1.0, -1.0)
                 pending.append(hit_rows)
-            out.n_samples[idx[rows]] = count[rows]
-            out.truncated[idx[capped]] = True
-            out.pruned[idx[rows]] = sampler.pruned[rows]
+            out.n_samples[w.index[rows]] = w.count[rows]
+            out.truncated[w.index[np.flatnonzero(capped)]] = True
+            out.pruned[w.index[rows]] = sampler.pruned[rows]
             # Finished rays stay in the arrays until the next compaction: their
             # draws cost arithmetic but leave the sampler untouched (``alive``).
-            alive &= ~done
-            refining &= ~done
-        n_dead = idx.size - np.count_nonzero(alive)
-        if n_dead == 0 or 4 * n_dead < idx.size:
+            w.alive &= ~done
+            w.refining &= ~done
+        n_dead = w.index.size - np.count_nonzero(w.alive)
+        if n_dead == 0 or 4 * n_dead < w.index.size:
             continue
         if pending:
             report_hits(np.concatenate(pending))
             pending = []
-        keep = alive
-        idx = idx[keep]
+        keep = np.flatnonzero(w.alive)
         sampler.keep(keep)
-        o, d, tmax = o[keep], d[keep], tmax[keep]
-        fl, tl, bd, sm = fl[keep], tl[keep], bd[keep], sm[keep]
-        t_cur, f_cur, mu_cur = t_cur[keep], f_cur[keep], mu_cur[keep]
-        count, refining = count[keep], refining[keep]
-        lo_t, lo_f, hi_t, hi_f = lo_t[keep], lo_f[keep], hi_t[keep], hi_f[keep]
-        lo_g, hi_g, last_side = lo_g[keep], hi_g[keep], last_side[keep]
-        alive = alive[keep]
+        rays.take(keep)
     out.determined = sampler.determined
     return out

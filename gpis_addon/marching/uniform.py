@@ -9,7 +9,7 @@ on the last value of the previous segment. The hit is the first sign change,
 refined by one secant step. Culling and clipping use the same band as
 ``adaptive`` (``gpis_addon.geometry.culling``), so both marchers see the same rays.
 
-The dense factor is taken of ``K + tau sigma^2 I`` (``tau = 1e-10``): a
+The dense factor is taken of ``K + nugget sigma^2 I`` (``nugget = 1e-10``): a
 nugget that adds independent noise of standard deviation ``1e-5 sigma`` to
 each value, without which fine grids are numerically singular. Should the
 factorisation still fail, the batch falls back to a symmetric eigen-
@@ -21,12 +21,13 @@ import numpy as np
 from ..gp import bounds
 from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
+from .adaptive import BatchResult
 
 
-def joint_factor(cov, tau, variance):
-    """Lower factor ``F`` with ``F F^T = cov + tau variance I`` (batched)."""
+def joint_factor(cov, nugget, variance):
+    """Lower factor ``F`` with ``F F^T = cov + nugget variance I`` (batched)."""
     n = cov.shape[-1]
-    jittered = cov + (tau * variance) * np.eye(n)
+    jittered = cov + (nugget * variance) * np.eye(n)
     try:
         return np.linalg.cholesky(jittered)
     except np.linalg.LinAlgError:
@@ -35,8 +36,8 @@ def joint_factor(cov, tau, variance):
 
 
 def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
-                  segment_length=None, on_hit=None, memory=None, tau=1e-10):
-    """March one batch of rays on uniform grids. Returns a dict of per-ray arrays.
+                  segment_length=None, on_hit=None, memory=None, nugget=1e-10):
+    """March one batch of rays on uniform grids. Returns a ``BatchResult``.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of the segment each hit was found in. With ``memory`` (a
@@ -57,13 +58,8 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
     if np.any(~culled & ~np.isfinite(t1)):
         raise ValueError("t_max must be finite for method='uniform' when the mean's band is unbounded")
 
-    out = {
-        "t": np.full(n_rays, np.inf),
-        "n_samples": np.zeros(n_rays, dtype=np.int64),
-        "culled": culled,
-        "slope": np.zeros(n_rays),
-        "side": np.zeros(n_rays),
-    }
+    out = BatchResult(n_rays)
+    out.culled = culled
     live = np.flatnonzero(~culled)
     if live.size == 0:
         return out
@@ -94,15 +90,16 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
         z = rng.standard_normal(ts.shape)
         if memory is not None and seg == 0:
             sampler = OnlineSampler(kernel, directions[g], max_points=n_steps + memory.size + 1,
-                                    tau=tau, memory=True)
+                                    nugget=nugget, memory=True)
             sampler.observe(origins[g], memory.subset(g))
             f = np.stack([sampler.draw(ts[:, k], mu[:, k], z[:, k]) for k in range(n_steps)], axis=1)
+            out.determined += sampler.determined
 
             def state(hit_rows):
                 return sampler.state(hit_rows, sampler.capacity)
         else:
             lag = np.abs(ts[:, :, None] - ts[:, None, :]) * sqrt_a[rows, None, None]
-            factor = joint_factor(kernel.variance * kernel.phi(lag), tau, kernel.variance)
+            factor = joint_factor(kernel.variance * kernel.phi(lag), nugget, kernel.variance)
             if has_prev:
                 z[:, 0] = prev_res[rows] / factor[:, 0, 0]
             f = mu + np.einsum("rij,rj->ri", factor, z)
@@ -111,7 +108,7 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
                 slots = {"t": ts[hit_rows], "y": (f - mu)[hit_rows]}
                 return (slots, factor[hit_rows], z[hit_rows],
                         np.full(hit_rows.size, ts.shape[1]))
-        out["n_samples"][g] += n_steps
+        out.n_samples[g] += n_steps
 
         sign = np.signbit(f)
         change = sign[:, 1:] != sign[:, :-1]
@@ -124,9 +121,9 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
             fa, fb = f[hit_rows, kk], f[hit_rows, kk + 1]
             t_hit = ta + fa / (fa - fb) * (tb - ta)
             gg = g[hit_rows]
-            out["t"][gg] = t_hit
-            out["slope"][gg] = (fb - fa) / (tb - ta)
-            out["side"][gg] = np.where(fa > 0, 1.0, -1.0)
+            out.t[gg] = t_hit
+            out.slope[gg] = (fb - fa) / (tb - ta)
+            out.side[gg] = np.where(fa > 0, 1.0, -1.0)
             if on_hit is not None:
                 on_hit(gg, *state(hit_rows), t_hit)
         pending[rows[any_change]] = False
