@@ -13,6 +13,14 @@ the time and sample ratios of uniform-at-equal-accuracy to adaptive.
 Uniform runs with N > 64 march fewer rays (their cost is O(N^3) per ray);
 their per-ray rates are measured on those rays and scaled, as stated in the
 table's ``rays`` column.
+
+``--long-chord`` adds grazing rays (slope 1/10) into the volumetric layer of
+a plane (squared exponential, sigma 0.1, lengthscale 0.02, about 1/45 of the
+layer's depth at eta = 1e-3): first hits 100-250 lengthscales inside the
+band. Adaptive at the default window and uniform at several N and segment
+lengths run on the same rays in the same process; rates are CPU time
+(``time.process_time``), the reference is exact (circulant embedding at
+spacing l/50).
 """
 
 import argparse
@@ -26,7 +34,7 @@ from .gp import bounds
 from .field import GPIS
 from .gp.kernels import SquaredExponential
 from .marching.march import march
-from .geometry.means import SphereSDF
+from .geometry.means import PlaneSDF, SphereSDF
 
 CASES = {
     "surface (sigma 0.01, l 0.3)": (0.01, 0.3),
@@ -57,6 +65,62 @@ def dense_reference(kernel, n_draws, seed=17):
         fa, fb = f[k, cols], f[k + 1, cols]
         out.append(np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf))
     return np.concatenate(out)
+
+
+LONG_CHORD = dict(sigma=0.1, lengthscale=0.02, slope=0.1, height=0.5, t_max=9.0)
+
+
+def long_chord_reference(kernel, mu, t_min, t_max, spacing, n_draws, seed=17):
+    """Exact first hits on a regular grid by circulant embedding.
+
+    The stationary covariance on the grid is the leading block of a circulant
+    ``C = F diag(lambda) F^*`` of size ``M >= 2n`` (doubled until every
+    ``lambda >= 0`` to rounding); the real and imaginary parts of
+    ``F (sqrt(lambda / M) (z_1 + i z_2))`` are two independent draws of it.
+    """
+    n = int(np.ceil((t_max - t_min) / spacing)) + 1
+    t = np.linspace(t_min, t_max, n)
+    size = 1 << int(np.ceil(np.log2(2 * n)))
+    for _ in range(6):
+        lag = np.minimum(np.arange(size), size - np.arange(size)) * (t[1] - t[0])
+        lam = np.fft.fft(kernel.variance * kernel.phi(lag / kernel.lengthscale[0])).real
+        if lam.min() >= -1e-10 * lam.max():
+            break
+        size *= 2
+    else:
+        raise ValueError("the circulant embedding is not positive semi-definite")
+    scale = np.sqrt(np.maximum(lam, 0.0) / size)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(0, n_draws, 400):
+        z = rng.standard_normal((200, size)) + 1j * rng.standard_normal((200, size))
+        g = np.fft.fft(scale * z, axis=1)[:, :n]
+        f = (mu(t) + np.concatenate([g.real, g.imag])).T
+        change = np.signbit(f[1:]) != np.signbit(f[:-1])
+        k = np.argmax(change, axis=0)
+        cols = np.arange(f.shape[1])
+        fa, fb = f[k, cols], f[k + 1, cols]
+        out.append(np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf))
+    return np.concatenate(out)[:n_draws]
+
+
+def long_chord(n_rays, n_reference, settings):
+    """Adaptive (default window) against uniform settings on the long-chord rays; one row each."""
+    c = LONG_CHORD
+    kernel = SquaredExponential(c["sigma"], c["lengthscale"])
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
+    mu = lambda t: c["height"] - c["slope"] * t
+    ref = long_chord_reference(kernel, mu, 0.0, c["t_max"], c["lengthscale"] / 50.0, n_reference)
+    o = np.tile([0.0, 0.0, c["height"]], (n_rays, 1))
+    d = np.tile([np.sqrt(1.0 - c["slope"] ** 2), 0.0, -c["slope"]], (n_rays, 1))
+    rows = []
+    for name, kw in [("adaptive eta=1e-3", dict(method="adaptive", eta=1e-3))] + settings:
+        start = time.process_time()
+        res = march(field, o, d, 0.0, c["t_max"], seed=7, normals=False, **kw)
+        cpu = time.process_time() - start
+        stat, p = ks(res.t, ref)
+        rows.append((name, res.total_samples / n_rays, res.total_samples / cpu, cpu, stat, p))
+    return rows
 
 
 def rays(n):
@@ -106,7 +170,21 @@ def main(argv=None):
     parser.add_argument("--max-n", type=int, default=512)
     parser.add_argument("--memory-rays", type=int, default=0,
                         help="also march this many rays with n_max = 16 and report peak memory")
+    parser.add_argument("--long-chord", type=int, default=0, metavar="RAYS",
+                        help="also run the long-chord case on this many rays")
+    parser.add_argument("--only-long-chord", action="store_true", help="skip the canonical cases")
     args = parser.parse_args(argv)
+    if args.long_chord:
+        l = LONG_CHORD["lengthscale"]
+        settings = [(f"uniform N={n} segment={seg}l", dict(method="uniform", n_steps=n, segment_length=seg * l))
+                    for n, seg in [(16, 5), (32, 5), (32, 10), (64, 10), (64, 20)]]
+        settings.append(("uniform N=256 (one segment)", dict(method="uniform", n_steps=256)))
+        print(f"\n### Long chords: {args.long_chord} rays, CPU time, machine shared\n")
+        print("| method | samp/ray | Msamp/s (CPU) | CPU (s) | KS D | KS p |\n|---|---|---|---|---|---|")
+        for name, spr, sps, cpu, stat, p in long_chord(args.long_chord, args.reference, settings):
+            print(f"| {name} | {spr:.1f} | {sps / 1e6:.2f} | {cpu:.2f} | {stat:.4f} | {p:.3f} |")
+    if args.only_long_chord:
+        return
 
     header = ("| method                       |   rays | samp/ray | Msamp/s | krays/s  | wall (s) | KS D   | KS p  |\n"
               "|------------------------------|--------|----------|---------|----------|----------|--------|-------|")

@@ -13,7 +13,7 @@ from scipy import stats
 
 from gpis_addon import GPIS, Matern52, PlaneSDF, RationalQuadratic, SphereSDF, SquaredExponential, march
 from gpis_addon.gp import bounds
-from tests.dense_reference import dense_first_hits
+from tests.dense_reference import circulant_first_hits, dense_first_hits
 
 ALPHA = 1e-3
 N_RAYS = 3000
@@ -152,3 +152,41 @@ def test_adaptive_on_long_grazing_rays_matches_dense_reference(kname):
     res = march(field, o, d, 0.0, 6.0, seed=1, normals=False)
     p = ks_pvalue(res.t, ref)
     assert p > ALPHA, f"KS p-value {p:.2e}: hit probability {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+
+
+def long_chord(kname):
+    """Grazing rays (slope 1/10) into a plane's volumetric layer, lengthscale 1/45 of its
+    depth (|mu| <= Q_eta sigma at eta = 1e-3): the first hit comes 100-250 lengthscales
+    inside the band, after ~250 samples."""
+    kernel = KERNELS[kname](0.1, 0.02)
+    slope, h0 = 0.1, 0.5
+    d = np.array([np.sqrt(1.0 - slope**2), 0.0, -slope])
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
+    return field, np.array([0.0, 0.0, h0]), d, (0.0, 9.0), lambda t: h0 - slope * t
+
+
+_LONG = {}
+
+
+def long_chord_pvalue(kname, **kw):
+    field, o, d, (t0, t1), mu = long_chord(kname)
+    if kname not in _LONG:
+        _LONG[kname] = circulant_first_hits(field.kernel, mu, t0, t1, field.kernel.lengthscale[0] / 50.0,
+                                            N_REF, seed=3)
+    res = march(field, np.tile(o, (N_RAYS, 1)), np.tile(d, (N_RAYS, 1)), t0, t1, seed=1, normals=False, **kw)
+    return ks_pvalue(res.t, _LONG[kname]), res
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kname", list(KERNELS))
+def test_default_window_on_long_chords_matches_dense_reference(kname):
+    p, res = long_chord_pvalue(kname)
+    assert res.n_pruned > 0  # the window is in use
+    assert p > ALPHA, f"KS p-value {p:.2e}: mean hit {np.mean(res.t[res.hit]):.4f}"
+
+
+@pytest.mark.slow
+def test_too_small_window_is_detected():
+    """Negative control: conditioning on the last two points only changes the law."""
+    p, _ = long_chord_pvalue("se", n_max=2)
+    assert p < ALPHA, f"KS p-value {p:.2e}"

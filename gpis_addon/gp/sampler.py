@@ -27,18 +27,12 @@ value is set to its conditional mean and *not* added to the conditioning
 set: it is determined by the others to a standard deviation below
 ``sqrt(determined_tol) * sigma`` (1e-4 sigma).
 
-**Pruning** (seed section 2, eq. (3)-(4), approximate). With ``n_max`` set,
-adding a point beyond ``n_max`` evicts the oldest one. Writing
+**Pruning** (seed section 2, eq. (3)-(4), approximate; ``march``'s default
+window). With ``n_max`` set, adding a point beyond ``n_max`` evicts the
+oldest one, so the cost per sample is bounded whatever the ray's length. Writing
 ``L = [[a, 0], [x, L3]]``, the remaining points have the factor ``L3'`` with
 ``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)): a rank-1 Cholesky update, done by
 Givens rotations in O(n^2) (see ``OnlineSampler._evict_oldest``).
-
-**Correlation window** (approximate, the default of ``march``). With
-``window = rho``, before each draw the oldest points whose correlation with
-the new position is below ``rho`` are evicted the same way. The conditioning
-set then spans a fixed number of lengthscales behind the current position,
-whatever the ray's length, so the cost per sample is bounded. ``window=None``
-keeps every point (up to ``max_points``), which is exact.
 
 **Layout.** Rays are on the last axis: the factors of all rays are one
 ``(C, C, R)`` array, residuals and slots ``(C, R)``. Row ``j`` of every
@@ -108,7 +102,7 @@ class OnlineSampler:
     """
 
     def __init__(self, kernel, directions, n_max=None, max_points=96, determined_tol=1e-8, capacity=8,
-                 memory=False, nugget=1e-10, window=None):
+                 memory=False, nugget=1e-10):
         self.kernel = kernel
         self.phi = kernel.phi
         self.variance = float(kernel.variance)
@@ -118,7 +112,6 @@ class OnlineSampler:
         self.determined_tol = float(determined_tol)
         self.nugget = float(nugget)
         self.limit = int(n_max) if n_max is not None else int(max_points)
-        self.window = None if window is None else float(window)
         self.memory = bool(memory)
         r = self.sqrt_a.shape[0]
         cap = min(max(int(capacity), 2), self.limit + 1)
@@ -268,8 +261,6 @@ class OnlineSampler:
 
         Rows where ``active`` is False are computed but leave the state as is.
         """
-        if self.window is not None:
-            self._evict_outside_window(t_new, active)
         self._ensure_room()
         mean, var, v = self.conditional(t_new, mu_new)
         add = var > self.determined_tol * self.variance
@@ -345,25 +336,6 @@ class OnlineSampler:
         k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
 
-    def _evict_outside_window(self, t_new, active):
-        """Evict, oldest first, the points whose correlation with ``t_new`` is below ``window``.
-
-        The correlation is ``phi(|t_new - t_1| sqrt(a))``, ``t_1`` the oldest
-        slot's position along the ray (for an observation off the ray, its
-        projection, whose correlation is the larger). Points are evicted
-        while the oldest one is outside the window, at least two kept.
-        """
-        for _ in range(self.capacity):
-            if not np.any(self.n > 2):
-                return
-            far = (self.n > 2) & (self.phi(np.abs(t_new - self.slots["t"][0]) * self.sqrt_a) < self.window)
-            if active is not None:
-                far &= active
-            rows = np.flatnonzero(far)
-            if rows.size == 0:
-                return
-            self._evict_oldest(rows)
-
     def _evict_oldest(self, rows):
         """Remove the first conditioning point of ``rows`` by a rank-1 update (eq. (3)-(4)).
 
@@ -375,47 +347,40 @@ class OnlineSampler:
         new residuals are the leading part of ``Q^T [w_3; w_1]``: the same
         rotations applied to ``(w_3k, w_1)``. O(n^2) per evicted point. Rays
         with fewer points than the largest count meet identity padding, where
-        ``x_k = 0`` and the rotation is the identity.
+        ``x_k = 0`` and the rotation is the identity; so do the rays that keep
+        all their points.
         """
         m = int(self.n[rows].max())
-        every = rows.size == self.n_rays
-        factor = self.factor[:m, :m] if every else self.factor[:m, :m, rows]
-        w = self.whitened[:m] if every else self.whitened[:m, rows]
-        x = factor[1:, 0].copy()
-        w1 = w[0].copy()
-        l3 = factor[1:, 1:]
-        w3 = w[1:]
+        ev = np.zeros(self.n_rays, dtype=bool)
+        ev[rows] = True
+        factor, w = self.factor, self.whitened
+        # On rays that keep their points x = 0, w_1 = 0: every rotation is
+        # exactly the identity (r = L_kk, c = 1, s = 0), so all rays are
+        # rotated together, without gathering the evicting ones.
+        x = np.where(ev, factor[1:m, 0], 0.0)
+        w1 = np.where(ev, w[0], 0.0)
         for k in range(m - 1):
-            lkk = l3[k, k]
+            lkk = factor[k + 1, k + 1]
             xk = x[k]
             r = np.hypot(lkk, xk)
             c, s = lkk / r, xk / r
-            col = l3[k + 1:, k].copy()
-            l3[k + 1:, k] = c * col + s * x[k + 1:]
+            col = factor[k + 2:m, k + 1].copy()
+            factor[k + 2:m, k + 1] = c * col + s * x[k + 1:]
             x[k + 1:] = c * x[k + 1:] - s * col
-            l3[k, k] = r
-            w3k = w3[k].copy()
-            w3[k] = c * w3k + s * w1
+            factor[k + 1, k + 1] = r
+            w3k = w[k + 1].copy()
+            w[k + 1] = c * w3k + s * w1
             w1 = c * w1 - s * w3k
-        shifted = np.zeros_like(factor)
-        shifted[:-1, :-1] = l3
-        shifted[-1, -1] = 1.0
-        new_w = np.zeros_like(w)
-        new_w[:-1] = w3
-        if every:
-            self.factor[:m, :m] = shifted
-            self.whitened[:m] = new_w
-        else:
-            self.factor[:m, :m, rows] = shifted
-            self.whitened[:m, rows] = new_w
+        factor[:m - 1, :m - 1] = np.where(ev, factor[1:m, 1:m], factor[:m - 1, :m - 1])
+        last = np.zeros(m)
+        last[m - 1] = 1.0
+        factor[m - 1, :m] = np.where(ev, last[:, None], factor[m - 1, :m])
+        factor[:m - 1, m - 1] = np.where(ev, 0.0, factor[:m - 1, m - 1])
+        w[:m - 1] = np.where(ev, w[1:m], w[:m - 1])
+        w[m - 1] = np.where(ev, 0.0, w[m - 1])
         for values in self.slots.values():
-            if every:
-                values[:m - 1] = values[1:m].copy()
-                values[m - 1] = 0
-            else:
-                part = values[:m, rows]
-                part[:-1] = part[1:]
-                part[-1] = 0
-                values[:m, rows] = part
+            mask = ev if values.ndim == 2 else ev[:, None]
+            values[:m - 1] = np.where(mask, values[1:m], values[:m - 1])
+            values[m - 1] = np.where(mask, 0, values[m - 1])
         self.n[rows] -= 1
         self.pruned[rows] = True

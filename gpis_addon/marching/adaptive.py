@@ -41,7 +41,14 @@ from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
 
 
-DEFAULT_WINDOW = None
+
+
+# Each sample is conditioned on the last DEFAULT_N_MAX points of its ray
+# (eq. (3)-(4)): the cheapest count measured whose first-hit laws still
+# match the dense exact reference on long chords, grazing rays and
+# volumetric cases for the squared exponential, Matern 5/2 and rational
+# quadratic kernels (tests/test_march_law.py; figures in the README).
+DEFAULT_N_MAX = 6
 
 
 class BatchResult:
@@ -103,15 +110,14 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
 
 def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
                    floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
-                   max_points=96, on_hit=None, memory=None, window=DEFAULT_WINDOW):
+                   max_points=96, on_hit=None, memory=None):
     """March one batch of rays adaptively. Returns a ``BatchResult``.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of hit rays (for normals and memory), in groups, just before their
     rows leave the working set. ``memory`` (a ``RayMemory``) conditions each
-    ray on observations before it starts. ``window`` is the sampler's
-    correlation window (``None``: exact conditioning, see
-    ``gpis_addon.gp.sampler``).
+    ray on observations before it starts. ``n_max=None`` conditions on
+    every point up to ``max_points`` (exact until then).
     """
     kernel, mean = field.kernel, field.mean
     n = origins.shape[0]
@@ -135,7 +141,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
         return out
 
     sampler = OnlineSampler(kernel, directions[idx], n_max=n_max, max_points=max_points,
-                            memory=memory is not None, window=window)
+                            memory=memory is not None)
     if memory is not None:
         sampler.observe(origins[idx], memory.subset(idx))
     o, d = origins[idx], directions[idx]

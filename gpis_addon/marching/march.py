@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from .. import validation
-from .adaptive import DEFAULT_WINDOW, march_adaptive
+from .adaptive import DEFAULT_N_MAX, march_adaptive
 from ..field import GPIS
 from .memory import HitMemory, RayMemory
 from .normals import conditional_gradient_sample, consistent_normals
@@ -110,7 +110,11 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
         raise ValueError("t_min must be finite")
     eta = validation.open_unit_interval("eta", eta)
     n_steps = validation.positive_int("n_steps", n_steps, minimum=2)
-    if n_max is not None:
+    if n_max is None:
+        n_max = DEFAULT_N_MAX
+    elif n_max == 0:
+        n_max = None
+    else:
         n_max = validation.positive_int("n_max", n_max, minimum=2)
     if method == "adaptive" and not np.isfinite(field.kernel.curvature):
         raise ValueError(
@@ -122,7 +126,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192, memory=None, keep_memory=False, window=DEFAULT_WINDOW):
+          batch_size=8192, memory=None, keep_memory=False):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -130,16 +134,16 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     scalars or (R,); ``method`` "adaptive" or "uniform"; ``eta`` the failure
     probability of each step bound (0 < eta < 1; for "uniform" it sets the
     culling band only); ``n_steps`` the baseline's points per segment;
-    ``n_max`` prunes the conditioning set (approximate, seed section 2);
+    ``n_max`` the conditioning window: each value is conditioned on the
+    last ``n_max`` points of its ray (seed section 2, approximate; ``None``
+    is ``DEFAULT_N_MAX``, chosen by measurement, see README), ``n_max=0``
+    on every point (exact, up to ``max_points``);
     ``seed`` makes the result deterministic; ``normals=False`` skips all
     gradient work; ``floor_fraction`` and ``refine_fraction`` are the step
     floor and the refinement tolerance as fractions of the lengthscale along
     the ray; ``max_samples`` caps the samples of one ray; ``max_points``
     caps the exact conditioning set when ``n_max`` is None (rays past it are
-    pruned and counted); ``window`` drops conditioning points whose
-    correlation with the current position is below it (approximate, the
-    default; ``window=None`` conditions on every point, exactly, up to
-    ``max_points``); rays are processed ``batch_size`` at a time.
+    pruned and counted); rays are processed ``batch_size`` at a time.
     ``keep_memory=True`` stores in ``result.memory`` what secondary rays
     need to stay on the realization (``gpis_addon.marching.memory``); ``memory`` (a
     ``RayMemory`` from ``secondary_memory``) conditions the rays on it.
@@ -147,8 +151,6 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
     batch_size = validation.positive_int("batch_size", batch_size)
-    if window is not None:
-        window = validation.open_unit_interval("window", window)
     if method == "uniform":
         batch_size = min(batch_size, max(16, 2**27 // (8 * (n_steps + 1) ** 2)))
     start = time.perf_counter()
@@ -165,8 +167,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         want_normals = normals or keep_memory
         if method == "adaptive":
             _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, want_normals,
-                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem,
-                                  window)
+                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem)
         else:
             _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
                                  segment_length, result, sl, mem)
@@ -219,12 +220,12 @@ class _HitRecorder:
 
 
 def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
-                          refine_fraction, max_samples, max_points, result, sl, memory, window):
+                          refine_fraction, max_samples, max_points, result, sl, memory):
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     state = march_adaptive(field, o, d, tmin, tmax, eta, rng, n_max=n_max,
                            floor_fraction=floor_fraction, refine_fraction=refine_fraction,
                            max_samples=max_samples, max_points=max_points, on_hit=recorder,
-                           memory=memory, window=window)
+                           memory=memory)
     result.n_samples[sl] = state.n_samples
     result.culled[sl] = state.culled
     result.truncated[sl] = state.truncated
