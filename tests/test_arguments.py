@@ -48,7 +48,7 @@ def test_mean_parameters(make, name):
     (dict(eta=0.0), "eta"), (dict(eta=1.0), "eta"), (dict(eta=np.nan), "eta"), (dict(eta=-1e-3), "eta"),
     (dict(method="grid"), "method"),
     (dict(n_steps=1, method="uniform"), "n_steps"),
-    (dict(n_max=0), "n_max"),
+    (dict(n_max=1), "n_max"), (dict(n_max=-3), "n_max"),
     (dict(t_min=np.zeros(3)), "t_min"),
     (dict(t_max=np.array([1.0, np.nan, 1.0, 1.0])), "t_max"),
 ])
