@@ -44,11 +44,11 @@ from ..gp.sampler import OnlineSampler
 
 
 # Each sample is conditioned on the last DEFAULT_N_MAX points of its ray
-# (eq. (3)-(4)): the cheapest count measured whose first-hit laws still
-# match the dense exact reference on long chords, grazing rays and
-# volumetric cases for the squared exponential, Matern 5/2 and rational
-# quadratic kernels (tests/test_march_law.py; figures in the README).
-DEFAULT_N_MAX = 6
+# (eq. (3)-(4)): the cheapest count measured whose first-hit laws match the
+# dense exact reference on long chords, grazing rays and volumetric cases
+# for the squared exponential, Matern 5/2 and rational quadratic kernels,
+# also at 20000 rays (tests/test_march_law.py; figures in the README).
+DEFAULT_N_MAX = 8
 
 
 class BatchResult:
