@@ -22,54 +22,68 @@ kernels (squared exponential above all) make ``K`` so ill-conditioned along
 densely sampled rays that rounding inflated the conditional variances and
 measurably biased the first-hit law of long grazing rays (a fixed sequence
 of 167 points on a grazing ray: P(f < 0 somewhere) 0.83 against 0.58 exact;
-with the nugget 0.57). If ``var < tau * k(0)`` (default ``tau = 1e-8``) the
+with the nugget 0.57). If ``var < determined_tol * k(0)`` (default 1e-8) the
 value is set to its conditional mean and *not* added to the conditioning
 set: it is determined by the others to a standard deviation below
-``sqrt(tau) * sigma`` (1e-4 sigma).
+``sqrt(determined_tol) * sigma`` (1e-4 sigma).
 
-**Pruning** (seed section 2, eq. (3)-(4), approximate). With ``n_max`` set,
-adding a point beyond ``n_max`` evicts the oldest one. Writing
-``L = [[a, 0], [l, L3]]``, the remaining points have factor ``L' = L3 C`` with
-``C C^T = I + p p^T``, ``p = L3^{-1} l`` (the rank-1 update of eq. (4)). The
-Cholesky factor of ``I + p p^T`` is explicit: with ``s_0 = 1``,
-``s_i = 1 + sum_{k<=i} p_k^2``,
+**Pruning** (seed section 2, eq. (3)-(4), approximate; ``march``'s default
+window). With ``n_max`` set, adding a point beyond ``n_max`` evicts the
+oldest one, so the cost per sample is bounded whatever the ray's length. Writing
+``L = [[a, 0], [x, L3]]``, the remaining points have the factor ``L3'`` with
+``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)): a rank-1 Cholesky update, done by
+Givens rotations in O(n^2) (see ``OnlineSampler._evict_oldest``).
 
-    C_ii = sqrt(s_i / s_{i-1}),   C_ij = p_i p_j / sqrt(s_{j-1} s_j)  (i > j)
-
-and ``C x = b`` is solved by ``x_i = (b_i - p_i T_i / s_{i-1}) / C_ii`` with the
-running sum ``T_i = sum_{j<i} p_j b_j``; ``w' = C^{-1} (p w_1 + w_3)``.
+**Layout.** Rays are on the last axis: the factors of all rays are one
+``(C, C, R)`` array, residuals and slots ``(C, R)``. Row ``j`` of every
+factor is then one contiguous ``(j, R)`` block, and the forward substitution
+is ``C`` reductions over such blocks (measured 3-6x faster than rays first at
+n = 8..32). Past each ray's ``n`` points the factor is the identity and the
+residuals are zero. The capacity ``C`` doubles when a ray fills it and is
+the working set is compacted in place (``keep``), so neither copies whole
+factors on every draw.
 
 **Memory** (method note section 7). Rays that leave a hit start conditioned
 on observations of the realization they leave (``gpis_addon.marching.memory``): values
 ``g(x_k)`` and at most one directional derivative ``u . grad g(x_k)`` at
 points off the ray. Writing each observation point as ``x_k = o + t_k d +
 e_k`` (``e_k`` orthogonal to ``d``), its covariance with a value at
-``o + t d`` needs only scalars per slot: with ``tau = t_k - t``,
-``r^2 = a tau^2 + 2 tau (d^T A e_k) + e_k^T A e_k`` and
+``o + t d`` needs only scalars per slot: with the lag ``s = t_k - t``,
+``r^2 = a s^2 + 2 s (d^T A e_k) + e_k^T A e_k`` and
 
     Cov(g(x_k), g(x))            = sigma^2 phi(r)
-    Cov(u . grad g(x_k), g(x))   = sigma^2 (phi'(r)/r) (tau u^T A d + u^T A e_k).
+    Cov(u . grad g(x_k), g(x))   = sigma^2 (phi'(r)/r) (s u^T A d + u^T A e_k).
 """
 
 import numpy as np
 
 SLOT_FIELDS = ("t", "y")
+MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
+VECTOR_FIELDS = ("e", "u")
 
 
 def solve_lower(chol, b, m):
-    """``x = L^{-1} b`` for the leading ``m`` rows, by forward substitution (batched).
+    """``x = L^{-1} b`` for the leading ``m`` rows, by forward substitution (batched, rays last).
 
-    ``chol`` (R, C, C) lower triangular, ``b`` (R, >=m) or (R, >=m, k); the
-    result has ``b``'s shape and is zero past row ``m``.
+    ``chol`` (C, C, R) lower triangular, ``b`` (C', R) or (C', k, R) with
+    ``C' >= m``; the result has ``b``'s shape and is zero past row ``m``.
     """
     x = np.zeros(b.shape)
+    vector = b.ndim == 3
     for j in range(m):
-        acc = b[:, j] - (np.einsum("ri,ri...->r...", chol[:, j, :j], x[:, :j]) if j else 0.0)
-        x[:, j] = acc / (chol[:, j, j] if b.ndim == 2 else chol[:, j, j, None])
+        if j == 0:
+            acc = b[0]
+        elif vector:
+            acc = b[j] - np.einsum("ir,ikr->kr", chol[j, :j], x[:j])
+        else:
+            acc = b[j] - np.einsum("ir,ir->r", chol[j, :j], x[:j])
+        x[j] = acc / chol[j, j]
     return x
 
 
-MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
+def rays_last(chol):
+    """A rays-first factor ``(R, C, C)`` as the contiguous rays-last ``(C, C, R)`` of ``solve_lower``."""
+    return np.ascontiguousarray(np.moveaxis(chol, 0, 2))
 
 
 class OnlineSampler:
@@ -82,10 +96,12 @@ class OnlineSampler:
     keeps ``t`` (position along the ray) and ``y`` (the residual value
     ``f - mu``, or the derivative residual for a derivative slot); with
     ``memory=True`` also the off-ray geometry of observations (see module
-    docstring).
+    docstring). The state is kept rays last (``factor`` (C, C, R), ``whitened``
+    (C, R), ``slots[name]`` (C, R) or (C, R, 3)); ``chol``, ``w`` and ``t``
+    are rays-first views of it.
     """
 
-    def __init__(self, kernel, directions, n_max=None, max_points=96, tau=1e-8, capacity=8,
+    def __init__(self, kernel, directions, n_max=None, max_points=96, determined_tol=1e-8, capacity=8,
                  memory=False, nugget=1e-10):
         self.kernel = kernel
         self.phi = kernel.phi
@@ -93,113 +109,144 @@ class OnlineSampler:
         self.directions = np.asarray(directions, dtype=np.float64)
         self.a = kernel.direction_scale(self.directions)
         self.sqrt_a = np.sqrt(self.a)
-        self.tau = float(tau)
+        self.determined_tol = float(determined_tol)
         self.nugget = float(nugget)
         self.limit = int(n_max) if n_max is not None else int(max_points)
         self.memory = bool(memory)
         r = self.sqrt_a.shape[0]
         cap = min(max(int(capacity), 2), self.limit + 1)
         fields = SLOT_FIELDS + (MEMORY_FIELDS if self.memory else ())
-        self.slots = {name: np.zeros((r, cap, 3) if name in ("e", "u") else (r, cap),
+        self.slots = {name: np.zeros((cap, r, 3) if name in VECTOR_FIELDS else (cap, r),
                                      dtype=bool if name == "deriv" else np.float64)
                       for name in fields}
-        self.chol = np.broadcast_to(np.eye(cap), (r, cap, cap)).copy()
-        self.w = np.zeros((r, cap))
+        self.factor = np.zeros((cap, cap, r))
+        self.factor[np.arange(cap), np.arange(cap)] = 1.0
+        self.whitened = np.zeros((cap, r))
         self.n = np.zeros(r, dtype=np.int64)
         self.pruned = np.zeros(r, dtype=bool)
         self.determined = 0
 
     @property
     def t(self):
-        return self.slots["t"]
+        """Slot positions, rays first (R, C) (a view)."""
+        return self.slots["t"].T
+
+    @property
+    def chol(self):
+        """The factors, rays first (R, C, C) (a view)."""
+        return np.moveaxis(self.factor, 2, 0)
+
+    @property
+    def w(self):
+        """The whitened residuals, rays first (R, C) (a view)."""
+        return self.whitened.T
 
     @property
     def capacity(self):
-        return self.w.shape[1]
+        return self.whitened.shape[0]
 
-    def _resize(self, new_cap, rows=slice(None)):
-        """Keep ``rows`` (an index, default all) and make the capacity ``new_cap``.
+    @property
+    def n_rays(self):
+        return self.n.shape[0]
 
-        The factor is padded with the identity past each row's points, so a
-        smaller capacity (still above every row's count) is a slice, and a
-        larger one adds identity rows.
+    def state(self, rows, m):
+        """Slots, factor, residuals and counts of ``rows``, rays first, leading ``m`` slots (copies)."""
+        slots = {name: np.moveaxis(values[:m, rows], 0, 1) for name, values in self.slots.items()}
+        chol = np.moveaxis(self.factor[:m, :m, rows], 2, 0)
+        return slots, chol, self.whitened[:m, rows].T, self.n[rows]
+
+    def _resize(self, new_cap, rows=None):
+        """Keep the rays ``rows`` (an index, default all) and make the capacity ``new_cap``.
+
+        Only the leading ``m x m`` block (``m`` the largest count) holds data;
+        the rest of a factor is the identity. So the new arrays are allocated
+        as zeros with a unit diagonal and only that block is copied: a
+        compaction costs O(m^2) per kept ray, whatever the capacity was.
         """
-        cap = self.capacity
-        keep = min(cap, new_cap)
+        m = int(self.n.max(initial=0))
+        r = self.n_rays
+        pick = (lambda a: a[:m]) if rows is None else (lambda a: a[:m, rows])
         for name, old in self.slots.items():
-            new = old[rows, :keep]
-            if new_cap > cap:
-                new = np.concatenate([new, np.zeros((new.shape[0], new_cap - cap) + old.shape[2:],
-                                                    dtype=old.dtype)], axis=1)
+            new = np.zeros((new_cap, r) + old.shape[2:], dtype=old.dtype)
+            new[:m] = pick(old)
             self.slots[name] = new
-        chol = self.chol[rows, :keep, :keep]
-        w = self.w[rows, :keep]
-        if new_cap > cap:
-            grown = np.zeros((chol.shape[0], new_cap, new_cap))
-            grown[:, :cap, :cap] = chol
-            pad = np.arange(cap, new_cap)
-            grown[:, pad, pad] = 1.0
-            chol = grown
-            w = np.concatenate([w, np.zeros((w.shape[0], new_cap - cap))], axis=1)
-        self.chol, self.w = chol, w
+        factor = np.zeros((new_cap, new_cap, r))
+        factor[np.arange(new_cap), np.arange(new_cap)] = 1.0
+        factor[:m, :m] = self.factor[:m, :m] if rows is None else self.factor[:m, :m, rows]
+        w = np.zeros((new_cap, r))
+        w[:m] = pick(self.whitened)
+        self.factor, self.whitened = factor, w
 
     def keep(self, mask):
-        """Drop the rays where ``mask`` is False (finished rays); shrink the capacity if it can."""
-        self.n = self.n[mask]
-        self.pruned = self.pruned[mask]
-        self.sqrt_a = self.sqrt_a[mask]
-        self.a = self.a[mask]
-        self.directions = self.directions[mask]
-        need = int(self.n.max(initial=0)) + 1
-        cap = self.capacity
-        self._resize(max(8, need) if 2 * need <= cap and cap > 8 else cap, mask)
+        """Keep the rays selected by ``mask`` (a mask or an index), in place.
+
+        The kept rays' leading ``m x m`` blocks (``m`` the largest count of
+        all rays, so that every column is the identity past it) are gathered
+        into the first columns, and the arrays become views of those columns:
+        no new factor is allocated.
+        """
+        rows = np.flatnonzero(mask) if np.asarray(mask).dtype == bool else np.asarray(mask)
+        m = int(self.n.max(initial=0))
+        k = rows.size
+        for name, values in self.slots.items():
+            values[:m, :k] = values[:m, rows]
+            self.slots[name] = values[:, :k]
+        self.factor[:m, :m, :k] = self.factor[:m, :m, rows]
+        self.factor = self.factor[:, :, :k]
+        self.whitened[:m, :k] = self.whitened[:m, rows]
+        self.whitened = self.whitened[:, :k]
+        self.n = self.n[rows]
+        self.pruned = self.pruned[rows]
+        self.sqrt_a = self.sqrt_a[rows]
+        self.a = self.a[rows]
+        self.directions = self.directions[rows]
 
     def covariance_to(self, t_new, m=None):
         """Covariances of the values at ``t_new`` with the first ``m`` slots (default all),
-        zero in the padding (R, m)."""
-        cap = self.capacity if m is None else m
-        tau = self.slots["t"][:, :cap] - t_new[:, None]
+        zero in the padding (m, R)."""
+        m = self.capacity if m is None else m
+        lag = self.slots["t"][:m] - t_new
         if not self.memory:
-            k = self.variance * self.phi(np.abs(tau) * self.sqrt_a[:, None])
+            k = self.variance * self.phi(np.abs(lag) * self.sqrt_a)
         else:
-            sl = {name: values[:, :cap] for name, values in self.slots.items()}
-            r = np.sqrt(np.maximum(self.a[:, None] * tau * tau + 2.0 * tau * sl["b"] + sl["c"], 0.0))
+            sl = {name: values[:m] for name, values in self.slots.items()}
+            r = np.sqrt(np.maximum(self.a * lag * lag + 2.0 * lag * sl["b"] + sl["c"], 0.0))
             k = self.variance * self.phi(r)
             if np.any(sl["deriv"]):
-                rows, cols = np.nonzero(sl["deriv"])
-                rr = r[rows, cols]
-                k[rows, cols] = (self.variance * self.kernel.dphi_over_r(rr)
-                                 * (tau[rows, cols] * sl["p"][rows, cols] + sl["q"][rows, cols]))
-        k[np.arange(cap)[None, :] >= self.n[:, None]] = 0.0
+                cols, rows = np.nonzero(sl["deriv"])
+                rr = r[cols, rows]
+                k[cols, rows] = (self.variance * self.kernel.dphi_over_r(rr)
+                                 * (lag[cols, rows] * sl["p"][cols, rows] + sl["q"][cols, rows]))
+        k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
 
     def conditional(self, t_new, mu_new):
-        """Conditional mean, variance and ``v = L^{-1} k`` of the values at ``t_new``.
+        """Conditional mean, variance and ``v = L^{-1} k`` ((m, R), ``m = max(n)``) at ``t_new``.
 
-        Only the leading ``m = max(n)`` rows are solved: past them the
-        covariances are zero and ``v`` vanishes.
+        Past a ray's own count its covariances are zero, and so is ``v``.
         """
         m = int(self.n.max(initial=0))
-        k = np.zeros(self.w.shape)
-        if m:
-            k[:, :m] = self.covariance_to(t_new, m)
-        v = solve_lower(self.chol, k, m)
-        mean = mu_new + np.einsum("ri,ri->r", v[:, :m], self.w[:, :m])
-        var = self.variance * (1.0 + self.nugget) - np.einsum("ri,ri->r", v[:, :m], v[:, :m])
+        if not m:
+            return mu_new.copy(), np.full(mu_new.shape, self.variance * (1.0 + self.nugget)), np.zeros((0,) + mu_new.shape)
+        v = solve_lower(self.factor, self.covariance_to(t_new, m), m)
+        mean = mu_new + np.einsum("ir,ir->r", v, self.whitened[:m])
+        var = self.variance * (1.0 + self.nugget) - np.einsum("ir,ir->r", v, v)
         return mean, var, v
 
     def _append(self, add, v, s, z, fields):
-        """Grow the factor by the row ``[v^T, s]`` on the rows ``add`` (see module docstring)."""
+        """Grow the factor by the row ``[v^T, s]`` on the rays ``add`` (see module docstring)."""
         rows = np.flatnonzero(add)
         if rows.size == 0:
             return
         idx = self.n[rows]
-        new_row = v[rows].copy()
-        new_row[np.arange(rows.size), idx] = s[rows]
-        self.chol[rows, idx, :] = new_row
-        self.w[rows, idx] = z[rows]
+        m = v.shape[0]
+        if m:
+            self.factor[idx, :m, rows] = v[:, rows].T
+        self.factor[idx, idx, rows] = s[rows]
+        self.whitened[idx, rows] = z[rows]
         for name, values in fields.items():
-            self.slots[name][rows, idx] = values[rows]
+            values_rows = values[rows]
+            self.slots[name][idx, rows] = values_rows
         self.n[rows] += 1
         over = rows[self.n[rows] > self.limit]
         if over.size:
@@ -216,7 +263,7 @@ class OnlineSampler:
         """
         self._ensure_room()
         mean, var, v = self.conditional(t_new, mu_new)
-        add = var > self.tau * self.variance
+        add = var > self.determined_tol * self.variance
         if active is not None:
             self.determined += int(np.count_nonzero(~add & active))
             add &= active
@@ -237,7 +284,7 @@ class OnlineSampler:
         """Condition every ray on its memory observations (``gpis_addon.marching.memory.RayMemory``).
 
         Observations are added in order; one that the previous ones determine
-        (conditional variance below ``tau`` of its prior variance) is skipped
+        (conditional variance below ``determined_tol`` of its prior variance) is skipped
         like a determined sample.
         """
         if not self.memory:
@@ -260,59 +307,80 @@ class OnlineSampler:
             prior = (1.0 + self.nugget) * np.where(
                 is_deriv, self.variance * kern.curvature * np.einsum("ri,ij,rj->r", u, A, u), self.variance)
             self._ensure_room()
-            kv = self._covariance_of_observation(x, is_deriv, u, origins, present)
-            v = solve_lower(self.chol, kv, int(self.n.max(initial=0)))
-            var = prior - np.einsum("ri,ri->r", v, v)
-            add = present & (var > self.tau * prior)
+            m = int(self.n.max(initial=0))
+            kv = self._covariance_of_observation(x, is_deriv, u, origins, present, m)
+            v = solve_lower(self.factor, kv, m)
+            var = prior - np.einsum("ir,ir->r", v, v)
+            add = present & (var > self.determined_tol * prior)
             s = np.sqrt(np.where(add, var, 1.0))
-            z = (memory.values[:, k] - np.einsum("ri,ri->r", v, self.w)) / s
+            z = (memory.values[:, k] - np.einsum("ir,ir->r", v, self.whitened[:m])) / s
             self._append(add, v, s, z, {"t": t_k, "y": memory.values[:, k], "b": b, "c": c, "p": p, "q": q,
                                         "deriv": is_deriv, "e": e, "u": u})
 
-    def _covariance_of_observation(self, x, is_deriv, u, origins, present):
-        """Covariance of a new observation at ``x`` (value, or ``u . grad g``) with the slots (R, C)."""
+    def _covariance_of_observation(self, x, is_deriv, u, origins, present, m):
+        """Covariance of a new observation at ``x`` (value, or ``u . grad g``) with the first ``m`` slots (m, R)."""
         kern = self.kernel
         A = kern.precision
-        sl = self.slots
+        sl = {name: values[:m] for name, values in self.slots.items()}
         # Slot positions in world space.
-        pts = origins[:, None, :] + sl["t"][..., None] * self.directions[:, None, :] + sl["e"]
-        delta = pts - x[:, None, :]
-        r = np.sqrt(np.maximum(np.einsum("rci,ij,rcj->rc", delta, A, delta), 0.0))
+        pts = origins[None] + sl["t"][..., None] * self.directions[None] + sl["e"]
+        delta = pts - x[None]
+        r = np.sqrt(np.maximum(np.einsum("cri,ij,crj->cr", delta, A, delta), 0.0))
         k = self.variance * kern.phi(r)
         if np.any(is_deriv):
             # Cov(u . grad g(x), g(x_j)) = sigma^2 phi'(r)/r u^T A (x - x_j).
-            uad = np.einsum("ri,ij,rcj->rc", u, A, -delta)
-            k = np.where(is_deriv[:, None], self.variance * kern.dphi_over_r(r) * uad, k)
-        if np.any(sl["deriv"][present]):
+            uad = np.einsum("ri,ij,crj->cr", u, A, -delta)
+            k = np.where(is_deriv, self.variance * kern.dphi_over_r(r) * uad, k)
+        if np.any(sl["deriv"][:, present]):
             raise ValueError("a ray's memory may hold at most one derivative observation, and it comes last")
-        k[np.arange(self.capacity)[None, :] >= self.n[:, None]] = 0.0
+        k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
 
     def _evict_oldest(self, rows):
-        """Remove the first conditioning point of ``rows`` (eq. (3)-(4))."""
-        chol = self.chol[rows]
-        cap = self.capacity
-        l3 = chol[:, 1:, 1:]
-        p = solve_lower(l3, chol[:, 1:, 0], cap - 1)
-        s = 1.0 + np.cumsum(p * p, axis=1)
-        s_prev = np.concatenate([np.ones((rows.size, 1)), s[:, :-1]], axis=1)
-        diag = np.sqrt(s / s_prev)
-        c = np.tril(p[:, :, None] * (p / np.sqrt(s_prev * s))[:, None, :], -1)
-        c[:, np.arange(cap - 1), np.arange(cap - 1)] = diag
-        new_chol = np.broadcast_to(np.eye(cap), (rows.size, cap, cap)).copy()
-        new_chol[:, :-1, :-1] = np.matmul(l3, c)
-        w = self.w[rows]
-        b = p * w[:, :1] + w[:, 1:]
-        pb = p * b
-        run = np.cumsum(pb, axis=1) - pb
-        new_w = np.zeros_like(w)
-        new_w[:, :-1] = (b - p * run / s_prev) / diag
-        self.chol[rows] = new_chol
-        self.w[rows] = new_w
-        for name, values in self.slots.items():
-            shifted = values[rows]
-            shifted[:, :-1] = shifted[:, 1:]
-            shifted[:, -1] = 0
-            values[rows] = shifted
+        """Remove the first conditioning point of ``rows`` by a rank-1 update (eq. (3)-(4)).
+
+        With ``L = [[a, 0], [x, L3]]`` and ``w = [w_1, w_3]``, the kept points
+        have the factor ``L3'`` with ``L3' L3'^T = L3 L3^T + x x^T``. Givens
+        rotations ``G_k`` of column ``k`` of ``L3`` against ``x`` (the
+        classical ``cholupdate``, method note section 11) give ``[L3, x] Q =
+        [L3', 0]`` with ``Q`` orthogonal; since ``y_3 = L3 w_3 + x w_1``, the
+        new residuals are the leading part of ``Q^T [w_3; w_1]``: the same
+        rotations applied to ``(w_3k, w_1)``. O(n^2) per evicted point. Rays
+        with fewer points than the largest count meet identity padding, where
+        ``x_k = 0`` and the rotation is the identity; so do the rays that keep
+        all their points.
+        """
+        m = int(self.n[rows].max())
+        ev = np.zeros(self.n_rays, dtype=bool)
+        ev[rows] = True
+        factor, w = self.factor, self.whitened
+        # On rays that keep their points x = 0, w_1 = 0: every rotation is
+        # exactly the identity (r = L_kk, c = 1, s = 0), so all rays are
+        # rotated together, without gathering the evicting ones.
+        x = np.where(ev, factor[1:m, 0], 0.0)
+        w1 = np.where(ev, w[0], 0.0)
+        for k in range(m - 1):
+            lkk = factor[k + 1, k + 1]
+            xk = x[k]
+            r = np.hypot(lkk, xk)
+            c, s = lkk / r, xk / r
+            col = factor[k + 2:m, k + 1].copy()
+            factor[k + 2:m, k + 1] = c * col + s * x[k + 1:]
+            x[k + 1:] = c * x[k + 1:] - s * col
+            factor[k + 1, k + 1] = r
+            w3k = w[k + 1].copy()
+            w[k + 1] = c * w3k + s * w1
+            w1 = c * w1 - s * w3k
+        factor[:m - 1, :m - 1] = np.where(ev, factor[1:m, 1:m], factor[:m - 1, :m - 1])
+        last = np.zeros(m)
+        last[m - 1] = 1.0
+        factor[m - 1, :m] = np.where(ev, last[:, None], factor[m - 1, :m])
+        factor[:m - 1, m - 1] = np.where(ev, 0.0, factor[:m - 1, m - 1])
+        w[:m - 1] = np.where(ev, w[1:m], w[:m - 1])
+        w[m - 1] = np.where(ev, 0.0, w[m - 1])
+        for values in self.slots.values():
+            mask = ev if values.ndim == 2 else ev[:, None]
+            values[:m - 1] = np.where(mask, values[1:m], values[:m - 1])
+            values[m - 1] = np.where(mask, 0, values[m - 1])
         self.n[rows] -= 1
         self.pruned[rows] = True

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from .. import validation
-from .adaptive import march_adaptive
+from .adaptive import DEFAULT_N_MAX, march_adaptive
 from ..gp import markov as state_space
 from ..field import GPIS
 from .markov import march_markov, start_from_memory
@@ -121,7 +121,11 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
         raise ValueError("t_min must be finite")
     eta = validation.open_unit_interval("eta", eta)
     n_steps = validation.positive_int("n_steps", n_steps, minimum=2)
-    if n_max is not None:
+    if n_max is None:
+        n_max = DEFAULT_N_MAX
+    elif n_max == 0:
+        n_max = None
+    else:
         n_max = validation.positive_int("n_max", n_max, minimum=2)
     if method == "adaptive" and not np.isfinite(field.kernel.curvature):
         raise ValueError(
@@ -141,7 +145,10 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     scalars or (R,); ``method`` "adaptive" or "uniform"; ``eta`` the failure
     probability of each step bound (0 < eta < 1; for "uniform" it sets the
     culling band only); ``n_steps`` the baseline's points per segment;
-    ``n_max`` prunes the conditioning set (approximate, seed section 2);
+    ``n_max`` the conditioning window: each value is conditioned on the
+    last ``n_max`` points of its ray (seed section 2, approximate; ``None``
+    is ``DEFAULT_N_MAX``, chosen by measurement, see README), ``n_max=0``
+    on every point (exact, up to ``max_points``);
     ``seed`` makes the result deterministic; ``normals=False`` skips all
     gradient work; ``floor_fraction`` and ``refine_fraction`` are the step
     floor and the refinement tolerance as fractions of the lengthscale along
@@ -306,6 +313,7 @@ def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normal
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
                         on_hit=recorder, memory=memory)
-    result.n_samples[sl] = out["n_samples"]
-    result.culled[sl] = out["culled"]
-    recorder.finish(out["t"], out["slope"], result, sl)
+    result.n_samples[sl] = out.n_samples
+    result.culled[sl] = out.culled
+    result.determined += out.determined
+    recorder.finish(out.t, out.slope, result, sl)

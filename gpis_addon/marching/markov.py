@@ -26,7 +26,7 @@ import numpy as np
 
 from ..gp import bounds, markov
 from ..geometry.culling import clip_to_band
-from .adaptive import RayState, pre_march
+from .adaptive import BatchResult, pre_march
 from .memory import MAX_POINTS
 
 ON_RAY_TOLERANCE = 1e-9
@@ -107,7 +107,7 @@ def _initial_state(model, sigma, lam, start, t_cur, rng):
 def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fraction=0.1,
                  refine_fraction=1e-3, max_samples=100000, on_hit=None, start=None,
                  keep_values=False):
-    """March one batch of Matern 3/2 or 5/2 rays with exact state-space draws. Returns a ``RayState``.
+    """March one batch of Matern 3/2 or 5/2 rays with exact state-space draws. Returns a ``BatchResult``.
 
     Arguments as ``march_adaptive``; ``start`` a ``StartState`` or None.
     ``on_hit(indices, along, slots, n)`` receives, for rays that hit, the
@@ -121,7 +121,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
         raise ValueError(f"kernel {kernel.name} has no state-space form; use march_adaptive")
     p = model.order
     n = origins.shape[0]
-    out = RayState(n)
+    out = BatchResult(n)
     lip = float(mean.lipschitz)
     a = kernel.direction_scale(directions)
     sqrt_a = np.sqrt(a)
