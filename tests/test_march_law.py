@@ -191,3 +191,27 @@ def test_too_small_window_is_detected():
     """Negative control: conditioning on the last two points only changes the law."""
     p, _ = long_chord_pvalue("se", n_max=2)
     assert p < ALPHA, f"KS p-value {p:.2e}"
+
+
+@pytest.mark.parametrize("mean_name", ["plane", "sphere"])
+def test_published_uniform_marches_the_whole_ray_and_matches_dense_reference(mean_name):
+    """``band_clip=False`` (the published baseline): fixed segments from t_min to
+    t_max, nothing culled, and at a fine spacing the same first-hit law."""
+    kernel = KERNELS["se"](*REGIMES["volumetric"])
+    ref = cached_reference("se", "volumetric", mean_name)
+    l = kernel.lengthscale[0]
+    n_steps, segment = 16, l
+    _, _, _, (t0, t1), _, _ = case(mean_name, kernel)
+    res = marched(kernel, mean_name, method="uniform", n_steps=n_steps, segment_length=segment,
+                  band_clip=False)
+    assert res.n_culled == 0
+    misses = ~res.hit
+    assert np.all(res.n_samples[misses] == n_steps * np.ceil((t1 - t0) / segment - 1e-12))
+    clipped = marched(kernel, mean_name, method="uniform", n_steps=n_steps,
+                      segment_length=segment)
+    # The plane case's interval lies inside the band; the sphere's reaches beyond it.
+    assert res.total_samples >= clipped.total_samples
+    if mean_name == "sphere":
+        assert res.total_samples > clipped.total_samples
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}"

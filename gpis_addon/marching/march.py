@@ -137,7 +137,8 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192, memory=None, keep_memory=False, markov=True, should_stop=None):
+          batch_size=8192, memory=None, keep_memory=False, markov=True, should_stop=None,
+          band_clip=True):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -163,7 +164,9 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     ``max_points`` do not apply to it: it needs no conditioning window);
     ``result.sampler`` says which sampler drew the values.
     ``should_stop()`` (adaptive only) is asked before every step; True raises
-    ``gpis_addon.workers.Stopped``.
+    ``gpis_addon.workers.Stopped``. ``band_clip=False`` (uniform only, with a
+    ``segment_length``) is the published baseline: segments from ``t_min``
+    along the whole ray, no culling to the band.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
@@ -198,7 +201,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
                                   should_stop)
         else:
             _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
-                                 segment_length, result, sl, mem)
+                                 segment_length, result, sl, mem, band_clip)
     if keep_memory and not normals:
         result.normal[:] = 0.0
         result.inconsistent[:] = False
@@ -309,10 +312,10 @@ def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals
 
 
 def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
-                         result, sl, memory):
+                         result, sl, memory, band_clip=True):
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
-                        on_hit=recorder, memory=memory)
+                        on_hit=recorder, memory=memory, band_clip=band_clip)
     result.n_samples[sl] = out.n_samples
     result.culled[sl] = out.culled
     result.determined += out.determined

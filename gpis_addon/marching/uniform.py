@@ -9,6 +9,10 @@ on the last value of the previous segment. The hit is the first sign change,
 refined by one secant step. Culling and clipping use the same band as
 ``adaptive`` (``gpis_addon.geometry.culling``), so both marchers see the same rays.
 
+With ``band_clip=False`` it is the marcher of the published renderer (Seyb
+et al. 2024): no culling and no clipping, segments of ``segment_length``
+from ``t_min`` along the whole ray up to ``t_max``.
+
 The dense factor is taken of ``K + nugget sigma^2 I`` (``nugget = 1e-10``): a
 nugget that adds independent noise of standard deviation ``1e-5 sigma`` to
 each value, without which fine grids are numerically singular. Should the
@@ -36,7 +40,7 @@ def joint_factor(cov, nugget, variance):
 
 
 def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
-                  segment_length=None, on_hit=None, memory=None, nugget=1e-10):
+                  segment_length=None, on_hit=None, memory=None, nugget=1e-10, band_clip=True):
     """March one batch of rays on uniform grids. Returns a ``BatchResult``.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
@@ -54,7 +58,13 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
     else:
         # Non-differentiable paths have no long-range bound: no culling.
         band = np.full(n_rays, np.inf)
-    t0, t1, culled = clip_to_band(mean, origins, directions, t_min, t_max, band)
+    if band_clip:
+        t0, t1, culled = clip_to_band(mean, origins, directions, t_min, t_max, band)
+    else:
+        if segment_length is None:
+            raise ValueError("segment_length must be given when band_clip is False")
+        t0, t1 = np.broadcast_to(t_min, n_rays), np.broadcast_to(t_max, n_rays)
+        culled = np.zeros(n_rays, dtype=bool)
     if np.any(~culled & ~np.isfinite(t1)):
         raise ValueError("t_max must be finite for method='uniform' when the mean's band is unbounded")
 

@@ -70,7 +70,7 @@ DEFAULT_MEMORY_LIMIT = MEMORY_LIMIT
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
-                 "segment_length", "batch_size")
+                 "segment_length", "batch_size", "band_clip")
 # Counters of every render (a shading adds its own).
 COUNT_KEYS = ("rays", "hits", "gp_samples", "culled", "inconsistent_normals", "truncated",
               "pruned")

@@ -258,7 +258,7 @@ class StudyOptions:
         """
         adaptive = (f"adaptive eta={self.reference_eta:g}, floor "
                     f"{self.reference_floor_fraction:g} l",
-                    dict(method="adaptive", eta=self.reference_eta, n_max=None,
+                    dict(method="adaptive", eta=self.reference_eta, n_max=0,
                          march_options=dict(floor_fraction=self.reference_floor_fraction)))
         spacing = self.dense_spacing * min(f.kernel.min_lengthscale for f in fields)
         uniform = (f"dense uniform N={self.dense_n_steps}, spacing {spacing:.3g} "
