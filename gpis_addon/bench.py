@@ -35,6 +35,7 @@ from .field import GPIS
 from .gp.kernels import Matern52, SquaredExponential
 from .marching.march import march
 from .geometry.means import PlaneSDF, SphereSDF
+from .validation import ArgumentError
 
 CASES = {
     "surface (sigma 0.01, l 0.3)": (0.01, 0.3),
@@ -88,7 +89,7 @@ def long_chord_reference(kernel, mu, t_min, t_max, spacing, n_draws, seed=17):
             break
         size *= 2
     else:
-        raise ValueError("the circulant embedding is not positive semi-definite")
+        raise ArgumentError("the circulant embedding is not positive semi-definite")
     scale = np.sqrt(np.maximum(lam, 0.0) / size)
     rng = np.random.default_rng(seed)
     out = []

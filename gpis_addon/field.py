@@ -2,6 +2,7 @@
 
 from .gp.kernels import Kernel
 from .geometry.means import Mean
+from .validation import ArgumentError
 
 
 class GPIS:
@@ -9,9 +10,9 @@ class GPIS:
 
     def __init__(self, mean, kernel):
         if not isinstance(mean, Mean):
-            raise ValueError(f"mean must be a gpis_addon Mean, got {type(mean).__name__}")
+            raise ArgumentError(f"mean must be a gpis_addon Mean, got {type(mean).__name__}")
         if not isinstance(kernel, Kernel):
-            raise ValueError(f"kernel must be a gpis_addon Kernel, got {type(kernel).__name__}")
+            raise ArgumentError(f"kernel must be a gpis_addon Kernel, got {type(kernel).__name__}")
         self.mean = mean
         self.kernel = kernel
 

@@ -1,10 +1,22 @@
 """Argument checks shared by the public API.
 
-Every check raises ``ValueError`` whose message starts with the argument's
-name, so a script or an operator can tell the user exactly what is wrong.
+Every check of the core raises ``ArgumentError`` (a ``ValueError``) whose
+message starts with the argument's name, so a script or an operator can tell
+the user exactly what is wrong; any other exception is a bug, not a setting.
 """
 
+import re
+
 import numpy as np
+
+
+class ArgumentError(ValueError):
+    """A bad argument or setting; ``argument`` is its name (the message's first word)."""
+
+    @property
+    def argument(self):
+        match = re.match(r"[A-Za-z_][\w.\[\]]*", str(self))
+        return match.group(0) if match else None
 
 # Blender stores an infinite float property as the largest float32, FLT_MAX.
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -20,9 +32,9 @@ def positive_scalar(name, value):
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+        raise ArgumentError(f"{name} must be a positive number, got {value!r}") from None
     if not np.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        raise ArgumentError(f"{name} must be a positive finite number, got {value!r}")
     return v
 
 
@@ -31,18 +43,18 @@ def finite_scalar(name, value):
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
+        raise ArgumentError(f"{name} must be a number, got {value!r}") from None
     if not np.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        raise ArgumentError(f"{name} must be finite, got {value!r}")
     return v
 
 
 def _setting_magnitude(name, v, value):
     if abs(v) >= FLOAT32_MAX:
-        raise ValueError(f"{name} must be finite, got {value!r} "
+        raise ArgumentError(f"{name} must be finite, got {value!r} "
                          "(Blender's infinity, FLT_MAX)")
     if abs(v) > MAX_SETTING:
-        raise ValueError(f"{name} must be at most {MAX_SETTING:g} in magnitude, got {value!r}")
+        raise ArgumentError(f"{name} must be at most {MAX_SETTING:g} in magnitude, got {value!r}")
     return v
 
 
@@ -52,7 +64,7 @@ def setting_positive(name, value):
     FLT_MAX, Blender's stored infinity, is refused as infinite."""
     v = _setting_magnitude(name, positive_scalar(name, value), value)
     if v < 1.0 / MAX_SETTING:
-        raise ValueError(f"{name} must be at least {1.0 / MAX_SETTING:g}, got {value!r}")
+        raise ArgumentError(f"{name} must be at least {1.0 / MAX_SETTING:g}, got {value!r}")
     return v
 
 
@@ -65,16 +77,16 @@ def open_unit_interval(name, value):
     """Return ``value`` as a float in the open interval (0, 1)."""
     v = finite_scalar(name, value)
     if not 0.0 < v < 1.0:
-        raise ValueError(f"{name} must lie strictly between 0 and 1, got {value!r}")
+        raise ArgumentError(f"{name} must lie strictly between 0 and 1, got {value!r}")
     return v
 
 
 def positive_int(name, value, minimum=1):
     """Return ``value`` as an int >= ``minimum``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        raise ArgumentError(f"{name} must be an integer >= {minimum}, got {value!r}")
     if value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        raise ArgumentError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 
 
@@ -82,9 +94,9 @@ def vector3(name, value):
     """Return ``value`` as a finite float64 array of shape (3,)."""
     a = np.asarray(value, dtype=np.float64)
     if a.shape != (3,):
-        raise ValueError(f"{name} must have 3 components, got shape {a.shape}")
+        raise ArgumentError(f"{name} must have 3 components, got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite, got {a.tolist()}")
+        raise ArgumentError(f"{name} must be finite, got {a.tolist()}")
     return a
 
 
@@ -92,9 +104,9 @@ def points3(name, value):
     """Return ``value`` as a finite float64 array of shape (P, 3)."""
     a = np.asarray(value, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+        raise ArgumentError(f"{name} must have shape (N, 3), got {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite")
+        raise ArgumentError(f"{name} must be finite")
     return a
 
 
@@ -108,7 +120,7 @@ def unit_directions(name, value):
     bad = ~(length > 1e-300)
     if np.any(bad):
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"{name} has zero length at ray {i}")
+        raise ArgumentError(f"{name} has zero length at ray {i}")
     return d / length[:, None]
 
 
@@ -120,7 +132,7 @@ def ray_interval(name, value, n_rays, default):
     if a.ndim == 0:
         a = np.full(n_rays, float(a))
     if a.shape != (n_rays,):
-        raise ValueError(f"{name} must be a scalar or have shape ({n_rays},), got {a.shape}")
+        raise ArgumentError(f"{name} must be a scalar or have shape ({n_rays},), got {a.shape}")
     if np.any(np.isnan(a)):
-        raise ValueError(f"{name} must not contain NaN")
+        raise ArgumentError(f"{name} must not contain NaN")
     return a

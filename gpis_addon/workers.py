@@ -197,9 +197,9 @@ def ordered_map(task, pieces, workers, start_method=None, should_stop=None):
     if start_method is None:
         start_method = default_start_method()
     if start_method not in START_METHODS:
-        raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
+        raise validation.ArgumentError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
     if should_stop is not None and not callable(should_stop):
-        raise ValueError("should_stop must be a callable or None")
+        raise validation.ArgumentError("should_stop must be a callable or None")
     if workers == 1:
         for piece in pieces:
             _check_stop(should_stop)

@@ -47,6 +47,7 @@ from ..gpis_addon.render.passes import (
 )
 from ..gpis_addon.gp.kernels import SquaredExponential
 from ..gpis_addon.render.materials import Material
+from ..gpis_addon.validation import ArgumentError
 from .render_job import BuildStopped, RenderJob, read_sdf_resolution
 from .scene_lighting import read_shading
 from .scene_reading import (
@@ -261,7 +262,7 @@ class FrameRender:
             result = render_passes(fields, job.camera, progress=self._progress,
                                    on_sample=self._on_sample, max_rays_per_batch=RAYS_PER_TILE,
                                    **job.render_kwargs())
-        except ValueError as exc:  # the core names the offending argument
+        except ArgumentError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
         if result.samples_done == 0 or result.samples_done != self.samples_done:
             self.write(result.passes)

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.render.passes import RAYS_PER_TILE, render_passes
+from ..gpis_addon.validation import ArgumentError
 from .engine import COMBINED, read_engine_job, result_pixels
 from .render_job import BuildStopped
 from .scene_reading import SceneError
@@ -201,7 +202,7 @@ class ViewportSession:
         try:
             self.job = read_engine_job(depsgraph, camera=viewport_camera(*view), workers=1)
             self.error = None
-        except (SceneError, ValueError) as exc:
+        except (SceneError, ArgumentError) as exc:
             self.job, self.error = None, exc
         fields = None
         if self.job is not None:
@@ -220,7 +221,7 @@ class ViewportSession:
         if self.job is not None:
             try:
                 self.job = replace(self.job, camera=viewport_camera(*view))
-            except ValueError as exc:
+            except ArgumentError as exc:
                 self.job, self.error = None, exc
         self._start(fields)
         return True

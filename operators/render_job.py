@@ -17,6 +17,7 @@ from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION, MeshSDF
 from ..gpis_addon.render.cost import check_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
 from ..gpis_addon.workers import Stopped
+from ..gpis_addon.validation import ArgumentError
 from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
@@ -125,7 +126,7 @@ class RenderJob(StatusText):
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
                               band=sdf_band(obj), workers=self.workers, progress=progress)
-            except ValueError as exc:
+            except ArgumentError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             except Stopped:
                 raise BuildStopped(f"GPIS render stopped while building the signed distance of "
@@ -141,7 +142,7 @@ class RenderJob(StatusText):
             return check_render_cost(fields, self.camera, options.samples, MAX_RENDER_SECONDS,
                                      method=options.method, eta=options.eta,
                                      n_steps=options.n_steps, workers=options.workers)
-        except ValueError as exc:
+        except ArgumentError as exc:
             names = ", ".join(f"'{obj.name}'" for obj in self.objects)
             raise SceneError(f"GPIS object {names}: {exc}") from None
 
@@ -157,7 +158,7 @@ class RenderJob(StatusText):
             return render_passes(fields, self.camera, progress=relay.marching if relay else None,
                                  should_stop=relay.should_stop if relay else None,
                                  shading=self.shading, **self.options.as_kwargs())
-        except ValueError as exc:  # the core names the offending argument
+        except ArgumentError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
 
 

@@ -12,6 +12,7 @@ one multilayer OpenEXR file.
 import os
 import threading
 import time
+import traceback
 
 import bpy
 import numpy as np
@@ -154,7 +155,9 @@ class JobOperator:
         if isinstance(error, SceneError):
             self.report({"ERROR"}, str(error))
         else:
-            self.report({"ERROR"}, f"{self.bl_label} failed: {error!r}")
+            # Not a setting the user can change: a bug, with its traceback in the console.
+            traceback.print_exception(error)
+            self.report({"ERROR"}, f"{self.bl_label} failed: {error!r} (traceback in the console)")
         return {"CANCELLED"}
 
     def _on_cancel(self, job):

@@ -36,6 +36,7 @@ from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MeshSDF
 from ..gpis_addon.realization.grid import RealizationSampler
+from ..gpis_addon.validation import ArgumentError
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
 from .render_job import StatusText, read_sdf_resolution
@@ -186,7 +187,7 @@ class BakeJob(StatusText):
             gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
             sampler = RealizationSampler(gpis, resolution=self.resolution,
                                          max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)
-        except ValueError as exc:
+        except ArgumentError as exc:
             raise SceneError(f"GPIS object '{source.name}': {exc}") from None
         steps = self.count + 1
         if progress is not None and not progress(1.0 / (steps + 1)):

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..gpis_addon.render.integrator import Shading
 from ..gpis_addon.render.lights import AreaLight, PointLight, SpotLight, SunLight
+from ..gpis_addon.validation import ArgumentError
 from .properties import MEMORY_MODELS
 from .scene_reading import SceneError, _renderable
 
@@ -91,9 +92,7 @@ def read_lights(scene, view_layer, depsgraph):
             continue
         try:
             lights.append(_read_light(obj, light, np.array(evaluated.matrix_world, dtype=np.float64)))
-        except ValueError as exc:
-            if isinstance(exc, SceneError):
-                raise
+        except ArgumentError as exc:
             raise SceneError(f"Light '{obj.name}': {exc}") from None
     return lights
 

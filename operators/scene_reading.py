@@ -20,6 +20,7 @@ from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.gp.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
 from ..gpis_addon.render.materials import Material
 from ..gpis_addon.render.passes import estimated_memory
+from ..gpis_addon.validation import ArgumentError
 from .properties import PASS_PROPERTIES
 
 KERNELS = {
@@ -107,7 +108,7 @@ def _positive(owner, label, value):
     """``validation.setting_positive``, its error worded for ``owner``'s ``label``."""
     try:
         return validation.setting_positive(label, value)
-    except ValueError as exc:
+    except ArgumentError as exc:
         raise SceneError(f"{owner}: {exc}") from None
 
 
@@ -115,7 +116,7 @@ def _finite(owner, label, value):
     """``validation.setting_finite``, its error worded for ``owner``'s ``label``."""
     try:
         return validation.setting_finite(label, value)
-    except ValueError as exc:
+    except ArgumentError as exc:
         raise SceneError(f"{owner}: {exc}") from None
 
 
@@ -133,7 +134,7 @@ def read_camera(scene, depsgraph):
     values.update({name: getattr(scene.render, name) for name in RENDER_FIELDS})
     try:
         return Camera(matrix_world=np.array(cam.matrix_world), **values)
-    except ValueError as exc:
+    except ArgumentError as exc:
         raise SceneError(f"Camera '{scene.camera.name}': {exc}") from None
 
 
@@ -221,7 +222,7 @@ def read_kernel(obj, settings):
         extra = (_positive(owner, "Alpha", settings.rq_alpha),)
     try:
         return kernel_class(sigma, lengthscale, *extra, rotation=rotation)
-    except ValueError as exc:
+    except ArgumentError as exc:
         raise SceneError(f"{owner}: {exc}") from None
 
 
@@ -230,7 +231,7 @@ def read_material(obj, settings):
     mirror = {"DIFFUSE": 0.0, "MIRROR": 1.0}.get(settings.surface, settings.mirror_mix)
     try:
         return Material(tuple(settings.color), float(mirror))
-    except ValueError as exc:
+    except ArgumentError as exc:
         raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
 
 
@@ -275,7 +276,7 @@ def read_render_options(settings, workers=1):
     owner = "GPIS render settings"
     try:  # the adaptive step bounds; the culling band of both methods
         eta = validation.open_unit_interval("Eta", settings.eta)
-    except ValueError as exc:
+    except ArgumentError as exc:
         raise SceneError(f"{owner}: {exc}") from None
     passes = settings.enabled_passes()
     if not passes:

@@ -30,6 +30,7 @@ from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..gpis_addon.study import outputs as study_outputs
 from ..gpis_addon.study import run as study
+from ..gpis_addon.validation import ArgumentError
 from .render_job import RenderJob, read_sdf_resolution
 from .properties import _BLEND_RELATIVE_PATH
 from .render_operator import GPIS_OT_render_passes, JobOperator
@@ -131,7 +132,7 @@ def read_study_job(context, props):
         camera = study.resized_camera(read_camera(scene, depsgraph), int(props.resolution))
     except SceneError:
         raise
-    except ValueError as exc:  # the core names the offending setting
+    except ArgumentError as exc:  # the core names the offending setting
         raise SceneError(f"{OWNER}: {exc}") from None
     output_dir = read_output_dir(props.output_dir)
     sdf_resolution = read_sdf_resolution(scene.gpis_render)

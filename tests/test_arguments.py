@@ -1,10 +1,11 @@
-"""Bad arguments raise ValueError naming the argument."""
+"""Bad arguments raise ArgumentError (a ValueError) naming the argument."""
 
 import numpy as np
 import pytest
 
 from gpis_addon import (GPIS, BoxSDF, Exponential, Matern32, PlaneSDF, RationalQuadratic, SphereSDF,
                         SquaredExponential, march)
+from gpis_addon.validation import ArgumentError
 
 FIELD = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(0.1, 0.3))
 O = np.zeros((4, 3)) + [0, 0, -3]
@@ -23,8 +24,9 @@ D = np.tile([0.0, 0, 1], (4, 1))
 ])
 @pytest.mark.parametrize("cls", [SquaredExponential, Matern32])
 def test_kernel_parameters(cls, name, kwargs):
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises(ArgumentError, match=name) as raised:
         cls(**kwargs)
+    assert raised.value.argument == name
 
 
 def test_rq_alpha():
@@ -40,8 +42,9 @@ def test_rq_alpha():
     (lambda: BoxSDF([0, 0, 0], [1, -1, 1]), "half_extents"),
 ])
 def test_mean_parameters(make, name):
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises(ArgumentError, match=name) as raised:
         make()
+    assert raised.value.argument == name
 
 
 @pytest.mark.parametrize("kwargs,name", [
@@ -53,8 +56,9 @@ def test_mean_parameters(make, name):
     (dict(t_max=np.array([1.0, np.nan, 1.0, 1.0])), "t_max"),
 ])
 def test_march_options(kwargs, name):
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises(ArgumentError, match=name) as raised:
         march(FIELD, O, D, **kwargs)
+    assert raised.value.argument == name
 
 
 def test_zero_length_direction():

@@ -76,7 +76,7 @@ class PlaneSDF(Mean):
         n = validation.vector3("normal", normal)
         length = np.linalg.norm(n)
         if length == 0.0:
-            raise ValueError("normal must not be the zero vector")
+            raise validation.ArgumentError("normal must not be the zero vector")
         self.normal = n / length
         self.offset = validation.finite_scalar("offset", offset) / length
         self.lipschitz = 1.0
@@ -107,7 +107,7 @@ class BoxSDF(Mean):
         self.center = validation.vector3("center", center)
         h = validation.vector3("half_extents", half_extents)
         if np.any(h <= 0):
-            raise ValueError(f"half_extents must be positive, got {h.tolist()}")
+            raise validation.ArgumentError(f"half_extents must be positive, got {h.tolist()}")
         self.half_extents = h
         self.lipschitz = 1.0
 
@@ -143,7 +143,7 @@ class AffineMean(Mean):
 
     def __init__(self, inner, scale=1.0, offset=0.0):
         if not isinstance(inner, Mean):
-            raise ValueError("inner must be a Mean")
+            raise validation.ArgumentError("inner must be a Mean")
         self.inner = inner
         self.scale = validation.setting_positive("scale", scale)
         self.offset = validation.setting_finite("offset", offset)

@@ -20,30 +20,32 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ..validation import ArgumentError
+
 _ZERO_AREA = 64.0 * np.finfo(float).eps
 
 
 def checked_mesh(vertices, triangles):
     v = np.asarray(vertices)
     if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+        raise ArgumentError(f"vertices must have shape (V, 3), got {v.shape}")
     if not np.issubdtype(v.dtype, np.number) or np.issubdtype(v.dtype, np.complexfloating):
-        raise ValueError(f"vertices must be real numbers, got dtype {v.dtype}")
+        raise ArgumentError(f"vertices must be real numbers, got dtype {v.dtype}")
     v = v.astype(np.float64)
     if np.isnan(v).any():
-        raise ValueError("vertices contains NaN")
+        raise ArgumentError("vertices contains NaN")
     if np.isinf(v).any():
-        raise ValueError("vertices contains infinite values")
+        raise ArgumentError("vertices contains infinite values")
     t = np.asarray(triangles)
     if t.ndim != 2 or t.shape[1] != 3:
-        raise ValueError(f"triangles must have shape (T, 3), got {t.shape}")
+        raise ArgumentError(f"triangles must have shape (T, 3), got {t.shape}")
     if t.dtype == bool or not np.issubdtype(t.dtype, np.integer):
-        raise ValueError(f"triangles must be integer vertex indices, got dtype {t.dtype}")
+        raise ArgumentError(f"triangles must be integer vertex indices, got dtype {t.dtype}")
     t = t.astype(np.int64)
     bad = (t < 0) | (t >= len(v))
     if bad.any():
         index = int(t[bad][0])
-        raise ValueError(f"triangles index {index} out of range for {len(v)} vertices")
+        raise ArgumentError(f"triangles index {index} out of range for {len(v)} vertices")
     return v, t
 
 
@@ -56,7 +58,7 @@ def cleaned_mesh(v, t):
     longest2 = np.maximum.reduce([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)])
     keep = area2 > _ZERO_AREA * longest2
     if not keep.any():
-        raise ValueError("triangles: mesh has no triangle with non-zero area")
+        raise ArgumentError("triangles: mesh has no triangle with non-zero area")
     return unique, t[keep]
 
 

@@ -137,15 +137,15 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         resolution = validation.positive_int("resolution", resolution, minimum=MIN_RESOLUTION)
         workers = effective_workers(workers)
         if progress is not None and not callable(progress):
-            raise ValueError("progress must be a callable or None")
+            raise validation.ArgumentError("progress must be a callable or None")
         if sign not in SIGN_RULES:
-            raise ValueError(f"sign must be one of {SIGN_RULES}, got {sign!r}")
+            raise validation.ArgumentError(f"sign must be one of {SIGN_RULES}, got {sign!r}")
         band = None if band is None else validation.positive_scalar("band", band)
         v, t = cleaned_mesh(*checked_mesh(vertices, triangles))
         self.vertices, self.triangles = v, t
         self.is_closed = is_closed_manifold(t, len(v))
         if sign == "pseudonormal" and not self.is_closed:
-            raise ValueError("sign 'pseudonormal' needs a closed mesh (is_closed is False); use 'winding'")
+            raise validation.ArgumentError("sign 'pseudonormal' needs a closed mesh (is_closed is False); use 'winding'")
         if sign == "auto":
             sign = "pseudonormal" if self.is_closed else "winding"
         self.sign_rule = sign
@@ -275,7 +275,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         """
         width = validation.finite_scalar("width", width)
         if width < 0:
-            raise ValueError(f"width must be non-negative, got {width!r}")
+            raise validation.ArgumentError(f"width must be non-negative, got {width!r}")
         g = self._grid
         lo_node, hi_node = g <= width, g >= -width
         lo_cell = np.zeros(tuple(n - 1 for n in self.shape), dtype=bool)

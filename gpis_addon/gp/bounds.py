@@ -51,7 +51,7 @@ def q_eta(eta, alpha, iterations=100):
     eta = validation.open_unit_interval("eta", eta)
     alpha = np.asarray(alpha, dtype=np.float64)
     if np.any(~np.isfinite(alpha)) or np.any(alpha < 0):
-        raise ValueError("alpha must be finite and non-negative")
+        raise validation.ArgumentError("alpha must be finite and non-negative")
     if alpha.ndim and alpha.size > 1:
         unique, inverse = np.unique(alpha, return_inverse=True)
         if unique.size < alpha.size:

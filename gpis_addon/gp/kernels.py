@@ -55,7 +55,7 @@ class Kernel(Immutable):
         if ls.ndim == 0:
             ls = np.full(3, float(ls))
         if ls.shape != (3,):
-            raise ValueError(f"lengthscale must be a number or 3 numbers, got shape {ls.shape}")
+            raise validation.ArgumentError(f"lengthscale must be a number or 3 numbers, got shape {ls.shape}")
         for value in ls:
             validation.setting_positive("lengthscale", value)
         self.lengthscale = _read_only(ls)
@@ -64,9 +64,9 @@ class Kernel(Immutable):
         else:
             rot = np.array(rotation, dtype=np.float64)
             if rot.shape != (3, 3) or not np.all(np.isfinite(rot)):
-                raise ValueError("rotation must be a finite 3x3 matrix")
+                raise validation.ArgumentError("rotation must be a finite 3x3 matrix")
             if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-8):
-                raise ValueError("rotation must be orthonormal")
+                raise validation.ArgumentError("rotation must be orthonormal")
         self.rotation = _read_only(rot)
         self.precision = _read_only(rot @ np.diag(1.0 / ls**2) @ rot.T)
 
@@ -204,7 +204,7 @@ class Exponential(Kernel):
         return np.exp(-r)
 
     def dphi_over_r(self, r):
-        raise ValueError("the exponential kernel has no gradient: its paths are not differentiable")
+        raise validation.ArgumentError("the exponential kernel has no gradient: its paths are not differentiable")
 
     def d2phi_q(self, r):
-        raise ValueError("the exponential kernel has no gradient: its paths are not differentiable")
+        raise validation.ArgumentError("the exponential kernel has no gradient: its paths are not differentiable")

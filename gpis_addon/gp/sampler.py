@@ -57,6 +57,8 @@ e_k`` (``e_k`` orthogonal to ``d``), its covariance with a value at
 
 import numpy as np
 
+from ..validation import ArgumentError
+
 SLOT_FIELDS = ("t", "y")
 MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
 VECTOR_FIELDS = ("e", "u")
@@ -288,7 +290,7 @@ class OnlineSampler:
         like a determined sample.
         """
         if not self.memory:
-            raise ValueError("the sampler was created without memory=True")
+            raise ArgumentError("the sampler was created without memory=True")
         kern, d = self.kernel, self.directions
         A = kern.precision
         ad = d @ A.T
@@ -332,7 +334,7 @@ class OnlineSampler:
             uad = np.einsum("ri,ij,crj->cr", u, A, -delta)
             k = np.where(is_deriv, self.variance * kern.dphi_over_r(r) * uad, k)
         if np.any(sl["deriv"][:, present]):
-            raise ValueError("a ray's memory may hold at most one derivative observation, and it comes last")
+            raise ArgumentError("a ray's memory may hold at most one derivative observation, and it comes last")
         k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
 

@@ -107,18 +107,18 @@ class MarchResult:
 
 def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_steps, n_max):
     if not isinstance(field, GPIS):
-        raise ValueError(f"field must be a GPIS, got {type(field).__name__}")
+        raise validation.ArgumentError(f"field must be a GPIS, got {type(field).__name__}")
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        raise validation.ArgumentError(f"method must be one of {METHODS}, got {method!r}")
     o = validation.points3("origins", origins)
     d = validation.unit_directions("directions", directions)
     if o.shape != d.shape:
-        raise ValueError(f"origins and directions must have the same shape, got {o.shape} and {d.shape}")
+        raise validation.ArgumentError(f"origins and directions must have the same shape, got {o.shape} and {d.shape}")
     n = o.shape[0]
     tmin = validation.ray_interval("t_min", t_min, n, 0.0)
     tmax = validation.ray_interval("t_max", t_max, n, np.inf)
     if np.any(~np.isfinite(tmin)):
-        raise ValueError("t_min must be finite")
+        raise validation.ArgumentError("t_min must be finite")
     eta = validation.open_unit_interval("eta", eta)
     n_steps = validation.positive_int("n_steps", n_steps, minimum=2)
     if n_max is None:
@@ -128,7 +128,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
     else:
         n_max = validation.positive_int("n_max", n_max, minimum=2)
     if method == "adaptive" and not np.isfinite(field.kernel.curvature):
-        raise ValueError(
+        raise validation.ArgumentError(
             f"kernel {field.kernel.name} has non-differentiable paths (M = infinity): "
             "the adaptive bounds do not apply; use method='uniform'")
     return o, d, tmin, tmax, eta, n_steps, n_max
@@ -177,7 +177,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     result = MarchResult(o.shape[0], method)
     if memory is not None:
         if not isinstance(memory, RayMemory) or memory.n_rays != o.shape[0]:
-            raise ValueError("memory must be a RayMemory with one row per ray")
+            raise validation.ArgumentError("memory must be a RayMemory with one row per ray")
     if keep_memory:
         result.memory = HitMemory(o.shape[0])
     start_state = None

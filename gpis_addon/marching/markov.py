@@ -28,6 +28,7 @@ from ..gp import bounds, markov
 from ..geometry.culling import clip_to_band
 from .adaptive import BatchResult, pre_march
 from .memory import MAX_POINTS
+from ..validation import ArgumentError
 
 ON_RAY_TOLERANCE = 1e-9
 
@@ -118,7 +119,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
     kernel, mean = field.kernel, field.mean
     model = markov.model_for(kernel)
     if model is None:
-        raise ValueError(f"kernel {kernel.name} has no state-space form; use march_adaptive")
+        raise ArgumentError(f"kernel {kernel.name} has no state-space form; use march_adaptive")
     p = model.order
     n = origins.shape[0]
     out = BatchResult(n)

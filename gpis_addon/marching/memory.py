@@ -20,6 +20,8 @@ the first sample has a sign.
 
 import numpy as np
 
+from ..validation import ArgumentError
+
 MEMORY_MODELS = ("none", "renewal", "renewal+", "global")
 MAX_POINTS = 32
 START_OFFSET = 1e-3
@@ -40,9 +42,9 @@ class RayMemory:
         r, p = self.values.shape
         if (self.points.shape != (r, p, 3) or self.directions.shape != (r, p, 3)
                 or self.is_derivative.shape != (r, p) or self.count.shape != (r,)):
-            raise ValueError("memory arrays have inconsistent shapes")
+            raise ArgumentError("memory arrays have inconsistent shapes")
         if not (np.all(np.isfinite(self.points)) and np.all(np.isfinite(self.values))):
-            raise ValueError("memory observations must be finite")
+            raise ArgumentError("memory observations must be finite")
 
     @property
     def size(self):
@@ -98,15 +100,15 @@ def secondary_memory(result, indices, new_directions, model="renewal+"):
     Returns ``None`` for model ``none``.
     """
     if model not in MEMORY_MODELS:
-        raise ValueError(f"model must be one of {MEMORY_MODELS}, got {model!r}")
+        raise ArgumentError(f"model must be one of {MEMORY_MODELS}, got {model!r}")
     if model == "none":
         return None
     mem = result.memory
     if mem is None:
-        raise ValueError("result has no memory: march it with keep_memory=True")
+        raise ArgumentError("result has no memory: march it with keep_memory=True")
     indices = np.asarray(indices)
     if not np.all(result.hit[indices]):
-        raise ValueError("indices must select rays that hit")
+        raise ArgumentError("indices must select rays that hit")
     d = np.asarray(new_directions, dtype=np.float64)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     n = indices.size

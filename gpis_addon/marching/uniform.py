@@ -26,6 +26,7 @@ from ..gp import bounds
 from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
 from .adaptive import BatchResult
+from ..validation import ArgumentError
 
 
 def joint_factor(cov, nugget, variance):
@@ -62,11 +63,11 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
         t0, t1, culled = clip_to_band(mean, origins, directions, t_min, t_max, band)
     else:
         if segment_length is None:
-            raise ValueError("segment_length must be given when band_clip is False")
+            raise ArgumentError("segment_length must be given when band_clip is False")
         t0, t1 = np.broadcast_to(t_min, n_rays), np.broadcast_to(t_max, n_rays)
         culled = np.zeros(n_rays, dtype=bool)
     if np.any(~culled & ~np.isfinite(t1)):
-        raise ValueError("t_max must be finite for method='uniform' when the mean's band is unbounded")
+        raise ArgumentError("t_max must be finite for method='uniform' when the mean's band is unbounded")
 
     out = BatchResult(n_rays)
     out.culled = culled

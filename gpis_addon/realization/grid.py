@@ -109,7 +109,7 @@ def _field_parts(field):
     mean = getattr(field, "mean", None)
     kernel = getattr(field, "kernel", None)
     if mean is None or kernel is None or not callable(kernel):
-        raise ValueError("field must be a GPIS with a mean and a stationary kernel")
+        raise validation.ArgumentError("field must be a GPIS with a mean and a stationary kernel")
     return mean, kernel
 
 
@@ -117,11 +117,11 @@ def _box(name, bounds):
     try:
         lo, hi = bounds
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (lo, hi) of 3-vectors") from None
+        raise validation.ArgumentError(f"{name} must be a pair (lo, hi) of 3-vectors") from None
     lo = validation.vector3(name, lo)
     hi = validation.vector3(name, hi)
     if np.any(hi < lo):
-        raise ValueError(f"{name} must have lo <= hi on every axis, got {lo.tolist()} and {hi.tolist()}")
+        raise validation.ArgumentError(f"{name} must have lo <= hi on every axis, got {lo.tolist()} and {hi.tolist()}")
     return lo, hi
 
 
@@ -129,10 +129,10 @@ def _grid_spacing(extent, kernel, resolution, spacing):
     finest = kernel.min_lengthscale / NODES_PER_LENGTHSCALE
     if spacing is not None:
         if resolution is not None:
-            raise ValueError("spacing: give either resolution or spacing, not both")
+            raise validation.ArgumentError("spacing: give either resolution or spacing, not both")
         h = validation.positive_scalar("spacing", spacing)
         if h > finest * (1.0 + 1e-12):
-            raise ValueError(
+            raise validation.ArgumentError(
                 f"spacing must be at most min_lengthscale / {NODES_PER_LENGTHSCALE} = {finest:g} "
                 f"to resolve the kernel, got {h:g}"
             )
@@ -281,7 +281,7 @@ class RealizationSampler:
         if bounds is None:
             box = self.mean.band_box(self.band_width)
             if box is None:
-                raise ValueError("bounds must be given: the mean's band is unbounded")
+                raise validation.ArgumentError("bounds must be given: the mean's band is unbounded")
             lo, hi = _box("field", box)
         else:
             lo, hi = _box("bounds", bounds)
@@ -295,7 +295,7 @@ class RealizationSampler:
         minimal = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in self.shape)
         needed = grid_bytes + _torus_bytes(minimal)
         if needed > max_bytes:
-            raise ValueError(
+            raise validation.ArgumentError(
                 f"max_bytes: a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
                 f"on its {minimal[0]}x{minimal[1]}x{minimal[2]} circulant torus needs "
                 f"{needed / 2**30:.2f} GiB, more than the limit of {max_bytes / 2**30:.2f} GiB; "
@@ -317,7 +317,7 @@ class RealizationSampler:
         if self._prepared:
             return
         if should_stop is not None and not callable(should_stop):
-            raise ValueError("should_stop must be a callable or None")
+            raise validation.ArgumentError("should_stop must be a callable or None")
         self._mean_grid = self._evaluate_mean(should_stop)
         for torus in self._ladder:
             _check_stop(should_stop)
@@ -346,7 +346,7 @@ class RealizationSampler:
             values = np.asarray(self.mean.value(points.reshape(-1, 3)), dtype=np.float64)
             out[start:start + slab] = values.reshape(x.size, ny, nz)
         if not np.all(np.isfinite(out)):
-            raise ValueError("field: the mean is not finite on the grid")
+            raise validation.ArgumentError("field: the mean is not finite on the grid")
         return out
 
     def draw(self, rng):

@@ -44,24 +44,24 @@ def _normalized_matrix(name, value):
     """Validate a 4x4 affine matrix and normalise its three axis columns."""
     m = np.array(value, dtype=np.float64)
     if m.shape != (4, 4):
-        raise ValueError(f"{name} must be a 4x4 matrix, got shape {m.shape}")
+        raise validation.ArgumentError(f"{name} must be a 4x4 matrix, got shape {m.shape}")
     if not np.all(np.isfinite(m)):
-        raise ValueError(f"{name} must be finite")
+        raise validation.ArgumentError(f"{name} must be finite")
     if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0), rtol=0.0, atol=1e-9):
-        raise ValueError(f"{name} must be affine (last row 0 0 0 1), got {m[3].tolist()}")
+        raise validation.ArgumentError(f"{name} must be affine (last row 0 0 0 1), got {m[3].tolist()}")
     lengths = np.linalg.norm(m[:3, :3], axis=0)
     if np.any(lengths < 1e-12):
-        raise ValueError(f"{name} has a zero-length axis (zero scale)")
+        raise validation.ArgumentError(f"{name} has a zero-length axis (zero scale)")
     m[:3, :3] /= lengths
     if abs(np.linalg.det(m[:3, :3])) < 1e-9:
-        raise ValueError(f"{name} is degenerate: its axes are not independent")
+        raise validation.ArgumentError(f"{name} is degenerate: its axes are not independent")
     m[3] = (0.0, 0.0, 0.0, 1.0)
     return m
 
 
 def _choice(name, value, choices):
     if value not in choices:
-        raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+        raise validation.ArgumentError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     return value
 
 
@@ -112,17 +112,17 @@ class Camera:
             put(name, validation.positive_int(name, getattr(self, name)))
         clip_start = validation.finite_scalar("clip_start", self.clip_start)
         if clip_start < 0.0:
-            raise ValueError(f"clip_start must be >= 0, got {self.clip_start!r}")
+            raise validation.ArgumentError(f"clip_start must be >= 0, got {self.clip_start!r}")
         clip_end = validation.finite_scalar("clip_end", self.clip_end)
         if not clip_start < clip_end:
-            raise ValueError(
+            raise validation.ArgumentError(
                 f"clip_end must be greater than clip_start, got clip_start={clip_start}, "
                 f"clip_end={clip_end}")
         put("clip_start", clip_start)
         put("clip_end", clip_end)
         for name, size in (("resolution_x", self.width), ("resolution_y", self.height)):
             if size < 1:
-                raise ValueError(
+                raise validation.ArgumentError(
                     f"{name} at {self.resolution_percentage}% gives an image of zero pixels")
         self._put_view_plane()
 
@@ -185,7 +185,7 @@ class Camera:
         px, py = np.broadcast_arrays(np.asarray(px, dtype=np.float64),
                                      np.asarray(py, dtype=np.float64))
         if not (np.all(np.isfinite(px)) and np.all(np.isfinite(py))):
-            raise ValueError("px and py must be finite")
+            raise validation.ArgumentError("px and py must be finite")
         x, y = self.view_plane(px.ravel(), py.ravel())
         rot = self.matrix_world[:3, :3]
         loc = self.matrix_world[:3, 3]

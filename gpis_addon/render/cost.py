@@ -119,14 +119,14 @@ def estimate_render_cost(fields, camera, samples, method="adaptive", eta=1e-3, n
     """Estimate the GP samples and seconds of ``render_passes(fields, camera,
     samples, method, eta, n_steps, ...)`` (module docstring); a ``RenderCost``."""
     if not isinstance(camera, Camera):
-        raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
+        raise validation.ArgumentError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
     samples = validation.positive_int("samples", samples)
     workers = validation.positive_int("workers", workers)
     probe = validation.positive_int("probe", probe)
     eta = validation.open_unit_interval("eta", eta)
     seconds_per_sample = validation.positive_scalar("seconds_per_sample", seconds_per_sample)
     if method not in ("adaptive", "uniform"):
-        raise ValueError(f"method must be 'adaptive' or 'uniform', got {method!r}")
+        raise validation.ArgumentError(f"method must be 'adaptive' or 'uniform', got {method!r}")
     px, py = _probe_pixels(camera, probe)
     origins, directions, t_min, t_max = camera.rays(px, py)
     n_rays = camera.width * camera.height * samples
@@ -177,7 +177,7 @@ def check_render_cost(fields, camera, samples, max_seconds=DEFAULT_MAX_SECONDS, 
             advice = "raise the lengthscale (the steps are a fraction of it) or lower sigma"
         else:
             advice = "lower sigma (the band where the surface can be is wide) or raise the lengthscale"
-        raise ValueError(f"{cost.limiting}: the render needs {cost.describe()}, more than the "
+        raise validation.ArgumentError(f"{cost.limiting}: the render needs {cost.describe()}, more than the "
                          f"limit of {_duration(max_seconds)}; {advice}, or render fewer samples "
                          "or pixels")
     return cost

@@ -18,6 +18,7 @@ read or written.
 import numpy as np
 
 from .film import PASS_TABLE
+from ..validation import ArgumentError
 
 # Channel letters of the passes Blender and Cycles define.
 CHANNEL_IDS = {
@@ -62,7 +63,7 @@ def channel_ids(name, n_channels):
     """Channel letters of pass ``name`` with ``n_channels`` channels."""
     ids = CHANNEL_IDS.get(name, DEFAULT_CHANNEL_IDS.get(n_channels))
     if ids is None or len(ids) != n_channels:
-        raise ValueError(
+        raise ArgumentError(
             f"passes[{name!r}] has {n_channels} channels; "
             + (f"{name} needs {len(CHANNEL_IDS[name])}" if name in CHANNEL_IDS
                else "other passes need 1 to 4"))
@@ -71,23 +72,23 @@ def channel_ids(name, n_channels):
 
 def _checked_passes(passes):
     if not isinstance(passes, dict) or not passes:
-        raise ValueError("passes must be a non-empty dict of pass name -> array")
+        raise ArgumentError("passes must be a non-empty dict of pass name -> array")
     checked = {}
     size = None
     for name, value in passes.items():
         if not isinstance(name, str) or not name or "." in name:
-            raise ValueError(f"passes: pass names must be non-empty strings without '.', "
+            raise ArgumentError(f"passes: pass names must be non-empty strings without '.', "
                              f"got {name!r}")
         a = np.asarray(value, dtype=np.float32)
         if a.ndim == 2:
             a = a[:, :, None]
         if a.ndim != 3 or a.shape[0] < 1 or a.shape[1] < 1:
-            raise ValueError(f"passes[{name!r}] must have shape (H, W) or (H, W, C), "
+            raise ArgumentError(f"passes[{name!r}] must have shape (H, W) or (H, W, C), "
                              f"got {a.shape}")
         if size is None:
             size = a.shape[:2]
         elif a.shape[:2] != size:
-            raise ValueError(f"passes[{name!r}] is {a.shape[:2]} but other passes are {size}")
+            raise ArgumentError(f"passes[{name!r}] is {a.shape[:2]} but other passes are {size}")
         channel_ids(name, a.shape[2])
         checked[name] = a
     return checked
@@ -97,18 +98,18 @@ def _checked_attributes(attributes):
     if attributes is None:
         return {}
     if not isinstance(attributes, dict):
-        raise ValueError("attributes must be a dict of name -> str, int or float")
+        raise ArgumentError("attributes must be a dict of name -> str, int or float")
     for key, value in attributes.items():
         if not isinstance(key, str) or not key:
-            raise ValueError(f"attributes: names must be non-empty strings, got {key!r}")
+            raise ArgumentError(f"attributes: names must be non-empty strings, got {key!r}")
         if key in STANDARD_ATTRIBUTES:
-            raise ValueError(f"attributes[{key!r}] is a standard OpenEXR attribute")
+            raise ArgumentError(f"attributes[{key!r}] is a standard OpenEXR attribute")
         if isinstance(value, (bool, np.bool_)):
-            raise ValueError(f"attributes[{key!r}] must be str, int or float, not bool")
+            raise ArgumentError(f"attributes[{key!r}] must be str, int or float, not bool")
         if isinstance(value, int) and not INT32_RANGE[0] <= value <= INT32_RANGE[1]:
-            raise ValueError(f"attributes[{key!r}] = {value} does not fit a 32-bit integer")
+            raise ArgumentError(f"attributes[{key!r}] = {value} does not fit a 32-bit integer")
         if not isinstance(value, (str, int, float)):
-            raise ValueError(f"attributes[{key!r}] must be str, int or float, "
+            raise ArgumentError(f"attributes[{key!r}] must be str, int or float, "
                              f"got {type(value).__name__}")
     return dict(attributes)
 
@@ -124,7 +125,7 @@ def write_multilayer_exr(path, passes, layer="ViewLayer", attributes=None):
     """
     OpenEXR = _openexr()
     if not isinstance(layer, str) or not layer:
-        raise ValueError(f"layer must be a non-empty string, got {layer!r}")
+        raise ArgumentError(f"layer must be a non-empty string, got {layer!r}")
     checked = _checked_passes(passes)
     header_extra = _checked_attributes(attributes)
     parts = []
@@ -147,7 +148,7 @@ def write_multilayer_exr(path, passes, layer="ViewLayer", attributes=None):
 def _split_channel(full_name):
     pieces = full_name.rsplit(".", 2)
     if len(pieces) != 3 or not all(pieces):
-        raise ValueError(f"channel {full_name!r} is not named <layer>.<pass>.<channel>: "
+        raise ArgumentError(f"channel {full_name!r} is not named <layer>.<pass>.<channel>: "
                          "not a multilayer EXR")
     return pieces
 
@@ -174,10 +175,10 @@ def read_multilayer_exr(path, layer=None):
                 layers.setdefault(layer_name, {}).setdefault(pass_name, {})[letter] = pixels
     if layer is None:
         if len(layers) != 1:
-            raise ValueError(f"layer must be given: the file has layers {sorted(layers)}")
+            raise ArgumentError(f"layer must be given: the file has layers {sorted(layers)}")
         layer = next(iter(layers))
     if layer not in layers:
-        raise ValueError(f"layer {layer!r} is not in the file (layers: {sorted(layers)})")
+        raise ArgumentError(f"layer {layer!r} is not in the file (layers: {sorted(layers)})")
     passes = {}
     for pass_name, channels in layers[layer].items():
         stacked = np.stack([channels[c] for c in sorted(channels, key=_channel_key)], axis=-1)

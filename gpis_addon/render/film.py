@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..validation import ArgumentError
+
 BACKGROUND_DEPTH = 1e10
 
 
@@ -132,16 +134,16 @@ SHADED_PASSES = tuple(p.name for p in PASS_TABLE if p.shaded)
 def checked_passes(passes):
     """``passes`` as a list of distinct known pass names, in the given order."""
     if isinstance(passes, str):
-        raise ValueError(f"passes must be a sequence of pass names, got the string {passes!r}")
+        raise ArgumentError(f"passes must be a sequence of pass names, got the string {passes!r}")
     try:
         names = list(dict.fromkeys(passes))
     except TypeError:
-        raise ValueError(f"passes must be a sequence of pass names, got {passes!r}") from None
+        raise ArgumentError(f"passes must be a sequence of pass names, got {passes!r}") from None
     if not names:
-        raise ValueError("passes must name at least one pass")
+        raise ArgumentError("passes must name at least one pass")
     unknown = [n for n in names if n not in PASSES_BY_NAME]
     if unknown:
-        raise ValueError(f"passes: unknown pass {unknown[0]!r}; known passes are "
+        raise ArgumentError(f"passes: unknown pass {unknown[0]!r}; known passes are "
                          f"{', '.join(PASSES)}")
     return names
 

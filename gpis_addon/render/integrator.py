@@ -121,20 +121,20 @@ class Shading:
             materials = tuple(self.materials)
             lights = tuple(self.lights)
         except TypeError:
-            raise ValueError("materials and lights must be sequences") from None
+            raise validation.ArgumentError("materials and lights must be sequences") from None
         if not materials:
-            raise ValueError("materials must hold one Material per field")
+            raise validation.ArgumentError("materials must hold one Material per field")
         for k, m in enumerate(materials):
             if not isinstance(m, Material):
-                raise ValueError(f"materials[{k}] must be a Material, got {type(m).__name__}")
+                raise validation.ArgumentError(f"materials[{k}] must be a Material, got {type(m).__name__}")
         for k, light in enumerate(lights):
             if not isinstance(light, Light):
-                raise ValueError(f"lights[{k}] must be a gpis_addon light, got {type(light).__name__}")
+                raise validation.ArgumentError(f"lights[{k}] must be a gpis_addon light, got {type(light).__name__}")
         world = validation.vector3("world", self.world)
         if np.any(world < 0.0):
-            raise ValueError(f"world must not be negative, got {world.tolist()}")
+            raise validation.ArgumentError(f"world must not be negative, got {world.tolist()}")
         if self.memory_model not in MEMORY_MODELS:
-            raise ValueError(f"memory_model must be one of {MEMORY_MODELS}, got {self.memory_model!r}")
+            raise validation.ArgumentError(f"memory_model must be one of {MEMORY_MODELS}, got {self.memory_model!r}")
         object.__setattr__(self, "materials", materials)
         object.__setattr__(self, "lights", lights)
         object.__setattr__(self, "world", world)
@@ -145,7 +145,7 @@ class Shading:
         except (TypeError, ValueError):
             length = np.nan
         if not length > 0.0:
-            raise ValueError(f"ray_length must be a positive number or inf, got {self.ray_length!r}")
+            raise validation.ArgumentError(f"ray_length must be a positive number or inf, got {self.ray_length!r}")
         object.__setattr__(self, "ray_length", length)
         object.__setattr__(self, "russian_roulette_depth",
                            validation.positive_int("russian_roulette_depth",

@@ -54,14 +54,14 @@ _MIN_DISTANCE = 1e-12
 def _color(name, value):
     c = validation.vector3(name, value)
     if np.any(c < 0.0):
-        raise ValueError(f"{name} must not be negative, got {c.tolist()}")
+        raise validation.ArgumentError(f"{name} must not be negative, got {c.tolist()}")
     return c
 
 
 def _non_negative(name, value):
     v = validation.finite_scalar(name, value)
     if v < 0.0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
+        raise validation.ArgumentError(f"{name} must be >= 0, got {value!r}")
     return v
 
 
@@ -69,7 +69,7 @@ def _unit(name, value):
     v = validation.vector3(name, value)
     length = np.linalg.norm(v)
     if not length > 0.0:
-        raise ValueError(f"{name} must not be the zero vector")
+        raise validation.ArgumentError(f"{name} must not be the zero vector")
     return v / length
 
 
@@ -107,7 +107,7 @@ class SunLight(Light):
         self.color = _color("color", color)
         self.angle = _non_negative("angle", angle)
         if self.angle > np.pi:
-            raise ValueError(f"angle must be at most pi, got {angle!r}")
+            raise validation.ArgumentError(f"angle must be at most pi, got {angle!r}")
         self.delta = self.angle == 0.0
         self.irradiance = self.strength * self.color
         self.emits = bool(np.any(self.irradiance > 0.0))
@@ -230,10 +230,10 @@ class SpotLight(PointLight):
         self.axis = _unit("axis", axis)
         size = validation.positive_scalar("spot_size", spot_size)
         if size > np.pi:
-            raise ValueError(f"spot_size must be at most pi, got {spot_size!r}")
+            raise validation.ArgumentError(f"spot_size must be at most pi, got {spot_size!r}")
         blend = _non_negative("spot_blend", spot_blend)
         if blend > 1.0:
-            raise ValueError(f"spot_blend must lie in [0, 1], got {spot_blend!r}")
+            raise validation.ArgumentError(f"spot_blend must lie in [0, 1], got {spot_blend!r}")
         self.spot_size, self.spot_blend = size, blend
         self.cos_half = np.cos(0.5 * size)
         self.smooth = (1.0 - self.cos_half) * blend
@@ -264,9 +264,9 @@ class AreaLight(Light):
                  size_y=None):
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-            raise ValueError("matrix must be a finite 4x4 matrix")
+            raise validation.ArgumentError("matrix must be a finite 4x4 matrix")
         if shape not in AREA_SHAPES:
-            raise ValueError(f"shape must be one of {', '.join(AREA_SHAPES)}, got {shape!r}")
+            raise validation.ArgumentError(f"shape must be one of {', '.join(AREA_SHAPES)}, got {shape!r}")
         self.power = _non_negative("power", power)
         self.color = _color("color", color)
         self.shape = shape
@@ -278,7 +278,7 @@ class AreaLight(Light):
         self.v = 0.5 * sy * m[:3, 1]
         cross = np.cross(self.u, self.v)
         if not np.linalg.norm(cross) > 0.0:
-            raise ValueError("matrix has a zero-area light shape (zero or degenerate scale)")
+            raise validation.ArgumentError("matrix has a zero-area light shape (zero or degenerate scale)")
         self.normal = -_unit("matrix z axis", m[:3, 2])
         self.elliptic = shape in ("DISK", "ELLIPSE")
         self.area = (np.pi if self.elliptic else 4.0) * np.linalg.norm(cross)

@@ -33,10 +33,10 @@ class Material:
     def __post_init__(self):
         c = validation.vector3("color", self.color)
         if np.any(c < 0.0) or np.any(c > 1.0):
-            raise ValueError(f"color must have components in [0, 1], got {c.tolist()}")
+            raise validation.ArgumentError(f"color must have components in [0, 1], got {c.tolist()}")
         m = validation.finite_scalar("mirror", self.mirror)
         if not 0.0 <= m <= 1.0:
-            raise ValueError(f"mirror must lie in [0, 1], got {self.mirror!r}")
+            raise validation.ArgumentError(f"mirror must lie in [0, 1], got {self.mirror!r}")
         object.__setattr__(self, "color", c)
         object.__setattr__(self, "mirror", m)
 

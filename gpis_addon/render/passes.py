@@ -113,10 +113,10 @@ def _checked_march_options(options):
     if options is None:
         return {}
     if not isinstance(options, dict):
-        raise ValueError(f"march_options must be a dict or None, got {type(options).__name__}")
+        raise validation.ArgumentError(f"march_options must be a dict or None, got {type(options).__name__}")
     unknown = [k for k in options if k not in MARCH_OPTIONS]
     if unknown:
-        raise ValueError(f"march_options: unknown option {unknown[0]!r}; allowed are "
+        raise validation.ArgumentError(f"march_options: unknown option {unknown[0]!r}; allowed are "
                          f"{', '.join(MARCH_OPTIONS)}")
     return dict(options)
 
@@ -126,15 +126,15 @@ def _checked_shading(shading, names, fields):
     if not any(n in SHADED_PASSES for n in names):
         return None
     if not isinstance(shading, Shading):
-        raise ValueError("shading must be a gpis_addon.render.integrator.Shading for the Combined and "
+        raise validation.ArgumentError("shading must be a gpis_addon.render.integrator.Shading for the Combined and "
                          f"CombinedError passes, got {type(shading).__name__}")
     if len(shading.materials) != len(fields):
-        raise ValueError(f"shading must have one material per field: {len(shading.materials)} "
+        raise validation.ArgumentError(f"shading must have one material per field: {len(shading.materials)} "
                          f"materials for {len(fields)} fields")
     if not np.isfinite(shading.ray_length):
         for k, f in enumerate(fields):
             if f.mean.band_box(1.0) is None:
-                raise ValueError(f"shading: ray_length must be finite, fields[{k}] has an "
+                raise validation.ArgumentError(f"shading: ray_length must be finite, fields[{k}] has an "
                                  f"unbounded mean ({type(f.mean).__name__})")
     return shading
 
@@ -144,11 +144,11 @@ def _checked_holdouts(holdouts, n_fields):
     try:
         indices = frozenset(holdouts)
     except TypeError:
-        raise ValueError(f"holdouts must be a collection of field indices, got {holdouts!r}"
+        raise validation.ArgumentError(f"holdouts must be a collection of field indices, got {holdouts!r}"
                          ) from None
     for k in indices:
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < n_fields:
-            raise ValueError(f"holdouts: {k!r} is not the index of one of the {n_fields} fields")
+            raise validation.ArgumentError(f"holdouts: {k!r} is not the index of one of the {n_fields} fields")
     return indices
 
 
@@ -301,23 +301,23 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     scene = Scene(fields)
     fields = scene.fields
     if not isinstance(camera, Camera):
-        raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
+        raise validation.ArgumentError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
     names = checked_passes(passes)
     samples = validation.positive_int("samples", samples)
     seed = validation.positive_int("seed", seed, minimum=0)
     max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
                                                  minimum=RAYS_PER_TILE)
     if progress is not None and not callable(progress):
-        raise ValueError("progress must be a callable or None")
+        raise validation.ArgumentError("progress must be a callable or None")
     if on_sample is not None and not callable(on_sample):
-        raise ValueError("on_sample must be a callable or None")
+        raise validation.ArgumentError("on_sample must be a callable or None")
     if should_stop is not None and not callable(should_stop):
-        raise ValueError("should_stop must be a callable or None")
+        raise validation.ArgumentError("should_stop must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
     needed = estimated_memory(camera, names, len(fields), workers)
     if needed > limit:
-        raise ValueError(
+        raise validation.ArgumentError(
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
             f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
             "lower the resolution percentage or raise memory_limit")

@@ -14,6 +14,7 @@ import numpy as np
 from ..field import GPIS
 from ..marching.march import MarchResult, march
 from ..marching.memory import HitMemory
+from ..validation import ArgumentError
 
 
 def checked_fields(fields):
@@ -23,12 +24,12 @@ def checked_fields(fields):
     try:
         fields = list(fields)
     except TypeError:
-        raise ValueError("fields must be a list of GPIS objects") from None
+        raise ArgumentError("fields must be a list of GPIS objects") from None
     if not fields:
-        raise ValueError("fields must contain at least one GPIS")
+        raise ArgumentError("fields must contain at least one GPIS")
     for k, f in enumerate(fields):
         if not isinstance(f, GPIS):
-            raise ValueError(f"fields[{k}] must be a GPIS, got {type(f).__name__}")
+            raise ArgumentError(f"fields[{k}] must be a GPIS, got {type(f).__name__}")
     return fields
 
 

@@ -135,11 +135,11 @@ class Setting:
 
 def _sequence(name, values, check):
     if isinstance(values, (str, bytes)):
-        raise ValueError(f"{name} must be a sequence, got the string {values!r}")
+        raise validation.ArgumentError(f"{name} must be a sequence, got the string {values!r}")
     try:
         items = list(values)
     except TypeError:
-        raise ValueError(f"{name} must be a sequence, got {values!r}") from None
+        raise validation.ArgumentError(f"{name} must be a sequence, got {values!r}") from None
     return tuple(check(f"{name}[{k}]", v) for k, v in enumerate(items))
 
 
@@ -194,15 +194,15 @@ class StudyOptions:
 
         counts = _sequence("sample_counts", self.sample_counts, validation.positive_int)
         if not counts:
-            raise ValueError("sample_counts must hold at least one sample count")
+            raise validation.ArgumentError("sample_counts must hold at least one sample count")
         if any(b <= a for a, b in zip(counts, counts[1:])):
-            raise ValueError(f"sample_counts must be strictly increasing, got {list(counts)}")
+            raise validation.ArgumentError(f"sample_counts must be strictly increasing, got {list(counts)}")
         put("sample_counts", counts)
         put("etas", _sequence("etas", self.etas, validation.open_unit_interval))
         put("n_steps", _sequence("n_steps", self.n_steps,
                                  lambda n, v: validation.positive_int(n, v, minimum=2)))
         if not self.etas and not self.n_steps:
-            raise ValueError("etas and n_steps are both empty: the study needs a setting")
+            raise validation.ArgumentError("etas and n_steps are both empty: the study needs a setting")
         put("segment_lengths", _sequence("segment_lengths", self.segment_lengths,
                                          validation.positive_scalar))
         put("published_n_steps", _sequence("published_n_steps", self.published_n_steps,
@@ -230,14 +230,14 @@ class StudyOptions:
         if self.budgets is not None:
             budgets = _sequence("budgets", self.budgets, validation.positive_scalar)
             if not budgets:
-                raise ValueError("budgets must hold at least one time, or be None")
+                raise validation.ArgumentError("budgets must hold at least one time, or be None")
             put("budgets", tuple(sorted(budgets)))
         put("n_budgets", validation.positive_int("n_budgets", self.n_budgets))
         if self.reference_method not in REFERENCE_METHODS:
-            raise ValueError(f"reference_method must be one of {', '.join(REFERENCE_METHODS)}, "
+            raise validation.ArgumentError(f"reference_method must be one of {', '.join(REFERENCE_METHODS)}, "
                              f"got {self.reference_method!r}")
         if self.clock not in CLOCKS:
-            raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+            raise validation.ArgumentError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         put("seed", validation.positive_int("seed", self.seed, minimum=0))
 
     @property
@@ -325,7 +325,7 @@ def crop_camera(camera, x0, y0, width, height):
     W, H = camera.width, camera.height
     if not (0 <= x0 and 0 <= y0 and 1 <= width and 1 <= height and x0 + width <= W
             and y0 + height <= H):
-        raise ValueError(f"crop ({x0}, {y0}, {width}, {height}) is not inside the "
+        raise validation.ArgumentError(f"crop ({x0}, {y0}, {width}, {height}) is not inside the "
                          f"{W} x {H} image")
     ycor = camera.pixel_aspect_y / camera.pixel_aspect_x
     if camera.sensor_fit == "AUTO":
@@ -503,7 +503,7 @@ def _chunks(sample_counts):
 def _checked_fields_and_camera(fields, camera):
     fields = render.checked_fields(fields)
     if not isinstance(camera, Camera):
-        raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
+        raise validation.ArgumentError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
     return fields
 
 
@@ -523,9 +523,9 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
     fields = _checked_fields_and_camera(fields, camera)
     options = StudyOptions() if options is None else options
     if not isinstance(options, StudyOptions):
-        raise ValueError(f"options must be a StudyOptions, got {type(options).__name__}")
+        raise validation.ArgumentError(f"options must be a StudyOptions, got {type(options).__name__}")
     if progress is not None and not callable(progress):
-        raise ValueError("progress must be a callable or None")
+        raise validation.ArgumentError("progress must be a callable or None")
     passes = study_passes(shading is not None)
     rendered = _rendered_passes(passes)
     settings = options.settings

@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 
+from ..validation import ArgumentError
+
 # Passes averaged over all camera samples; Depth is averaged over the hits.
 SAMPLE_AVERAGED = frozenset({"Alpha", "Combined"})
 # Batches needed to estimate a variance from their spread.
@@ -25,7 +27,7 @@ def squared_error_mse(x, ref, mask=None):
     x = np.asarray(x, dtype=np.float64)
     ref = np.asarray(ref, dtype=np.float64)
     if x.shape != ref.shape:
-        raise ValueError(f"x and ref must have the same shape, got {x.shape} and {ref.shape}")
+        raise ArgumentError(f"x and ref must have the same shape, got {x.shape} and {ref.shape}")
     per_pixel = ((x - ref) ** 2).reshape(x.shape[0], x.shape[1], -1).mean(axis=2)
     values = per_pixel.ravel() if mask is None else per_pixel[np.asarray(mask, dtype=bool)]
     n = values.size
@@ -60,11 +62,11 @@ def _checked_curve(times, mses):
     t = np.asarray(times, dtype=np.float64)
     m = np.asarray(mses, dtype=np.float64)
     if t.ndim != 1 or t.shape != m.shape or t.size == 0:
-        raise ValueError("times and mses must be 1-D arrays of the same, non-zero length")
+        raise ArgumentError("times and mses must be 1-D arrays of the same, non-zero length")
     if np.any(~np.isfinite(t)) or np.any(t <= 0) or np.any(np.diff(t) <= 0):
-        raise ValueError("times must be positive, finite and strictly increasing")
+        raise ArgumentError("times must be positive, finite and strictly increasing")
     if np.any(~np.isfinite(m)) or np.any(m <= 0):
-        raise ValueError("mses must be positive and finite")
+        raise ArgumentError("mses must be positive and finite")
     return t, m
 
 
