@@ -67,6 +67,10 @@ def test_an_error_in_a_task_stops_the_workers(start_method):
     assert [next(results) for _ in range(5)] == list(range(5))
     with pytest.raises(ValueError, match="piece 5 is bad"):
         next(results)
+    # The workers are terminated: gone within seconds (polled, not timed).
+    deadline = time.monotonic() + 5.0
+    while multiprocessing.active_children() and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert not multiprocessing.active_children()
 
 
