@@ -31,11 +31,11 @@ import numpy as np
 from scipy import stats
 
 from .gp import bounds
+from .gp.reference import circulant_first_hits, dense_first_hits
 from .field import GPIS
 from .gp.kernels import Matern52, SquaredExponential
 from .marching.march import march
 from .geometry.means import PlaneSDF, SphereSDF
-from .validation import ArgumentError
 
 CASES = {
     "surface (sigma 0.01, l 0.3)": (0.01, 0.3),
@@ -50,59 +50,11 @@ def dense_reference(kernel, n_draws, seed=17):
     alpha = bounds.C1 * np.sqrt(kernel.variance * kernel.curvature) / kernel.lengthscale[0]
     band = float(bounds.q_eta(1e-12, alpha)) * kernel.sigma
     t0 = 3.0 - np.sqrt(1.0 - IMPACT**2) - band - 0.05
-    t = np.arange(t0, 3.0, kernel.lengthscale[0] / 50.0)
-    cov = kernel.variance * kernel.phi(np.abs(t[:, None] - t[None, :]) / kernel.lengthscale[0])
-    vals, vecs = np.linalg.eigh(cov)
-    factor = vecs * np.sqrt(np.maximum(vals, 0.0))
-    mu = np.sqrt(IMPACT**2 + (t - 3.0) ** 2) - 1.0
-    rng = np.random.default_rng(seed)
-    out = []
-    for lo in range(0, n_draws, 2000):
-        m = min(2000, n_draws - lo)
-        f = mu[:, None] + factor @ rng.standard_normal((t.size, m))
-        change = np.signbit(f[1:]) != np.signbit(f[:-1])
-        k = np.argmax(change, axis=0)
-        cols = np.arange(m)
-        fa, fb = f[k, cols], f[k + 1, cols]
-        out.append(np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf))
-    return np.concatenate(out)
+    return dense_first_hits(kernel, lambda t: np.sqrt(IMPACT**2 + (t - 3.0) ** 2) - 1.0, t0, 3.0,
+                            kernel.lengthscale[0] / 50.0, n_draws, seed)
 
 
 LONG_CHORD = dict(sigma=0.1, lengthscale=0.02, slope=0.1, height=0.5, t_max=9.0)
-
-
-def long_chord_reference(kernel, mu, t_min, t_max, spacing, n_draws, seed=17):
-    """Exact first hits on a regular grid by circulant embedding.
-
-    The stationary covariance on the grid is the leading block of a circulant
-    ``C = F diag(lambda) F^*`` of size ``M >= 2n`` (doubled until every
-    ``lambda >= 0`` to rounding); the real and imaginary parts of
-    ``F (sqrt(lambda / M) (z_1 + i z_2))`` are two independent draws of it.
-    """
-    n = int(np.ceil((t_max - t_min) / spacing)) + 1
-    t = np.linspace(t_min, t_max, n)
-    size = 1 << int(np.ceil(np.log2(2 * n)))
-    for _ in range(6):
-        lag = np.minimum(np.arange(size), size - np.arange(size)) * (t[1] - t[0])
-        lam = np.fft.fft(kernel.variance * kernel.phi(lag / kernel.lengthscale[0])).real
-        if lam.min() >= -1e-10 * lam.max():
-            break
-        size *= 2
-    else:
-        raise ArgumentError("the circulant embedding is not positive semi-definite")
-    scale = np.sqrt(np.maximum(lam, 0.0) / size)
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(0, n_draws, 400):
-        z = rng.standard_normal((200, size)) + 1j * rng.standard_normal((200, size))
-        g = np.fft.fft(scale * z, axis=1)[:, :n]
-        f = (mu(t) + np.concatenate([g.real, g.imag])).T
-        change = np.signbit(f[1:]) != np.signbit(f[:-1])
-        k = np.argmax(change, axis=0)
-        cols = np.arange(f.shape[1])
-        fa, fb = f[k, cols], f[k + 1, cols]
-        out.append(np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf))
-    return np.concatenate(out)[:n_draws]
 
 
 def long_chord(n_rays, n_reference, settings):
@@ -111,7 +63,8 @@ def long_chord(n_rays, n_reference, settings):
     kernel = SquaredExponential(c["sigma"], c["lengthscale"])
     field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
     mu = lambda t: c["height"] - c["slope"] * t
-    ref = long_chord_reference(kernel, mu, 0.0, c["t_max"], c["lengthscale"] / 50.0, n_reference)
+    ref = circulant_first_hits(kernel, mu, 0.0, c["t_max"], c["lengthscale"] / 50.0, n_reference,
+                               seed=17)
     o = np.tile([0.0, 0.0, c["height"]], (n_rays, 1))
     d = np.tile([np.sqrt(1.0 - c["slope"] ** 2), 0.0, -c["slope"]], (n_rays, 1))
     rows = []

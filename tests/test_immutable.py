@@ -40,3 +40,15 @@ def test_a_kernel_class_without_its_profile_fails_at_construction():
 
     with pytest.raises(TypeError, match="d2phi_q"):
         Incomplete(0.1, 0.2)
+
+
+def test_means_cannot_be_changed_once_made():
+    from gpis_addon import AffineMean, SphereSDF
+
+    mean = AffineMean(SphereSDF([0.0, 0.0, 0.0], 1.0), 2.0, 0.1)
+    for name, value in [("scale", 3.0), ("offset", 0.0), ("lipschitz", 1.0)]:
+        with pytest.raises(AttributeError, match="cannot be changed"):
+            setattr(mean, name, value)
+    with pytest.raises(AttributeError, match="cannot be changed"):
+        mean.inner.radius = 2.0
+    assert mean.lipschitz == 2.0 and mean.inner.radius == 1.0

@@ -3,7 +3,7 @@
 Each case fixes a mean, a kernel and a family of identical rays (same
 origin offset and direction), so every ray's first hit is an independent
 draw from one law. The reference samples ``f`` jointly at spacing l/50 (see
-``dense_reference``); the marchers are compared with a two-sample
+``gpis_addon.gp.reference``); the marchers are compared with a two-sample
 Kolmogorov-Smirnov test at level ALPHA, at fixed seeds.
 """
 
@@ -13,7 +13,7 @@ from scipy import stats
 
 from gpis_addon import GPIS, Matern52, PlaneSDF, RationalQuadratic, SphereSDF, SquaredExponential, march
 from gpis_addon.gp import bounds
-from tests.dense_reference import circulant_first_hits, dense_first_hits
+from gpis_addon.gp.reference import circulant_first_hits, dense_first_hits
 
 ALPHA = 1e-3
 N_RAYS = 3000

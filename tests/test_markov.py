@@ -21,7 +21,7 @@ from gpis_addon import GPIS, Matern32, Matern52, PlaneSDF, SphereSDF, SquaredExp
 from gpis_addon.gp import markov
 from gpis_addon.marching.march import _MarkovHitRecorder
 from gpis_addon.marching.memory import RayMemory, secondary_memory
-from tests.dense_reference import dense_first_hits
+from gpis_addon.gp.reference import dense_first_hits
 from tests.test_march_law import MISS, N_RAYS, N_REF, band, case, ks_pvalue
 
 Z = 5.0

@@ -14,10 +14,15 @@ segment (or ``None``), which culls rays of unbounded means such as planes.
 import numpy as np
 
 from .. import validation
+from ..immutable import Immutable
 
 
-class Mean:
-    """Base class. Subclasses implement ``value``, ``gradient``, ``band_box``."""
+class Mean(Immutable):
+    """Base class. Subclasses implement ``value``, ``gradient``, ``band_box``.
+
+    A mean is immutable once made (its Lipschitz constant and bounds follow
+    from its settings): make a new one to change a setting.
+    """
 
     lipschitz = 1.0
 

@@ -161,7 +161,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         faces = np.concatenate([self._grid[[0, -1]].ravel(), self._grid[:, [0, -1]].ravel(),
                                 self._grid[:, :, [0, -1]].ravel()])
         self._boundary_min = float(faces.min())
-        self.interpolation_error = None
+        self._interpolation_error = None
         self.build_seconds = time.perf_counter() - started
         report(progress, 1.0)
 
@@ -334,6 +334,11 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         mean jumps by design, and the figure reflects that jump.
         """
         x = self.sample_band(n_points, seed)
-        self.interpolation_error = float(np.max(np.abs(self.value(x) - self.exact_value(x))))
-        return self.interpolation_error
+        self._interpolation_error = float(np.max(np.abs(self.value(x) - self.exact_value(x))))
+        return self._interpolation_error
+
+    @property
+    def interpolation_error(self):
+        """``max |I - s|`` of the last ``measure_error``, None before it."""
+        return self._interpolation_error
 

@@ -18,6 +18,8 @@ pair of draws.
 
 import numpy as np
 
+from ..validation import ArgumentError
+
 
 def dense_first_hits(kernel, mean_along, t_min, t_max, spacing, n_draws, seed, a=None, batch=2000):
     """First-hit distances (inf for a miss) of ``n_draws`` independent realizations.
@@ -74,7 +76,7 @@ def circulant_first_hits(kernel, mean_along, t_min, t_max, spacing, n_draws, see
             break
         size *= 2
     else:
-        raise ValueError("the circulant embedding is not positive semi-definite")
+        raise ArgumentError("the circulant embedding is not positive semi-definite")
     scale = np.sqrt(np.maximum(lam, 0.0) / size)
     mu = mean_along(t)
     rng = np.random.default_rng(seed)

@@ -62,7 +62,6 @@ class BatchResult:
         self.truncated = np.zeros(n, dtype=bool)
         self.pruned = np.zeros(n, dtype=bool)
         self.slope = np.zeros(n)
-        self.side = np.zeros(n)
         self.determined = 0
 
 
@@ -221,7 +220,6 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
                 g = w.index[hit_rows]
                 out.t[g] = lo_t + lo_f / (lo_f - hi_f) * (hi_t - lo_t)
                 out.slope[g] = (hi_f - lo_f) / (hi_t - lo_t)
-                out.side[g] = np.where(lo_f > 0, 1.0, -1.0)
                 pending.append(hit_rows)
             out.n_samples[w.index[rows]] = w.count[rows]
             out.truncated[w.index[np.flatnonzero(capped)]] = True

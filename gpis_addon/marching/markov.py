@@ -236,7 +236,6 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
                 g = idx[hit_rows]
                 out.t[g] = lo_t[hit_rows] + frac * span
                 out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / span
-                out.side[g] = np.where(lo_f[hit_rows] > 0, 1.0, -1.0)
                 if on_hit is not None:
                     lh = lam[hit_rows]
                     s_hit, c = markov.bridge_draw(

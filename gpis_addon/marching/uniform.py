@@ -134,7 +134,6 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
             gg = g[hit_rows]
             out.t[gg] = t_hit
             out.slope[gg] = (fb - fa) / (tb - ta)
-            out.side[gg] = np.where(fa > 0, 1.0, -1.0)
             if on_hit is not None:
                 on_hit(gg, *state(hit_rows), t_hit)
         pending[rows[any_change]] = False
