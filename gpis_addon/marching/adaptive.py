@@ -108,6 +108,20 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
     return t, culled
 
 
+def step_constants(field, directions, eta, floor_fraction, refine_fraction):
+    """Per-ray constants of the step rule of eq. (1)-(2): ``(Lambda_mu, a = d^T A d,
+    sqrt(a), sigma, sqrt(M), C_eta, band Q_eta sigma, step floor, refinement tolerance)``."""
+    kernel, mean = field.kernel, field.mean
+    lip = float(mean.lipschitz)
+    a = kernel.direction_scale(directions)
+    sqrt_a = np.sqrt(a)
+    sqrt_m = np.sqrt(kernel.derivative_bound(directions))
+    band = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip) * kernel.sigma
+    floor = floor_fraction * np.minimum(1.0 / sqrt_a, band / lip)
+    return (lip, a, sqrt_a, kernel.sigma, sqrt_m, bounds.c_eta(eta), band, floor,
+            refine_fraction / sqrt_a)
+
+
 def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
                    floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
                    max_points=96, on_hit=None, memory=None, should_stop=None):
@@ -123,16 +137,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     kernel, mean = field.kernel, field.mean
     n = origins.shape[0]
     out = BatchResult(n)
-    lip = float(mean.lipschitz)
-    a = kernel.direction_scale(directions)
-    sqrt_a = np.sqrt(a)
-    sigma = kernel.sigma
-    sqrt_m = np.sqrt(kernel.derivative_bound(directions))
-    q = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip)
-    ceta = bounds.c_eta(eta)
-    band = q * sigma
-    floor = floor_fraction * np.minimum(1.0 / sqrt_a, band / lip)
-    tol = refine_fraction / sqrt_a
+    lip, a, sqrt_a, sigma, sqrt_m, ceta, band, floor, tol = step_constants(
+        field, directions, eta, floor_fraction, refine_fraction)
 
     t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
     t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)

@@ -281,6 +281,16 @@ class _MarkovHitRecorder(_HitRecorder):
             self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)
 
 
+def _store_batch(result, sl, state, recorder):
+    """Copy a batch's ``BatchResult`` into ``result[sl]`` and finish its hits."""
+    result.n_samples[sl] = state.n_samples
+    result.culled[sl] = state.culled
+    result.truncated[sl] = state.truncated
+    result.pruned[sl] = state.pruned
+    result.determined += state.determined
+    recorder.finish(state.t, state.slope, result, sl)
+
+
 def _march_markov_batch(field, o, d, tmin, tmax, eta, rng, want_normals, floor_fraction,
                         refine_fraction, max_samples, result, sl, start):
     recorder = _MarkovHitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
@@ -288,12 +298,7 @@ def _march_markov_batch(field, o, d, tmin, tmax, eta, rng, want_normals, floor_f
                          refine_fraction=refine_fraction, max_samples=max_samples,
                          on_hit=recorder if (want_normals or result.memory is not None) else None,
                          start=start, keep_values=result.memory is not None)
-    result.n_samples[sl] = state.n_samples
-    result.culled[sl] = state.culled
-    result.truncated[sl] = state.truncated
-    result.pruned[sl] = state.pruned
-    result.determined += state.determined
-    recorder.finish(state.t, state.slope, result, sl)
+    _store_batch(result, sl, state, recorder)
 
 
 def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
@@ -303,12 +308,7 @@ def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals
                            floor_fraction=floor_fraction, refine_fraction=refine_fraction,
                            max_samples=max_samples, max_points=max_points, on_hit=recorder,
                            memory=memory, should_stop=should_stop)
-    result.n_samples[sl] = state.n_samples
-    result.culled[sl] = state.culled
-    result.truncated[sl] = state.truncated
-    result.pruned[sl] = state.pruned
-    result.determined += state.determined
-    recorder.finish(state.t, state.slope, result, sl)
+    _store_batch(result, sl, state, recorder)
 
 
 def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
@@ -316,7 +316,4 @@ def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normal
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
                         on_hit=recorder, memory=memory, band_clip=band_clip)
-    result.n_samples[sl] = out.n_samples
-    result.culled[sl] = out.culled
-    result.determined += out.determined
-    recorder.finish(out.t, out.slope, result, sl)
+    _store_batch(result, sl, out, recorder)

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..gp import bounds, markov
 from ..geometry.culling import clip_to_band
-from .adaptive import BatchResult, pre_march
+from .adaptive import BatchResult, pre_march, step_constants
 from .memory import MAX_POINTS
 from ..validation import ArgumentError
 
@@ -123,16 +123,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
     p = model.order
     n = origins.shape[0]
     out = BatchResult(n)
-    lip = float(mean.lipschitz)
-    a = kernel.direction_scale(directions)
-    sqrt_a = np.sqrt(a)
-    sigma = kernel.sigma
-    sqrt_m = np.sqrt(kernel.derivative_bound(directions))
-    q = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip)
-    ceta = bounds.c_eta(eta)
-    band = q * sigma
-    floor = floor_fraction * np.minimum(1.0 / sqrt_a, band / lip)
-    tol = refine_fraction / sqrt_a
+    lip, a, sqrt_a, sigma, sqrt_m, ceta, band, floor, tol = step_constants(
+        field, directions, eta, floor_fraction, refine_fraction)
     rate = model.rate(a)
 
     t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
