@@ -2,7 +2,6 @@
 bounded, for the render loop, in process and with worker processes. The
 mesh SDF build has its own in tests/test_mesh_sdf.py."""
 
-import multiprocessing
 import threading
 import time
 
@@ -14,6 +13,7 @@ from gpis_addon.geometry.means import SphereSDF
 from gpis_addon.gp.kernels import SquaredExponential
 from gpis_addon.render.camera import Camera
 from gpis_addon.render.passes import render_passes
+from tests.processes import assert_no_worker_left
 
 STOP_BOUND = 10.0
 
@@ -59,7 +59,7 @@ def test_render_stops_within_a_tile_of_the_request(workers):
     print(f"render with {workers} worker(s) stopped {elapsed:.2f} s after the request")
     assert result.cancelled and result.samples_done < 64
     assert elapsed < STOP_BOUND
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 def test_a_stop_before_any_tile_returns_an_empty_cancelled_render():

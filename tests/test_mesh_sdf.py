@@ -13,6 +13,7 @@ import pytest
 from gpis_addon.geometry.means import BoxSDF
 from gpis_addon.geometry.mesh_sdf import MeshSDF
 from meshes import notched_cube, open_hemisphere, torus, uv_sphere
+from tests.processes import assert_no_worker_left
 
 FLOAT_TOL = 1e-12
 
@@ -635,4 +636,4 @@ def test_a_stopped_build_raises_soon_after_the_request(workers, sign):
     stop_seconds = stopped_at - requested_at[0]
     print(f"build stopped {stop_seconds:.2f} s after the request")
     assert stop_seconds < 10.0
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()

@@ -29,6 +29,7 @@ from gpis_addon.render.passes import (
 )
 import gpis_addon.workers as workers_module
 from gpis_addon.workers import START_METHODS
+from tests.processes import assert_no_worker_left
 
 SIGMA = 1e-4
 LENGTHSCALE = 0.3
@@ -286,7 +287,7 @@ def test_cancel_with_worker_processes_keeps_finished_samples():
     one = render_passes(fields, cam, samples=1, seed=9, passes=ALL_PASSES)
     for name in ALL_PASSES:
         np.testing.assert_array_equal(part.passes[name], one.passes[name], err_msg=name)
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 def test_an_error_in_a_worker_process_reaches_the_caller(monkeypatch):
@@ -297,7 +298,7 @@ def test_an_error_in_a_worker_process_reaches_the_caller(monkeypatch):
     cam = camera_at(width=120, height=80)
     with pytest.raises(FloatingPointError, match="broken march"):
         render_passes([sphere_field((0, 0, 0), 1.0)], cam, samples=2, workers=2)
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 def test_progress_is_reported_and_cancel_keeps_finished_samples():

@@ -12,6 +12,7 @@ import pytest
 
 import gpis_addon.workers as workers
 from gpis_addon.workers import START_METHODS, effective_workers, ordered_map
+from tests.processes import assert_no_worker_left
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 AVAILABLE = [m for m in START_METHODS if m in multiprocessing.get_all_start_methods()]
@@ -30,7 +31,7 @@ def test_results_come_in_input_order_from_several_processes(start_method):
     assert [r[0] for r in results] == list(pieces)
     pids = {r[1] for r in results}
     assert os.getpid() not in pids and len(pids) > 1
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 def test_pieces_are_read_lazily_a_window_ahead():
@@ -46,7 +47,7 @@ def test_pieces_are_read_lazily_a_window_ahead():
     assert len(read) <= 2 * workers._AHEAD_PER_WORKER + 1
     results.close()
     assert len(read) < 100
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 def fails_at_five(piece):
@@ -67,18 +68,14 @@ def test_an_error_in_a_task_stops_the_workers(start_method):
     assert [next(results) for _ in range(5)] == list(range(5))
     with pytest.raises(ValueError, match="piece 5 is bad"):
         next(results)
-    # The workers are terminated: gone within seconds (polled, not timed).
-    deadline = time.monotonic() + 5.0
-    while multiprocessing.active_children() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 @pytest.mark.parametrize("start_method", AVAILABLE)
 def test_a_worker_that_dies_raises_instead_of_hanging(start_method):
     with pytest.raises(RuntimeError, match="ended abruptly"):
         list(ordered_map(exits_at_three, range(10), 2, start_method))
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 class ExitsWhenLoaded:
@@ -96,7 +93,7 @@ def test_a_worker_that_cannot_start_raises_instead_of_hanging():
     task = functools.partial(ExitsWhenLoaded(), b"x" * (8 << 20))
     with pytest.raises(RuntimeError, match="could not start"):
         list(ordered_map(task, range(4), 2, "spawn"))
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 UNGUARDED_SCRIPT = """
@@ -171,7 +168,7 @@ def test_a_stopped_map_terminates_running_workers(start_method):
     elapsed = time.perf_counter() - started
     print(f"stop took {elapsed:.2f} s")
     assert elapsed < 10.0
-    assert not multiprocessing.active_children()
+    assert_no_worker_left()
 
 
 RENDERING_PARENT = """
