@@ -3,6 +3,9 @@
 Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.cli render scene.blend --out frame.exr [--samples 64] ...
+    .venv/bin/python -m operators.cli render scene.blend --samples 256 --sample-range 64:128 \
+        --out part.exr
+    .venv/bin/python -m operators.cli merge part*.exr --out frame.exr
 
 Blender (the ``bpy`` module) starts with a private, temporary user folder;
 the extension is enabled from this source tree through a local extension
@@ -10,6 +13,13 @@ repository, the file is opened, the options given override the scene's GPIS
 render settings, and ``bpy.ops.gpis.render_passes`` renders and writes the
 multilayer OpenEXR file.  One line is printed: size, samples, time, output.
 The exit status is 1 when the operator reports an error.
+
+With ``--sample-range START:STOP`` only samples START to STOP - 1 of the
+render are taken (``gpis_addon.render.passes.render_passes(sample_range=...)``)
+and the file written is a render part: its passes and the exact sums of its
+samples (``gpis_addon.render.parts``). ``merge`` adds parts covering all
+samples into the frame, the same passes bit for bit as one run; it needs
+neither Blender nor the .blend file.
 """
 
 import argparse
@@ -58,6 +68,16 @@ def _resolution(text):
     if width < 1 or height < 1:
         raise argparse.ArgumentTypeError(f"expected positive sizes, got {text!r}")
     return width, height
+
+
+def _sample_range(text):
+    try:
+        start, stop = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP, got {text!r}") from None
+    if not 0 <= start < stop:
+        raise argparse.ArgumentTypeError(f"expected 0 <= START < STOP, got {text!r}")
+    return start, stop
 
 
 def add_render_overrides(parser):
@@ -156,22 +176,48 @@ def render(args):
         apply_render_overrides(scene, args)
         scene.gpis_render.output_path = out
         start = time.perf_counter()
-        try:
+        if args.sample_range is not None:
             with blender_log_silenced(not args.verbose):
-                bpy.ops.gpis.render_passes()
-        except RuntimeError as exc:
-            print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
-            return 1
+                result = render_part(bpy, args, out)
+            if result is None:
+                return 1
+        else:
+            try:
+                with blender_log_silenced(not args.verbose):
+                    bpy.ops.gpis.render_passes()
+            except RuntimeError as exc:
+                print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
+                return 1
         elapsed = time.perf_counter() - start
         attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
         settings = scene.gpis_render
         width = scene.render.resolution_x * scene.render.resolution_percentage // 100
         height = scene.render.resolution_y * scene.render.resolution_percentage // 100
-        print(f"{args.blend}: {width}x{height}, {attributes['gpis/samples']} samples per pixel, "
-              f"{settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
+        which = (f" (samples {args.sample_range[0]} to {args.sample_range[1] - 1} of "
+                 f"{settings.samples})" if args.sample_range is not None else "")
+        print(f"{args.blend}: {width}x{height}, {attributes['gpis/samples']} samples per pixel"
+              f"{which}, {settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
         return 0
     finally:
         shutil.rmtree(user_resources, ignore_errors=True)
+
+
+def render_part(bpy, args, out):
+    """Render samples ``args.sample_range`` of the scene into the part file ``out``."""
+    render_job = extension_module("operators.render_job")
+    scene_reading = extension_module("operators.scene_reading")
+    render_operator = extension_module("operators.render_operator")
+    parts = extension_module("gpis_addon.render.parts")
+    try:
+        job = render_job.read_job(bpy.context)
+        result = job.run(sample_range=args.sample_range)
+    except scene_reading.SceneError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    parts.write_part(out, result.passes, result.sums,
+                     attributes=render_operator.exr_attributes(job, result))
+    return result
 
 
 def build_parser():
@@ -184,11 +230,44 @@ def build_parser():
     render_parser.add_argument("--verbose", action="store_true",
                                help="show Blender's own log lines and the operator's report")
     add_render_overrides(render_parser)
+    render_parser.add_argument("--sample-range", type=_sample_range, metavar="START:STOP",
+                               help="render samples START to STOP-1 of --samples only, into a "
+                                    "part file for 'merge'")
+    merge_parser = commands.add_parser(
+        "merge", help="add render parts (render --sample-range) into the full frame")
+    merge_parser.add_argument("parts", nargs="+", help="the part files (OpenEXR)")
+    merge_parser.add_argument("--out", required=True, help="the multilayer OpenEXR file to write")
     return parser
+
+
+def merge(args):
+    """Merge the part files ``args.parts`` into ``args.out``; 1 when they do not make a frame."""
+    from gpis_addon.render.exr import write_multilayer_exr
+    from gpis_addon.render.parts import PartError, merge_parts
+
+    missing = [p for p in args.parts if not os.path.isfile(p)]
+    if missing:
+        print(f"error: {missing[0]}: no such file", file=sys.stderr)
+        return 1
+    start = time.perf_counter()
+    try:
+        passes, attributes = merge_parts(args.parts)
+    except PartError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    out = os.path.abspath(args.out)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    write_multilayer_exr(out, passes, attributes=attributes)
+    height, width = next(iter(passes.values())).shape[:2]
+    print(f"{len(args.parts)} parts: {width}x{height}, {attributes['gpis/samples']} samples per "
+          f"pixel, {time.perf_counter() - start:.1f} s -> {os.path.relpath(out)}")
+    return 0
 
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    if args.command == "merge":
+        return merge(args)
     return render(args)
 
 

@@ -93,13 +93,14 @@ class RenderJob(StatusText):
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
         return fields
 
-    def run(self, progress=None):
-        """Build the fields and render; ``progress(fraction) -> False`` stops early."""
+    def run(self, progress=None, **render_options):
+        """Build the fields and render; ``progress(fraction) -> False`` stops early.
+        ``render_options`` (e.g. ``sample_range``) go to ``render_passes``."""
         fields = self.build_fields()
         self.set_status("marching")
         try:
             return render_passes(fields, self.camera, progress=progress, shading=self.shading,
-                                 **self.options.as_kwargs())
+                                 **self.options.as_kwargs(), **render_options)
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
 
@@ -114,7 +115,8 @@ def read_job(context):
     sdf_resolution = read_sdf_resolution(settings)
     output_path = read_output_path(settings)
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
-    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers)
+    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
+                 options.samples)
     shading = None
     if any(name in SHADED_PASSES for name in options.passes):
         shading = read_shading(scene, context.view_layer, depsgraph, objects)

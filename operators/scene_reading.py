@@ -228,9 +228,9 @@ def read_render_options(settings, workers=1):
                          seed=int(settings.seed), workers=workers)
 
 
-def check_memory(camera, passes, sdf_resolution, n_objects, workers=1):
+def check_memory(camera, passes, sdf_resolution, n_objects, workers=1, samples=1):
     """Refuse renders whose buffers, images and SDF grids exceed MEMORY_LIMIT_BYTES."""
-    needed = estimated_memory(camera, passes, n_objects, workers)
+    needed = estimated_memory(camera, passes, n_objects, workers, samples)
     needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(passes)
     needed += n_objects * (sdf_resolution + 1) ** 3 * BYTES_PER_SDF_NODE
     if needed > MEMORY_LIMIT_BYTES:

@@ -175,6 +175,13 @@ class Film:
                      for n in summed_passes(names) if PASSES_BY_NAME[n].summed}
         self.counts = dict.fromkeys(tuple(count_keys), 0)
 
+    def copy(self):
+        out = Film(self.hits.size, self.names)
+        out.hits = self.hits.copy()
+        out.sums = {n: s.copy() for n, s in self.sums.items()}
+        out.counts = dict(self.counts)
+        return out
+
     def add(self, other):
         self.hits += other.hits
         for n, s in self.sums.items():
@@ -189,13 +196,6 @@ class Film:
             s[pixels] += sums[n]
         for k, v in counts.items():
             self.counts[k] += v
-
-    def clear(self):
-        self.hits[:] = 0.0
-        for s in self.sums.values():
-            s[:] = 0.0
-        for k in self.counts:
-            self.counts[k] = 0
 
     def passes(self, samples_done, height, width):
         """The finished passes: name -> float32 (height, width, channels)."""

@@ -39,6 +39,14 @@ streams of ``gpis_addon.render.integrator`` keyed by ``(seed, k, t)``. Batches
 group whole tiles (whole runs when shading), so the result does not depend
 on ``max_rays_per_batch``, nor on the number of worker processes (their
 results are added in the same order).
+
+The samples of a pixel are added over the canonical dyadic tree of
+``gpis_addon.render.parts`` (each sample's sums are a leaf; a block of
+``2^k`` aligned samples is the sum of its halves), not left to right, so
+that ``sample_range=(start, stop)`` renders exactly samples ``start`` to
+``stop - 1`` of the full render and parts merge into the single run's
+passes bit for bit; a render stopped after ``k`` samples is exactly the
+``k``-sample render.
 """
 
 import functools
@@ -54,6 +62,7 @@ from .camera import Camera
 from .film import (BACKGROUND_DEPTH, PASS_CHANNELS, PASSES, SHADED_PASSES, Film, RayValues,
                    checked_passes, ray_sums, summed_values_per_pixel)
 from .integrator import Shading, shade_rays
+from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blocks
 from .scene import Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
@@ -98,12 +107,17 @@ class RenderResult:
     ``march_time`` the shading, and the counters of
     ``gpis_addon.render.integrator.COUNT_KEYS`` and ``depth_keys`` are added
     (``march_calls`` counts the camera rays' marches only).
+
+    ``sums`` (a ``gpis_addon.render.parts.PartSums``) holds the per-pixel
+    float64 sums of the samples done, as their canonical dyadic blocks,
+    for writing a part (``parts.write_part``) that merges exactly.
     """
 
     passes: dict
     samples_done: int
     cancelled: bool
     stats: dict = field(default_factory=dict)
+    sums: PartSums = None
 
 
 def _checked_march_options(options):
@@ -116,6 +130,27 @@ def _checked_march_options(options):
         raise ValueError(f"march_options: unknown option {unknown[0]!r}; allowed are "
                          f"{', '.join(MARCH_OPTIONS)}")
     return dict(options)
+
+
+def _checked_sample_range(sample_range, samples):
+    """``(start, stop)`` with ``0 <= start < stop <= samples``; None is ``(0, samples)``."""
+    if sample_range is None:
+        return 0, samples
+    try:
+        start, stop = (int(v) for v in sample_range)
+        exact = all(int(v) == v for v in sample_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"sample_range must be a pair (start, stop), got {sample_range!r}"
+                         ) from None
+    if not exact or not 0 <= start < stop <= samples:
+        raise ValueError(f"sample_range must be integers 0 <= start < stop <= samples = "
+                         f"{samples}, got {tuple(sample_range)!r}")
+    return start, stop
+
+
+def _settings_text(march_args):
+    """The march settings of a render as text (what parts of one frame must share)."""
+    return ";".join(f"{k}={march_args[k]!r}" for k in sorted(march_args))
 
 
 def _checked_shading(shading, names, fields):
@@ -136,17 +171,25 @@ def _checked_shading(shading, names, fields):
     return shading
 
 
-def estimated_memory(camera, passes, n_objects=1, workers=1):
+def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
     """Bytes the render keeps in memory for ``camera``'s image (an estimate).
 
-    Per pixel: the float64 accumulators of the passes (twice), their float32
+    ``samples`` is the number of samples rendered, or their range ``(start,
+    stop)``. Per pixel: the float64 sums of the passes (the sample being
+    rendered, at most ``parts.max_blocks(start, stop)`` blocks of finished
+    samples and their fold), their float32
     output and the float64 jitter of one sample; per tile and worker
     process: the rays and one march result per object, and with a shaded
     pass the path state and the kept memories of a run of tiles. The
     marcher's own working set is not included.
     """
     names = checked_passes(passes)
-    per_pixel = (2 * 8 * summed_values_per_pixel(names)
+    if isinstance(samples, (tuple, list)):
+        start, stop = _checked_sample_range(samples, max(samples))
+    else:
+        start, stop = 0, validation.positive_int("samples", samples)
+    films = 2 + max_blocks(start, stop)
+    per_pixel = (films * 8 * summed_values_per_pixel(names)
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
     per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
     if any(n in SHADED_PASSES for n in names):
@@ -219,10 +262,11 @@ def _pieces(camera, seed, units, tiles, tile_size):
         yield px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE
 
 
-def _batches(samples, tiles, max_rays):
-    """Consecutive (sample, tile) units, grouped into lists of at most ``max_rays`` rays."""
+def _batches(sample_range, tiles, max_rays):
+    """Consecutive (sample, tile) units of the samples ``range(*sample_range)``,
+    grouped into lists of at most ``max_rays`` rays."""
     batch, rays = [], 0
-    for s in range(samples):
+    for s in range(*sample_range):
         for t, tile in enumerate(tiles):
             size = tile.stop - tile.start
             if batch and rays + size > max_rays:
@@ -236,7 +280,7 @@ def _batches(samples, tiles, max_rays):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None, workers=1):
+                  march_options=None, shading=None, workers=1, sample_range=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -254,7 +298,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     dropped; ``cancelled`` is then True). A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
-    (``gpis_addon.workers``); the passes do not depend on it. Returns a
+    (``gpis_addon.workers``); the passes do not depend on it.
+    ``sample_range = (start, stop)`` with ``0 <= start < stop <= samples``
+    renders samples ``start`` to ``stop - 1`` of the ``samples`` only (the
+    passes are then their means; ``samples_done`` counts them) and fills
+    ``sums.identity`` (seed, settings, scene hash) for a part file. Returns a
     ``RenderResult``; see the module docstring for the passes and for how
     the result is made independent of the batch size.
     """
@@ -265,6 +313,9 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
     names = checked_passes(passes)
     samples = validation.positive_int("samples", samples)
+    given_range = sample_range is not None
+    sample_range = _checked_sample_range(sample_range, samples)
+    n_range = sample_range[1] - sample_range[0]
     seed = validation.positive_int("seed", seed, minimum=0)
     max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
                                                  minimum=RAYS_PER_TILE)
@@ -272,7 +323,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise ValueError("progress must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
-    needed = estimated_memory(camera, names, len(fields), workers)
+    needed = estimated_memory(camera, names, len(fields), workers, sample_range)
     if needed > limit:
         raise ValueError(
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
@@ -288,14 +339,15 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     n_pixels = H * W
     tile_size = RAYS_PER_TILE * (SHADING_TILES if shading is not None else 1)
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
-    total = Film(n_pixels, names, COUNT_KEYS + tuple(extra_counts))
-    current = Film(n_pixels, names, COUNT_KEYS + tuple(extra_counts))
+    count_keys = COUNT_KEYS + tuple(extra_counts)
+    stack = BlockStack()
+    current = Film(n_pixels, names, count_keys)
     samples_done = 0
     march_time = 0.0
     march_calls = 0
     cancelled = False
     rays_done = 0
-    batches = list(_batches(samples, tiles, max_rays_per_batch))
+    batches = list(_batches(sample_range, tiles, max_rays_per_batch))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading)
@@ -309,11 +361,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
             march_calls += len(fields) * -(-(tile.stop - tile.start) // RAYS_PER_TILE)
             rays_done += tile.stop - tile.start
             if t == len(tiles) - 1:
-                total.add(current)
-                current.clear()
+                stack.push(s, current)
+                current = Film(n_pixels, names, count_keys)
                 samples_done += 1
             if u in batch_ends and progress is not None and u < len(units) - 1 \
-                    and progress(rays_done / (samples * n_pixels)) is False:
+                    and progress(rays_done / (n_range * n_pixels)) is False:
                 cancelled = True
                 break
         else:
@@ -322,8 +374,17 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     finally:
         results.close()
 
+    total = fold(stack.blocks, n_pixels, names, count_keys)
     stats = dict(total.counts)
     stats.update(discarded_rays=current.counts["rays"], march_calls=march_calls,
                  march_time=march_time, workers=workers, wall_time=time.perf_counter() - start)
+    identity = {}
+    if given_range:
+        identity = {"gpis/part": PART_FORMAT, "gpis/samples_total": samples,
+                    "gpis/seed": str(seed), "gpis/settings": _settings_text(march_args),
+                    "gpis/scene": fingerprint(fields, camera, shading),
+                    "gpis/passes": ",".join(names), "gpis/size": f"{W}x{H}"}
+    done = (sample_range[0], sample_range[0] + samples_done)
     return RenderResult(passes=total.passes(samples_done, H, W),
-                        samples_done=samples_done, cancelled=cancelled, stats=stats)
+                        samples_done=samples_done, cancelled=cancelled, stats=stats,
+                        sums=PartSums(stack.blocks, done, samples, identity))

@@ -1,0 +1,64 @@
+"""Render parts from the command line (--sample-range) and their merge."""
+
+import re
+import subprocess
+import sys
+
+import bpy
+import numpy as np
+import pytest
+
+import blender_scenes
+from conftest import REPO_ROOT
+from gpis_addon.render.exr import read_exr_attributes, read_multilayer_exr
+
+OpenEXR = pytest.importorskip("OpenEXR")
+
+
+@pytest.fixture
+def tiny_blend(empty_file, tmp_path):
+    blender_scenes.add_camera(resolution=(12, 8))
+    blender_scenes.add_gpis_uv_sphere()
+    blender_scenes.set_render(samples=3, sdf_resolution=32, output_path="//ignored.exr")
+    path = tmp_path / "tiny.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return path
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "operators.cli", *map(str, args)],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+
+
+def test_parts_rendered_and_merged_on_the_command_line_equal_one_run(tiny_blend, tmp_path):
+    common = ("--samples", 5, "--passes", "Alpha,Depth,Normal,Samples")
+    done = cli("render", tiny_blend, "--out", tmp_path / "frame.exr", *common)
+    assert done.returncode == 0, done.stderr
+    paths = []
+    for k, (sample_range, count, last) in enumerate((("0:2", 2, 1), ("2:5", 3, 4))):
+        paths.append(tmp_path / "parts" / f"part{k}.exr")
+        done = cli("render", tiny_blend, "--out", paths[-1], "--sample-range", sample_range,
+                   *common)
+        assert done.returncode == 0, done.stderr
+        assert re.fullmatch(rf".*tiny\.blend: 12x8, {count} samples per pixel \(samples "
+                            rf"{2 * k} to {last} of 5\), adaptive, [0-9.]+ s -> .*\.exr",
+                            done.stdout.strip())
+        assert read_exr_attributes(paths[-1])["gpis/sample_range"] == sample_range
+    done = cli("merge", *paths, "--out", tmp_path / "merged.exr")
+    assert done.returncode == 0, done.stderr
+    assert re.fullmatch(r"2 parts: 12x8, 5 samples per pixel, [0-9.]+ s -> .*merged\.exr",
+                        done.stdout.strip())
+    single, merged = read_multilayer_exr(tmp_path / "frame.exr"), \
+        read_multilayer_exr(tmp_path / "merged.exr")
+    assert single.keys() == merged.keys() == {"Alpha", "Depth", "Normal", "Samples"}
+    for name in single:
+        np.testing.assert_array_equal(merged[name], single[name], err_msg=name)
+    attributes = read_exr_attributes(tmp_path / "merged.exr")
+    assert attributes["gpis/samples"] == 5 and attributes["gpis/method"] == "adaptive"
+
+    done = cli("merge", paths[1], "--out", tmp_path / "half.exr")
+    assert done.returncode == 1
+    assert done.stderr.strip() == "error: samples 0 to 1 of the 5 are in no part"
+    done = cli("render", tiny_blend, "--out", tmp_path / "bad.exr", "--sample-range", "4:9",
+               *common)
+    assert done.returncode == 1 and "sample_range" in done.stderr, done.stderr

@@ -1,0 +1,267 @@
+"""Sample ranges: parts of a render merge into the single run bit for bit.
+
+The samples are summed over the canonical dyadic tree of
+``gpis_addon.render.parts``; whatever the split of ``[0, S)`` into ranges,
+the merged float64 sums (and so the passes) are the single run's.
+"""
+
+import numpy as np
+import pytest
+
+from gpis_addon.field import GPIS
+from gpis_addon.geometry.means import SphereSDF
+from gpis_addon.gp.kernels import SquaredExponential
+from gpis_addon.render import parts
+from gpis_addon.render.camera import Camera
+from gpis_addon.render.integrator import Shading
+from gpis_addon.render.lights import SunLight
+from gpis_addon.render.materials import Material
+from gpis_addon.render.passes import RAYS_PER_TILE, render_passes
+
+PLAIN = ("Alpha", "Depth", "Normal", "Position", "Samples")
+SHADED = ("Alpha", "Combined", "CombinedError")
+SAMPLES = 256
+
+
+def camera(width=8, height=6):
+    m = np.eye(4)
+    m[2, 3] = 5.0
+    return Camera(matrix_world=m, resolution_x=width, resolution_y=height, lens=50.0,
+                  sensor_width=36.0, clip_start=0.1, clip_end=100.0)
+
+
+def sphere(radius=1.0, sigma=0.05):
+    return [GPIS(SphereSDF((0.1, 0.05, 0.0), radius), SquaredExponential(sigma, 0.3))]
+
+
+def shading():
+    return Shading(materials=[Material((0.8, 0.5, 0.2))],
+                   lights=[SunLight(np.array([0.48, 0.29, 0.83]) / np.linalg.norm(
+                       [0.48, 0.29, 0.83]), 2.5)],
+                   world=(0.1, 0.1, 0.1), max_bounces=1)
+
+
+def render(sample_range=None, samples=SAMPLES, fields=None, **kw):
+    return render_passes(fields or sphere(), camera(), samples=samples, passes=PLAIN, seed=5,
+                         sample_range=sample_range, **kw)
+
+
+@pytest.fixture(scope="module")
+def full():
+    return render()
+
+
+def assert_same_passes(a, b):
+    assert a.keys() == b.keys()
+    for name in a:
+        assert a[name].dtype == b[name].dtype
+        assert np.array_equal(a[name], b[name]), name
+
+
+def assert_same_sums(film, other):
+    assert np.array_equal(film.hits, other.hits)
+    assert film.sums.keys() == other.sums.keys()
+    for n in film.sums:
+        assert np.array_equal(film.sums[n], other.sums[n]), n
+
+
+def merged_files(tmp_path, results):
+    paths = []
+    for k, result in enumerate(results):
+        path = tmp_path / f"part{k}.exr"
+        parts.write_part(path, result.passes, result.sums, {"gpis/method": "adaptive"})
+        paths.append(path)
+    return parts.merge_parts(paths)
+
+
+# --- the dyadic tree ---------------------------------------------------------------
+
+@pytest.mark.parametrize("start, stop", [(0, 1), (0, 256), (0, 100), (100, 256), (3, 17),
+                                         (64, 128), (1, 1023)])
+def test_canonical_blocks_are_the_stack_of_a_sample_by_sample_push(start, stop):
+    blocks = parts.canonical_blocks(start, stop)
+    lo = start
+    for b_lo, size in blocks:
+        assert b_lo == lo and size & (size - 1) == 0 and b_lo % size == 0
+        # maximal: the parent block is not inside the range
+        parent = b_lo - b_lo % (2 * size)
+        assert parent < start or parent + 2 * size > stop
+        lo += size
+    assert lo == stop
+    stack = parts.BlockStack()
+    deepest = 0
+    for s in range(start, stop):
+        stack.push(s, parts.Film(1, ["Alpha"]))
+        deepest = max(deepest, len(stack.blocks))
+    assert [b for b, _ in stack.blocks] == blocks
+    assert deepest == parts.max_blocks(start, stop) <= 2 * (stop - start).bit_length()
+    if start == 0:
+        assert deepest <= stop.bit_length()
+
+
+def test_block_sums_follow_the_tree_not_the_order():
+    """The sum over [0, 4) of values x_k is (x0 + x1) + (x2 + x3), whatever the split."""
+    x = np.array([1.0, 1e-16, 1e-16, 1e-16])
+    stack = parts.BlockStack()
+    for s, v in enumerate(x):
+        film = parts.Film(1, ["Alpha"])
+        film.hits[:] = v
+        stack.push(s, film)
+    tree = (x[0] + x[1]) + (x[2] + x[3])
+    sequential = ((x[0] + x[1]) + x[2]) + x[3]
+    assert tree != sequential  # the test can tell the two orders apart
+    assert stack.blocks[0][1].hits[0] == tree
+    left, right = parts.BlockStack(), parts.BlockStack()
+    for s, v in enumerate(x):
+        film = parts.Film(1, ["Alpha"])
+        film.hits[:] = v
+        (left if s < 1 else right).push(s, film)
+    merged = parts.merge_blocks(left.blocks + right.blocks)
+    assert [b for b, _ in merged] == [(0, 4)] and merged[0][1].hits[0] == tree
+
+
+# --- renders -------------------------------------------------------------------------
+
+def test_full_render_is_one_block_with_the_passes_of_its_sums(full):
+    assert [b for b, _ in full.sums.blocks] == [(0, SAMPLES)]
+    assert full.sums.sample_range == (0, SAMPLES) and full.sums.identity == {}
+    film = parts.fold(full.sums.blocks, 48, PLAIN)
+    assert_same_passes(film.passes(SAMPLES, 6, 8), full.passes)
+
+
+@pytest.mark.parametrize("split", [((0, 64), (64, 128), (128, 256)),
+                                   ((0, 100), (100, 256)),
+                                   ((200, 256), (3, 200), (0, 3))])
+def test_parts_merge_into_the_single_run_bit_for_bit(full, tmp_path, split):
+    results = [render(r) for r in split]
+    for r, result in zip(split, results):
+        assert result.samples_done == r[1] - r[0] and result.sums.sample_range == r
+        assert [b for b, _ in result.sums.blocks] == parts.canonical_blocks(*r)
+    merged = parts.merge_blocks([b for res in results for b in res.sums.blocks])
+    assert [b for b, _ in merged] == [(0, SAMPLES)]
+    assert_same_sums(merged[0][1], full.sums.blocks[0][1])
+    passes, attributes = merged_files(tmp_path, results)
+    assert_same_passes(passes, full.passes)
+    assert attributes["gpis/samples"] == SAMPLES and attributes["gpis/seed"] == 5
+    assert attributes["gpis/method"] == "adaptive" and "gpis/blocks" not in attributes
+
+
+def test_a_part_file_keeps_its_sums_bit_for_bit(tmp_path):
+    result = render((0, 100))
+    path = tmp_path / "part.exr"
+    parts.write_part(path, result.passes, result.sums)
+    attributes, part = parts.read_part(path)
+    assert attributes["gpis/sample_range"] == "0:100" and attributes["gpis/samples"] == 100
+    assert [b for b, _ in part.blocks] == [(0, 64), (64, 32), (96, 4)]
+    for (_, film), (_, original) in zip(part.blocks, result.sums.blocks):
+        assert_same_sums(film, original)
+    from gpis_addon.render.exr import read_multilayer_exr
+    shown = read_multilayer_exr(path, layer="ViewLayer")
+    assert_same_passes(shown, result.passes)
+
+
+def test_combined_and_its_error_merge_exactly(tmp_path):
+    kw = dict(samples=16, passes=SHADED, seed=2, shading=shading())
+    single = render_passes(sphere(), camera(), **kw)
+    results = [render_passes(sphere(), camera(), sample_range=r, **kw)
+               for r in ((0, 5), (5, 16))]
+    paths = []
+    for k, result in enumerate(results):
+        paths.append(tmp_path / f"p{k}.exr")
+        parts.write_part(paths[-1], result.passes, result.sums)
+    passes, _ = parts.merge_parts(paths)
+    assert_same_passes(passes, single.passes)
+    assert np.count_nonzero(passes["CombinedError"]) > 0
+
+
+def test_stopping_after_k_samples_is_exactly_the_k_sample_render(full):
+    per_batch = RAYS_PER_TILE // 48   # samples of an 8 x 6 image per batch
+
+    def stop(fraction):
+        return False
+
+    stopped = render(max_rays_per_batch=RAYS_PER_TILE, progress=stop)
+    assert stopped.cancelled and stopped.samples_done == per_batch
+    assert stopped.sums.sample_range == (0, per_batch)
+    assert_same_passes(stopped.passes, render(samples=per_batch).passes)
+    part = render((50, SAMPLES), max_rays_per_batch=RAYS_PER_TILE, progress=stop)
+    assert part.samples_done == per_batch
+    assert_same_passes(part.passes, render((50, 50 + per_batch)).passes)
+
+
+# --- refusals --------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def part_files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("parts")
+
+    def write(name, sample_range, samples=32, fields=None, **kw):
+        result = render(sample_range, samples=samples, fields=fields, **kw)
+        path = folder / f"{name}.exr"
+        parts.write_part(path, result.passes, result.sums)
+        return path
+
+    return {"a": write("a", (0, 16)), "b": write("b", (16, 32)),
+            "b_scene": write("b_scene", (16, 32), fields=sphere(radius=0.9)),
+            "b_eta": write("b_eta", (16, 32), eta=2e-3),
+            "b_total": write("b_total", (16, 32), samples=48),
+            "overlap": write("overlap", (8, 32)),
+            "late": write("late", (20, 32)),
+            "full": write("full", (0, 32))}
+
+
+def test_merge_of_matching_parts_works(part_files):
+    passes, attributes = parts.merge_parts([part_files["b"], part_files["a"]])
+    assert attributes["gpis/samples"] == 32
+    single, _ = parts.merge_parts([part_files["full"]])
+    assert_same_passes(passes, single)
+
+
+@pytest.mark.parametrize("other, message", [
+    ("b_scene", "different scenes"), ("b_eta", "different settings"),
+    ("b_total", "different total samples"), ("overlap", "overlap"),
+    ("late", "samples 16 to 19 are in no part")])
+def test_merge_refuses_parts_that_do_not_make_one_frame(part_files, other, message):
+    with pytest.raises(parts.PartError, match=message):
+        parts.merge_parts([part_files["a"], part_files[other]])
+
+
+def test_merge_refuses_other_seeds_and_missing_ends(part_files, tmp_path):
+    result = render_passes(sphere(), camera(), samples=32, passes=PLAIN, seed=6,
+                           sample_range=(16, 32))
+    path = tmp_path / "seed6.exr"
+    parts.write_part(path, result.passes, result.sums)
+    with pytest.raises(parts.PartError, match="different seeds"):
+        parts.merge_parts([part_files["a"], path])
+    with pytest.raises(parts.PartError, match="samples 16 to 31 of the 32 are in no part"):
+        parts.merge_parts([part_files["a"]])
+    with pytest.raises(parts.PartError, match="samples 0 to 15 of the 32"):
+        parts.merge_parts([part_files["b"]])
+
+
+def test_merge_refuses_files_that_are_not_parts(tmp_path, full):
+    from gpis_addon.render.exr import write_multilayer_exr
+    path = tmp_path / "frame.exr"
+    write_multilayer_exr(path, full.passes)
+    with pytest.raises(parts.PartError, match="not a GPIS render part"):
+        parts.merge_parts([path])
+    with pytest.raises(parts.PartError, match="no part files"):
+        parts.merge_parts([])
+
+
+@pytest.mark.parametrize("bad", [(0, 0), (-1, 4), (3, 2), (0, 33), (0.5, 4), (1, 2, 3), 7])
+def test_sample_range_is_checked(bad):
+    with pytest.raises(ValueError, match="sample_range"):
+        render_passes(sphere(), camera(), samples=32, sample_range=bad)
+
+
+def test_memory_estimate_counts_the_blocks_kept():
+    from gpis_addon.render.film import summed_values_per_pixel
+    from gpis_addon.render.passes import estimated_memory
+    per_film = 48 * 8 * summed_values_per_pixel(PLAIN)
+    one = estimated_memory(camera(), PLAIN, samples=1)
+    assert parts.max_blocks(0, 1) == 1 and parts.max_blocks(0, 256) == 8
+    assert estimated_memory(camera(), PLAIN, samples=256) - one == 7 * per_film
+    assert parts.max_blocks(1, 255) > 8
+    assert estimated_memory(camera(), PLAIN, samples=(1, 255)) - one == \
+        (parts.max_blocks(1, 255) - 1) * per_film
