@@ -15,6 +15,14 @@ their names and nothing of Blender is imported.
 Results come back in the order of the inputs whatever the number of
 workers, so a caller that adds them up gets the same floating-point sums
 as a serial run.
+
+Any ``concurrent.futures.Executor`` can run the pieces instead
+(``ordered_map(executor=...)``). A Dask ``distributed`` client (a
+``distributed.Client`` or its ``get_executor()``) is driven directly: the
+task (fields with their SDF grids, camera, shading) is scattered to every
+worker once, and each piece carries only its own rays; the workers need the
+core (this package, numpy and scipy), never Blender. ``distributed`` is
+never imported here: a client is recognised only when its module is loaded.
 """
 
 import collections
@@ -25,8 +33,10 @@ import pickle
 import signal
 import sys
 import tempfile
+import time
 import types
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
 
 from . import validation
@@ -34,6 +44,11 @@ from . import validation
 # Pieces handed out ahead of the one being waited for, per worker.
 _AHEAD_PER_WORKER = 8
 START_METHODS = ("fork", "spawn")
+
+# Seconds a Dask render may go without any worker before it fails.
+DASK_NO_WORKER_SECONDS = 60.0
+# Seconds between checks of the Dask cluster while a piece is awaited.
+_DASK_POLL_SECONDS = 1.0
 
 _task = None
 
@@ -111,7 +126,133 @@ def _main_without_file():
         sys.modules["__main__"] = main
 
 
-def ordered_map(task, pieces, workers, start_method=None):
+# Run on each Dask worker when the core is a subpackage (inside Blender): the
+# packages above it become stand-ins over the folder of the worker's own
+# ``gpis_addon``, so that the core's modules keep their names there.
+_DASK_STUBS = """
+import importlib.util, os, sys, types
+spec = importlib.util.find_spec("gpis_addon")
+if spec is None:
+    raise ImportError("a Dask worker needs the GPIS core: the gpis_addon package on its path")
+folder = os.path.dirname(os.path.dirname(spec.origin))
+for name in names:
+    if name not in sys.modules:
+        package = types.ModuleType(name)
+        package.__path__ = [folder]
+        sys.modules[name] = package
+"""
+
+
+def _call(task, piece):
+    return task(piece)
+
+
+def dask_client(executor):
+    """The ``distributed.Client`` behind ``executor`` (a Client or its
+    ``get_executor()``), None for any other executor."""
+    distributed = sys.modules.get("distributed")
+    if distributed is None:
+        return None
+    if isinstance(executor, distributed.Client):
+        return executor
+    cf = sys.modules.get("distributed.cfexecutor")
+    if cf is not None and isinstance(executor, cf.ClientExecutor):
+        return executor._client
+    return None
+
+
+def executor_slots(executor):
+    """Pieces ``executor`` runs at once: a Dask cluster's worker threads, a pool's
+    ``_max_workers``, else 1."""
+    client = dask_client(executor)
+    if client is not None:
+        return max(1, sum(client.nthreads().values()))
+    return max(1, int(getattr(executor, "_max_workers", 1) or 1))
+
+
+def _dask_map(task, pieces, client):
+    """``ordered_map`` on a Dask cluster: the task is scattered once to all
+    workers; a worker lost mid-piece has its pieces rerun elsewhere (Dask's
+    retries) and a piece whose workers keep dying raises RuntimeError, as does
+    a cluster left without workers for ``DASK_NO_WORKER_SECONDS``."""
+    package = __name__.rpartition(".")[0]
+    above = package.split(".")[:-1]
+    if above:
+        client.run(exec, _DASK_STUBS,
+                   {"names": [".".join(above[:k]) for k in range(1, len(above) + 1)]})
+    task_future = client.scatter(task, broadcast=True, hash=False)
+    pending = collections.deque()
+    pieces = iter(pieces)
+    ahead = _AHEAD_PER_WORKER * executor_slots(client)
+
+    def submit(piece):
+        pending.append(client.submit(_call, task_future, piece, pure=False))
+
+    try:
+        for piece in pieces:
+            submit(piece)
+            if len(pending) >= ahead:
+                break
+        without_workers = None
+        while pending:
+            try:
+                result = pending[0].result(timeout=_DASK_POLL_SECONDS)
+            except (FutureTimeout, TimeoutError):
+                if client.nthreads():
+                    without_workers = None
+                elif without_workers is None:
+                    without_workers = time.monotonic()
+                elif time.monotonic() - without_workers > DASK_NO_WORKER_SECONDS:
+                    raise RuntimeError(
+                        f"the Dask cluster at {client.scheduler.address} has had no worker for "
+                        f"{DASK_NO_WORKER_SECONDS:.0f} s; start workers (dask worker "
+                        f"{client.scheduler.address})") from None
+                continue
+            except Exception as exc:
+                if type(exc).__name__ == "KilledWorker":
+                    raise RuntimeError(
+                        f"Dask workers kept dying while running a piece of the render ({exc}); "
+                        "they may be short of memory") from None
+                raise
+            pending.popleft()
+            for piece in pieces:
+                submit(piece)
+                break
+            yield result
+    finally:
+        if pending:
+            client.cancel(list(pending))
+        client.cancel([task_future])
+
+
+def _executor_map(task, pieces, executor):
+    """``ordered_map`` on any ``concurrent.futures.Executor``: ``task`` goes with
+    every piece (pickled each time by a process pool)."""
+    pending = collections.deque()
+    pieces = iter(pieces)
+    ahead = _AHEAD_PER_WORKER * executor_slots(executor)
+    try:
+        for piece in pieces:
+            pending.append(executor.submit(task, piece))
+            if len(pending) >= ahead:
+                break
+        while pending:
+            try:
+                result = pending[0].result()
+            except BrokenProcessPool:
+                raise RuntimeError("a worker process of the executor ended abruptly (killed, "
+                                   "out of memory?)") from None
+            pending.popleft()
+            for piece in pieces:
+                pending.append(executor.submit(task, piece))
+                break
+            yield result
+    finally:
+        for future in pending:
+            future.cancel()
+
+
+def ordered_map(task, pieces, workers, start_method=None, executor=None):
     """Yield ``task(piece)`` for each of ``pieces`` (an iterable, read lazily), in order.
 
     With ``effective_workers(workers) > 1`` the calls run in that many
@@ -123,7 +264,20 @@ def ordered_map(task, pieces, workers, start_method=None):
     cannot start raises RuntimeError instead of leaving the caller waiting.
     Pieces and results cross a pipe and must be picklable; so must the task
     with ``spawn`` (and not be defined in the caller's main script).
+
+    With an ``executor`` (any ``concurrent.futures.Executor``, or a Dask
+    client) the pieces run there instead, ``8`` per slot ahead
+    (``executor_slots``), and ``workers`` is not used; closing the generator
+    cancels the pieces not finished. A Dask client gets the task once per
+    worker (see the module docstring).
     """
+    if executor is not None:
+        client = dask_client(executor)
+        if client is not None:
+            yield from _dask_map(task, pieces, client)
+        else:
+            yield from _executor_map(task, pieces, executor)
+        return
     workers = effective_workers(workers)
     if start_method is None:
         start_method = default_start_method()

@@ -17,5 +17,8 @@ fi
 # Requirements already satisfied are left as they are (no download).
 .venv/bin/python -m pip install --disable-pip-version-check -q \
     bpy==5.0.1 "numpy<2" scipy openexr pytest matplotlib scikit-image
+# Dask's distributed scheduler, for the cluster tests only: the core and the
+# extension zip never need it.
+.venv/bin/python -m pip install --disable-pip-version-check -q distributed
 
 .venv/bin/python scripts/make_example.py

@@ -121,7 +121,7 @@ from scipy.spatial import cKDTree
 
 from .. import validation
 from .means import Mean
-from ..workers import effective_workers, ordered_map
+from ..workers import effective_workers, executor_slots, ordered_map
 
 SIGN_RULES = ("auto", "pseudonormal", "winding")
 
@@ -434,6 +434,8 @@ class MeshSDF(Mean):
         where ``f`` can cross zero is unchanged.
     workers : processes that compute the distances of the band nodes side by
         side (``gpis_addon.workers``); the grid does not depend on it.
+    executor : a ``concurrent.futures.Executor`` or a Dask client that
+        computes them instead, in ``max(workers, its slots)`` parts.
 
     Outside the grid box ``G`` (``x_G`` the closest point of ``G``):
     ``mu(x) = max(I(x_G), b + |x - x_G|)`` with ``b`` the smallest node value
@@ -457,7 +459,7 @@ class MeshSDF(Mean):
     """
 
     def __init__(self, vertices, triangles, resolution=DEFAULT_RESOLUTION, sign="auto", band=None,
-                 workers=1):
+                 workers=1, executor=None):
         started = time.perf_counter()
         resolution = validation.positive_int("resolution", resolution, minimum=MIN_RESOLUTION)
         workers = effective_workers(workers)
@@ -477,7 +479,9 @@ class MeshSDF(Mean):
         self._prepare_boundary()
         self._layout_grid(resolution, band)
         self._tree = None
-        self._grid = self._sample_grid(workers)
+        if executor is not None:
+            workers = max(workers, executor_slots(executor))
+        self._grid = self._sample_grid(workers, executor)
         self._flat = self._grid.reshape(-1)
         self.grid_lipschitz = self._grid_lipschitz()
         self.lipschitz = max(self.grid_lipschitz, 1.0)
@@ -899,7 +903,7 @@ class MeshSDF(Mean):
         theta = np.maximum(edge_angle.max(1), vertex_angle.max(1))
         return np.minimum(theta * (1 + 1e-9) + 1e-9, half_pi)
 
-    def _band_distances(self, workers):
+    def _band_distances(self, workers, executor=None):
         """Exact squared distance and nearest triangle at every node within B.
 
         Triangle ``t`` visits the nodes of the prism ``{|n_t . (x - a)| <= B,
@@ -949,7 +953,8 @@ class MeshSDF(Mean):
         parts = np.searchsorted(ends, ends[-1] * np.arange(1, workers) / workers, side="right")
         bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
         best = nearest = None
-        for part_best, part_nearest in ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers):
+        for part_best, part_nearest in ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers,
+                                                   executor=executor):
             if best is None:
                 best, nearest = part_best, part_nearest
                 continue
@@ -1020,9 +1025,9 @@ class MeshSDF(Mean):
             empty |= (oz == 0) & (c < 0)
         return z_lo, z_hi, empty
 
-    def _sample_grid(self, workers):
+    def _sample_grid(self, workers, executor=None):
         B = self.band
-        best, nearest = self._band_distances(workers)
+        best, nearest = self._band_distances(workers, executor)
         band = best <= B * B
         flat = np.flatnonzero(band)
         values = np.empty(self.shape)

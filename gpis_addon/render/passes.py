@@ -280,7 +280,8 @@ def _batches(sample_range, tiles, max_rays):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None, workers=1, sample_range=None):
+                  march_options=None, shading=None, workers=1, sample_range=None,
+                  executor=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -298,7 +299,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     dropped; ``cancelled`` is then True). A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
-    (``gpis_addon.workers``); the passes do not depend on it.
+    (``gpis_addon.workers``); the passes do not depend on it. An
+    ``executor`` (a ``concurrent.futures.Executor`` or a Dask
+    ``distributed`` client) runs the runs of tiles instead of the worker
+    processes, with the same passes (``workers`` then only sizes the memory
+    estimate); a cancel cancels its pieces not finished.
     ``sample_range = (start, stop)`` with ``0 <= start < stop <= samples``
     renders samples ``start`` to ``stop - 1`` of the ``samples`` only (the
     passes are then their means; ``samples_done`` counts them) and fills
@@ -352,7 +357,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading)
     results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
-                                         workers)
+                                         workers, executor=executor)
     try:
         for u, ((s, t), tile_sums) in enumerate(zip(units, results)):
             tile = tiles[t]
@@ -377,7 +382,9 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     total = fold(stack.blocks, n_pixels, names, count_keys)
     stats = dict(total.counts)
     stats.update(discarded_rays=current.counts["rays"], march_calls=march_calls,
-                 march_time=march_time, workers=workers, wall_time=time.perf_counter() - start)
+                 march_time=march_time,
+                 workers=workers if executor is None else workers_module.executor_slots(executor),
+                 wall_time=time.perf_counter() - start)
     identity = {}
     if given_range:
         identity = {"gpis/part": PART_FORMAT, "gpis/samples_total": samples,

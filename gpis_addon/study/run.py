@@ -477,7 +477,7 @@ def _checked_fields_and_camera(fields, camera):
 
 
 def run_study(fields, camera, options=None, progress=None, report=None, title="",
-              shading=None):
+              shading=None, executor=None):
     """Run the study of the GPIS ``fields`` seen by ``camera``; returns a ``StudyResult``.
 
     ``options`` a ``StudyOptions`` (defaults when None); ``shading`` (a
@@ -486,7 +486,8 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
     is called as for ``render_passes``; when it returns False the study
     stops, keeping the rows measured (a study stopped before the reference
     has ``MIN_BATCHES`` batches has no rows). ``report(text)``
-    receives a line per step.
+    receives a line per step. ``executor`` (a ``concurrent.futures.Executor``
+    or a Dask client) runs the renders' pieces (``render_passes(executor=...)``).
     """
     start = time.perf_counter()
     fields = _checked_fields_and_camera(fields, camera)
@@ -504,8 +505,10 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
                         + len(settings) * options.sample_counts[-1])
     if crop:
         total += options.crop_size**2 * options.dense_batches * options.dense_batch_samples
-    run = _Run(fields, progress, report, total,
-               {} if passes != ("Combined",) else dict(shading=shading))
+    render_kwargs = {} if passes != ("Combined",) else dict(shading=shading)
+    if executor is not None:
+        render_kwargs["executor"] = executor
+    run = _Run(fields, progress, report, total, render_kwargs)
     result = StudyResult(passes=passes, title=title, clock=options.clock)
 
     reference_batches = _Batches(passes)
