@@ -20,6 +20,11 @@ and the file written is a render part: its passes and the exact sums of its
 samples (``gpis_addon.render.parts``). ``merge`` adds parts covering all
 samples into the frame, the same passes bit for bit as one run; it needs
 neither Blender nor the .blend file.
+
+With ``--scheduler tcp://host:8786`` (or the path of a Dask scheduler file)
+the SDF grids and the render run on that Dask cluster (the ``distributed``
+package is needed here only); the passes are those of a local render.
+Ctrl-C cancels the cluster's pieces.
 """
 
 import argparse
@@ -68,6 +73,10 @@ def _resolution(text):
     if width < 1 or height < 1:
         raise argparse.ArgumentTypeError(f"expected positive sizes, got {text!r}")
     return width, height
+
+
+# Seconds to wait for the Dask scheduler to answer.
+SCHEDULER_TIMEOUT = 30
 
 
 def _sample_range(text):
@@ -176,9 +185,17 @@ def render(args):
         apply_render_overrides(scene, args)
         scene.gpis_render.output_path = out
         start = time.perf_counter()
-        if args.sample_range is not None:
-            with blender_log_silenced(not args.verbose):
-                result = render_part(bpy, args, out)
+        if args.sample_range is not None or args.scheduler is not None:
+            with contextlib.ExitStack() as stack:
+                client = None
+                if args.scheduler is not None:
+                    client = stack.enter_context(dask_client(args.scheduler))
+                try:
+                    with blender_log_silenced(not args.verbose):
+                        result = render_in_process(bpy, args, out, client)
+                except KeyboardInterrupt:
+                    print("error: interrupted", file=sys.stderr)
+                    return 130
             if result is None:
                 return 1
         else:
@@ -202,21 +219,43 @@ def render(args):
         shutil.rmtree(user_resources, ignore_errors=True)
 
 
-def render_part(bpy, args, out):
-    """Render samples ``args.sample_range`` of the scene into the part file ``out``."""
+def dask_client(address):
+    """A ``distributed.Client`` of the scheduler at ``address`` (an address or a
+    scheduler file); SystemExit with a message when it cannot be had."""
+    try:
+        import distributed
+    except ImportError:
+        raise SystemExit("error: --scheduler needs the distributed package "
+                         "(pip install distributed)") from None
+    try:
+        if os.path.isfile(address):
+            return distributed.Client(scheduler_file=address, timeout=SCHEDULER_TIMEOUT)
+        return distributed.Client(address, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError) as exc:
+        raise SystemExit(f"error: cannot reach the Dask scheduler {address}: {exc}") from None
+
+
+def render_in_process(bpy, args, out, executor=None):
+    """Render the scene here (on ``executor`` if given) into ``out``: a part
+    file with ``args.sample_range``, else the frame. None on a scene error."""
     render_job = extension_module("operators.render_job")
     scene_reading = extension_module("operators.scene_reading")
     render_operator = extension_module("operators.render_operator")
-    parts = extension_module("gpis_addon.render.parts")
     try:
         job = render_job.read_job(bpy.context)
-        result = job.run(sample_range=args.sample_range)
+        options = {} if args.sample_range is None else {"sample_range": args.sample_range}
+        result = job.run(executor=executor, **options)
     except scene_reading.SceneError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return None
     os.makedirs(os.path.dirname(out), exist_ok=True)
-    parts.write_part(out, result.passes, result.sums,
-                     attributes=render_operator.exr_attributes(job, result))
+    attributes = render_operator.exr_attributes(job, result)
+    if args.sample_range is not None:
+        parts = extension_module("gpis_addon.render.parts")
+        parts.write_part(out, result.passes, result.sums, attributes=attributes)
+    else:
+        exr = extension_module("gpis_addon.render.exr")
+        exr.write_multilayer_exr(out, result.passes, attributes=attributes)
     return result
 
 
@@ -233,6 +272,9 @@ def build_parser():
     render_parser.add_argument("--sample-range", type=_sample_range, metavar="START:STOP",
                                help="render samples START to STOP-1 of --samples only, into a "
                                     "part file for 'merge'")
+    render_parser.add_argument("--scheduler", metavar="ADDRESS",
+                               help="run on the Dask cluster of this scheduler "
+                                    "(tcp://host:8786, or a scheduler file)")
     merge_parser = commands.add_parser(
         "merge", help="add render parts (render --sample-range) into the full frame")
     merge_parser.add_argument("parts", nargs="+", help="the part files (OpenEXR)")

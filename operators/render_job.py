@@ -80,27 +80,29 @@ class RenderJob(StatusText):
         """Worker processes of the SDF grids and the render (1 for a study)."""
         return self.options.workers if self.options is not None else 1
 
-    def build_fields(self):
-        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
+    def build_fields(self, executor=None):
+        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError.
+        ``executor`` (e.g. a Dask client) computes the SDF grids' distances."""
         fields = []
         for k, obj in enumerate(self.objects):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj), workers=self.workers)
+                              band=sdf_band(obj), workers=self.workers, executor=executor)
             except ValueError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
         return fields
 
-    def run(self, progress=None, **render_options):
+    def run(self, progress=None, executor=None, **render_options):
         """Build the fields and render; ``progress(fraction) -> False`` stops early.
+        ``executor`` runs the pieces of both (``render_passes(executor=...)``);
         ``render_options`` (e.g. ``sample_range``) go to ``render_passes``."""
-        fields = self.build_fields()
+        fields = self.build_fields(executor)
         self.set_status("marching")
         try:
             return render_passes(fields, self.camera, progress=progress, shading=self.shading,
-                                 **self.options.as_kwargs(), **render_options)
+                                 executor=executor, **self.options.as_kwargs(), **render_options)
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
 

@@ -62,3 +62,43 @@ def test_parts_rendered_and_merged_on_the_command_line_equal_one_run(tiny_blend,
     done = cli("render", tiny_blend, "--out", tmp_path / "bad.exr", "--sample-range", "4:9",
                *common)
     assert done.returncode == 1 and "sample_range" in done.stderr, done.stderr
+
+
+@pytest.mark.slow
+def test_cli_renders_on_a_dask_cluster_as_it_renders_here(tiny_blend, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    common = ("--samples", 4, "--passes", "Alpha,Depth,Normal")
+    done = cli("render", tiny_blend, "--out", tmp_path / "local.exr", *common)
+    assert done.returncode == 0, done.stderr
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                  dashboard_address=None, scheduler_port=0,
+                                  silence_logs=40) as cluster:
+        done = cli("render", tiny_blend, "--out", tmp_path / "dask.exr",
+                   "--scheduler", cluster.scheduler_address, *common)
+        assert done.returncode == 0, done.stderr
+        parts = []
+        for k, sample_range in enumerate(("0:1", "1:4")):
+            parts.append(tmp_path / f"part{k}.exr")
+            done = cli("render", tiny_blend, "--out", parts[-1], "--sample-range", sample_range,
+                       "--scheduler", cluster.scheduler_address, *common)
+            assert done.returncode == 0, done.stderr
+    done = cli("merge", *parts, "--out", tmp_path / "merged.exr")
+    assert done.returncode == 0, done.stderr
+    local = read_multilayer_exr(tmp_path / "local.exr")
+    for name in ("dask.exr", "merged.exr"):
+        other = read_multilayer_exr(tmp_path / name)
+        assert other.keys() == local.keys()
+        for pass_name in local:
+            np.testing.assert_array_equal(other[pass_name], local[pass_name],
+                                          err_msg=f"{name} {pass_name}")
+    assert read_exr_attributes(tmp_path / "dask.exr")["gpis/samples"] == 4
+
+
+@pytest.mark.slow  # the client waits cli.SCHEDULER_TIMEOUT seconds
+def test_cli_reports_an_unreachable_scheduler(tiny_blend, tmp_path):
+    pytest.importorskip("distributed")
+    done = cli("render", tiny_blend, "--out", tmp_path / "x.exr", "--scheduler",
+               "tcp://127.0.0.1:9", "--samples", 1)
+    assert done.returncode == 1
+    assert done.stderr.strip().startswith("error: cannot reach the Dask scheduler "
+                                          "tcp://127.0.0.1:9"), done.stderr
