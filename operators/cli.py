@@ -3,6 +3,7 @@
 Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.cli render scene.blend --out frame.exr [--samples 64] ...
+    .venv/bin/python -m operators.cli render scene.blend --out frames/f_####.exr --frames 1:48
     .venv/bin/python -m operators.cli render scene.blend --samples 256 --sample-range 64:128 \
         --out part.exr
     .venv/bin/python -m operators.cli merge part*.exr --out frame.exr
@@ -13,6 +14,13 @@ repository, the file is opened, the options given override the scene's GPIS
 render settings, and ``bpy.ops.gpis.render_passes`` renders and writes the
 multilayer OpenEXR file.  One line is printed: size, samples, time, output.
 The exit status is 1 when the operator reports an error.
+
+``--frame N`` and ``--frames A:B`` (inclusive) render those frames as the
+GPIS render engine does: the scene is evaluated at each frame and the seed
+is the frame's (``operators.engine.frame_seed``), so frame ``N`` equals the
+engine's render of it.  The ``#`` characters of ``--out`` become the frame
+number, zero-padded to their count; a range needs them.  One line is
+printed per frame.
 
 With ``--sample-range START:STOP`` only samples START to STOP - 1 of the
 render are taken (``gpis_addon.render.passes.render_passes(sample_range=...)``)
@@ -25,7 +33,7 @@ With ``--scheduler tcp://host:8786`` (or the path of a Dask scheduler file)
 the SDF grids and the render run on that Dask cluster (the ``distributed``
 package is needed here only); the passes are those of a local render.
 Ctrl-C cancels the cluster's pieces.
-"""
+
 
 import argparse
 import contextlib
@@ -73,6 +81,28 @@ def _resolution(text):
     if width < 1 or height < 1:
         raise argparse.ArgumentTypeError(f"expected positive sizes, got {text!r}")
     return width, height
+
+
+def _frame_range(text):
+    try:
+        first, last = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FIRST:LAST, got {text!r}") from None
+    if last < first:
+        raise argparse.ArgumentTypeError(f"the last frame comes before the first in {text!r}")
+    return range(first, last + 1)
+
+
+def frame_output(path, frame):
+    """``path`` with its last run of ``#`` replaced by ``frame``, zero-padded to its length
+    (as Blender numbers its output files); unchanged without ``#``."""
+    end = path.rfind("#")
+    if end < 0:
+        return path
+    start = end
+    while start > 0 and path[start - 1] == "#":
+        start -= 1
+    return f"{path[:start]}{frame:0{end + 1 - start}d}{path[end + 1:]}"
 
 
 # Seconds to wait for the Dask scheduler to answer.
@@ -177,46 +207,65 @@ def render(args):
         print(f"error: {args.blend}: no such file", file=sys.stderr)
         return 1
     out = os.path.abspath(args.out)
+    frames = [args.frame] if args.frame is not None else args.frames
+    client = dask_client(args.scheduler) if args.scheduler is not None else None
     bpy, user_resources = start_blender()
     try:
         with blender_log_silenced(not args.verbose):
             bpy.ops.wm.open_mainfile(filepath=blend)
         scene = bpy.context.scene
         apply_render_overrides(scene, args)
-        scene.gpis_render.output_path = out
-        start = time.perf_counter()
-        if args.sample_range is not None or args.scheduler is not None:
-            with contextlib.ExitStack() as stack:
-                client = None
-                if args.scheduler is not None:
-                    client = stack.enter_context(dask_client(args.scheduler))
-                try:
-                    with blender_log_silenced(not args.verbose):
-                        result = render_in_process(bpy, args, out, client)
-                except KeyboardInterrupt:
-                    print("error: interrupted", file=sys.stderr)
-                    return 130
-            if result is None:
-                return 1
-        else:
-            try:
-                with blender_log_silenced(not args.verbose):
-                    bpy.ops.gpis.render_passes()
-            except RuntimeError as exc:
-                print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
-                return 1
-        elapsed = time.perf_counter() - start
-        attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
-        settings = scene.gpis_render
-        width = scene.render.resolution_x * scene.render.resolution_percentage // 100
-        height = scene.render.resolution_y * scene.render.resolution_percentage // 100
-        which = (f" (samples {args.sample_range[0]} to {args.sample_range[1] - 1} of "
-                 f"{settings.samples})" if args.sample_range is not None else "")
-        print(f"{args.blend}: {width}x{height}, {attributes['gpis/samples']} samples per pixel"
-              f"{which}, {settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
+        if frames is None:
+            return render_frame(bpy, args, scene, out, args.blend, client)
+        frame_seed = extension_module("operators.engine").frame_seed
+        seed = scene.gpis_render.seed
+        for frame in frames:
+            scene.frame_set(frame)
+            scene.gpis_render.seed = frame_seed(seed, frame)
+            status = render_frame(bpy, args, scene, frame_output(out, frame),
+                                  f"{args.blend} frame {frame}", client)
+            if status:
+                return status
         return 0
     finally:
+        if client is not None:
+            client.close()
         shutil.rmtree(user_resources, ignore_errors=True)
+
+
+def render_frame(bpy, args, scene, out, label, client=None):
+    """Render the scene's current frame into ``out``; print one line, return the exit status.
+
+    A sample range or a Dask ``client`` renders here (``render_in_process``),
+    otherwise the render operator does."""
+    scene.gpis_render.output_path = out
+    start = time.perf_counter()
+    if args.sample_range is not None or client is not None:
+        try:
+            with blender_log_silenced(not args.verbose):
+                result = render_in_process(bpy, args, out, client)
+        except KeyboardInterrupt:
+            print("error: interrupted", file=sys.stderr)
+            return 130
+        if result is None:
+            return 1
+    else:
+        try:
+            with blender_log_silenced(not args.verbose):
+                bpy.ops.gpis.render_passes()
+        except RuntimeError as exc:
+            print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
+            return 1
+    elapsed = time.perf_counter() - start
+    attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
+    settings = scene.gpis_render
+    width = scene.render.resolution_x * scene.render.resolution_percentage // 100
+    height = scene.render.resolution_y * scene.render.resolution_percentage // 100
+    which = (f" (samples {args.sample_range[0]} to {args.sample_range[1] - 1} of "
+             f"{settings.samples})" if args.sample_range is not None else "")
+    print(f"{label}: {width}x{height}, {attributes['gpis/samples']} samples per pixel{which}, "
+          f"{settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
+    return 0
 
 
 def dask_client(address):
@@ -268,6 +317,12 @@ def build_parser():
     render_parser.add_argument("--out", required=True, help="the multilayer OpenEXR file to write")
     render_parser.add_argument("--verbose", action="store_true",
                                help="show Blender's own log lines and the operator's report")
+    frames = render_parser.add_mutually_exclusive_group()
+    frames.add_argument("--frame", type=int,
+                        help="render this frame, with the seed the GPIS engine gives it")
+    frames.add_argument("--frames", type=_frame_range, metavar="FIRST:LAST",
+                        help="render these frames (inclusive) into --out, whose # become "
+                             "the frame number")
     add_render_overrides(render_parser)
     render_parser.add_argument("--sample-range", type=_sample_range, metavar="START:STOP",
                                help="render samples START to STOP-1 of --samples only, into a "
@@ -307,9 +362,12 @@ def merge(args):
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.command == "merge":
         return merge(args)
+    if args.frames is not None and len(args.frames) > 1 and "#" not in args.out:
+        parser.error("--frames needs # in --out for the frame number (e.g. frame_####.exr)")
     return render(args)
 
 

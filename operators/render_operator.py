@@ -19,7 +19,7 @@ import numpy as np
 from ..gpis_addon.render.exr import write_multilayer_exr
 from ..gpis_addon.render.film import PASS_TABLE
 from .render_job import read_job
-from .scene_reading import SceneError
+from .scene_reading import SceneError, remove_created
 
 IMAGE_PREFIX = "GPIS "
 # Passes holding colour-like data; the others are data (Non-Color).
@@ -105,8 +105,9 @@ def store_result(job, result, elapsed):
     done = f"{result.samples_done}/{job.options.samples} samples"
     where = f" -> {job.output_path}" if job.output_path else ""
     stopped = " (stopped early)" if result.cancelled else ""
-    level = "WARNING" if result.cancelled else "INFO"
-    return level, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}"
+    warnings = "".join(f"; {warning}" for warning in job.warnings)
+    level = "WARNING" if result.cancelled or warnings else "INFO"
+    return level, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}{warnings}"
 
 
 class Worker:
@@ -149,6 +150,7 @@ class JobOperator:
     _running = False  # one job of each kind at a time
 
     def _failed(self, job, error):
+        remove_created(getattr(job, "created_folders", ()))
         if isinstance(error, SceneError):
             self.report({"ERROR"}, str(error))
         else:
@@ -157,9 +159,16 @@ class JobOperator:
 
     def _on_cancel(self, job):
         """Blender ended the operator before the job finished."""
+        remove_created(getattr(job, "created_folders", ()))
+
+    def _read_and_warn(self, context):
+        job = self._read(context)
+        for warning in getattr(job, "warnings", ()):
+            self.report({"WARNING"}, warning)
+        return job
 
     def execute(self, context):
-        job = self._read(context)
+        job = self._read_and_warn(context)
         if job is None:
             return {"CANCELLED"}
         start = time.perf_counter()
@@ -172,7 +181,7 @@ class JobOperator:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        job = self._read(context)
+        job = self._read_and_warn(context)
         if job is None:
             return {"CANCELLED"}
         self._worker = Worker(job)
@@ -232,7 +241,7 @@ class GPIS_OT_render_passes(JobOperator, bpy.types.Operator):
 
     bl_idname = "gpis.render_passes"
     bl_label = "Render GPIS Passes"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     _running = False
 
@@ -254,6 +263,7 @@ class GPIS_OT_render_passes(JobOperator, bpy.types.Operator):
         try:
             level, message = store_result(job, result, elapsed)
         except OutputError as exc:
+            remove_created(job.created_folders)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         self.report({level}, message)

@@ -12,6 +12,8 @@ first crossings. Per pixel, over the ``S`` camera samples finished:
   end is);
 - ``Normal`` (3): world-space unit normal averaged over the hits (the mean
   is not renormalised, as Cycles accumulates its Normal pass); 0 without hit;
+  facing the camera, as Cycles turns a back-facing hit's normal (a ray
+  starting inside an object meets its surface from behind);
 - ``Position`` (3): world-space hit position averaged over the hits; 0
   without hit;
 - ``Samples`` (1): GP samples drawn for the pixel, summed over its camera
@@ -242,7 +244,13 @@ def _render_tile(scene, camera, names, seed, march_args, shading, piece):
     depth = np.zeros(n)
     if "Depth" in names:
         depth[hit] = camera.planar_depth(hits.position[hit])
-    values = RayValues(hit, depth, hits.position, hits.normal, gp_samples, radiance)
+    normal = hits.normal
+    if "Normal" in names:
+        # As Cycles' Normal pass: a back-facing hit (grad f . d > 0, from a ray
+        # starting inside the object) reports the normal turned to face the ray.
+        back = np.einsum("ij,ij->i", normal, directions) > 0.0
+        normal = np.where(back[:, None], -normal, normal)
+    values = RayValues(hit, depth, hits.position, normal, gp_samples, radiance)
     counts["rays"] = n
     counts["hits"] = int(np.count_nonzero(hit))
     counts["gp_samples"] = int(gp_samples.sum())
@@ -260,6 +268,19 @@ def _pieces(camera, seed, units, tiles, tile_size):
             jitter_sample, px, py = s, px.reshape(-1), py.reshape(-1)
         tile = tiles[t]
         yield px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE
+
+
+def _block_counts(blocks, count_keys):
+    """The counters summed over the films of ``blocks``."""
+    counts = dict.fromkeys(count_keys, 0)
+    for _, film in blocks:
+        for key, value in film.counts.items():
+            counts[key] += value
+    return counts
+
+
+def _folded_passes(blocks, n_pixels, names, samples_done, height, width):
+    return fold(blocks, n_pixels, names).passes(samples_done, height, width)
 
 
 def _batches(sample_range, tiles, max_rays):
@@ -280,8 +301,8 @@ def _batches(sample_range, tiles, max_rays):
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
-                  march_options=None, shading=None, workers=1, sample_range=None,
-                  executor=None):
+                  march_options=None, shading=None, workers=1, on_sample=None,
+                  sample_range=None, executor=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -307,8 +328,14 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     ``sample_range = (start, stop)`` with ``0 <= start < stop <= samples``
     renders samples ``start`` to ``stop - 1`` of the ``samples`` only (the
     passes are then their means; ``samples_done`` counts them) and fills
-    ``sums.identity`` (seed, settings, scene hash) for a part file. Returns a
-    ``RenderResult``; see the module docstring for the passes and for how
+    ``sums.identity`` (seed, settings, scene hash) for a part file.
+    ``on_sample(samples_done, counts, passes)`` is called whenever a camera
+    sample of every pixel is finished, with the counters of ``stats`` so far
+    and ``passes()``, which returns (during the call) the passes of the ``samples_done``
+    samples: since sample ``k`` does not depend on how many follow, they
+    equal those of ``render_passes(..., samples=samples_done)`` (with a
+    ``sample_range``: of ``sample_range=(start, start + samples_done)``).
+    Returns a ``RenderResult``; see the module docstring for the passes and for how
     the result is made independent of the batch size.
     """
     start = time.perf_counter()
@@ -326,6 +353,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                                                  minimum=RAYS_PER_TILE)
     if progress is not None and not callable(progress):
         raise ValueError("progress must be a callable or None")
+    if on_sample is not None and not callable(on_sample):
+        raise ValueError("on_sample must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
     needed = estimated_memory(camera, names, len(fields), workers, sample_range)
@@ -369,6 +398,10 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                 stack.push(s, current)
                 current = Film(n_pixels, names, count_keys)
                 samples_done += 1
+                if on_sample is not None:
+                    on_sample(samples_done, _block_counts(stack.blocks, count_keys),
+                              functools.partial(_folded_passes, stack.blocks, n_pixels, names,
+                                                samples_done, H, W))
             if u in batch_ends and progress is not None and u < len(units) - 1 \
                     and progress(rays_done / (n_range * n_pixels)) is False:
                 cancelled = True

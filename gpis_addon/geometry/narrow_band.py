@@ -1,0 +1,452 @@
+"""The narrow-band grid: node layout, band distances by a prism scatter, far signs.
+
+Nodes are spaced ``h`` apart, ``resolution`` nodes along the longest axis of
+the box ``AABB dilated by margin``, with ``margin = R + 2 h`` and
+``R = min(B, L / 2)`` (``L`` the mesh's longest side): the grid reaches the
+whole band when it is narrower than half the mesh, and at most half the
+mesh beyond its box otherwise. Beyond the grid box the mean is bounded
+analytically (``MeshSDF``), so a wider band costs no grid nodes.
+
+Exact distances at the nodes within ``E = min(B, 6 h)`` of the mesh come
+from a scatter over triangles: triangle ``t`` visits only the nodes of a prism
+over it that provably contains every point whose nearest mesh point lies on
+``t`` (``_normal_cone_angles``, ``_band_distances``), found column by column;
+on smooth meshes each node is visited by O(1) triangles. Because ``E`` is at
+most 6 grid spacings, the prisms never grow with ``B``: the scatter's work per
+triangle is bounded by ``(size / h + 12)^2 x 13`` nodes whatever the band.
+Band nodes hold exactly ``clamp(exact_value(node), -B, B)``.
+
+The nodes beyond ``E`` (when ``E < B``) take the distance ``d~`` to the
+nearest triangle of their nearest band node, found by an exact Euclidean
+distance transform of the band mask (O(nodes)), then to the triangles their
+six neighbours took when nearer. ``d <= d~ <= d + sqrt(3) h``: ``d~`` is a
+distance to the mesh; and with ``p`` the nearest mesh point of ``x`` at
+distance ``d > E``, the point ``q`` of the segment ``p x`` at distance
+``E - sqrt(3) h / 2`` from ``p`` has a node within ``sqrt(3) h / 2``, which is
+then within ``E`` of the mesh (a band node), so the nearest band node ``n``
+of ``x`` has ``|x - n| <= d - E + sqrt(3) h`` and
+``d~ <= |x - n| + d(n) <= d + sqrt(3) h``. Their values are
+``clamp(+-d~, -B, B)``; with ``E = B`` (narrow bands) they are ``+-B``.
+
+The sign of the nodes beyond ``E`` is constant on each 6-connected component
+of such nodes (two neighbours ``h`` apart, both at distance ``> E >= 2 h``, are
+not separated by the surface) and is the sign of the bordering band nodes
+(``pseudonormal``); under the ``winding`` rule, whose sign may change away
+from the surface, the winding number is evaluated at every node, the
+crossing counts by one upward scan per grid column and the curtain term at
+O(nodes x boundary edges).
+
+``NarrowBandGrid`` is a part of ``MeshSDF``: it needs the cleaned mesh and
+its per-triangle data (``TriangleDistance``), and for the winding rule the
+vertical crossings and curtains (``WindingNumber``).
+"""
+
+import functools
+from types import SimpleNamespace
+
+import numpy as np
+from scipy import ndimage
+
+from ..workers import ordered_map, report
+from .mesh_checks import directed_edges
+from .winding import expand_ranges
+
+DEFAULT_RESOLUTION = 128
+# Default truncation band, in grid spacings.
+DEFAULT_BAND_CELLS = 6.0
+# The band is never narrower than this many grid spacings (see the module
+# docstring: the sign propagation needs B >= h).
+MIN_BAND_CELLS = 2.0
+# Margin beyond the band, in grid spacings.
+MARGIN_CELLS = 2.0
+MIN_RESOLUTION = 2 * int(DEFAULT_BAND_CELLS + MARGIN_CELLS) + 8
+# The grid reaches at most this many mesh extents beyond the mesh's box, and
+# exact distances come from the prism scatter at most this many spacings away
+# from the mesh: the build costs no more for a wider band B (module docstring).
+FAR_FIELD_EXTENTS = 0.5
+EXACT_BAND_CELLS = DEFAULT_BAND_CELLS
+_FAR_CHUNK = 1 << 16
+# Prism columns per piece of the scatter: about a second of work, so that a
+# stop (checked between pieces, also with worker processes) is prompt.
+_PIECE_COLUMNS = 1 << 17
+# Fractions of the build done after the scatter and after the far distances.
+_SCATTER_DONE, _FAR_DONE = 0.7, 0.95
+_SCATTER_BUDGET = 1 << 18
+_LIPSCHITZ_SLAB = 16
+
+
+class NarrowBandGrid:
+    """Layout of the grid and the sampled, truncated signed distance on it."""
+
+    def _layout_grid(self, resolution, band):
+        extent = float((self.hi - self.lo).max())
+        free = resolution - 1 - 2 * MARGIN_CELLS
+        if band is None:
+            h = extent / (free - 2 * DEFAULT_BAND_CELLS)
+            band = reach = DEFAULT_BAND_CELLS * h
+        else:
+            reach = min(band, FAR_FIELD_EXTENTS * extent)
+            h = (extent + 2 * reach) / free
+            if band < MIN_BAND_CELLS * h:
+                h = extent / (free - 2 * MIN_BAND_CELLS)
+                band = reach = MIN_BAND_CELLS * h
+        self.spacing, self.band, self.reach = h, float(band), float(reach)
+        self.exact_band = min(self.band, EXACT_BAND_CELLS * h)
+        self.margin = self.reach + MARGIN_CELLS * h
+        size = (self.hi - self.lo) + 2 * self.margin
+        shape = np.ceil(size / h - 1e-9).astype(np.int64) + 1
+        shape[np.argmax(size)] = resolution
+        self.shape = tuple(int(s) for s in shape)
+        self.origin = 0.5 * (self.lo + self.hi) - 0.5 * (shape - 1) * h
+        self._axes = [self.origin[k] + h * np.arange(shape[k]) for k in range(3)]
+        self.box = (self.origin.copy(), self.origin + (shape - 1) * h)
+
+    def _grid_winding(self, progress=None):
+        """Winding number at every grid node: one upward scan per column."""
+        nx, ny, nz = self.shape
+        gx, gy = np.meshgrid(self._axes[0], self._axes[1], indexing="ij")
+        line, z, s = self._vertical_crossings(gx.ravel(), gy.ravel(), cell=self.spacing)
+        # Nodes strictly below a crossing count it: bin at the highest such node.
+        below = np.searchsorted(self._axes[2], z, side="left") - 1
+        ok = below >= 0
+        acc = np.bincount(line[ok] * nz + below[ok], weights=s[ok], minlength=nx * ny * nz)
+        count = np.cumsum(acc.reshape(nx * ny, nz)[:, ::-1], axis=1)[:, ::-1].reshape(self.shape)
+        if self._boundary_mult.size:
+            nodes = self._node_points(np.arange(count.size))
+            count = count - self._curtain_winding(nodes, progress).reshape(self.shape)
+        return count
+
+    # ---------------------------------------------------------------- grid
+
+    def _node_points(self, flat_index):
+        i, j, k = np.unravel_index(flat_index, self.shape)
+        return np.column_stack([self._axes[0][i], self._axes[1][j], self._axes[2][k]])
+
+    def _normal_cone_angles(self):
+        r"""Per triangle, a bound ``theta_t`` on the angle (between lines)
+        from ``n_t`` to ``x - p`` whenever ``p`` on ``t`` is the nearest mesh
+        point of ``x``.
+
+        * ``p`` inside ``t``: ``x - p`` is along ``n_t``.
+        * ``p`` inside an edge shared with ``t'``: ``x - p`` lies in the
+          intersection of the half-planes ``{m . u <= 0}`` (``u`` the inward
+          in-plane normals of the edge in ``t`` and ``t'``) within the plane
+          normal to the edge: the wedge between ``+-n_t`` and ``+-n_t'``.
+          Bound: the angle between the lines of ``n_t`` and ``n_t'``; 90
+          degrees on boundary and non-manifold edges.
+        * ``p`` a vertex ``v``: ``m = x - v`` satisfies ``m . e <= 0`` for every
+          edge direction ``e`` at ``v``. Write ``e_k = sin(b_k) N +
+          cos(b_k) tau_k`` about the unit axis ``N`` (the pseudonormal) and
+          ``m = cos(psi) N + sin(psi) tau``. If the tangential directions
+          ``tau_k`` leave no angular gap wider than ``g < pi``, some ``k`` has
+          ``tau . tau_k >= cos(g / 2)``, so ``0 >= cos(psi) sin(b_k) +
+          sin(psi) cos(b_k) cos(g / 2)`` and
+          ``tan(psi) <= max(0, -tan b_k) / cos(g / 2)``. The same with ``-N``
+          bounds the lower side. Then ``theta_v + angle(N, n_t)`` bounds the
+          angle to ``n_t`` (the angle between lines is a metric). Without
+          such a gap bound (boundary vertices), 90 degrees.
+        """
+        v, t, n = self.vertices, self.triangles, self._normals
+        half_pi = 0.5 * np.pi
+        edge_id = self._tri_edges.ravel()
+        face = np.repeat(np.arange(len(t)), 3)
+        order = np.argsort(edge_id, kind="stable")
+        uses = np.bincount(edge_id)
+        start = np.cumsum(uses) - uses
+        pair = uses[edge_id] == 2
+        first = order[start[edge_id]]
+        second = order[start[edge_id] + 1 - (uses[edge_id] < 2)]
+        other = np.where(face[first] == face, face[second], face[first])
+        cosine = np.abs((n[face] * n[other]).sum(1))
+        edge_angle = np.where(pair, np.arccos(np.minimum(cosine, 1.0)), half_pi).reshape(-1, 3)
+
+        axis = self._vertex_normals
+        length = np.linalg.norm(axis, axis=1)
+        good = length > 0
+        axis = np.where(good[:, None], axis / np.where(good, length, 1.0)[:, None], (0.0, 0.0, 1.0))
+        edges = np.unique(np.sort(directed_edges(t), axis=1), axis=0)
+        owner = np.concatenate([edges[:, 0], edges[:, 1]])
+        direction = np.concatenate([v[edges[:, 1]] - v[edges[:, 0]], v[edges[:, 0]] - v[edges[:, 1]]])
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        N = axis[owner]
+        sin_b = np.clip((direction * N).sum(1), -1.0, 1.0)
+        helper = np.where(np.abs(axis[:, :1]) < 0.9, (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+        fx = np.cross(axis, helper)
+        fx /= np.linalg.norm(fx, axis=1, keepdims=True)
+        fy = np.cross(axis, fx)
+        tangential = direction - sin_b[:, None] * N
+        flat = np.linalg.norm(tangential, axis=1) > 1e-12
+        phi = np.arctan2((tangential * fy[owner]).sum(1), (tangential * fx[owner]).sum(1))
+        own, ph = owner[flat], phi[flat]
+        order = np.lexsort((ph, own))
+        own, ph = own[order], ph[order]
+        n_v = len(v)
+        count = np.bincount(own, minlength=n_v)
+        gap = np.full(n_v, 2 * np.pi)
+        if own.size:
+            step = np.diff(ph)
+            same = own[1:] == own[:-1]
+            inner = np.zeros(n_v)
+            np.maximum.at(inner, own[1:][same], step[same])
+            lo = np.full(n_v, np.inf)
+            hi = np.full(n_v, -np.inf)
+            np.minimum.at(lo, own, ph)
+            np.maximum.at(hi, own, ph)
+            wrap = 2 * np.pi - (hi - lo)
+            gap = np.where(count >= 2, np.maximum(inner, wrap), 2 * np.pi)
+        below = np.zeros(n_v)
+        above = np.zeros(n_v)
+        np.maximum.at(below, owner, -sin_b)
+        np.maximum.at(above, owner, sin_b)
+        half_gap_cos = np.cos(0.5 * np.minimum(gap, np.pi))
+
+        def cone(sin_beta):
+            sb = np.clip(sin_beta, 0.0, 1.0 - 1e-15)
+            tan_b = sb / np.sqrt(1.0 - sb * sb)
+            return np.arctan(tan_b / np.maximum(half_gap_cos, 1e-300))
+
+        theta_v = np.maximum(cone(below), cone(above))
+        theta_v = np.where(good & (gap < np.pi), theta_v, half_pi)
+        tilt = np.arccos(np.minimum(np.abs((axis[t] * n[:, None, :]).sum(2)), 1.0))
+        vertex_angle = theta_v[t] + tilt
+        theta = np.maximum(edge_angle.max(1), vertex_angle.max(1))
+        return np.minimum(theta * (1 + 1e-9) + 1e-9, half_pi)
+
+    def _band_distances(self, workers, progress=None, executor=None):
+        """Exact squared distance and nearest triangle at every node within B.
+
+        Triangle ``t`` visits the nodes of the prism ``{|n_t . (x - a)| <= B,
+        u_k . (x - v_k) <= delta_t}`` (``u_k`` the outward in-plane edge
+        normals, ``delta_t = B sin(theta_t)``, ``_normal_cone_angles``) that
+        are also within ``B + r_t`` of its centroid: if ``p`` on ``t`` is the
+        nearest point of a node ``x`` at distance ``<= B``, then
+        ``x - p = s m`` with ``|s| <= B`` and ``angle(m, n_t) <= theta_t``, so
+        ``x`` is within ``B`` of ``t``'s plane and ``B sin(theta_t)`` beyond its
+        edges. Every node within ``B`` of the mesh is thus visited by a
+        triangle holding its nearest point; node minima are a scatter-min.
+        Nodes left at ``inf`` or above ``B^2`` are at distance ``> B``.
+        """
+        h, B = self.spacing, self.exact_band
+        shape = np.asarray(self.shape)
+        p = self._corners
+        n = self._normals
+        centre = p.mean(axis=1)
+        reach = (np.linalg.norm(p - centre[:, None], axis=2).max(1) + B) ** 2
+        # Slack for rounding in the plane tests (relative to the coordinates).
+        slack = 1e-9 * B + 64 * np.finfo(float).eps * (np.abs(self.box).max() + B)
+        delta = B * np.sin(self._normal_cone_angles()) + slack
+        edge = np.roll(p, -1, axis=1) - p
+        out = np.cross(edge, n[:, None, :])
+        out /= np.linalg.norm(out, axis=2, keepdims=True)
+        cos_in = np.clip((out * np.roll(out, 1, axis=1)).sum(2), -1.0, 1.0)
+        corner = p + (delta[:, None, None] * (out + np.roll(out, 1, axis=1))
+                      / np.maximum(1.0 + cos_in, 1e-300)[:, :, None])
+        prism_lo = corner.min(axis=1) - (B + slack) * np.abs(n)
+        prism_hi = corner.max(axis=1) + (B + slack) * np.abs(n)
+        box_lo = np.maximum(prism_lo, p.min(axis=1) - B)
+        box_hi = np.minimum(prism_hi, p.max(axis=1) + B)
+        lo = np.clip(np.ceil((box_lo - self.origin) / h), 0, shape - 1).astype(np.int64)
+        hi = np.clip(np.floor((box_hi - self.origin) / h), -1, shape - 1).astype(np.int64)
+        span = np.maximum(hi - lo + 1, 0)
+        columns = span[:, 0] * span[:, 1] * (span[:, 2] > 0)
+        offset = (out * p).sum(2) + delta[:, None]
+        plane = (n * p[:, 0]).sum(1)
+        ends = np.cumsum(columns)
+        setup = SimpleNamespace(shape=shape, h=h, lo=lo, hi=hi, span=span, columns=columns,
+                                ends=ends, box_lo=box_lo, box_hi=box_hi, n=n, plane=plane,
+                                out=out, offset=offset, band=B + slack, centre=centre,
+                                reach=reach)
+        scatter = functools.partial(self._scatter_part, setup)
+        # Triangles in contiguous parts of equal work, at least one per worker;
+        # a node's nearest triangle is the last one reaching its minimum, in
+        # any split. Each part returns only the nodes it reached.
+        n_parts = max(workers, -(-int(ends[-1]) // _PIECE_COLUMNS))
+        parts = np.searchsorted(ends, ends[-1] * np.arange(1, n_parts) / n_parts, side="right")
+        bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
+        best = np.full(int(shape.prod()), np.inf)
+        nearest = np.full(best.size, -1, dtype=np.int32)
+        results = ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers, executor=executor)
+        try:
+            for k, (nodes, part_best, part_nearest) in enumerate(results):
+                later = part_best <= best[nodes]
+                best[nodes[later]] = part_best[later]
+                nearest[nodes[later]] = part_nearest[later]
+                report(progress, _SCATTER_DONE * (k + 1) / n_parts)
+        finally:
+            results.close()
+        return best, nearest
+
+    def _scatter_part(self, setup, part):
+        """Node minima (squared distance, nearest triangle) over the triangles
+        ``part = (first, stop)`` (``setup``: the prisms of ``_band_distances``),
+        as ``(nodes reached, their minima, their nearest triangles)``."""
+        first, stop = part
+        shape, h, lo, hi, span = setup.shape, setup.h, setup.lo, setup.hi, setup.span
+        columns, ends, box_lo, box_hi = setup.columns, setup.ends, setup.box_lo, setup.box_hi
+        n, plane, out, offset = setup.n, setup.plane, setup.out, setup.offset
+        centre, reach = setup.centre, setup.reach
+        best = np.full(int(shape.prod()), np.inf)
+        nearest = np.full(best.size, -1, dtype=np.int32)
+        while first < stop:
+            done = ends[first - 1] if first else 0
+            last = max(int(np.searchsorted(ends, done + _SCATTER_BUDGET // 8, side="right")),
+                       first + 1)
+            last = min(last, stop)
+            tri, local = expand_ranges(np.zeros(last - first, dtype=np.int64), columns[first:last])
+            tri += first
+            i = lo[tri, 0] + local // span[tri, 1]
+            j = lo[tri, 1] + local % span[tri, 1]
+            x, y = self._axes[0][i], self._axes[1][j]
+            z_lo, z_hi, empty = self._prism_column(tri, x, y, box_lo[tri, 2], box_hi[tri, 2],
+                                                   n, plane, out, offset, setup.band)
+            k0 = np.maximum(np.ceil((z_lo - self.origin[2]) / h), lo[tri, 2]).astype(np.int64)
+            k1 = np.minimum(np.floor((z_hi - self.origin[2]) / h), hi[tri, 2]).astype(np.int64)
+            height = np.where(empty, 0, np.maximum(k1 - k0 + 1, 0))
+            col, k = expand_ranges(k0, height)
+            tri, i, j = tri[col], i[col], j[col]
+            x = np.column_stack([self._axes[0][i], self._axes[1][j], self._axes[2][k]])
+            c = centre[tri]
+            keep = ((x[:, 0] - c[:, 0]) ** 2 + (x[:, 1] - c[:, 1]) ** 2 + (x[:, 2] - c[:, 2]) ** 2) <= reach[tri]
+            tri, x = tri[keep], x[keep]
+            node = ((i[keep] * shape[1]) + j[keep]) * shape[2] + k[keep]
+            d2 = self._pair_sqdist(x, tri)
+            np.minimum.at(best, node, d2)
+            won = d2 <= best[node]
+            nearest[node[won]] = tri[won]
+            first = last
+        reached = np.flatnonzero(best < np.inf)
+        return reached, best[reached], nearest[reached]
+
+    @staticmethod
+    def _prism_column(tri, x, y, z_lo, z_hi, n, plane, out, offset, B):
+        """z-interval of the vertical line ``(x, y)`` inside triangle ``tri``'s
+        prism: ``|n . q - plane| <= B`` and ``out_e . q <= offset_e``."""
+        empty = np.zeros(len(tri), dtype=bool)
+        nz = n[tri, 2]
+        rest = plane[tri] - n[tri, 0] * x - n[tri, 1] * y
+        vertical = nz == 0
+        safe = np.where(vertical, 1.0, nz)
+        centre, half = rest / safe, B / np.abs(safe)
+        z_lo = np.where(vertical, z_lo, np.maximum(z_lo, centre - half))
+        z_hi = np.where(vertical, z_hi, np.minimum(z_hi, centre + half))
+        empty |= vertical & (np.abs(rest) > B)
+        for e in range(3):
+            o = out[tri, e]
+            c = offset[tri, e] - o[:, 0] * x - o[:, 1] * y
+            oz = o[:, 2]
+            bound = c / np.where(oz == 0, 1.0, oz)
+            z_hi = np.where(oz > 0, np.minimum(z_hi, bound), z_hi)
+            z_lo = np.where(oz < 0, np.maximum(z_lo, bound), z_lo)
+            empty |= (oz == 0) & (c < 0)
+        return z_lo, z_hi, empty
+
+    def _sample_grid(self, workers, progress=None, executor=None):
+        """The node values; ``progress(fraction) -> False`` raises ``Stopped``."""
+        B, E = self.band, self.exact_band
+        best, nearest = self._band_distances(workers, progress, executor)
+        band = best <= E * E
+        flat = np.flatnonzero(band)
+        values = np.empty(self.shape)
+        d = np.sqrt(best[flat])
+        far_distance = self._far_distances(band, nearest, progress) if E < B else B
+        if self.sign_rule == "winding":
+            inside = self._grid_winding(progress) > 0.5
+            values[...] = np.clip(np.where(inside, -far_distance, far_distance), -B, B)
+            values.flat[flat] = np.clip(np.where(inside.flat[flat], -d, d), -B, B)
+            return values
+        nodes = self._node_points(flat)
+        closest, normal = self._closest_features(nodes, nearest[flat])
+        inside_band = ((nodes - closest) * normal).sum(1) < 0
+        values.flat[flat] = np.clip(np.where(inside_band, -d, d), -B, B)
+        cand = band.reshape(self.shape)
+        labels, n_labels = ndimage.label(~cand)
+        votes = np.zeros(n_labels + 1)
+        sign = np.sign(values)
+        for axis in range(3):
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+            lo, hi = tuple(lo), tuple(hi)
+            for far, near in ((lo, hi), (hi, lo)):
+                m = (labels[far] > 0) & cand[near]
+                votes += np.bincount(labels[far][m], weights=sign[near][m], minlength=n_labels + 1)
+        far_sign = np.where(votes < 0, -1.0, 1.0)
+        if E < B:
+            values[~cand] = far_sign[labels[~cand]] * np.minimum(far_distance[~cand], B)
+        else:
+            values[~cand] = B * far_sign[labels[~cand]]
+        return values
+
+    def _far_distances(self, band, nearest, progress=None):
+        """Distances ``d~`` of the nodes beyond the exact band, on the grid's shape.
+
+        A node ``x`` beyond ``E`` takes the distance to the nearest of a few
+        candidate triangles: that of its nearest band node (exact Euclidean
+        distance transform of the band mask), then those its six neighbours
+        took. The first alone gives ``d(x) <= d~(x) <= d(x) + sqrt(3) h``
+        (module docstring); the neighbours' candidates can only lower ``d~``
+        towards ``d`` and smooth it from node to node. Band nodes hold 0 here;
+        the caller overwrites them.
+        """
+        far = ~band.reshape(self.shape)
+        out = np.zeros(self.shape)
+        if not far.any():
+            return out
+        index = ndimage.distance_transform_edt(far, return_distances=False, return_indices=True)
+        source = np.ravel_multi_index(tuple(index), self.shape)
+        del index
+        triangle = nearest[source]
+        del source
+        far_flat = np.flatnonzero(far)
+        best = np.full(far_flat.size, np.inf)
+        candidates = [triangle]
+        for axis in range(3):
+            for shift in (1, -1):
+                candidate = np.roll(triangle, shift, axis=axis)
+                edge = [slice(None)] * 3
+                edge[axis] = 0 if shift == 1 else -1
+                candidate[tuple(edge)] = triangle[tuple(edge)]
+                candidates.append(candidate)
+        for k, candidate in enumerate(candidates):
+            fraction = _SCATTER_DONE + (_FAR_DONE - _SCATTER_DONE) * k / len(candidates)
+            self._improve(far_flat, candidate.ravel()[far_flat], best, progress, fraction)
+        out.flat[far_flat] = np.sqrt(best)
+        return out
+
+    def _improve(self, nodes, candidate, best, progress, fraction):
+        """Lower ``best`` (squared distances of ``nodes``) to their ``candidate``
+        triangles; ``report(progress, fraction)`` per chunk."""
+        for s in range(0, nodes.size, _FAR_CHUNK):
+            report(progress, fraction)
+            part = slice(s, s + _FAR_CHUNK)
+            d2 = self._pair_sqdist(self._node_points(nodes[part]), candidate[part])
+            np.minimum(best[part], d2, out=best[part])
+
+    def _grid_lipschitz(self):
+        r"""Exact Lipschitz constant of the trilinear interpolant.
+
+        In a cell scaled to ``[0, 1]^3``, ``f_u = a(v, w)`` does not depend on
+        ``u`` and is affine in ``v`` and in ``w``; likewise ``f_v``, ``f_w``.
+        So along any axis, ``|grad f|^2`` is a sum of constants and squares
+        of affine functions: convex. A function convex in each variable
+        separately attains its maximum over the box at a vertex (maximise
+        over ``u`` at fixed ``v, w``: an endpoint; then over ``v``, ``w``).
+        At the corner ``(0, 0, 0)``, ``f_u = f(1, 0, 0) - f(0, 0, 0)``, the
+        finite difference along the cell edge leaving that corner, and
+        likewise at every corner. The interpolant is continuous and
+        piecewise smooth, so its Lipschitz constant is the largest gradient
+        norm over all cells: ``max_cells max_corners sqrt(Dx^2 + Dy^2 +
+        Dz^2) / h`` with ``D`` the node differences along the three edges
+        meeting at the corner.
+        """
+        g = self._grid
+        best = 0.0
+        for s in range(0, g.shape[0] - 1, _LIPSCHITZ_SLAB):
+            slab = g[s:s + _LIPSCHITZ_SLAB + 1]
+            dx2, dy2, dz2 = np.diff(slab, axis=0) ** 2, np.diff(slab, axis=1) ** 2, np.diff(slab, axis=2) ** 2
+            nx, ny, nz = dx2.shape[0], dy2.shape[1], dz2.shape[2]
+            for a, b, c in np.ndindex(2, 2, 2):
+                corner = (dx2[:, b:b + ny, c:c + nz] + dy2[a:a + nx, :, c:c + nz]
+                          + dz2[a:a + nx, b:b + ny, :])
+                best = max(best, float(corner.max()))
+        return float(np.sqrt(best)) / self.spacing
