@@ -265,3 +265,26 @@ def test_memory_estimate_counts_the_blocks_kept():
     assert parts.max_blocks(1, 255) > 8
     assert estimated_memory(camera(), PLAIN, samples=(1, 255)) - one == \
         (parts.max_blocks(1, 255) - 1) * per_film
+
+
+def test_scene_fingerprint_survives_pickling_and_tells_scenes_apart():
+    import pickle
+    from gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION, MeshSDF
+    from gpis_addon.geometry.means import AffineMean
+    from test_mesh_sdf import box_mesh
+    v, t = box_mesh(0.5)
+    mesh = [GPIS(AffineMean(MeshSDF(v, t, resolution=MIN_RESOLUTION), 1.0, 0.0),
+                 SquaredExponential(0.05, 0.3))]
+    key = parts.fingerprint(mesh, camera(), shading())
+    copy = pickle.loads(pickle.dumps(mesh))
+    assert parts.fingerprint(copy, camera(), shading()) == key
+    # building the nearest-triangle search on first use does not change the scene
+    copy[0].mean.inner.exact_value(np.zeros((1, 3)))
+    assert parts.fingerprint(copy, camera(), shading()) == key
+    v2, _ = box_mesh(0.51)
+    other = [GPIS(AffineMean(MeshSDF(v2, t, resolution=MIN_RESOLUTION), 1.0, 0.0),
+                  SquaredExponential(0.05, 0.3))]
+    assert parts.fingerprint(other, camera(), shading()) != key
+    assert parts.fingerprint(mesh, camera(9, 6), shading()) != key
+    assert parts.fingerprint(sphere(), camera(), None) != parts.fingerprint(
+        sphere(radius=1.0 + 1e-12), camera(), None)

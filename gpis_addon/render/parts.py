@@ -56,8 +56,10 @@ IDENTITY_KEYS = ("gpis/part", "gpis/samples_total", "gpis/seed", "gpis/settings"
 
 # Ranges up to this many samples get the exact bound of ``max_blocks``.
 EXACT_BOUND_SAMPLES = 4096
-# Measurements kept on scene objects, not part of what they are.
-VOLATILE_ATTRIBUTES = frozenset({"build_seconds", "interpolation_error", "wall_time"})
+# Attributes of scene objects that are not part of what they are: measurements,
+# and the nearest-triangle search structure a mesh's SDF builds on first use.
+VOLATILE_ATTRIBUTES = frozenset({"build_seconds", "interpolation_error", "wall_time",
+                                 "_tree", "_sample_eps", "_sample_owner"})
 
 
 class PartError(ValueError):

@@ -374,6 +374,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     tile_size = RAYS_PER_TILE * (SHADING_TILES if shading is not None else 1)
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
     count_keys = COUNT_KEYS + tuple(extra_counts)
+    # the scene as given, before the render builds anything on first use
+    scene_hash = fingerprint(fields, camera, shading) if given_range else None
     stack = BlockStack()
     current = Film(n_pixels, names, count_keys)
     samples_done = 0
@@ -422,7 +424,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     if given_range:
         identity = {"gpis/part": PART_FORMAT, "gpis/samples_total": samples,
                     "gpis/seed": str(seed), "gpis/settings": _settings_text(march_args),
-                    "gpis/scene": fingerprint(fields, camera, shading),
+                    "gpis/scene": scene_hash,
                     "gpis/passes": ",".join(names), "gpis/size": f"{W}x{H}"}
     done = (sample_range[0], sample_range[0] + samples_done)
     return RenderResult(passes=total.passes(samples_done, H, W),
