@@ -33,7 +33,7 @@ With ``--scheduler tcp://host:8786`` (or the path of a Dask scheduler file)
 the SDF grids and the render run on that Dask cluster (the ``distributed``
 package is needed here only); the passes are those of a local render.
 Ctrl-C cancels the cluster's pieces.
-
+"""
 
 import argparse
 import contextlib
@@ -284,6 +284,21 @@ def dask_client(address):
         raise SystemExit(f"error: cannot reach the Dask scheduler {address}: {exc}") from None
 
 
+def _progress_bar():
+    """A progress callback drawing a bar on standard error when it is a terminal, else None."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(fraction):
+        filled = int(40 * fraction)
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (40 - filled)}] {100 * fraction:5.1f}%")
+        if fraction >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+        return True
+    return show
+
+
 def render_in_process(bpy, args, out, executor=None):
     """Render the scene here (on ``executor`` if given) into ``out``: a part
     file with ``args.sample_range``, else the frame. None on a scene error."""
@@ -293,7 +308,7 @@ def render_in_process(bpy, args, out, executor=None):
     try:
         job = render_job.read_job(bpy.context)
         options = {} if args.sample_range is None else {"sample_range": args.sample_range}
-        result = job.run(executor=executor, **options)
+        result = job.run(progress=_progress_bar(), executor=executor, **options)
     except scene_reading.SceneError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return None
