@@ -4,7 +4,7 @@ Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.bench [--blend examples/example.blend] [--size 512]
         [--samples 16] [--methods adaptive,uniform] [--combined [--bounces 4]]
-        [--processes N]
+        [--processes N] [--scheduler tcp://host:8786 | --local-cluster N]
 
 The scene is rendered at ``size x size`` pixels (100 %) with the Alpha,
 Depth and Normal passes, once per method, through the same code the render
@@ -16,10 +16,20 @@ per method and bounce, the rays marched and their GP samples per ray, and
 the work the path tracer skipped. The render uses as many worker processes
 as the scene's Performance > Threads gives (all cores when it is Auto), or
 ``--processes``; "march CPU s" adds up the CPU time of all of them.
+
+With ``--scheduler`` (a Dask scheduler's address or file) or
+``--local-cluster N`` (a ``distributed.LocalCluster`` of N worker processes,
+one thread each, started here) the pieces run on that cluster instead, and
+"march CPU s" is the CPU time of its workers. A last table gives the pieces
+sent (with ``--pieces`` also without a cluster), the mean wall time per piece (march s x workers / pieces), and the
+bytes that cross the network: the task scattered once per worker, one piece
+(an 8192-ray tile's jittered positions) and one piece's result.
 """
 
 import argparse
+import contextlib
 import os
+import pickle
 import shutil
 import sys
 import time
@@ -49,60 +59,120 @@ def run(args):
         print(f"error: {args.blend}: no such file (run scripts/setup.sh first)", file=sys.stderr)
         return 1
     bpy, user_resources = cli.start_blender()
-    try:
-        render_job = cli.extension_module("operators.render_job")
-        render = cli.extension_module("gpis_addon.render.passes")
-        with cli.blender_log_silenced():
-            bpy.ops.wm.open_mainfile(filepath=blend)
-        scene = bpy.context.scene
-        scene.render.resolution_x = scene.render.resolution_y = args.size
-        scene.render.resolution_percentage = 100
-        settings = scene.gpis_render
-        settings.samples = args.samples
-        passes = COMBINED_PASSES if args.combined else PASSES
-        for name, prop in cli.extension_module("operators.properties").PASS_PROPERTIES:
-            setattr(settings, prop, name in passes)
-        settings.output_path = ""
-        settings.max_bounces = args.bounces
-        if args.processes is not None:
-            cli.use_processes(scene, args.processes)
-        shaded = {}
+    with contextlib.ExitStack() as stack:
+        client = _client(stack, args)
+        try:
+            return _run(bpy, args, client)
+        finally:
+            shutil.rmtree(user_resources, ignore_errors=True)
 
-        header = ("method", "setting", "workers", "read s", "SDF s", "march s", "march CPU s",
-                  "total s", "GP samples/ray", "hit rays")
-        rows = []
-        for method in args.methods:
-            settings.method = method.upper()
-            start = time.perf_counter()
-            job = render_job.read_job(bpy.context)
-            read_done = time.perf_counter()
-            fields = job.build_fields()
-            sdf_done = time.perf_counter()
-            cpu_start = _cpu_seconds()
-            result = render.render_passes(fields, job.camera, shading=job.shading,
-                                          **job.options.as_kwargs())
-            march_done = time.perf_counter()
-            march_cpu = _cpu_seconds() - cpu_start
-            stats = result.stats
-            if job.shading is not None:
-                shaded[method] = (stats, job.shading)
-            setting = (f"eta={job.options.eta:g}" if method == "adaptive"
-                       else f"N={job.options.n_steps}")
-            rows.append((method, setting, stats["workers"], f"{read_done - start:.2f}",
-                         f"{sdf_done - read_done:.2f}", f"{march_done - sdf_done:.1f}",
-                         f"{march_cpu:.1f}",
-                         f"{march_done - start:.1f}",
-                         f"{stats['gp_samples'] / max(stats['rays'], 1):.1f}",
-                         f"{stats['hits'] / max(stats['rays'], 1):.1%}"))
-        widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
-        print(f"{args.blend}: {args.size} x {args.size}, {args.samples} samples per pixel, "
-              f"passes {', '.join(passes)}, SDF resolution {settings.sdf_resolution}")
-        _print_table(header, rows)
-        if shaded:
-            _print_shading(shaded)
-        return 0
-    finally:
-        shutil.rmtree(user_resources, ignore_errors=True)
+
+def _client(stack, args):
+    """The Dask client of ``--scheduler`` or of a new ``--local-cluster``, or None."""
+    if args.scheduler is not None:
+        return stack.enter_context(cli.dask_client(args.scheduler))
+    if args.local_cluster is None:
+        return None
+    import distributed
+    cluster = stack.enter_context(distributed.LocalCluster(
+        n_workers=args.local_cluster, processes=True, threads_per_worker=1,
+        dashboard_address=None, scheduler_port=0, silence_logs=40))
+    client = stack.enter_context(distributed.Client(cluster))
+    client.wait_for_workers(args.local_cluster)
+    return client
+
+
+def _cluster_cpu_seconds(client):
+    def cpu():
+        t = os.times()
+        return t.user + t.system
+    return sum(client.run(cpu).values())
+
+
+def _transfer_row(method, render, fields, job, result, march_seconds):
+    """Pieces, mean wall time per piece and the bytes crossing to and from the workers."""
+    names = list(job.options.passes)
+    task = (fields, job.camera, job.shading)
+    shading = job.shading
+    tile_size = render.RAYS_PER_TILE * (render.SHADING_TILES if shading is not None else 1)
+    n_pixels = job.camera.width * job.camera.height
+    tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
+    piece = next(render._pieces(job.camera, job.options.seed, [(0, 0)], tiles, tile_size))
+    march_args = dict(method=job.options.method, eta=job.options.eta,
+                      n_steps=job.options.n_steps, n_max=job.options.n_max,
+                      normals="Normal" in names or shading is not None)
+    one = render._render_tile(render.Scene(fields), job.camera, names, job.options.seed,
+                              march_args, shading, piece)
+    pieces = job.options.samples * len(tiles)
+    slots = result.stats["workers"]
+    return (method, pieces, f"{march_seconds * slots / pieces:.2f}",
+            f"{len(pickle.dumps(task, protocol=pickle.HIGHEST_PROTOCOL)) / 2**20:.2f}",
+            f"{len(pickle.dumps(piece, protocol=pickle.HIGHEST_PROTOCOL)) / 2**10:.0f}",
+            f"{len(pickle.dumps(one, protocol=pickle.HIGHEST_PROTOCOL)) / 2**10:.0f}")
+
+
+def _run(bpy, args, client):
+    render_job = cli.extension_module("operators.render_job")
+    render = cli.extension_module("gpis_addon.render.passes")
+    with cli.blender_log_silenced():
+        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(args.blend))
+    scene = bpy.context.scene
+    scene.render.resolution_x = scene.render.resolution_y = args.size
+    scene.render.resolution_percentage = 100
+    settings = scene.gpis_render
+    settings.samples = args.samples
+    passes = COMBINED_PASSES if args.combined else PASSES
+    for name, prop in cli.extension_module("operators.properties").PASS_PROPERTIES:
+        setattr(settings, prop, name in passes)
+    settings.output_path = ""
+    settings.max_bounces = args.bounces
+    if args.processes is not None:
+        cli.use_processes(scene, args.processes)
+    shaded = {}
+    show_pieces = args.pieces or client is not None
+
+    header = ("method", "setting", "workers", "read s", "SDF s", "march s", "march CPU s",
+              "total s", "GP samples/ray", "hit rays")
+    rows = []
+    transfers = []
+    for method in args.methods:
+        settings.method = method.upper()
+        start = time.perf_counter()
+        job = render_job.read_job(bpy.context)
+        read_done = time.perf_counter()
+        fields = job.build_fields(client)
+        sdf_done = time.perf_counter()
+        cpu = _cpu_seconds if client is None else lambda: _cluster_cpu_seconds(client)
+        cpu_start = cpu()
+        result = render.render_passes(fields, job.camera, shading=job.shading,
+                                      executor=client, **job.options.as_kwargs())
+        march_done = time.perf_counter()
+        march_cpu = cpu() - cpu_start
+        if show_pieces:
+            transfers.append(_transfer_row(method, render, fields, job, result,
+                                           march_done - sdf_done))
+        stats = result.stats
+        if job.shading is not None:
+            shaded[method] = (stats, job.shading)
+        setting = (f"eta={job.options.eta:g}" if method == "adaptive"
+                   else f"N={job.options.n_steps}")
+        rows.append((method, setting, stats["workers"], f"{read_done - start:.2f}",
+                     f"{sdf_done - read_done:.2f}", f"{march_done - sdf_done:.1f}",
+                     f"{march_cpu:.1f}",
+                     f"{march_done - start:.1f}",
+                     f"{stats['gp_samples'] / max(stats['rays'], 1):.1f}",
+                     f"{stats['hits'] / max(stats['rays'], 1):.1%}"))
+    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
+    print(f"{args.blend}: {args.size} x {args.size}, {args.samples} samples per pixel, "
+          f"passes {', '.join(passes)}, SDF resolution {settings.sdf_resolution}")
+    _print_table(header, rows)
+    if shaded:
+        _print_shading(shaded)
+    if show_pieces:
+        print(f"\npieces on {'the built-in worker processes' if client is None else 'Dask'}")
+        _print_table(("method", "pieces", "wall s/piece", "task MiB", "piece KiB",
+                      "result KiB"), transfers)
+    return 0
 
 
 def _print_table(header, rows):
@@ -160,6 +230,13 @@ def main(argv=None):
                         help="max bounces of the Combined pass")
     parser.add_argument("--processes", type=cli.int_at_least(1), default=None,
                         help="worker processes (default: the scene's Performance > Threads)")
+    parser.add_argument("--pieces", action="store_true",
+                        help="also print the pieces' wall time and sizes (always with a cluster)")
+    cluster = parser.add_mutually_exclusive_group()
+    cluster.add_argument("--scheduler", metavar="ADDRESS",
+                         help="run the pieces on this Dask scheduler's cluster")
+    cluster.add_argument("--local-cluster", type=cli.int_at_least(1), metavar="N",
+                         help="run the pieces on a Dask LocalCluster of N worker processes")
     return run(parser.parse_args(argv))
 
 
