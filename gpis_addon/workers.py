@@ -242,7 +242,14 @@ def _dask_map(task, pieces, client):
     if above:
         client.run(exec, _DASK_STUBS,
                    {"names": [".".join(above[:k]) for k in range(1, len(above) + 1)]})
-    task_future = client.scatter(task, broadcast=True, hash=False)
+    no_workers = RuntimeError(
+        f"the Dask cluster at {client.scheduler.address} has had no worker for "
+        f"{DASK_NO_WORKER_SECONDS:.0f} s; start workers (dask worker {client.scheduler.address})")
+    try:
+        task_future = client.scatter(task, broadcast=True, hash=False,
+                                     timeout=DASK_NO_WORKER_SECONDS)
+    except TimeoutError:
+        raise no_workers from None
     pending = collections.deque()
     pieces = iter(pieces)
     ahead = _AHEAD_PER_WORKER * executor_slots(client)
@@ -265,10 +272,7 @@ def _dask_map(task, pieces, client):
                 elif without_workers is None:
                     without_workers = time.monotonic()
                 elif time.monotonic() - without_workers > DASK_NO_WORKER_SECONDS:
-                    raise RuntimeError(
-                        f"the Dask cluster at {client.scheduler.address} has had no worker for "
-                        f"{DASK_NO_WORKER_SECONDS:.0f} s; start workers (dask worker "
-                        f"{client.scheduler.address})") from None
+                    raise no_workers from None
                 continue
             except Exception as exc:
                 if type(exc).__name__ == "KilledWorker":

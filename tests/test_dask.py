@@ -173,3 +173,21 @@ def test_dask_worker_killed_mid_render_gives_the_same_passes(cluster):
     # the nanny restarted the worker
     client.wait_for_workers(3, timeout=CLUSTER_WAIT)
     assert pids[0] not in client.run(os.getpid).values()
+
+
+@pytest.mark.slow
+def test_dask_render_without_workers_fails_clearly_in_bounded_time(cluster, monkeypatch):
+    import gpis_addon.workers as workers_module
+    local, client = cluster
+    monkeypatch.setattr(workers_module, "DASK_NO_WORKER_SECONDS", 3.0)
+    local.scale(0)
+    deadline = time.monotonic() + CLUSTER_WAIT
+    while client.nthreads() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not client.nthreads()
+    try:
+        with pytest.raises(RuntimeError, match="has had no worker for 3 s"):
+            plain(executor=client)
+    finally:
+        local.scale(1)
+        client.wait_for_workers(1, timeout=CLUSTER_WAIT)
