@@ -140,7 +140,8 @@ def _run(bpy, args, client):
         start = time.perf_counter()
         job = render_job.read_job(bpy.context)
         read_done = time.perf_counter()
-        fields = job.build_fields(client)
+        job.executor = client
+        fields = job.build_fields()
         sdf_done = time.perf_counter()
         cpu = _cpu_seconds if client is None else lambda: _cluster_cpu_seconds(client)
         cpu_start = cpu()

@@ -307,8 +307,9 @@ def render_in_process(bpy, args, out, executor=None):
     render_operator = extension_module("operators.render_operator")
     try:
         job = render_job.read_job(bpy.context)
+        job.executor = executor
         options = {} if args.sample_range is None else {"sample_range": args.sample_range}
-        result = job.run(progress=_progress_bar(), executor=executor, **options)
+        result = job.run(progress=_progress_bar(), **options)
     except scene_reading.SceneError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return None

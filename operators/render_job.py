@@ -75,6 +75,9 @@ class RenderJob(StatusText):
     output_path: object       # absolute path or None
     shading: object = None    # gpis_addon.render.integrator.Shading when a Combined pass is rendered
     created_folders: tuple = ()  # folders made for the output (scene_reading.prepare_folder)
+    # runs the pieces of the SDF grids and the render (a concurrent.futures.Executor
+    # or a Dask client); None: the worker processes
+    executor: object = None
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -88,29 +91,28 @@ class RenderJob(StatusText):
         """The user's warnings about the scene (open meshes), reported when the job starts."""
         return [obj.warning for obj in self.objects if obj.warning is not None]
 
-    def build_fields(self, executor=None):
-        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError.
-        ``executor`` (e.g. a Dask client) computes the SDF grids' distances."""
+    def build_fields(self):
+        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
         fields = []
         for k, obj in enumerate(self.objects):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj), workers=self.workers, executor=executor)
+                              band=sdf_band(obj), workers=self.workers, executor=self.executor)
             except ValueError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
         return fields
 
-    def run(self, progress=None, executor=None, **render_options):
+    def run(self, progress=None, **render_options):
         """Build the fields and render; ``progress(fraction) -> False`` stops early.
-        ``executor`` runs the pieces of both (``render_passes(executor=...)``);
         ``render_options`` (e.g. ``sample_range``) go to ``render_passes``."""
-        fields = self.build_fields(executor)
+        fields = self.build_fields()
         self.set_status("marching")
         try:
             return render_passes(fields, self.camera, progress=progress, shading=self.shading,
-                                 executor=executor, **self.options.as_kwargs(), **render_options)
+                                 executor=self.executor, **self.options.as_kwargs(),
+                                 **render_options)
         except ValueError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
 
