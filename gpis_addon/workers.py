@@ -37,6 +37,7 @@ never imported here: a client is recognised only when its module is loaded.
 """
 
 import collections
+import concurrent.futures
 import contextlib
 import ctypes
 import multiprocessing
@@ -62,12 +63,14 @@ _PARENT_POLL = 0.5
 # Seconds a stopped map gives terminated workers to end before killing them.
 _TERMINATE_GRACE = 2.0
 _PR_SET_PDEATHSIG = 1
+# Seconds between two calls of should_stop while waiting for a worker.
+_STOP_POLL = 0.25
 START_METHODS = ("fork", "spawn")
 
 # Seconds a Dask render may go without any worker before it fails.
 DASK_NO_WORKER_SECONDS = 60.0
 # Seconds between checks of the Dask cluster while a piece is awaited.
-_DASK_POLL_SECONDS = 1.0
+_DASK_POLL_SECONDS = 0.25
 
 _task = None
 
@@ -232,7 +235,7 @@ def executor_slots(executor):
     return max(1, int(getattr(executor, "_max_workers", 1) or 1))
 
 
-def _dask_map(task, pieces, client):
+def _dask_map(task, pieces, client, should_stop=None):
     """``ordered_map`` on a Dask cluster: the task is scattered once to all
     workers; a worker lost mid-piece has its pieces rerun elsewhere (Dask's
     retries) and a piece whose workers keep dying raises RuntimeError, as does
@@ -267,6 +270,7 @@ def _dask_map(task, pieces, client):
             try:
                 result = pending[0].result(timeout=_DASK_POLL_SECONDS)
             except (FutureTimeout, TimeoutError):
+                _check_stop(should_stop)
                 if client.nthreads():
                     without_workers = None
                 elif without_workers is None:
@@ -291,7 +295,7 @@ def _dask_map(task, pieces, client):
         client.cancel([task_future])
 
 
-def _executor_map(task, pieces, executor):
+def _executor_map(task, pieces, executor, should_stop=None):
     """``ordered_map`` on any ``concurrent.futures.Executor``: ``task`` goes with
     every piece (pickled each time by a process pool)."""
     pending = collections.deque()
@@ -304,7 +308,7 @@ def _executor_map(task, pieces, executor):
                 break
         while pending:
             try:
-                result = pending[0].result()
+                result = _result(pending[0], should_stop)
             except BrokenProcessPool:
                 raise RuntimeError("a worker process of the executor ended abruptly (killed, "
                                    "out of memory?)") from None
@@ -318,7 +322,8 @@ def _executor_map(task, pieces, executor):
             future.cancel()
 
 
-def ordered_map(task, pieces, workers, start_method=None, executor=None):
+def ordered_map(task, pieces, workers, start_method=None, should_stop=None,
+                executor=None):
     """Yield ``task(piece)`` for each of ``pieces`` (an iterable, read lazily), in order.
 
     With ``effective_workers(workers) > 1`` the calls run in that many
@@ -331,27 +336,33 @@ def ordered_map(task, pieces, workers, start_method=None, executor=None):
     cannot start raises RuntimeError instead of leaving the caller waiting.
     Pieces and results cross a pipe and must be picklable; so must the task
     with ``spawn`` (and not be defined in the caller's main script).
+    ``should_stop()`` (no argument, True to stop) is called before each piece
+    and, while waiting for a worker, every ``0.25`` s; when it returns True the
+    map raises ``Stopped`` (and terminates its workers).
 
     With an ``executor`` (any ``concurrent.futures.Executor``, or a Dask
     client) the pieces run there instead, ``8`` per slot ahead
     (``executor_slots``), and ``workers`` is not used; closing the generator
-    cancels the pieces not finished. A Dask client gets the task once per
+    or a stop cancels the pieces not finished. A Dask client gets the task once per
     worker (see the module docstring).
     """
+    if should_stop is not None and not callable(should_stop):
+        raise validation.ArgumentError("should_stop must be a callable or None")
     if executor is not None:
         client = dask_client(executor)
         if client is not None:
-            yield from _dask_map(task, pieces, client)
+            yield from _dask_map(task, pieces, client, should_stop)
         else:
-            yield from _executor_map(task, pieces, executor)
+            yield from _executor_map(task, pieces, executor, should_stop)
         return
     workers = effective_workers(workers)
     if start_method is None:
         start_method = default_start_method()
     if start_method not in START_METHODS:
-        raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
+        raise validation.ArgumentError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
     if workers == 1:
         for piece in pieces:
+            _check_stop(should_stop)
             yield task(piece)
         return
     pending = collections.deque()
@@ -375,7 +386,7 @@ def ordered_map(task, pieces, workers, start_method=None, executor=None):
                     break
         while pending:
             try:
-                result = pending.popleft().result()
+                result = _result(pending.popleft(), should_stop)
             except BrokenProcessPool:
                 raise RuntimeError(f"a worker process of the {workers} ended abruptly or could "
                                    "not start (killed, out of memory?); try fewer processes"
@@ -387,14 +398,31 @@ def ordered_map(task, pieces, workers, start_method=None, executor=None):
         finished = True
 
 
+def _check_stop(should_stop):
+    if should_stop is not None and should_stop():
+        raise Stopped("stopped on request")
+
+
+def _result(future, should_stop):
+    """The result of ``future``, checking ``should_stop`` while waiting."""
+    while True:
+        _check_stop(should_stop)
+        try:
+            return future.result(timeout=None if should_stop is None else _STOP_POLL)
+        except concurrent.futures.TimeoutError:
+            continue
+
+
 def _shut_down(executor, finished):
     """Shut ``executor`` down: a finished map waits for its idle workers; a
     stopped one drops its queued pieces and terminates the running ones."""
     if finished:
         executor.shutdown(wait=True)
         return
-    processes = list((executor._processes or {}).values())
+    processes = set((executor._processes or {}).values())
     executor.shutdown(wait=False, cancel_futures=True)
+    # A worker the pool started while it was being shut down is ended too.
+    processes |= set((executor._processes or {}).values())
     for process in processes:
         if process.is_alive():
             process.terminate()

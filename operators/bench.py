@@ -102,7 +102,7 @@ def _transfer_row(method, render, fields, job, result, march_seconds):
                       n_steps=job.options.n_steps, n_max=job.options.n_max,
                       normals="Normal" in names or shading is not None)
     one = render._render_tile(render.Scene(fields), job.camera, names, job.options.seed,
-                              march_args, shading, piece)
+                              march_args, shading, frozenset(), piece)
     pieces = job.options.samples * len(tiles)
     slots = result.stats["workers"]
     return (method, pieces, f"{march_seconds * slots / pieces:.2f}",

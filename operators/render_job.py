@@ -14,7 +14,10 @@ from dataclasses import dataclass, field
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION, MeshSDF
+from ..gpis_addon.render.cost import check_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
+from ..gpis_addon.workers import Stopped
+from ..gpis_addon.validation import ArgumentError
 from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
@@ -34,6 +37,8 @@ MAX_SDF_RESOLUTION = 1024
 # crossings of g below -6 sigma at about exp(-18) / (2 pi) ~ 2.4e-9 per
 # lengthscale of ray: none in a render.
 BAND_SIGMAS = 6.0
+# A render estimated to take longer than this is refused before it starts.
+MAX_RENDER_SECONDS = 3600.0
 
 
 def read_sdf_resolution(settings):
@@ -49,6 +54,30 @@ def sdf_band(obj):
     """Truncation half-width B of an object's SDF grid (None: the grid's default)."""
     band = (BAND_SIGMAS * obj.kernel.sigma - obj.mean_offset) / obj.mean_scale
     return band if band > 0.0 else None
+
+
+class BuildStopped(SceneError):
+    """The user stopped the job while a signed distance grid was being built."""
+
+
+class _ProgressRelay:
+    """One ``progress(fraction) -> False`` callback for every phase of a job:
+    the bar stays at 0 while the SDF grids are built, follows the render, and
+    ``should_stop`` asks it again at the last fraction reported."""
+
+    def __init__(self, progress):
+        self.progress = progress
+        self.last = 0.0
+
+    def building(self, fraction):
+        return self.progress(0.0)
+
+    def marching(self, fraction):
+        self.last = fraction
+        return self.progress(fraction)
+
+    def should_stop(self):
+        return self.progress(self.last) is False
 
 
 class StatusText:
@@ -91,29 +120,51 @@ class RenderJob(StatusText):
         """The user's warnings about the scene (open meshes), reported when the job starts."""
         return [obj.warning for obj in self.objects if obj.warning is not None]
 
-    def build_fields(self):
-        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError."""
+    def build_fields(self, progress=None):
+        """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError,
+        and so does a stop (``progress(fraction) -> False``) during a build."""
         fields = []
         for k, obj in enumerate(self.objects):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj), workers=self.workers, executor=self.executor)
-            except ValueError as exc:
+                              band=sdf_band(obj), workers=self.workers, progress=progress,
+                              executor=self.executor)
+            except ArgumentError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
+            except Stopped:
+                raise BuildStopped(f"GPIS render stopped while building the signed distance of "
+                                   f"'{obj.name}'") from None
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
         return fields
 
-    def run(self, progress=None, **render_options):
-        """Build the fields and render; ``progress(fraction) -> False`` stops early.
-        ``render_options`` (e.g. ``sample_range``) go to ``render_passes``."""
-        fields = self.build_fields()
-        self.set_status("marching")
+    def check_cost(self, fields):
+        """The render's estimated cost (``gpis_addon.render.cost``); SceneError
+        naming the setting to change when it is above ``MAX_RENDER_SECONDS``."""
+        options = self.options
         try:
-            return render_passes(fields, self.camera, progress=progress, shading=self.shading,
-                                 executor=self.executor, **self.options.as_kwargs(),
-                                 **render_options)
-        except ValueError as exc:  # the core names the offending argument
+            return check_render_cost(fields, self.camera, options.samples, MAX_RENDER_SECONDS,
+                                     method=options.method, eta=options.eta,
+                                     n_steps=options.n_steps, workers=options.workers)
+        except ArgumentError as exc:
+            names = ", ".join(f"'{obj.name}'" for obj in self.objects)
+            raise SceneError(f"GPIS object {names}: {exc}") from None
+
+    def run(self, progress=None, **render_options):
+        """Build the fields, check the cost and render; ``progress(fraction) -> False``
+        stops early (between pieces of about a second in every phase).
+        ``render_options`` (e.g. ``sample_range``) go to ``render_passes``."""
+        relay = _ProgressRelay(progress) if progress is not None else None
+        fields = self.build_fields(relay.building if relay else None)
+        self.set_status("estimating the cost")
+        cost = self.check_cost(fields)
+        self.set_status(f"marching ({cost.describe()})")
+        try:
+            return render_passes(fields, self.camera, progress=relay.marching if relay else None,
+                                 should_stop=relay.should_stop if relay else None,
+                                 shading=self.shading, executor=self.executor,
+                                 **self.options.as_kwargs(), **render_options)
+        except ArgumentError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
 
 

@@ -13,7 +13,7 @@ from scipy import stats
 
 from gpis_addon import GPIS, Matern52, PlaneSDF, RationalQuadratic, SphereSDF, SquaredExponential, march
 from gpis_addon.gp import bounds
-from tests.dense_reference import dense_first_hits
+from tests.dense_reference import circulant_first_hits, dense_first_hits
 
 ALPHA = 1e-3
 N_RAYS = 3000
@@ -153,3 +153,65 @@ def test_adaptive_on_long_grazing_rays_matches_dense_reference(kname):
     res = march(field, o, d, 0.0, 6.0, seed=1, normals=False)
     p = ks_pvalue(res.t, ref)
     assert p > ALPHA, f"KS p-value {p:.2e}: hit probability {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+
+
+def long_chord(kname):
+    """Grazing rays (slope 1/10) into a plane's volumetric layer, lengthscale 1/45 of its
+    depth (|mu| <= Q_eta sigma at eta = 1e-3): the first hit comes 100-250 lengthscales
+    inside the band, after ~250 samples."""
+    kernel = KERNELS[kname](0.1, 0.02)
+    slope, h0 = 0.1, 0.5
+    d = np.array([np.sqrt(1.0 - slope**2), 0.0, -slope])
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
+    return field, np.array([0.0, 0.0, h0]), d, (0.0, 9.0), lambda t: h0 - slope * t
+
+
+_LONG = {}
+
+
+def long_chord_pvalue(kname, **kw):
+    field, o, d, (t0, t1), mu = long_chord(kname)
+    if kname not in _LONG:
+        _LONG[kname] = circulant_first_hits(field.kernel, mu, t0, t1, field.kernel.lengthscale[0] / 50.0,
+                                            N_REF, seed=3)
+    res = march(field, np.tile(o, (N_RAYS, 1)), np.tile(d, (N_RAYS, 1)), t0, t1, seed=1, normals=False, **kw)
+    return ks_pvalue(res.t, _LONG[kname]), res
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kname", list(KERNELS))
+def test_default_window_on_long_chords_matches_dense_reference(kname):
+    p, res = long_chord_pvalue(kname)
+    assert res.n_pruned > 0  # the window is in use
+    assert p > ALPHA, f"KS p-value {p:.2e}: mean hit {np.mean(res.t[res.hit]):.4f}"
+
+
+@pytest.mark.slow
+def test_too_small_window_is_detected():
+    """Negative control: conditioning on the last two points only changes the law."""
+    p, _ = long_chord_pvalue("se", n_max=2)
+    assert p < ALPHA, f"KS p-value {p:.2e}"
+
+
+@pytest.mark.parametrize("mean_name", ["plane", "sphere"])
+def test_published_uniform_marches_the_whole_ray_and_matches_dense_reference(mean_name):
+    """``band_clip=False`` (the published baseline): fixed segments from t_min to
+    t_max, nothing culled, and at a fine spacing the same first-hit law."""
+    kernel = KERNELS["se"](*REGIMES["volumetric"])
+    ref = cached_reference("se", "volumetric", mean_name)
+    l = kernel.lengthscale[0]
+    n_steps, segment = 16, l
+    _, _, _, (t0, t1), _, _ = case(mean_name, kernel)
+    res = marched(kernel, mean_name, method="uniform", n_steps=n_steps, segment_length=segment,
+                  band_clip=False)
+    assert res.n_culled == 0
+    misses = ~res.hit
+    assert np.all(res.n_samples[misses] == n_steps * np.ceil((t1 - t0) / segment - 1e-12))
+    clipped = marched(kernel, mean_name, method="uniform", n_steps=n_steps,
+                      segment_length=segment)
+    # The plane case's interval lies inside the band; the sphere's reaches beyond it.
+    assert res.total_samples >= clipped.total_samples
+    if mean_name == "sphere":
+        assert res.total_samples > clipped.total_samples
+    p = ks_pvalue(res.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}"

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from .. import validation
-from .adaptive import march_adaptive
+from .adaptive import DEFAULT_N_MAX, march_adaptive
 from ..gp import markov as state_space
 from ..field import GPIS
 from .markov import march_markov, start_from_memory
@@ -107,24 +107,28 @@ class MarchResult:
 
 def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_steps, n_max):
     if not isinstance(field, GPIS):
-        raise ValueError(f"field must be a GPIS, got {type(field).__name__}")
+        raise validation.ArgumentError(f"field must be a GPIS, got {type(field).__name__}")
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        raise validation.ArgumentError(f"method must be one of {METHODS}, got {method!r}")
     o = validation.points3("origins", origins)
     d = validation.unit_directions("directions", directions)
     if o.shape != d.shape:
-        raise ValueError(f"origins and directions must have the same shape, got {o.shape} and {d.shape}")
+        raise validation.ArgumentError(f"origins and directions must have the same shape, got {o.shape} and {d.shape}")
     n = o.shape[0]
     tmin = validation.ray_interval("t_min", t_min, n, 0.0)
     tmax = validation.ray_interval("t_max", t_max, n, np.inf)
     if np.any(~np.isfinite(tmin)):
-        raise ValueError("t_min must be finite")
+        raise validation.ArgumentError("t_min must be finite")
     eta = validation.open_unit_interval("eta", eta)
     n_steps = validation.positive_int("n_steps", n_steps, minimum=2)
-    if n_max is not None:
+    if n_max is None:
+        n_max = DEFAULT_N_MAX
+    elif n_max == 0:
+        n_max = None
+    else:
         n_max = validation.positive_int("n_max", n_max, minimum=2)
     if method == "adaptive" and not np.isfinite(field.kernel.curvature):
-        raise ValueError(
+        raise validation.ArgumentError(
             f"kernel {field.kernel.name} has non-differentiable paths (M = infinity): "
             "the adaptive bounds do not apply; use method='uniform'")
     return o, d, tmin, tmax, eta, n_steps, n_max
@@ -133,7 +137,8 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192, memory=None, keep_memory=False, markov=True):
+          batch_size=8192, memory=None, keep_memory=False, markov=True, should_stop=None,
+          band_clip=True):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -141,7 +146,10 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     scalars or (R,); ``method`` "adaptive" or "uniform"; ``eta`` the failure
     probability of each step bound (0 < eta < 1; for "uniform" it sets the
     culling band only); ``n_steps`` the baseline's points per segment;
-    ``n_max`` prunes the conditioning set (approximate, seed section 2);
+    ``n_max`` the conditioning window: each value is conditioned on the
+    last ``n_max`` points of its ray (seed section 2, approximate; ``None``
+    is ``DEFAULT_N_MAX``, chosen by measurement, see README), ``n_max=0``
+    on every point (exact, up to ``max_points``);
     ``seed`` makes the result deterministic; ``normals=False`` skips all
     gradient work; ``floor_fraction`` and ``refine_fraction`` are the step
     floor and the refinement tolerance as fractions of the lengthscale along
@@ -155,6 +163,10 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     the exact state-space sampler (module docstring; ``n_max`` and
     ``max_points`` do not apply to it: it needs no conditioning window);
     ``result.sampler`` says which sampler drew the values.
+    ``should_stop()`` (adaptive only) is asked before every step; True raises
+    ``gpis_addon.workers.Stopped``. ``band_clip=False`` (uniform only, with a
+    ``segment_length``) is the published baseline: segments from ``t_min``
+    along the whole ray, no culling to the band.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
@@ -165,7 +177,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     result = MarchResult(o.shape[0], method)
     if memory is not None:
         if not isinstance(memory, RayMemory) or memory.n_rays != o.shape[0]:
-            raise ValueError("memory must be a RayMemory with one row per ray")
+            raise validation.ArgumentError("memory must be a RayMemory with one row per ray")
     if keep_memory:
         result.memory = HitMemory(o.shape[0])
     start_state = None
@@ -185,10 +197,11 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
                                 None if start_state is None else start_state.subset(sl))
         elif method == "adaptive":
             _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, want_normals,
-                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem)
+                                  floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem,
+                                  should_stop)
         else:
             _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
-                                 segment_length, result, sl, mem)
+                                 segment_length, result, sl, mem, band_clip)
     if keep_memory and not normals:
         result.normal[:] = 0.0
         result.inconsistent[:] = False
@@ -284,12 +297,12 @@ def _march_markov_batch(field, o, d, tmin, tmax, eta, rng, want_normals, floor_f
 
 
 def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
-                          refine_fraction, max_samples, max_points, result, sl, memory):
+                          refine_fraction, max_samples, max_points, result, sl, memory, should_stop=None):
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     state = march_adaptive(field, o, d, tmin, tmax, eta, rng, n_max=n_max,
                            floor_fraction=floor_fraction, refine_fraction=refine_fraction,
                            max_samples=max_samples, max_points=max_points, on_hit=recorder,
-                           memory=memory)
+                           memory=memory, should_stop=should_stop)
     result.n_samples[sl] = state.n_samples
     result.culled[sl] = state.culled
     result.truncated[sl] = state.truncated
@@ -299,10 +312,11 @@ def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals
 
 
 def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
-                         result, sl, memory):
+                         result, sl, memory, band_clip=True):
     recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
     out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
-                        on_hit=recorder, memory=memory)
-    result.n_samples[sl] = out["n_samples"]
-    result.culled[sl] = out["culled"]
-    recorder.finish(out["t"], out["slope"], result, sl)
+                        on_hit=recorder, memory=memory, band_clip=band_clip)
+    result.n_samples[sl] = out.n_samples
+    result.culled[sl] = out.culled
+    result.determined += out.determined
+    recorder.finish(out.t, out.slope, result, sl)

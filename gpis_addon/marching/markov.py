@@ -26,8 +26,9 @@ import numpy as np
 
 from ..gp import bounds, markov
 from ..geometry.culling import clip_to_band
-from .adaptive import RayState, pre_march
+from .adaptive import BatchResult, pre_march
 from .memory import MAX_POINTS
+from ..validation import ArgumentError
 
 ON_RAY_TOLERANCE = 1e-9
 
@@ -59,8 +60,10 @@ def start_from_memory(kernel, origins, directions, t_min, memory):
     t0 = np.array(t_min, dtype=np.float64, copy=True)
     known = np.zeros((2, n))
     count = memory.count
-    if memory.size == 0 or np.any(count > 2):
+    if np.any(count > 2):
         return None
+    if memory.size == 0:
+        return StartState(t0, known, np.zeros(n, dtype=np.int64))
     scale = np.sqrt(np.linalg.eigvalsh(kernel.precision).max())
     has = count >= 1
     rel = memory.points[:, 0] - origins
@@ -105,7 +108,7 @@ def _initial_state(model, sigma, lam, start, t_cur, rng):
 def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fraction=0.1,
                  refine_fraction=1e-3, max_samples=100000, on_hit=None, start=None,
                  keep_values=False):
-    """March one batch of Matern 3/2 or 5/2 rays with exact state-space draws. Returns a ``RayState``.
+    """March one batch of Matern 3/2 or 5/2 rays with exact state-space draws. Returns a ``BatchResult``.
 
     Arguments as ``march_adaptive``; ``start`` a ``StartState`` or None.
     ``on_hit(indices, along, slots, n)`` receives, for rays that hit, the
@@ -116,10 +119,10 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
     kernel, mean = field.kernel, field.mean
     model = markov.model_for(kernel)
     if model is None:
-        raise ValueError(f"kernel {kernel.name} has no state-space form; use march_adaptive")
+        raise ArgumentError(f"kernel {kernel.name} has no state-space form; use march_adaptive")
     p = model.order
     n = origins.shape[0]
-    out = RayState(n)
+    out = BatchResult(n)
     lip = float(mean.lipschitz)
     a = kernel.direction_scale(directions)
     sqrt_a = np.sqrt(a)

@@ -53,6 +53,7 @@ from scipy.stats import norm
 
 from .. import validation
 from ..limits import MEMORY_LIMIT
+from ..workers import Stopped
 
 DEFAULT_RESOLUTION = 64
 NODES_PER_LENGTHSCALE = 4
@@ -108,7 +109,7 @@ def _field_parts(field):
     mean = getattr(field, "mean", None)
     kernel = getattr(field, "kernel", None)
     if mean is None or kernel is None or not callable(kernel):
-        raise ValueError("field must be a GPIS with a mean and a stationary kernel")
+        raise validation.ArgumentError("field must be a GPIS with a mean and a stationary kernel")
     return mean, kernel
 
 
@@ -116,11 +117,11 @@ def _box(name, bounds):
     try:
         lo, hi = bounds
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (lo, hi) of 3-vectors") from None
+        raise validation.ArgumentError(f"{name} must be a pair (lo, hi) of 3-vectors") from None
     lo = validation.vector3(name, lo)
     hi = validation.vector3(name, hi)
     if np.any(hi < lo):
-        raise ValueError(f"{name} must have lo <= hi on every axis, got {lo.tolist()} and {hi.tolist()}")
+        raise validation.ArgumentError(f"{name} must have lo <= hi on every axis, got {lo.tolist()} and {hi.tolist()}")
     return lo, hi
 
 
@@ -128,10 +129,10 @@ def _grid_spacing(extent, kernel, resolution, spacing):
     finest = kernel.min_lengthscale / NODES_PER_LENGTHSCALE
     if spacing is not None:
         if resolution is not None:
-            raise ValueError("spacing: give either resolution or spacing, not both")
+            raise validation.ArgumentError("spacing: give either resolution or spacing, not both")
         h = validation.positive_scalar("spacing", spacing)
         if h > finest * (1.0 + 1e-12):
-            raise ValueError(
+            raise validation.ArgumentError(
                 f"spacing must be at most min_lengthscale / {NODES_PER_LENGTHSCALE} = {finest:g} "
                 f"to resolve the kernel, got {h:g}"
             )
@@ -200,7 +201,12 @@ def _torus_ladder(shape, correlation_range, budget):
     return ladder
 
 
-def _wrapped_covariance(kernel, torus, spacing):
+def _check_stop(should_stop):
+    if should_stop is not None and should_stop():
+        raise Stopped("realization sampling stopped on request")
+
+
+def _wrapped_covariance(kernel, torus, spacing, should_stop=None):
     """``c(j) = k(h j~)`` on the torus.
 
     Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``; the other half
@@ -215,6 +221,7 @@ def _wrapped_covariance(kernel, torus, spacing):
     slab = max(1, _CHUNK_POINTS // (torus[1] * torus[2]))
     dyz = np.stack(np.meshgrid(offsets[1], offsets[2], indexing="ij"), axis=-1)
     for start in range(0, half, slab):
+        _check_stop(should_stop)
         x = offsets[0][start:min(start + slab, half)]
         delta = np.empty((x.size, torus[1], torus[2], 3))
         delta[..., 0] = x[:, None, None]
@@ -236,9 +243,9 @@ def _half_spectrum_weights(m_last):
     return w
 
 
-def _spectrum(kernel, torus, spacing):
+def _spectrum(kernel, torus, spacing, should_stop=None):
     """Eigenvalues of the torus covariance (half spectrum) and their clipped weight."""
-    c = _wrapped_covariance(kernel, torus, spacing)
+    c = _wrapped_covariance(kernel, torus, spacing, should_stop)
     lam = scipy.fft.rfftn(c, workers=-1).real
     del c
     weights = _half_spectrum_weights(torus[2])
@@ -274,7 +281,7 @@ class RealizationSampler:
         if bounds is None:
             box = self.mean.band_box(self.band_width)
             if box is None:
-                raise ValueError("bounds must be given: the mean's band is unbounded")
+                raise validation.ArgumentError("bounds must be given: the mean's band is unbounded")
             lo, hi = _box("field", box)
         else:
             lo, hi = _box("bounds", bounds)
@@ -288,7 +295,7 @@ class RealizationSampler:
         minimal = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in self.shape)
         needed = grid_bytes + _torus_bytes(minimal)
         if needed > max_bytes:
-            raise ValueError(
+            raise validation.ArgumentError(
                 f"max_bytes: a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
                 f"on its {minimal[0]}x{minimal[1]}x{minimal[2]} circulant torus needs "
                 f"{needed / 2**30:.2f} GiB, more than the limit of {max_bytes / 2**30:.2f} GiB; "
@@ -300,13 +307,22 @@ class RealizationSampler:
         self.estimated_bytes = grid_bytes + _torus_bytes(self._ladder[-1])
         self._prepared = False
 
-    def prepare(self):
-        """Evaluate the mean on the grid and factor the torus covariance (once)."""
+    def prepare(self, should_stop=None):
+        """Evaluate the mean on the grid and factor the torus covariance (once).
+
+        ``should_stop()`` (no argument) is asked between slabs of the mean and
+        of the covariance and between tori; True raises
+        ``gpis_addon.workers.Stopped`` (the FFTs themselves run to their end).
+        """
         if self._prepared:
             return
-        self._mean_grid = self._evaluate_mean()
+        if should_stop is not None and not callable(should_stop):
+            raise validation.ArgumentError("should_stop must be a callable or None")
+        self._mean_grid = self._evaluate_mean(should_stop)
         for torus in self._ladder:
-            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0])
+            _check_stop(should_stop)
+            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0],
+                                                         should_stop)
             if not significant:
                 break
         np.maximum(lam, 0.0, out=lam)
@@ -315,13 +331,14 @@ class RealizationSampler:
         self.clipped_weight = clipped_weight
         self._prepared = True
 
-    def _evaluate_mean(self):
+    def _evaluate_mean(self, should_stop=None):
         nx, ny, nz = self.shape
         axes = [self.origin[a] + self.spacing[a] * np.arange(n) for a, n in enumerate(self.shape)]
         yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 2)
         out = np.empty(self.shape)
         slab = max(1, _CHUNK_POINTS // (ny * nz))
         for start in range(0, nx, slab):
+            _check_stop(should_stop)
             x = axes[0][start:start + slab]
             points = np.empty((x.size, ny * nz, 3))
             points[..., 0] = x[:, None]
@@ -329,7 +346,7 @@ class RealizationSampler:
             values = np.asarray(self.mean.value(points.reshape(-1, 3)), dtype=np.float64)
             out[start:start + slab] = values.reshape(x.size, ny, nz)
         if not np.all(np.isfinite(out)):
-            raise ValueError("field: the mean is not finite on the grid")
+            raise validation.ArgumentError("field: the mean is not finite on the grid")
         return out
 
     def draw(self, rng):

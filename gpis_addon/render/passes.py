@@ -53,7 +53,7 @@ passes bit for bit; a render stopped after ``k`` samples is exactly the
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -64,6 +64,7 @@ from .camera import Camera
 from .film import (BACKGROUND_DEPTH, PASS_CHANNELS, PASSES, SHADED_PASSES, Film, RayValues,
                    checked_passes, ray_sums, summed_values_per_pixel)
 from .integrator import Shading, shade_rays
+from .materials import Material
 from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blocks
 from .scene import Scene, checked_fields
 
@@ -78,7 +79,7 @@ DEFAULT_MEMORY_LIMIT = MEMORY_LIMIT
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
-                 "segment_length", "batch_size")
+                 "segment_length", "batch_size", "band_clip")
 # Counters of every render (a shading adds its own).
 COUNT_KEYS = ("rays", "hits", "gp_samples", "culled", "inconsistent_normals", "truncated",
               "pruned")
@@ -126,10 +127,10 @@ def _checked_march_options(options):
     if options is None:
         return {}
     if not isinstance(options, dict):
-        raise ValueError(f"march_options must be a dict or None, got {type(options).__name__}")
+        raise validation.ArgumentError(f"march_options must be a dict or None, got {type(options).__name__}")
     unknown = [k for k in options if k not in MARCH_OPTIONS]
     if unknown:
-        raise ValueError(f"march_options: unknown option {unknown[0]!r}; allowed are "
+        raise validation.ArgumentError(f"march_options: unknown option {unknown[0]!r}; allowed are "
                          f"{', '.join(MARCH_OPTIONS)}")
     return dict(options)
 
@@ -142,17 +143,18 @@ def _checked_sample_range(sample_range, samples):
         start, stop = (int(v) for v in sample_range)
         exact = all(int(v) == v for v in sample_range)
     except (TypeError, ValueError):
-        raise ValueError(f"sample_range must be a pair (start, stop), got {sample_range!r}"
+        raise validation.ArgumentError(f"sample_range must be a pair (start, stop), got {sample_range!r}"
                          ) from None
     if not exact or not 0 <= start < stop <= samples:
-        raise ValueError(f"sample_range must be integers 0 <= start < stop <= samples = "
+        raise validation.ArgumentError(f"sample_range must be integers 0 <= start < stop <= samples = "
                          f"{samples}, got {tuple(sample_range)!r}")
     return start, stop
 
 
-def _settings_text(march_args):
-    """The march settings of a render as text (what parts of one frame must share)."""
-    return ";".join(f"{k}={march_args[k]!r}" for k in sorted(march_args))
+def _settings_text(march_args, holdouts):
+    """The settings of a render as text (what parts of one frame must share)."""
+    return ";".join([f"{k}={march_args[k]!r}" for k in sorted(march_args)]
+                    + [f"holdouts={sorted(holdouts)!r}"])
 
 
 def _checked_shading(shading, names, fields):
@@ -160,17 +162,30 @@ def _checked_shading(shading, names, fields):
     if not any(n in SHADED_PASSES for n in names):
         return None
     if not isinstance(shading, Shading):
-        raise ValueError("shading must be a gpis_addon.render.integrator.Shading for the Combined and "
+        raise validation.ArgumentError("shading must be a gpis_addon.render.integrator.Shading for the Combined and "
                          f"CombinedError passes, got {type(shading).__name__}")
     if len(shading.materials) != len(fields):
-        raise ValueError(f"shading must have one material per field: {len(shading.materials)} "
+        raise validation.ArgumentError(f"shading must have one material per field: {len(shading.materials)} "
                          f"materials for {len(fields)} fields")
     if not np.isfinite(shading.ray_length):
         for k, f in enumerate(fields):
             if f.mean.band_box(1.0) is None:
-                raise ValueError(f"shading: ray_length must be finite, fields[{k}] has an "
+                raise validation.ArgumentError(f"shading: ray_length must be finite, fields[{k}] has an "
                                  f"unbounded mean ({type(f.mean).__name__})")
     return shading
+
+
+def _checked_holdouts(holdouts, n_fields):
+    """``holdouts`` as a frozenset of field indices."""
+    try:
+        indices = frozenset(holdouts)
+    except TypeError:
+        raise validation.ArgumentError(f"holdouts must be a collection of field indices, got {holdouts!r}"
+                         ) from None
+    for k in indices:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < n_fields:
+            raise validation.ArgumentError(f"holdouts: {k!r} is not the index of one of the {n_fields} fields")
+    return indices
 
 
 def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
@@ -217,11 +232,12 @@ class _TileSums:
     march_time: float
 
 
-def _render_tile(scene, camera, names, seed, march_args, shading, piece):
+def _render_tile(scene, camera, names, seed, march_args, shading, holdouts, piece):
     """March the tiles of ``piece = (px, py, sample, tile)`` (jittered pixel
     positions of consecutive tiles from ``tile`` on, of one sample) against
     the ``scene`` (one march per tile and object), shade them together when
-    ``shading`` is given, and return their ``_TileSums``."""
+    ``shading`` is given, and return their ``_TileSums``; a ray whose nearest
+    hit is on a field of ``holdouts`` counts as a miss."""
     px, py, sample, tile = piece
     origins, directions, t_min, t_max = camera.rays(px, py)
     n = origins.shape[0]
@@ -231,7 +247,8 @@ def _render_tile(scene, camera, names, seed, march_args, shading, piece):
         keep_memory=shading is not None and shading.needs_memory, **march_args)
     counts = {key: sum(getattr(r, f"n_{key}") for r in hits.results)
               for key in ("culled", "truncated", "pruned")}
-    hit = hits.hit
+    hit = hits.hit & ~np.isin(hits.obj, list(holdouts))
+    position = np.where(hit[:, None], hits.position, 0.0)
     radiance = None
     if shading is not None:
         start = time.perf_counter()
@@ -243,14 +260,14 @@ def _render_tile(scene, camera, names, seed, march_args, shading, piece):
         counts.update(shading_counts)
     depth = np.zeros(n)
     if "Depth" in names:
-        depth[hit] = camera.planar_depth(hits.position[hit])
-    normal = hits.normal
+        depth[hit] = camera.planar_depth(position[hit])
+    normal = np.where(hit[:, None], hits.normal, 0.0)
     if "Normal" in names:
         # As Cycles' Normal pass: a back-facing hit (grad f . d > 0, from a ray
         # starting inside the object) reports the normal turned to face the ray.
         back = np.einsum("ij,ij->i", normal, directions) > 0.0
         normal = np.where(back[:, None], -normal, normal)
-    values = RayValues(hit, depth, hits.position, normal, gp_samples, radiance)
+    values = RayValues(hit, depth, position, normal, gp_samples, radiance)
     counts["rays"] = n
     counts["hits"] = int(np.count_nonzero(hit))
     counts["gp_samples"] = int(gp_samples.sum())
@@ -302,7 +319,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
                   march_options=None, shading=None, workers=1, on_sample=None,
-                  sample_range=None, executor=None):
+                  should_stop=None, holdouts=(), sample_range=None, executor=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -317,7 +334,11 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     pass); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
     passes of the camera samples finished by then (an unfinished sample is
-    dropped; ``cancelled`` is then True). A render whose estimated memory
+    dropped; ``cancelled`` is then True). ``should_stop()`` (no argument, True
+    to stop) stops the same way but is asked before every tile and, in
+    process, before every step of the adaptive march (every 0.25 s while
+    worker processes march; they are then terminated), so a stop does not
+    wait for the end of a batch, nor of a tile. A render whose estimated memory
     (``estimated_memory``) exceeds ``memory_limit`` bytes is refused.
     ``workers`` processes march the runs of tiles side by side
     (``gpis_addon.workers``); the passes do not depend on it. An
@@ -331,18 +352,23 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     ``sums.identity`` (seed, settings, scene hash) for a part file.
     ``on_sample(samples_done, counts, passes)`` is called whenever a camera
     sample of every pixel is finished, with the counters of ``stats`` so far
-    and ``passes()``, which returns (during the call) the passes of the ``samples_done``
-    samples: since sample ``k`` does not depend on how many follow, they
-    equal those of ``render_passes(..., samples=samples_done)`` (with a
-    ``sample_range``: of ``sample_range=(start, start + samples_done)``).
-    Returns a ``RenderResult``; see the module docstring for the passes and for how
-    the result is made independent of the batch size.
+    and ``passes()``, which returns (during the call) the passes of the
+    ``samples_done`` samples: since sample ``k`` does not depend on how many
+    follow, they equal those of ``render_passes(..., samples=samples_done)``
+    (with a ``sample_range``: of ``sample_range=(start, start + samples_done)``).
+    ``holdouts`` are the indices of fields that only hide the others: a ray
+    whose nearest hit is on one of them counts as a miss in every pass (no
+    coverage, Depth, Normal or Position, and no radiance in Combined: they
+    are shaded black, so they absorb light and cast shadows); their GP
+    samples count in Samples and ``gp_samples``.
+    Returns a ``RenderResult``; see the module docstring for the passes and
+    for how the result is made independent of the batch size.
     """
     start = time.perf_counter()
     scene = Scene(fields)
     fields = scene.fields
     if not isinstance(camera, Camera):
-        raise ValueError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
+        raise validation.ArgumentError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
     names = checked_passes(passes)
     samples = validation.positive_int("samples", samples)
     given_range = sample_range is not None
@@ -352,21 +378,30 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
                                                  minimum=RAYS_PER_TILE)
     if progress is not None and not callable(progress):
-        raise ValueError("progress must be a callable or None")
+        raise validation.ArgumentError("progress must be a callable or None")
     if on_sample is not None and not callable(on_sample):
-        raise ValueError("on_sample must be a callable or None")
+        raise validation.ArgumentError("on_sample must be a callable or None")
+    if should_stop is not None and not callable(should_stop):
+        raise validation.ArgumentError("should_stop must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
     needed = estimated_memory(camera, names, len(fields), workers, sample_range)
     if needed > limit:
-        raise ValueError(
+        raise validation.ArgumentError(
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
             f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
             "lower the resolution percentage or raise memory_limit")
+    holdouts = _checked_holdouts(holdouts, len(fields))
     shading = _checked_shading(shading, names, fields)
+    if shading is not None and holdouts:
+        shading = replace(shading, materials=[
+            Material((0.0, 0.0, 0.0)) if k in holdouts else m
+            for k, m in enumerate(shading.materials)])
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
+    if should_stop is not None and workers == 1:
+        march_args["should_stop"] = should_stop  # stops inside a tile's march
     extra_counts = shading.count_keys if shading is not None else ()
 
     H, W = camera.height, camera.width
@@ -386,9 +421,10 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batches = list(_batches(sample_range, tiles, max_rays_per_batch))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
-    task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading)
+    task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading,
+                             holdouts)
     results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
-                                         workers, executor=executor)
+                                         workers, should_stop=should_stop, executor=executor)
     try:
         for u, ((s, t), tile_sums) in enumerate(zip(units, results)):
             tile = tiles[t]
@@ -411,6 +447,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         else:
             if progress is not None:
                 progress(1.0)
+    except workers_module.Stopped:
+        cancelled = True
     finally:
         results.close()
 
@@ -423,7 +461,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     identity = {}
     if given_range:
         identity = {"gpis/part": PART_FORMAT, "gpis/samples_total": samples,
-                    "gpis/seed": str(seed), "gpis/settings": _settings_text(march_args),
+                    "gpis/seed": str(seed), "gpis/settings": _settings_text(march_args, holdouts),
                     "gpis/scene": scene_hash,
                     "gpis/passes": ",".join(names), "gpis/size": f"{W}x{H}"}
     done = (sample_range[0], sample_range[0] + samples_done)
