@@ -26,6 +26,14 @@ a pipe end that becomes readable when the parent ends) and polls
 ``getppid``, and ends the worker within half a second of the parent. A
 stopped or failed map terminates the workers still running a piece instead
 of waiting for them.
+
+Any ``concurrent.futures.Executor`` can run the pieces instead
+(``ordered_map(executor=...)``). A Dask ``distributed`` client (a
+``distributed.Client`` or its ``get_executor()``) is driven directly: the
+task (fields with their SDF grids, camera, shading) is scattered to every
+worker once, and each piece carries only its own rays; the workers need the
+core (this package, numpy and scipy), never Blender. ``distributed`` is
+never imported here: a client is recognised only when its module is loaded.
 """
 
 import collections
@@ -40,8 +48,10 @@ import signal
 import sys
 import tempfile
 import threading
+import time
 import types
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
 
 from . import validation
@@ -56,6 +66,11 @@ _PR_SET_PDEATHSIG = 1
 # Seconds between two calls of should_stop while waiting for a worker.
 _STOP_POLL = 0.25
 START_METHODS = ("fork", "spawn")
+
+# Seconds a Dask render may go without any worker before it fails.
+DASK_NO_WORKER_SECONDS = 60.0
+# Seconds between checks of the Dask cluster while a piece is awaited.
+_DASK_POLL_SECONDS = 0.25
 
 _task = None
 
@@ -176,7 +191,139 @@ def _main_without_file():
         sys.modules["__main__"] = main
 
 
-def ordered_map(task, pieces, workers, start_method=None, should_stop=None):
+# Run on each Dask worker when the core is a subpackage (inside Blender): the
+# packages above it become stand-ins over the folder of the worker's own
+# ``gpis_addon``, so that the core's modules keep their names there.
+_DASK_STUBS = """
+import importlib.util, os, sys, types
+spec = importlib.util.find_spec("gpis_addon")
+if spec is None:
+    raise ImportError("a Dask worker needs the GPIS core: the gpis_addon package on its path")
+folder = os.path.dirname(os.path.dirname(spec.origin))
+for name in names:
+    if name not in sys.modules:
+        package = types.ModuleType(name)
+        package.__path__ = [folder]
+        sys.modules[name] = package
+"""
+
+
+def _call(task, piece):
+    return task(piece)
+
+
+def dask_client(executor):
+    """The ``distributed.Client`` behind ``executor`` (a Client or its
+    ``get_executor()``), None for any other executor."""
+    distributed = sys.modules.get("distributed")
+    if distributed is None:
+        return None
+    if isinstance(executor, distributed.Client):
+        return executor
+    cf = sys.modules.get("distributed.cfexecutor")
+    if cf is not None and isinstance(executor, cf.ClientExecutor):
+        return executor._client
+    return None
+
+
+def executor_slots(executor):
+    """Pieces ``executor`` runs at once: a Dask cluster's worker threads, a pool's
+    ``_max_workers``, else 1."""
+    client = dask_client(executor)
+    if client is not None:
+        return max(1, sum(client.nthreads().values()))
+    return max(1, int(getattr(executor, "_max_workers", 1) or 1))
+
+
+def _dask_map(task, pieces, client, should_stop=None):
+    """``ordered_map`` on a Dask cluster: the task is scattered once to all
+    workers; a worker lost mid-piece has its pieces rerun elsewhere (Dask's
+    retries) and a piece whose workers keep dying raises RuntimeError, as does
+    a cluster left without workers for ``DASK_NO_WORKER_SECONDS``."""
+    package = __name__.rpartition(".")[0]
+    above = package.split(".")[:-1]
+    if above:
+        client.run(exec, _DASK_STUBS,
+                   {"names": [".".join(above[:k]) for k in range(1, len(above) + 1)]})
+    no_workers = RuntimeError(
+        f"the Dask cluster at {client.scheduler.address} has had no worker for "
+        f"{DASK_NO_WORKER_SECONDS:.0f} s; start workers (dask worker {client.scheduler.address})")
+    try:
+        task_future = client.scatter(task, broadcast=True, hash=False,
+                                     timeout=DASK_NO_WORKER_SECONDS)
+    except TimeoutError:
+        raise no_workers from None
+    pending = collections.deque()
+    pieces = iter(pieces)
+    ahead = _AHEAD_PER_WORKER * executor_slots(client)
+
+    def submit(piece):
+        pending.append(client.submit(_call, task_future, piece, pure=False))
+
+    try:
+        for piece in pieces:
+            submit(piece)
+            if len(pending) >= ahead:
+                break
+        without_workers = None
+        while pending:
+            try:
+                result = pending[0].result(timeout=_DASK_POLL_SECONDS)
+            except (FutureTimeout, TimeoutError):
+                _check_stop(should_stop)
+                if client.nthreads():
+                    without_workers = None
+                elif without_workers is None:
+                    without_workers = time.monotonic()
+                elif time.monotonic() - without_workers > DASK_NO_WORKER_SECONDS:
+                    raise no_workers from None
+                continue
+            except Exception as exc:
+                if type(exc).__name__ == "KilledWorker":
+                    raise RuntimeError(
+                        f"Dask workers kept dying while running a piece of the render ({exc}); "
+                        "they may be short of memory") from None
+                raise
+            pending.popleft()
+            for piece in pieces:
+                submit(piece)
+                break
+            yield result
+    finally:
+        if pending:
+            client.cancel(list(pending))
+        client.cancel([task_future])
+
+
+def _executor_map(task, pieces, executor, should_stop=None):
+    """``ordered_map`` on any ``concurrent.futures.Executor``: ``task`` goes with
+    every piece (pickled each time by a process pool)."""
+    pending = collections.deque()
+    pieces = iter(pieces)
+    ahead = _AHEAD_PER_WORKER * executor_slots(executor)
+    try:
+        for piece in pieces:
+            pending.append(executor.submit(task, piece))
+            if len(pending) >= ahead:
+                break
+        while pending:
+            try:
+                result = _result(pending[0], should_stop)
+            except BrokenProcessPool:
+                raise RuntimeError("a worker process of the executor ended abruptly (killed, "
+                                   "out of memory?)") from None
+            pending.popleft()
+            for piece in pieces:
+                pending.append(executor.submit(task, piece))
+                break
+            yield result
+    finally:
+        for future in pending:
+            future.cancel()
+
+
+def ordered_map(task, pieces, workers, start_method=None, should_stop=None,
+                executor=None):
     """Yield ``task(piece)`` for each of ``pieces`` (an iterable, read lazily), in order.
 
     With ``effective_workers(workers) > 1`` the calls run in that many
@@ -192,14 +339,27 @@ def ordered_map(task, pieces, workers, start_method=None, should_stop=None):
     ``should_stop()`` (no argument, True to stop) is called before each piece
     and, while waiting for a worker, every ``0.25`` s; when it returns True the
     map raises ``Stopped`` (and terminates its workers).
+
+    With an ``executor`` (any ``concurrent.futures.Executor``, or a Dask
+    client) the pieces run there instead, ``8`` per slot ahead
+    (``executor_slots``), and ``workers`` is not used; closing the generator
+    or a stop cancels the pieces not finished. A Dask client gets the task once per
+    worker (see the module docstring).
     """
+    if should_stop is not None and not callable(should_stop):
+        raise validation.ArgumentError("should_stop must be a callable or None")
+    if executor is not None:
+        client = dask_client(executor)
+        if client is not None:
+            yield from _dask_map(task, pieces, client, should_stop)
+        else:
+            yield from _executor_map(task, pieces, executor, should_stop)
+        return
     workers = effective_workers(workers)
     if start_method is None:
         start_method = default_start_method()
     if start_method not in START_METHODS:
         raise validation.ArgumentError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
-    if should_stop is not None and not callable(should_stop):
-        raise validation.ArgumentError("should_stop must be a callable or None")
     if workers == 1:
         for piece in pieces:
             _check_stop(should_stop)

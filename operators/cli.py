@@ -4,6 +4,9 @@ Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.cli render scene.blend --out frame.exr [--samples 64] ...
     .venv/bin/python -m operators.cli render scene.blend --out frames/f_####.exr --frames 1:48
+    .venv/bin/python -m operators.cli render scene.blend --samples 256 --sample-range 64:128 \
+        --out part.exr
+    .venv/bin/python -m operators.cli merge part*.exr --out frame.exr
 
 Blender (the ``bpy`` module) starts with a private, temporary user folder;
 the extension is enabled from this source tree through a local extension
@@ -18,6 +21,18 @@ is the frame's (``operators.engine.frame_seed``), so frame ``N`` equals the
 engine's render of it.  The ``#`` characters of ``--out`` become the frame
 number, zero-padded to their count; a range needs them.  One line is
 printed per frame.
+
+With ``--sample-range START:STOP`` only samples START to STOP - 1 of the
+render are taken (``gpis_addon.render.passes.render_passes(sample_range=...)``)
+and the file written is a render part: its passes and the exact sums of its
+samples (``gpis_addon.render.parts``). ``merge`` adds parts covering all
+samples into the frame, the same passes bit for bit as one run; it needs
+neither Blender nor the .blend file.
+
+With ``--scheduler tcp://host:8786`` (or the path of a Dask scheduler file)
+the SDF grids and the render run on that Dask cluster (the ``distributed``
+package is needed here only); the passes are those of a local render.
+Ctrl-C cancels the cluster's pieces.
 """
 
 import argparse
@@ -88,6 +103,20 @@ def frame_output(path, frame):
     while start > 0 and path[start - 1] == "#":
         start -= 1
     return f"{path[:start]}{frame:0{end + 1 - start}d}{path[end + 1:]}"
+
+
+# Seconds to wait for the Dask scheduler to answer.
+SCHEDULER_TIMEOUT = 30
+
+
+def _sample_range(text):
+    try:
+        start, stop = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP, got {text!r}") from None
+    if not 0 <= start < stop:
+        raise argparse.ArgumentTypeError(f"expected 0 <= START < STOP, got {text!r}")
+    return start, stop
 
 
 def add_render_overrides(parser):
@@ -179,6 +208,7 @@ def render(args):
         return 1
     out = os.path.abspath(args.out)
     frames = [args.frame] if args.frame is not None else args.frames
+    client = dask_client(args.scheduler) if args.scheduler is not None else None
     bpy, user_resources = start_blender()
     try:
         with blender_log_silenced(not args.verbose):
@@ -186,39 +216,112 @@ def render(args):
         scene = bpy.context.scene
         apply_render_overrides(scene, args)
         if frames is None:
-            return render_frame(bpy, args, scene, out, args.blend)
+            return render_frame(bpy, args, scene, out, args.blend, client)
         frame_seed = extension_module("operators.engine").frame_seed
         seed = scene.gpis_render.seed
         for frame in frames:
             scene.frame_set(frame)
             scene.gpis_render.seed = frame_seed(seed, frame)
             status = render_frame(bpy, args, scene, frame_output(out, frame),
-                                  f"{args.blend} frame {frame}")
+                                  f"{args.blend} frame {frame}", client)
             if status:
                 return status
         return 0
     finally:
+        if client is not None:
+            client.close()
         shutil.rmtree(user_resources, ignore_errors=True)
 
 
-def render_frame(bpy, args, scene, out, label):
-    """Render the scene's current frame into ``out``; print one line, return the exit status."""
+def render_frame(bpy, args, scene, out, label, client=None):
+    """Render the scene's current frame into ``out``; print one line, return the exit status.
+
+    A sample range or a Dask ``client`` renders here (``render_in_process``),
+    otherwise the render operator does."""
     scene.gpis_render.output_path = out
     start = time.perf_counter()
-    try:
-        with blender_log_silenced(not args.verbose):
-            bpy.ops.gpis.render_passes()
-    except RuntimeError as exc:
-        print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
-        return 1
+    if args.sample_range is not None or client is not None:
+        try:
+            with blender_log_silenced(not args.verbose):
+                result = render_in_process(bpy, args, out, client)
+        except KeyboardInterrupt:
+            print("error: interrupted", file=sys.stderr)
+            return 130
+        if result is None:
+            return 1
+    else:
+        try:
+            with blender_log_silenced(not args.verbose):
+                bpy.ops.gpis.render_passes()
+        except RuntimeError as exc:
+            print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
+            return 1
     elapsed = time.perf_counter() - start
     attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
     settings = scene.gpis_render
     width = scene.render.resolution_x * scene.render.resolution_percentage // 100
     height = scene.render.resolution_y * scene.render.resolution_percentage // 100
-    print(f"{label}: {width}x{height}, {attributes['gpis/samples']} samples per pixel, "
+    which = (f" (samples {args.sample_range[0]} to {args.sample_range[1] - 1} of "
+             f"{settings.samples})" if args.sample_range is not None else "")
+    print(f"{label}: {width}x{height}, {attributes['gpis/samples']} samples per pixel{which}, "
           f"{settings.method.lower()}, {elapsed:.1f} s -> {os.path.relpath(out)}")
     return 0
+
+
+def dask_client(address):
+    """A ``distributed.Client`` of the scheduler at ``address`` (an address or a
+    scheduler file); SystemExit with a message when it cannot be had."""
+    try:
+        import distributed
+    except ImportError:
+        raise SystemExit("error: --scheduler needs the distributed package "
+                         "(pip install distributed)") from None
+    try:
+        if os.path.isfile(address):
+            return distributed.Client(scheduler_file=address, timeout=SCHEDULER_TIMEOUT)
+        return distributed.Client(address, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError) as exc:
+        raise SystemExit(f"error: cannot reach the Dask scheduler {address}: {exc}") from None
+
+
+def _progress_bar():
+    """A progress callback drawing a bar on standard error when it is a terminal, else None."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(fraction):
+        filled = int(40 * fraction)
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (40 - filled)}] {100 * fraction:5.1f}%")
+        if fraction >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+        return True
+    return show
+
+
+def render_in_process(bpy, args, out, executor=None):
+    """Render the scene here (on ``executor`` if given) into ``out``: a part
+    file with ``args.sample_range``, else the frame. None on a scene error."""
+    render_job = extension_module("operators.render_job")
+    scene_reading = extension_module("operators.scene_reading")
+    render_operator = extension_module("operators.render_operator")
+    try:
+        job = render_job.read_job(bpy.context)
+        job.executor = executor
+        options = {} if args.sample_range is None else {"sample_range": args.sample_range}
+        result = job.run(progress=_progress_bar(), **options)
+    except scene_reading.SceneError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    attributes = render_operator.exr_attributes(job, result)
+    if args.sample_range is not None:
+        parts = extension_module("gpis_addon.render.parts")
+        parts.write_part(out, result.passes, result.sums, attributes=attributes)
+    else:
+        exr = extension_module("gpis_addon.render.exr")
+        exr.write_multilayer_exr(out, result.passes, attributes=attributes)
+    return result
 
 
 def build_parser():
@@ -237,12 +340,48 @@ def build_parser():
                         help="render these frames (inclusive) into --out, whose # become "
                              "the frame number")
     add_render_overrides(render_parser)
+    render_parser.add_argument("--sample-range", type=_sample_range, metavar="START:STOP",
+                               help="render samples START to STOP-1 of --samples only, into a "
+                                    "part file for 'merge'")
+    render_parser.add_argument("--scheduler", metavar="ADDRESS",
+                               help="run on the Dask cluster of this scheduler "
+                                    "(tcp://host:8786, or a scheduler file)")
+    merge_parser = commands.add_parser(
+        "merge", help="add render parts (render --sample-range) into the full frame")
+    merge_parser.add_argument("parts", nargs="+", help="the part files (OpenEXR)")
+    merge_parser.add_argument("--out", required=True, help="the multilayer OpenEXR file to write")
     return parser
+
+
+def merge(args):
+    """Merge the part files ``args.parts`` into ``args.out``; 1 when they do not make a frame."""
+    from gpis_addon.render.exr import write_multilayer_exr
+    from gpis_addon.render.parts import PartError, merge_parts
+
+    missing = [p for p in args.parts if not os.path.isfile(p)]
+    if missing:
+        print(f"error: {missing[0]}: no such file", file=sys.stderr)
+        return 1
+    start = time.perf_counter()
+    try:
+        passes, attributes = merge_parts(args.parts)
+    except PartError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    out = os.path.abspath(args.out)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    write_multilayer_exr(out, passes, attributes=attributes)
+    height, width = next(iter(passes.values())).shape[:2]
+    print(f"{len(args.parts)} parts: {width}x{height}, {attributes['gpis/samples']} samples per "
+          f"pixel, {time.perf_counter() - start:.1f} s -> {os.path.relpath(out)}")
+    return 0
 
 
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "merge":
+        return merge(args)
     if args.frames is not None and len(args.frames) > 1 and "#" not in args.out:
         parser.error("--frames needs # in --out for the frame number (e.g. frame_####.exr)")
     return render(args)

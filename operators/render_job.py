@@ -104,6 +104,9 @@ class RenderJob(StatusText):
     output_path: object       # absolute path or None
     shading: object = None    # gpis_addon.render.integrator.Shading when a Combined pass is rendered
     created_folders: tuple = ()  # folders made for the output (scene_reading.prepare_folder)
+    # runs the pieces of the SDF grids and the render (a concurrent.futures.Executor
+    # or a Dask client); None: the worker processes
+    executor: object = None
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -125,7 +128,8 @@ class RenderJob(StatusText):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
                 sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj), workers=self.workers, progress=progress)
+                              band=sdf_band(obj), workers=self.workers, progress=progress,
+                              executor=self.executor)
             except ArgumentError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             except Stopped:
@@ -146,9 +150,10 @@ class RenderJob(StatusText):
             names = ", ".join(f"'{obj.name}'" for obj in self.objects)
             raise SceneError(f"GPIS object {names}: {exc}") from None
 
-    def run(self, progress=None):
+    def run(self, progress=None, **render_options):
         """Build the fields, check the cost and render; ``progress(fraction) -> False``
-        stops early (between pieces of about a second in every phase)."""
+        stops early (between pieces of about a second in every phase).
+        ``render_options`` (e.g. ``sample_range``) go to ``render_passes``."""
         relay = _ProgressRelay(progress) if progress is not None else None
         fields = self.build_fields(relay.building if relay else None)
         self.set_status("estimating the cost")
@@ -157,7 +162,8 @@ class RenderJob(StatusText):
         try:
             return render_passes(fields, self.camera, progress=relay.marching if relay else None,
                                  should_stop=relay.should_stop if relay else None,
-                                 shading=self.shading, **self.options.as_kwargs())
+                                 shading=self.shading, executor=self.executor,
+                                 **self.options.as_kwargs(), **render_options)
         except ArgumentError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
 
@@ -172,7 +178,8 @@ def read_job(context):
     sdf_resolution = read_sdf_resolution(settings)
     output_path = read_output_path(settings)
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
-    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers)
+    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
+                 options.samples)
     shading = None
     if any(name in SHADED_PASSES for name in options.passes):
         shading = read_shading(scene, context.view_layer, depsgraph, objects)

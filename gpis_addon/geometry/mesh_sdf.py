@@ -99,6 +99,8 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         for any ``B`` at least ``L / 2``.
     workers : processes that compute the distances of the band nodes side by
         side (``gpis_addon.workers``); the grid does not depend on it.
+    executor : a ``concurrent.futures.Executor`` or a Dask client that
+        computes them instead (``gpis_addon.workers.ordered_map``).
     progress : ``progress(fraction)`` is called about once a second while the
         grid is built; if it returns ``False`` the build stops and raises
         ``gpis_addon.workers.Stopped`` (worker processes are terminated).
@@ -132,7 +134,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
     """
 
     def __init__(self, vertices, triangles, resolution=DEFAULT_RESOLUTION, sign="auto", band=None,
-                 workers=1, progress=None):
+                 workers=1, progress=None, executor=None):
         started = time.perf_counter()
         resolution = validation.positive_int("resolution", resolution, minimum=MIN_RESOLUTION)
         workers = effective_workers(workers)
@@ -154,7 +156,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         self._prepare_boundary()
         self._layout_grid(resolution, band)
         self._tree = None
-        self._grid = self._sample_grid(workers, progress)
+        self._grid = self._sample_grid(workers, progress, executor)
         self._flat = self._grid.reshape(-1)
         self.grid_lipschitz = self._grid_lipschitz()
         self.lipschitz = max(self.grid_lipschitz, 1.0)

@@ -212,7 +212,7 @@ class NarrowBandGrid:
         theta = np.maximum(edge_angle.max(1), vertex_angle.max(1))
         return np.minimum(theta * (1 + 1e-9) + 1e-9, half_pi)
 
-    def _band_distances(self, workers, progress=None):
+    def _band_distances(self, workers, progress=None, executor=None):
         """Exact squared distance and nearest triangle at every node within
         ``E = exact_band`` (written ``B`` below).
 
@@ -267,7 +267,7 @@ class NarrowBandGrid:
         bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
         best = np.full(int(shape.prod()), np.inf)
         nearest = np.full(best.size, -1, dtype=np.int32)
-        results = ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers)
+        results = ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers, executor=executor)
         try:
             for k, (nodes, part_best, part_nearest) in enumerate(results):
                 later = part_best <= best[nodes]
@@ -342,10 +342,10 @@ class NarrowBandGrid:
             empty |= (oz == 0) & (c < 0)
         return z_lo, z_hi, empty
 
-    def _sample_grid(self, workers, progress=None):
+    def _sample_grid(self, workers, progress=None, executor=None):
         """The node values; ``progress(fraction) -> False`` raises ``Stopped``."""
         B, E = self.band, self.exact_band
-        best, nearest = self._band_distances(workers, progress)
+        best, nearest = self._band_distances(workers, progress, executor)
         band = best <= E * E
         flat = np.flatnonzero(band)
         values = np.empty(self.shape)
