@@ -43,6 +43,7 @@ import numpy as np
 
 from . import exr
 from .film import Film
+from ..validation import ArgumentError
 
 PART_FORMAT = "gpis-part-1"
 BLOCK_LAYER = "GPISBlock"
@@ -106,7 +107,7 @@ class BlockStack:
         if self.blocks:
             (lo, size), _ = self.blocks[-1]
             if sample != lo + size:
-                raise ValueError(f"sample {sample} does not follow the range [.., {lo + size})")
+                raise ArgumentError(f"sample {sample} does not follow the range [.., {lo + size})")
         self.blocks.append(((sample, 1), film))
         _join_siblings(self.blocks)
 
