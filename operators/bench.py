@@ -163,7 +163,6 @@ def _run(bpy, args, client):
                      f"{march_done - start:.1f}",
                      f"{stats['gp_samples'] / max(stats['rays'], 1):.1f}",
                      f"{stats['hits'] / max(stats['rays'], 1):.1%}"))
-    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
     print(f"{args.blend}: {args.size} x {args.size}, {args.samples} samples per pixel, "
           f"passes {', '.join(passes)}, SDF resolution {settings.sdf_resolution}")
     _print_table(header, rows)

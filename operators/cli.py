@@ -17,7 +17,7 @@ The exit status is 1 when the operator reports an error.
 
 ``--frame N`` and ``--frames A:B`` (inclusive) render those frames as the
 GPIS render engine does: the scene is evaluated at each frame and the seed
-is the frame's (``operators.engine.frame_seed``), so frame ``N`` equals the
+is the frame's (``operators.engine_job.frame_seed``), so frame ``N`` equals the
 engine's render of it.  The ``#`` characters of ``--out`` become the frame
 number, zero-padded to their count; a range needs them.  One line is
 printed per frame.
@@ -217,7 +217,7 @@ def render(args):
         apply_render_overrides(scene, args)
         if frames is None:
             return render_frame(bpy, args, scene, out, args.blend, client)
-        frame_seed = extension_module("operators.engine").frame_seed
+        frame_seed = extension_module("operators.engine_job").frame_seed
         seed = scene.gpis_render.seed
         for frame in frames:
             scene.frame_set(frame)

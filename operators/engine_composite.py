@@ -10,7 +10,7 @@ correctly by depth:
   range are copied from the scene, and it follows the scene's current frame
   (``follow_frame``); the scene's other meshes are linked into
   its collection ``<scene> GPIS Holdouts``, marked Holdout in its view
-  layer, so that they hide the GPIS objects behind them (``engine.read_holdouts``);
+  layer, so that they hide the GPIS objects behind them (``engine_job.read_holdouts``);
 - in the scene itself, the GPIS objects' meshes are made invisible to
   camera, shadow and bounce rays, so that only their GPIS rendering shows;
 - both view layers get the Z pass, and the scene's compositor shows, per
@@ -26,7 +26,7 @@ objects cast no shadow on the meshes.
 
 import bpy
 
-from .engine import ENGINE_ID
+from .engine_job import ENGINE_ID
 
 COMPANION_SUFFIX = " GPIS"
 HOLDOUTS_SUFFIX = " Holdouts"

@@ -24,7 +24,7 @@ import numpy as np
 from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.render.passes import RAYS_PER_TILE, render_passes
 from ..gpis_addon.validation import ArgumentError
-from .engine import COMBINED, read_engine_job, result_pixels
+from .engine_job import COMBINED, read_engine_job, result_pixels
 from .render_job import BuildStopped
 from .scene_reading import SceneError
 

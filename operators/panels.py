@@ -9,7 +9,7 @@ to those of the panels that apply to it (``engine_panels``).
 
 import bpy
 
-from .engine import ENGINE_ID
+from .engine_job import ENGINE_ID
 from .properties import PASS_PROPERTIES
 from .scene_reading import boundary_edge_count
 

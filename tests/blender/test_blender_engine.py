@@ -86,7 +86,7 @@ def reference(extension, scene, frame, passes):
     """The core's passes of the operator's job for ``frame`` with the engine's frame seed."""
     settings = scene.gpis_render
     seed = settings.seed
-    settings.seed = module(extension, "operators.engine").frame_seed(seed, frame)
+    settings.seed = module(extension, "operators.engine_job").frame_seed(seed, frame)
     try:
         job = module(extension, "operators.render_job").read_job(bpy.context)
     finally:
@@ -114,7 +114,7 @@ def file_output_node(scene, folder, names):
 
 
 def test_frame_seeds_differ_between_frames_and_seeds(extension):
-    frame_seed = module(extension, "operators.engine").frame_seed
+    frame_seed = module(extension, "operators.engine_job").frame_seed
     seeds = {frame_seed(seed, frame) for seed in range(4) for frame in range(-50, 50)}
     assert len(seeds) == 400
     assert all(0 <= s < 2**31 for s in seeds)

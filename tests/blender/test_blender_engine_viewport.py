@@ -77,7 +77,7 @@ def preview_job(extension, scene):
     viewport = module(extension, "engine_viewport")
     view = camera_view(scene.camera, *SIZE)
     camera = viewport.viewport_camera(*view)
-    engine = module(extension, "engine")
+    engine = module(extension, "engine_job")
     return engine.read_engine_job(bpy.context.evaluated_depsgraph_get(), camera=camera,
                                   workers=1), view
 
