@@ -16,6 +16,7 @@ def _modules():
     """The operator modules, in registration order (one import line each)."""
     from . import properties
     from . import render_operator
+    from . import cost_estimate
     from . import engine
     from . import engine_composite
     from . import sample_mesh

@@ -9,6 +9,7 @@ to those of the panels that apply to it (``engine_panels``).
 
 import bpy
 
+from .cost_estimate import stored_estimate
 from .engine_job import ENGINE_ID
 from .properties import PASS_PROPERTIES
 from .scene_reading import boundary_edge_count
@@ -164,6 +165,11 @@ class RENDER_PT_gpis(bpy.types.Panel):
         col.label(text="meshes without GPIS are ignored (not seen, cast no shadow)")
 
         layout.prop(settings, "output_path")
+        row = layout.row()
+        row.operator("gpis.estimate_cost", icon="TIME")
+        estimate = stored_estimate(context.scene)
+        if estimate:
+            layout.label(text=estimate, icon="INFO")
         layout.operator("gpis.render_passes", icon="RENDER_STILL")
 
 

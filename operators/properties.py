@@ -168,8 +168,9 @@ class GPISRenderSettings(bpy.types.PropertyGroup):
     )
     n_max: IntProperty(
         name="Max Conditioning",
-        description="Keep at most this many previous values per ray "
-                    "(0 = keep all; a cap is approximate but bounds cost on long rays)",
+        description="Condition each value on at most this many previous values of its ray "
+                    "(0 = the default window of 8, measured to keep the exact first-hit law; "
+                    "a window bounds the cost of long rays)",
         default=0, min=0, soft_max=256,
     )
     samples: IntProperty(

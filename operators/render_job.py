@@ -168,15 +168,16 @@ class RenderJob(StatusText):
             raise SceneError(f"GPIS render: {exc}") from None
 
 
-def read_job(context):
-    """Read the render of ``context.scene`` through its camera; SceneError on any problem."""
+def read_job(context, output=True):
+    """Read the render of ``context.scene`` through its camera; SceneError on any problem.
+    ``output=False`` leaves the output file out (nothing is checked or created for it)."""
     scene = context.scene
     depsgraph = context.evaluated_depsgraph_get()
     settings = scene.gpis_render
     camera = read_camera(scene, depsgraph)
     options = read_render_options(settings, read_workers(scene))
     sdf_resolution = read_sdf_resolution(settings)
-    output_path = read_output_path(settings)
+    output_path = read_output_path(settings) if output else None
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
     check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
                  options.samples)

@@ -284,7 +284,8 @@ def read_render_options(settings, workers=1):
                          f"(choose from {', '.join(name for name, _ in PASS_PROPERTIES)})")
     n_max = int(settings.n_max)
     if n_max == 1:
-        raise SceneError(f"{owner}: Max Conditioning must be 0 (off) or at least 2, got 1")
+        raise SceneError(f"{owner}: Max Conditioning must be 0 (the default window) or at least 2, "
+                         "got 1")
     return RenderOptions(samples=int(settings.samples), passes=passes,
                          method=settings.method.lower(), eta=eta,
                          n_steps=int(settings.n_steps), n_max=n_max or None,

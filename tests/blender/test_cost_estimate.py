@@ -1,0 +1,48 @@
+"""Render properties > GPIS > Estimate Cost: the estimate for the current settings,
+drawn in the panel, with no file written and nothing else in the scene changed."""
+
+import bpy
+import pytest
+
+import blender_scenes
+
+
+@pytest.fixture
+def sphere_scene(empty_file, tmp_path):
+    blender_scenes.add_camera(resolution=(24, 16))
+    blender_scenes.add_gpis_uv_sphere()
+    blender_scenes.set_render(samples=4, sdf_resolution=32,
+                              output_path=str(tmp_path / "not-made" / "out.exr"))
+    return tmp_path
+
+
+def _estimate_samples():
+    text = bpy.context.scene["gpis_cost_estimate"]
+    return float(text.split("about ")[1].split(" GP samples")[0]), text
+
+
+def test_the_estimate_is_stored_for_the_panel_and_follows_the_settings(sphere_scene):
+    bpy.ops.gpis.estimate_cost()
+    samples_4, text = _estimate_samples()
+    assert "4 samples, adaptive eta 0.001" in text and samples_4 > 0
+    assert not (sphere_scene / "not-made").exists()  # the output is not prepared
+    bpy.context.scene.gpis_render.samples = 8
+    bpy.ops.gpis.estimate_cost()
+    samples_8, text = _estimate_samples()
+    assert "8 samples" in text
+    # The same probe rays, twice the camera samples (the text rounds to 3 digits).
+    assert samples_8 == pytest.approx(2 * samples_4, rel=0.01)
+
+
+def test_a_tiny_lengthscale_is_estimated_above_the_limit(sphere_scene):
+    bpy.data.objects["Sphere"].gpis.lengthscale = 1e-6
+    bpy.ops.gpis.estimate_cost()  # a warning, not an error
+    _, text = _estimate_samples()
+    assert "days" in text or " h " in text
+
+
+def test_a_scene_without_gpis_objects_is_reported(empty_file):
+    blender_scenes.add_camera()
+    with pytest.raises(RuntimeError, match="no renderable object with GPIS"):
+        bpy.ops.gpis.estimate_cost()
+    assert "gpis_cost_estimate" not in bpy.context.scene
