@@ -181,7 +181,10 @@ def long_chord_pvalue(kname, **kw):
 @pytest.mark.slow
 @pytest.mark.parametrize("kname", list(KERNELS))
 def test_default_window_on_long_chords_matches_dense_reference(kname):
-    p, res = long_chord_pvalue(kname)
+    # The Cholesky sampler's window (Matern rays would otherwise take the
+    # exact state-space path, which needs no window).
+    p, res = long_chord_pvalue(kname, markov=False)
+    assert res.sampler == "cholesky"
     assert res.n_pruned > 0  # the window is in use
     assert p > ALPHA, f"KS p-value {p:.2e}: mean hit {np.mean(res.t[res.hit]):.4f}"
 
