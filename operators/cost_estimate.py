@@ -34,7 +34,7 @@ class GPIS_OT_estimate_cost(bpy.types.Operator):
 
     bl_idname = "gpis.estimate_cost"
     bl_label = "Estimate Cost"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
         scene = context.scene
