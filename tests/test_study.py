@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from gpis_addon.study import outputs as study_outputs
+from gpis_addon.study import command_line as study_command_line
 from gpis_addon.study import run as study
 from gpis_addon.study import statistics as study_statistics
 from gpis_addon.render.camera import Camera
@@ -415,14 +416,14 @@ def test_a_study_stopped_in_the_reference_has_no_rows(tmp_path):
 
 
 def test_command_line_runs_a_built_in_scene(tmp_path, capsys):
-    code = study.main(["--scene", "surface", "--size", "6", "--out", str(tmp_path), "--samples",
+    code = study_command_line.main(["--scene", "surface", "--size", "6", "--out", str(tmp_path), "--samples",
                        "1,2", "--etas", "0.01", "--n-steps", "8", "--reference-batches", "2",
                        "--reference-batch-samples", "2", "--crop", "0", "--quiet"])
     assert code == 0
     out = capsys.readouterr().out
     assert "| uniform | uniform N=8 |" in out
     assert (tmp_path / "study.csv").exists()
-    assert study.main(["--samples", "2,1", "--out", str(tmp_path)]) == 2
+    assert study_command_line.main(["--samples", "2,1", "--out", str(tmp_path)]) == 2
     assert "sample_counts must be strictly increasing" in capsys.readouterr().err
 
 
