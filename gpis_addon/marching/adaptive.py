@@ -122,6 +122,15 @@ def step_constants(field, directions, eta, floor_fraction, refine_fraction):
             refine_fraction / sqrt_a)
 
 
+def band_start(mean, origins, directions, t_min, t_max, band, floor, lip):
+    """Where each ray's march starts: its interval clipped to the band's box, then
+    pre-marched on the mean alone. Returns ``(t_min, t_max, t_start, culled)``,
+    ``culled`` for rays that cannot meet the band."""
+    t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
+    t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
+    return t_min, t_max, t_start, culled | clipped
+
+
 def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
                    floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
                    max_points=96, on_hit=None, memory=None, should_stop=None):
@@ -140,9 +149,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     lip, a, sqrt_a, sigma, sqrt_m, ceta, band, floor, tol = step_constants(
         field, directions, eta, floor_fraction, refine_fraction)
 
-    t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
-    t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
-    out.culled = culled | clipped
+    t_min, t_max, t_start, out.culled = band_start(mean, origins, directions, t_min, t_max, band,
+                                                   floor, lip)
     idx = np.flatnonzero(~out.culled)
     if idx.size == 0:
         return out

@@ -25,8 +25,7 @@ conditional law, then the first sample is a forward step.
 import numpy as np
 
 from ..gp import bounds, markov
-from ..geometry.culling import clip_to_band
-from .adaptive import BatchResult, pre_march, step_constants
+from .adaptive import BatchResult, band_start, step_constants
 from .memory import MAX_POINTS
 from ..validation import ArgumentError
 
@@ -127,9 +126,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
         field, directions, eta, floor_fraction, refine_fraction)
     rate = model.rate(a)
 
-    t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
-    t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
-    out.culled = culled | clipped
+    t_min, t_max, t_start, out.culled = band_start(mean, origins, directions, t_min, t_max, band,
+                                                   floor, lip)
     idx = np.flatnonzero(~out.culled)
     if idx.size == 0:
         return out

@@ -46,3 +46,16 @@ def empty_file(extension):
     """An empty main file with the extension enabled."""
     bpy.ops.wm.read_homefile(use_empty=True)
     return bpy.context
+
+
+@pytest.fixture
+def tiny_blend(empty_file, tmp_path):
+    """A saved .blend of a GPIS sphere and a camera, small enough to render in a second."""
+    import blender_scenes
+
+    blender_scenes.add_camera(resolution=(12, 8))
+    blender_scenes.add_gpis_uv_sphere()
+    blender_scenes.set_render(samples=3, sdf_resolution=32, output_path="//ignored.exr")
+    path = tmp_path / "tiny.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return path

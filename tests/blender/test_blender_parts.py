@@ -4,25 +4,13 @@ import re
 import subprocess
 import sys
 
-import bpy
 import numpy as np
 import pytest
 
-import blender_scenes
 from conftest import REPO_ROOT
 from gpis_addon.render.exr import read_exr_attributes, read_multilayer_exr
 
 OpenEXR = pytest.importorskip("OpenEXR")
-
-
-@pytest.fixture
-def tiny_blend(empty_file, tmp_path):
-    blender_scenes.add_camera(resolution=(12, 8))
-    blender_scenes.add_gpis_uv_sphere()
-    blender_scenes.set_render(samples=3, sdf_resolution=32, output_path="//ignored.exr")
-    path = tmp_path / "tiny.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    return path
 
 
 def cli(*args):
