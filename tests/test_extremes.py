@@ -85,3 +85,21 @@ def test_law_still_matches_at_extreme_eta(regime, eta):
     kernel = KERNELS["se"](*REGIMES[regime])
     res = marched(kernel, "plane", method="adaptive", eta=eta)
     assert ks_pvalue(res.t, cached_reference("se", regime, "plane")) > ALPHA
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential(1e-8, 1.0), Matern52(1e-8, 1.0)])
+def test_rays_whose_first_value_is_past_the_surface_still_hit(kernel):
+    """Rays from inside a nearly deterministic sphere pre-march to the band's edge;
+    at eta = 0.5 the band is only ~1 sigma wide, so in about 3% of the rays the first
+    value already lies outside (measured: 119 of 4000 missed without the bracket
+    behind the start). The bracket [t_before, t_start] brings the misses down to
+    what the step bounds allow (measured 22-27 of 4000); 60 is 7 standard errors
+    above that and 8 below the rate without it."""
+    rng = np.random.default_rng(3)
+    n = 4000
+    o = rng.uniform(-0.3, 0.3, (n, 3))
+    d = rng.normal(size=(n, 3))
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), kernel)
+    res = march(field, o, d, 0.0, 10.0, eta=0.5, seed=4)
+    assert np.count_nonzero(~res.hit) < 60
+    assert np.all(np.abs(np.linalg.norm(res.position[res.hit], axis=1) - 1.0) < 1e-6)

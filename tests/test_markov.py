@@ -274,7 +274,8 @@ def test_normals_have_the_conditional_gradient_moments(kernel):
                                         rng.standard_normal((p, n)))
     field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
     dd = np.tile(d, (n, 1))
-    rec = _MarkovHitRecorder(field, np.zeros((n, 3)), dd, rng, True, None, 0)
+    rec = _MarkovHitRecorder(field, np.zeros((n, 3)), dd, lambda rows: rng.standard_normal((rows.size, 3)),
+                             True, None, 0)
     rec(np.arange(n), sig * lam * s_hit[1], None, None)
     assert_standard_normal(whiten(rec.gp_gradient.T, mean, cov), "gradient")
 

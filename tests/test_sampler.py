@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gpis_addon import Matern52, RationalQuadratic, SquaredExponential
-from gpis_addon.gp.sampler import OnlineSampler
+from gpis_addon.gp.sampler import OnlineSampler, window_slack
 
 N_DRAWS = 100_000
 
@@ -69,39 +69,48 @@ def test_near_determined_points_are_not_added():
     assert np.allclose(f0, mean) and np.all(var < s.determined_tol * kernel.variance)
 
 
+@pytest.mark.parametrize("slack", [1, None])
 @pytest.mark.parametrize("n_max", [2, 5, 16])
-def test_pruning_keeps_the_exact_factor_of_the_retained_points(n_max):
-    """Eq. (3)-(4): after evictions the factor and residuals are those of the last n_max points."""
+def test_pruning_keeps_the_exact_factor_of_the_retained_points(n_max, slack):
+    """Eq. (3)-(4): after evictions the factor and residuals are those of the
+    retained points, the last n_max to n_max + slack - 1 of each ray (slack 1:
+    one Givens eviction per point; default: the window refactored when full)."""
     kernel = Matern52(0.8, 0.6)
     rng = np.random.default_rng(7)
-    R, n = 40, 30
+    R, n = 40, 3 * n_max + 3
     t = np.cumsum(rng.uniform(0.05, 0.3, (R, n)), axis=1)
     mu = rng.normal(size=(R, n))
-    s = OnlineSampler(kernel, along_z(R), n_max=n_max)
+    s = OnlineSampler(kernel, along_z(R), n_max=n_max, slack=slack)
     vals = np.stack([s.draw(t[:, i], mu[:, i], rng.standard_normal(R)) for i in range(n)], axis=1)
-    assert np.all(s.n == n_max) and np.all(s.pruned)
+    top = n_max + (window_slack(n_max) if slack is None else slack) - 1
+    assert np.all((s.n >= n_max) & (s.n <= top)) and np.all(s.pruned)
+    if slack == 1:
+        assert np.all(s.n == n_max)
     for r in range(R):
-        tr = s.t[r, :n_max]
-        assert np.array_equal(tr, t[r, -n_max:])
+        k = s.n[r]
+        tr = s.t[r, :k]
+        assert np.array_equal(tr, t[r, -k:])
         L = np.linalg.cholesky(gram(kernel, tr, 1 / 0.6, s.nugget))
-        assert np.allclose(s.chol[r, :n_max, :n_max], L, atol=1e-10)
-        assert np.allclose(s.w[r, :n_max], np.linalg.solve(L, vals[r, -n_max:] - mu[r, -n_max:]), atol=1e-8)
+        assert np.allclose(s.chol[r, :k, :k], L, atol=1e-10)
+        assert np.allclose(s.w[r, :k], np.linalg.solve(L, vals[r, -k:] - mu[r, -k:]), atol=1e-8)
+        assert np.array_equal(s.chol[r, k:, k:], np.eye(s.capacity - k)) and not np.any(s.w[r, k:])
 
 
-def test_pruned_conditionals_match_direct_conditioning_on_the_window():
+@pytest.mark.parametrize("slack", [1, None])
+def test_pruned_conditionals_match_direct_conditioning_on_the_window(slack):
     kernel = SquaredExponential(1.0, 0.3)
     rng = np.random.default_rng(9)
     R = 20
     t = np.cumsum(rng.uniform(0.05, 0.2, (R, 12)), axis=1)
-    s = OnlineSampler(kernel, along_z(R), n_max=4)
+    s = OnlineSampler(kernel, along_z(R), n_max=4, slack=slack)
     vals = np.stack([s.draw(t[:, i], np.zeros(R), rng.standard_normal(R)) for i in range(12)], axis=1)
     t_new = t[:, -1] + 0.1
     mean, var, _ = s.conditional(t_new, np.zeros(R))
     for r in range(R):
-        w = t[r, -4:]
+        w = t[r, -s.n[r]:]
         K = gram(kernel, w, 1 / 0.3, s.nugget)
         k = kernel.variance * kernel.phi(np.abs(w - t_new[r]) / 0.3)
-        assert np.isclose(mean[r], k @ np.linalg.solve(K, vals[r, -4:]), atol=1e-9)
+        assert np.isclose(mean[r], k @ np.linalg.solve(K, vals[r, -s.n[r]:]), atol=1e-9)
         assert np.isclose(var[r], kernel.variance * (1 + s.nugget) - k @ np.linalg.solve(K, k), atol=1e-9)
 
 
@@ -133,7 +142,7 @@ def test_evictions_of_random_points_keep_the_cholesky_factor(kernel):
     R, n, n_max = 30, 40, 7
     t = rng.uniform(0.0, 3.0, (R, n))
     mu = rng.normal(size=(R, n))
-    s = OnlineSampler(kernel, along_z(R), n_max=n_max, determined_tol=0.0)
+    s = OnlineSampler(kernel, along_z(R), n_max=n_max, determined_tol=0.0, slack=1)
     vals = np.stack([s.draw(t[:, i], mu[:, i], rng.standard_normal(R)) for i in range(n)], axis=1)
     sqrt_a = 1.0 / kernel.lengthscale[0]
     for r in range(R):

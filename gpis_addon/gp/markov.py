@@ -184,9 +184,9 @@ class MaternStateSpace:
         for k in range(1, deg):
             np.multiply(powers[k - 1], x, out=powers[k])
         e = np.exp(-x)
-        A = self._a_coef @ powers[:self._a_coef.shape[1]]
+        A = combine(self._a_coef, powers[:self._a_coef.shape[1]])
         A *= e
-        low = self._pi_low @ powers[:self._pi_low.shape[1]]
+        low = combine(self._pi_low, powers[:self._pi_low.shape[1]])
         e *= e
         low *= e
         np.subtract(self._p_low[:, None], low, out=low)
@@ -197,7 +197,7 @@ class MaternStateSpace:
             sp[0] = 1.0
             for k in range(1, SERIES_TERMS + 1):
                 np.multiply(sp[k - 1], xs, out=sp[k])
-            low[:, small] = self._q_low @ sp
+            low[:, small] = combine(self._q_low, sp)
         Q = np.zeros((p, p, x.shape[0]))
         Q[self._rows, self._cols] = low
         return A.reshape(p, p, -1), Q
@@ -222,6 +222,18 @@ def _coefficients(polys):
 
 
 MODELS = {"matern32": MaternStateSpace(2), "matern52": MaternStateSpace(3)}
+
+
+def combine(coef, v):
+    """``coef @ v`` for a small constant ``(m, K)`` matrix and ``v`` (K, R), summed
+    term by term: unlike BLAS, whose blocking depends on ``R``, a ray's result
+    then does not depend on how many rays share the call."""
+    if coef.shape[1] == 0:
+        return np.zeros((coef.shape[0],) + v.shape[1:])
+    out = coef[:, :1] * v[0]
+    for k in range(1, coef.shape[1]):
+        out += coef[:, k:k + 1] * v[k]
+    return out
 
 
 def model_for(kernel):
@@ -316,7 +328,7 @@ def lower_inverse(L):
 
 def stationary_draw(model, z):
     """``s ~ N(0, P)`` from standard normals ``z`` (p, R)."""
-    return model.stationary_chol @ z
+    return combine(model.stationary_chol, z)
 
 
 def start_draw(model, known, z):
@@ -328,7 +340,7 @@ def start_draw(model, known, z):
     """
     k = known.shape[0]
     g, c = model.start[k]
-    return np.concatenate([known, g @ known + c @ z], axis=0)
+    return np.concatenate([known, combine(g, known) + combine(c, z)], axis=0)
 
 
 def forward_draw(model, s, x, z):

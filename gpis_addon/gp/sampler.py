@@ -28,11 +28,20 @@ set: it is determined by the others to a standard deviation below
 ``sqrt(determined_tol) * sigma`` (1e-4 sigma).
 
 **Pruning** (seed section 2, eq. (3)-(4), approximate; ``march``'s default
-window). With ``n_max`` set, adding a point beyond ``n_max`` evicts the
-oldest one, so the cost per sample is bounded whatever the ray's length. Writing
-``L = [[a, 0], [x, L3]]``, the remaining points have the factor ``L3'`` with
-``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)): a rank-1 Cholesky update, done by
-Givens rotations in O(n^2) (see ``OnlineSampler._evict_oldest``).
+window). With ``n_max`` set, each value is conditioned on the last
+``n_max`` to ``n_max + slack - 1`` points of its ray, so the cost per
+sample is bounded whatever the ray's length. By default (``slack =
+window_slack(n_max)``, 4 for the default window of 8) a ray's window grows
+until its own draw count reaches a multiple of ``slack`` and is then cut
+back to its last ``n_max`` points, refactored afresh
+(``OnlineSampler._keep_last``): rays cut on the schedule of their own draws,
+so that a ray's values do not depend on the other rays of its batch, and
+most rays of a batch are cut together, in one pass over the whole batch.
+With ``slack=1`` (samplers with memory, and the exact set capped at
+``max_points``) adding a point beyond the limit evicts the oldest one:
+writing ``L = [[a, 0], [x, L3]]``, the remaining points have the factor
+``L3'`` with ``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)), a rank-1 Cholesky
+update done by Givens rotations in O(n^2) (``OnlineSampler._evict_oldest``).
 
 **Layout.** Rays are on the last axis: the factors of all rays are one
 ``(C, C, R)`` array, residuals and slots ``(C, R)``. Row ``j`` of every
@@ -64,6 +73,24 @@ MEMORY_FIELDS = ("b", "c", "p", "q", "deriv", "e", "u")
 VECTOR_FIELDS = ("e", "u")
 
 
+def window_slack(n_max):
+    """Points a window of ``n_max`` gathers before it is cut back to ``n_max``."""
+    return max(int(n_max) // 2, 1)
+
+
+def rays_einsum(spec, *operands):
+    """``np.einsum(spec, *operands)`` over operands whose last axis is the rays.
+
+    With a single ray the summed slot axis becomes contiguous, and numpy then
+    adds in another order (unrolled partial sums) than for several rays; the
+    one ray is therefore computed as two, so that a ray's values do not depend
+    on how many rays share its batch."""
+    if operands[0].shape[-1] != 1:
+        return np.einsum(spec, *operands)
+    doubled = [np.concatenate([op, op], axis=-1) for op in operands]
+    return np.einsum(spec, *doubled)[..., :1]
+
+
 def solve_lower(chol, b, m):
     """``x = L^{-1} b`` for the leading ``m`` rows, by forward substitution (batched, rays last).
 
@@ -76,9 +103,9 @@ def solve_lower(chol, b, m):
         if j == 0:
             acc = b[0]
         elif vector:
-            acc = b[j] - np.einsum("ir,ikr->kr", chol[j, :j], x[:j])
+            acc = b[j] - rays_einsum("ir,ikr->kr", chol[j, :j], x[:j])
         else:
-            acc = b[j] - np.einsum("ir,ir->r", chol[j, :j], x[:j])
+            acc = b[j] - rays_einsum("ir,ir->r", chol[j, :j], x[:j])
         x[j] = acc / chol[j, j]
     return x
 
@@ -94,7 +121,9 @@ class OnlineSampler:
     ``kernel`` is a ``gpis_addon.gp.kernels.Kernel``; ``directions`` (R, 3)
     the unit ray directions. ``max_points`` bounds the conditioning set when
     ``n_max`` is None: a ray that would exceed it is pruned from then on and
-    counted in ``pruned`` (an approximation, reported). Per slot the sampler
+    counted in ``pruned`` (an approximation, reported); ``slack`` is how far a
+    window of ``n_max`` grows before it is cut back (module docstring,
+    Pruning). Per slot the sampler
     keeps ``t`` (position along the ray) and ``y`` (the residual value
     ``f - mu``, or the derivative residual for a derivative slot); with
     ``memory=True`` also the off-ray geometry of observations (see module
@@ -104,7 +133,7 @@ class OnlineSampler:
     """
 
     def __init__(self, kernel, directions, n_max=None, max_points=96, determined_tol=1e-8, capacity=8,
-                 memory=False, nugget=1e-10):
+                 memory=False, nugget=1e-10, slack=None):
         self.kernel = kernel
         self.phi = kernel.phi
         self.variance = float(kernel.variance)
@@ -115,8 +144,12 @@ class OnlineSampler:
         self.nugget = float(nugget)
         self.limit = int(n_max) if n_max is not None else int(max_points)
         self.memory = bool(memory)
+        if slack is None:
+            slack = window_slack(n_max) if n_max is not None else 1
+        self.slack = int(slack) if not self.memory else 1
+        self.top = self.limit + self.slack
         r = self.sqrt_a.shape[0]
-        cap = min(max(int(capacity), 2), self.limit + 1)
+        cap = min(max(int(capacity), 2), self.top)
         fields = SLOT_FIELDS + (MEMORY_FIELDS if self.memory else ())
         self.slots = {name: np.zeros((cap, r, 3) if name in VECTOR_FIELDS else (cap, r),
                                      dtype=bool if name == "deriv" else np.float64)
@@ -126,6 +159,7 @@ class OnlineSampler:
         self.whitened = np.zeros((cap, r))
         self.n = np.zeros(r, dtype=np.int64)
         self.pruned = np.zeros(r, dtype=bool)
+        self.drawn = np.zeros(r, dtype=np.int64)
         self.determined = 0
 
     @property
@@ -199,6 +233,7 @@ class OnlineSampler:
         self.whitened = self.whitened[:, :k]
         self.n = self.n[rows]
         self.pruned = self.pruned[rows]
+        self.drawn = self.drawn[rows]
         self.sqrt_a = self.sqrt_a[rows]
         self.a = self.a[rows]
         self.directions = self.directions[rows]
@@ -231,8 +266,8 @@ class OnlineSampler:
         if not m:
             return mu_new.copy(), np.full(mu_new.shape, self.variance * (1.0 + self.nugget)), np.zeros((0,) + mu_new.shape)
         v = solve_lower(self.factor, self.covariance_to(t_new, m), m)
-        mean = mu_new + np.einsum("ir,ir->r", v, self.whitened[:m])
-        var = self.variance * (1.0 + self.nugget) - np.einsum("ir,ir->r", v, v)
+        mean = mu_new + rays_einsum("ir,ir->r", v, self.whitened[:m])
+        var = self.variance * (1.0 + self.nugget) - rays_einsum("ir,ir->r", v, v)
         return mean, var, v
 
     def _append(self, add, v, s, z, fields):
@@ -250,13 +285,14 @@ class OnlineSampler:
             values_rows = values[rows]
             self.slots[name][idx, rows] = values_rows
         self.n[rows] += 1
-        over = rows[self.n[rows] > self.limit]
-        if over.size:
-            self._evict_oldest(over)
+        if self.slack == 1:
+            over = rows[self.n[rows] > self.limit]
+            if over.size:
+                self._evict_oldest(over)
 
     def _ensure_room(self):
-        if self.capacity <= self.limit and np.any(self.n >= self.capacity):
-            self._resize(min(2 * self.capacity, self.limit + 1))
+        if self.capacity < self.top and np.any(self.n >= self.capacity):
+            self._resize(min(2 * self.capacity, self.top))
 
     def draw(self, t_new, mu_new, z, active=None):
         """Draw ``f(t_new)`` given standard normals ``z``; returns f (R,).
@@ -280,6 +316,13 @@ class OnlineSampler:
             fields.update(b=zero, c=zero, p=zero, q=zero, deriv=np.zeros(t_new.shape, dtype=bool),
                           e=zero3, u=zero3)
         self._append(add, v, s, z, fields)
+        if self.slack > 1:
+            self.drawn += 1 if active is None else active
+            due = (self.drawn % self.slack == 0) & (self.n > self.limit)
+            if active is not None:
+                due &= active
+            if np.any(due):
+                self._keep_last(np.flatnonzero(due), self.limit)
         return f
 
     def observe(self, origins, memory):
@@ -312,10 +355,10 @@ class OnlineSampler:
             m = int(self.n.max(initial=0))
             kv = self._covariance_of_observation(x, is_deriv, u, origins, present, m)
             v = solve_lower(self.factor, kv, m)
-            var = prior - np.einsum("ir,ir->r", v, v)
+            var = prior - rays_einsum("ir,ir->r", v, v)
             add = present & (var > self.determined_tol * prior)
             s = np.sqrt(np.where(add, var, 1.0))
-            z = (memory.values[:, k] - np.einsum("ir,ir->r", v, self.whitened[:m])) / s
+            z = (memory.values[:, k] - rays_einsum("ir,ir->r", v, self.whitened[:m])) / s
             self._append(add, v, s, z, {"t": t_k, "y": memory.values[:, k], "b": b, "c": c, "p": p, "q": q,
                                         "deriv": is_deriv, "e": e, "u": u})
 
@@ -337,6 +380,58 @@ class OnlineSampler:
             raise ArgumentError("a ray's memory may hold at most one derivative observation, and it comes last")
         k[np.arange(m)[:, None] >= self.n] = 0.0
         return k
+
+    def _keep_last(self, rows, keep):
+        """Condition ``rows`` (each holding more than ``keep`` points) on their last ``keep`` only.
+
+        The kept points' factor is refactored afresh, ``L = chol(K + nugget
+        sigma^2 I)`` over their ``t``, with the residuals ``w = L^{-1} y``: the
+        state an uninterrupted draw on those points alone would have left.
+        The conditional variance of each kept point given the earlier kept ones
+        is at least what it was given all its predecessors, so the diagonal
+        stays above ``determined_tol sigma^2``. Values only (no memory slots).
+        Rays are cut on the schedule of their own draw counts, so most rays
+        of a batch are cut together; then every ray is computed and the others
+        masked out, since scattering into the rays axis costs more than the
+        arithmetic.
+        """
+        m = int(self.n[rows].max())
+        whole = 4 * rows.size >= self.n_rays
+        cols = slice(None) if whole else rows
+        n = self.n[cols]
+        pick = np.maximum(n - keep, 0) + np.arange(keep)[:, None]
+        t = np.take_along_axis(self.slots["t"][:m, cols], pick, axis=0)
+        y = np.take_along_axis(self.slots["y"][:m, cols], pick, axis=0)
+        k = self.variance * self.phi(np.abs(t[:, None] - t[None]) * self.sqrt_a[cols])
+        k[np.arange(keep), np.arange(keep)] += self.variance * self.nugget
+        block = np.zeros((m, m, t.shape[1]))
+        block[np.arange(m), np.arange(m)] = 1.0
+        for j in range(keep):
+            lj = block[j, :j]
+            block[j, j] = np.sqrt(np.maximum(k[j, j] - rays_einsum("ir,ir->r", lj, lj),
+                                             self.nugget * self.variance))
+            if j + 1 < keep:
+                block[j + 1:keep, j] = (k[j + 1:, j] - rays_einsum("air,ir->ar", block[j + 1:keep, :j], lj)) / block[j, j]
+        w = np.zeros((m, t.shape[1]))
+        w[:keep] = solve_lower(block, y, keep)
+        new = {}
+        for name, values in (("t", t), ("y", y)):
+            new[name] = np.zeros((m, t.shape[1]))
+            new[name][:keep] = values
+        if whole:
+            cut = np.zeros(self.n_rays, dtype=bool)
+            cut[rows] = True
+            np.copyto(self.factor[:m, :m], block, where=cut)
+            np.copyto(self.whitened[:m], w, where=cut)
+            for name in new:
+                np.copyto(self.slots[name][:m], new[name], where=cut)
+        else:
+            self.factor[:m, :m, rows] = block
+            self.whitened[:m, rows] = w
+            for name in new:
+                self.slots[name][:m, rows] = new[name]
+        self.n[rows] = keep
+        self.pruned[rows] = True
 
     def _evict_oldest(self, rows):
         """Remove the first conditioning point of ``rows`` by a rank-1 update (eq. (3)-(4)).

@@ -40,6 +40,7 @@ from ..gp import bounds
 from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
 from ..workers import Stopped
+from .streams import VALUES
 
 
 
@@ -83,10 +84,13 @@ class RayArrays:
 def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_iterations=512):
     """Advance ``t`` along the mean alone while the long-range bound allows steps >= floor.
 
-    ``band`` is ``Q_eta sigma`` per ray. Returns the new ``t`` and the mask of
-    rays that stay outside the band up to ``t_max`` (culled).
+    ``band`` is ``Q_eta sigma`` per ray. Returns the new ``t``, where each
+    ray's last step started (``t_before``: the old ``t`` for rays that did not
+    move) and the mask of rays that stay outside the band up to ``t_max``
+    (culled).
     """
     t = t.copy()
+    t_before = t.copy()
     active = np.flatnonzero(t < t_max)
     culled = np.zeros(t.shape, dtype=bool)
     for _ in range(max_iterations):
@@ -98,6 +102,7 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
         if not np.any(moving):
             break
         stepped = active[moving]
+        t_before[stepped] = t[stepped]
         t[stepped] += step[moving]
         past = t[stepped] >= t_max[stepped]
         culled[stepped[past]] = True
@@ -105,7 +110,7 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
         keep[np.flatnonzero(moving)[past]] = False
         keep &= moving
         active = active[keep]
-    return t, culled
+    return t, t_before, culled
 
 
 def step_constants(field, directions, eta, floor_fraction, refine_fraction):
@@ -124,17 +129,35 @@ def step_constants(field, directions, eta, floor_fraction, refine_fraction):
 
 def band_start(mean, origins, directions, t_min, t_max, band, floor, lip):
     """Where each ray's march starts: its interval clipped to the band's box, then
-    pre-marched on the mean alone. Returns ``(t_min, t_max, t_start, culled)``,
-    ``culled`` for rays that cannot meet the band."""
+    pre-marched on the mean alone. Returns ``(t_min, t_max, t_start, t_before,
+    culled)``: ``t_before`` where the last pre-march step started (see
+    ``crossed_before_start``), ``culled`` for rays that cannot meet the band."""
     t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
-    t_start, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
-    return t_min, t_max, t_start, culled | clipped
+    t_start, t_before, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
+    return t_min, t_max, t_start, t_before, culled | clipped
 
 
-def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=None,
+def crossed_before_start(t_before, t_start, f_start, mu_start):
+    """Rays whose first value already has the sign opposite to the mean's there.
+
+    The pre-march stepped to ``t_start`` because ``f`` keeps the mean's sign
+    on the way with probability >= 1 - eta (eq. (1)); when the first draw
+    ``f(t_start)`` has the other sign, the ray's first crossing lies behind
+    it. Those rays (with ``t_before < t_start``) draw ``f(t_before)`` too and,
+    when it has the mean's sign, refine the bracket ``[t_before, t_start]``
+    like any other; without that step they would march on from the far
+    side and miss the surface.
+    """
+    return (t_before < t_start) & (np.signbit(f_start) != np.signbit(mu_start))
+
+
+def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max=None,
                    floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
                    max_points=96, on_hit=None, memory=None, should_stop=None):
     """March one batch of rays adaptively. Returns a ``BatchResult``.
+
+    ``streams`` (a ``RayStreams`` of the batch's rays) gives each ray's
+    ``k``-th value the normal of its ``k``-th draw.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of hit rays (for normals and memory), in groups, just before their
@@ -149,8 +172,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     lip, a, sqrt_a, sigma, sqrt_m, ceta, band, floor, tol = step_constants(
         field, directions, eta, floor_fraction, refine_fraction)
 
-    t_min, t_max, t_start, out.culled = band_start(mean, origins, directions, t_min, t_max, band,
-                                                   floor, lip)
+    t_min, t_max, t_start, t_before, out.culled = band_start(mean, origins, directions, t_min, t_max,
+                                                             band, floor, lip)
     idx = np.flatnonzero(~out.culled)
     if idx.size == 0:
         return out
@@ -162,7 +185,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
     o, d = origins[idx], directions[idx]
     t_cur = t_start[idx]
     mu_cur = mean.value(o + t_cur[:, None] * d)
-    f_cur = sampler.draw(t_cur, mu_cur, rng.standard_normal(idx.size))
+    f_cur = sampler.draw(t_cur, mu_cur, streams.normal(idx, 0, VALUES))
     # Per-ray constants of the step bound (``D_long = (|mu| - Q sigma) / Lambda``,
     # ``D_local = |f| / (Lambda + C_eta sqrt(M))``) are computed once here.
     rays = RayArrays(
@@ -173,6 +196,17 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
         lo_t=t_cur.copy(), lo_f=f_cur.copy(), hi_t=t_cur.copy(), hi_f=f_cur.copy(),
         lo_g=f_cur.copy(), hi_g=f_cur.copy(), last_side=np.zeros(idx.size, dtype=np.int64),
         alive=np.ones(idx.size, dtype=bool))
+    behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_cur)
+    if np.any(behind):
+        t_back = np.where(behind, t_before[idx], t_cur)
+        mu_back = mean.value(o + t_back[:, None] * d)
+        f_back = sampler.draw(t_back, mu_back, streams.normal(idx, 1, VALUES), behind)
+        bracket = behind & (np.signbit(f_back) == np.signbit(mu_cur))
+        rays.count += behind
+        rays.refining = bracket
+        rays.lo_t = np.where(bracket, t_back, rays.lo_t)
+        rays.lo_f = np.where(bracket, f_back, rays.lo_f)
+        rays.lo_g = np.where(bracket, f_back, rays.lo_g)
     # Hit rays keep their rows (untouched) until the next compaction, so their
     # conditioning states are handed to ``on_hit`` together, just before it.
     pending = []
@@ -196,7 +230,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, rng, n_max=Non
             probe = w.lo_t + np.clip(w.lo_g / (w.lo_g - w.hi_g), 0.01, 0.99) * width
         t_next = np.where(w.refining, probe, t_march)
         mu_next = mean.value(w.o + t_next[:, None] * w.d)
-        f_next = sampler.draw(t_next, mu_next, rng.standard_normal(t_next.size), w.alive)
+        f_next = sampler.draw(t_next, mu_next, streams.normal(w.index, w.count, VALUES), w.alive)
         w.count += w.alive
 
         sign_next = np.signbit(f_next)

@@ -24,6 +24,7 @@ from ..field import GPIS
 from .markov import march_markov, start_from_memory
 from .memory import HitMemory, RayMemory
 from .normals import conditional_gradient_sample, consistent_normals
+from .streams import GRADIENT, RayStreams, ray_keys
 from .uniform import march_uniform
 
 METHODS = ("adaptive", "uniform")
@@ -105,6 +106,14 @@ class MarchResult:
         }
 
 
+def _checked_keys(keys, n):
+    keys = np.asarray(keys)
+    if keys.shape != (n,) or keys.dtype != np.uint64:
+        raise validation.ArgumentError(f"keys must be a uint64 array of one key per ray ({n}), got "
+                                       f"{keys.dtype} of shape {keys.shape}")
+    return keys
+
+
 def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_steps, n_max):
     if not isinstance(field, GPIS):
         raise validation.ArgumentError(f"field must be a GPIS, got {type(field).__name__}")
@@ -138,7 +147,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
           batch_size=8192, memory=None, keep_memory=False, markov=True, should_stop=None,
-          band_clip=True):
+          band_clip=True, keys=None):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
     Parameters: ``field`` a ``GPIS``; ``origins``/``directions`` (R, 3)
@@ -150,7 +159,12 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     last ``n_max`` points of its ray (seed section 2, approximate; ``None``
     is ``DEFAULT_N_MAX``, chosen by measurement, see README), ``n_max=0``
     on every point (exact, up to ``max_points``);
-    ``seed`` makes the result deterministic; ``normals=False`` skips all
+    ``seed`` makes the result deterministic: adaptive rays draw from
+    per-ray streams (``gpis_addon.marching.streams``) keyed by the seed and
+    the ray's index, so their result does not depend on ``batch_size``;
+    ``keys`` ((R,) uint64) gives each ray its own stream key instead, so
+    that rays of several calls can be marched together with the results of
+    the separate calls; ``normals=False`` skips all
     gradient work; ``floor_fraction`` and ``refine_fraction`` are the step
     floor and the refinement tolerance as fractions of the lengthscale along
     the ray; ``max_samples`` caps the samples of one ray; ``max_points``
@@ -186,17 +200,22 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         start_state = start_from_memory(field.kernel, o, d, tmin, memory)
         use_markov = start_state is not None
     result.sampler = "markov" if use_markov else ("cholesky" if method == "adaptive" else "grid")
+    if method == "adaptive":
+        keys = _checked_keys(keys, o.shape[0]) if keys is not None else ray_keys(seed, o.shape[0])
     for b, lo in enumerate(range(0, o.shape[0], batch_size)):
         sl = slice(lo, min(lo + batch_size, o.shape[0]))
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), b]))
         mem = memory.subset(sl) if memory is not None else None
         want_normals = normals or keep_memory
+        if method == "adaptive":
+            streams = RayStreams(keys[sl])
+        else:
+            rng = np.random.default_rng(np.random.SeedSequence([int(seed), b]))
         if use_markov:
-            _march_markov_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, want_normals,
+            _march_markov_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, streams, want_normals,
                                 floor_fraction, refine_fraction, max_samples, result, sl,
                                 None if start_state is None else start_state.subset(sl))
         elif method == "adaptive":
-            _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, rng, n_max, want_normals,
+            _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, streams, n_max, want_normals,
                                   floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem,
                                   should_stop)
         else:
@@ -212,8 +231,9 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
 class _HitRecorder:
     """Collects, per batch, what hits need: sampled GP gradients and memory."""
 
-    def __init__(self, field, o, d, rng, want_normals, memory_out, offset):
-        self.field, self.o, self.d, self.rng = field, o, d, rng
+    def __init__(self, field, o, d, gradient_normals, want_normals, memory_out, offset):
+        self.field, self.o, self.d = field, o, d
+        self.gradient_normals = gradient_normals
         self.want_normals = want_normals
         self.memory_out = memory_out
         self.offset = offset
@@ -223,7 +243,7 @@ class _HitRecorder:
         if self.want_normals:
             self.gp_gradient[indices] = conditional_gradient_sample(
                 self.field.kernel, self.d[indices], t_hit, slots, chol, w, n,
-                self.rng.standard_normal((indices.size, 3)))
+                self.gradient_normals(indices))
         if self.memory_out is not None:
             self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)
 
@@ -273,7 +293,7 @@ class _MarkovHitRecorder(_HitRecorder):
             b = d @ kernel.precision.T
             a = np.einsum("ri,ri->r", d, b)
             root = kernel.rotation @ np.diag(1.0 / kernel.lengthscale)
-            v = self.rng.standard_normal((indices.size, 3)) @ root.T
+            v = self.gradient_normals(indices) @ root.T
             xi = v - b * (np.einsum("ri,ri->r", d, v) / a)[:, None]
             scale = kernel.sigma * np.sqrt(kernel.curvature)
             self.gp_gradient[indices] = b * (along / a)[:, None] + scale * xi
@@ -291,20 +311,26 @@ def _store_batch(result, sl, state, recorder):
     recorder.finish(state.t, state.slope, result, sl)
 
 
-def _march_markov_batch(field, o, d, tmin, tmax, eta, rng, want_normals, floor_fraction,
+def _stream_gradients(streams):
+    return lambda indices: streams.normal(indices, 0, GRADIENT, p=3).T
+
+
+def _march_markov_batch(field, o, d, tmin, tmax, eta, streams, want_normals, floor_fraction,
                         refine_fraction, max_samples, result, sl, start):
-    recorder = _MarkovHitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
-    state = march_markov(field, o, d, tmin, tmax, eta, rng, floor_fraction=floor_fraction,
+    recorder = _MarkovHitRecorder(field, o, d, _stream_gradients(streams), want_normals, result.memory,
+                                  sl.start)
+    state = march_markov(field, o, d, tmin, tmax, eta, streams, floor_fraction=floor_fraction,
                          refine_fraction=refine_fraction, max_samples=max_samples,
                          on_hit=recorder if (want_normals or result.memory is not None) else None,
                          start=start, keep_values=result.memory is not None)
     _store_batch(result, sl, state, recorder)
 
 
-def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals, floor_fraction,
+def _march_adaptive_batch(field, o, d, tmin, tmax, eta, streams, n_max, want_normals, floor_fraction,
                           refine_fraction, max_samples, max_points, result, sl, memory, should_stop=None):
-    recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
-    state = march_adaptive(field, o, d, tmin, tmax, eta, rng, n_max=n_max,
+    recorder = _HitRecorder(field, o, d, _stream_gradients(streams), want_normals, result.memory,
+                            sl.start)
+    state = march_adaptive(field, o, d, tmin, tmax, eta, streams, n_max=n_max,
                            floor_fraction=floor_fraction, refine_fraction=refine_fraction,
                            max_samples=max_samples, max_points=max_points, on_hit=recorder,
                            memory=memory, should_stop=should_stop)
@@ -313,7 +339,8 @@ def _march_adaptive_batch(field, o, d, tmin, tmax, eta, rng, n_max, want_normals
 
 def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
                          result, sl, memory, band_clip=True):
-    recorder = _HitRecorder(field, o, d, rng, want_normals, result.memory, sl.start)
+    recorder = _HitRecorder(field, o, d, lambda indices: rng.standard_normal((indices.size, 3)),
+                            want_normals, result.memory, sl.start)
     out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
                         on_hit=recorder, memory=memory, band_clip=band_clip)
     _store_batch(result, sl, out, recorder)

@@ -25,8 +25,9 @@ conditional law, then the first sample is a forward step.
 import numpy as np
 
 from ..gp import bounds, markov
-from .adaptive import BatchResult, band_start, step_constants
+from .adaptive import BatchResult, band_start, crossed_before_start, step_constants
 from .memory import MAX_POINTS
+from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
 from ..validation import ArgumentError
 
 ON_RAY_TOLERANCE = 1e-9
@@ -85,18 +86,18 @@ def start_from_memory(kernel, origins, directions, t_min, memory):
     return StartState(t0, known, count)
 
 
-def _initial_state(model, sigma, lam, start, t_cur, rng):
+def _initial_state(model, sigma, lam, start, t_cur, streams, idx):
     """States at ``t_cur``: stationary, or a forward step from each ray's ``StartState``."""
-    p, n = model.order, t_cur.shape[0]
-    z = rng.standard_normal((p, n))
+    p = model.order
+    z = streams.normal(idx, 0, START, p)
     if start is None:
         return markov.stationary_draw(model, z), 0
-    s0 = np.empty((p, n))
+    s0 = np.empty((p, t_cur.shape[0]))
     scaled = start.known / np.array([sigma, 1.0])[:, None]
     scaled[1] /= sigma * lam
     for k in np.unique(start.k):
         rows = np.flatnonzero(start.k == k)
-        s0[:, rows] = markov.start_draw(model, scaled[:k, rows], rng.standard_normal((p - k, rows.size)))
+        s0[:, rows] = markov.start_draw(model, scaled[:k, rows], streams.normal(idx[rows], 0, START_KNOWN, p - k))
     with_memory = start.k > 0
     x = np.where(with_memory, lam * np.maximum(t_cur - start.t0, 0.0), 0.0)
     stepped, clamped = markov.forward_draw(model, s0, x, z)
@@ -104,7 +105,7 @@ def _initial_state(model, sigma, lam, start, t_cur, rng):
             int(np.count_nonzero(clamped & with_memory)))
 
 
-def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fraction=0.1,
+def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_fraction=0.1,
                  refine_fraction=1e-3, max_samples=100000, on_hit=None, start=None,
                  keep_values=False):
     """March one batch of Matern 3/2 or 5/2 rays with exact state-space draws. Returns a ``BatchResult``.
@@ -126,8 +127,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
         field, directions, eta, floor_fraction, refine_fraction)
     rate = model.rate(a)
 
-    t_min, t_max, t_start, out.culled = band_start(mean, origins, directions, t_min, t_max, band,
-                                                   floor, lip)
+    t_min, t_max, t_start, t_before, out.culled = band_start(mean, origins, directions, t_min, t_max,
+                                                             band, floor, lip)
     idx = np.flatnonzero(~out.culled)
     if idx.size == 0:
         return out
@@ -138,7 +139,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
     t_cur = t_start[idx]
     mu_cur = mean.value(o + t_cur[:, None] * d)
     s_cur, determined = _initial_state(model, sigma, lam, None if start is None else start.subset(idx),
-                                       t_cur, rng)
+                                       t_cur, streams, idx)
     f_cur = mu_cur + sigma * s_cur[0]
     count = np.ones(idx.size, dtype=np.int64)
     refining = np.zeros(idx.size, dtype=bool)
@@ -151,6 +152,31 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
         ring_t = np.zeros((idx.size, MAX_POINTS))
         ring_y = np.zeros((idx.size, MAX_POINTS))
         ring_t[:, 0], ring_y[:, 0] = t_cur, f_cur - mu_cur
+    behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_cur)
+    if start is not None:
+        behind &= start.subset(idx).k == 0
+    if np.any(behind):
+        # Stationary Gaussian processes are reversible: run backwards, the
+        # state (g, g', g'') steps with the forward law and its odd
+        # derivatives negated.
+        t_back = np.where(behind, t_before[idx], t_cur)
+        flip = np.array([1.0, -1.0, 1.0])[:p, None]
+        s_back, c = markov.forward_draw(model, flip * s_cur, lam * (t_cur - t_back),
+                                        streams.normal(idx, 0, BACKWARD, p))
+        s_back *= flip
+        determined += int(np.count_nonzero(c & behind))
+        mu_back = mean.value(o + t_back[:, None] * d)
+        f_back = mu_back + sigma * s_back[0]
+        bracket = behind & (np.signbit(f_back) == np.signbit(mu_cur))
+        count += behind
+        refining = bracket
+        lo_t = np.where(bracket, t_back, lo_t)
+        lo_f = np.where(bracket, f_back, lo_f)
+        lo_g = np.where(bracket, f_back, lo_g)
+        s_lo = np.where(bracket, s_back, s_lo)
+        if keep_values:
+            ring_t[:, 1] = np.where(behind, t_back, 0.0)
+            ring_y[:, 1] = np.where(behind, f_back - mu_back, 0.0)
 
     alive = np.ones(idx.size, dtype=bool)
     while idx.size:
@@ -165,12 +191,12 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
         # arithmetic, which is cheaper than gathering the others); refining
         # rows are then redrawn as bridges.
         br = np.flatnonzero(refining)
-        s_next, c = markov.forward_draw(model, s_cur, lam * (t_next - t_cur), rng.standard_normal((p, idx.size)))
+        s_next, c = markov.forward_draw(model, s_cur, lam * (t_next - t_cur), streams.normal(idx, count, VALUES, p))
         determined += int(np.count_nonzero(c & alive & ~refining))
         if br.size:
             s_next[:, br], c = markov.bridge_draw(
                 model, s_lo[:, br], s_hi[:, br], lam[br] * (t_next[br] - lo_t[br]),
-                lam[br] * (hi_t[br] - t_next[br]), rng.standard_normal((p, br.size)))
+                lam[br] * (hi_t[br] - t_next[br]), streams.normal(idx[br], count[br], BRIDGES, p))
             determined += int(np.count_nonzero(c))
         f_next = mu_next + sigma * s_next[0]
         if keep_values:
@@ -230,7 +256,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, rng, floor_fract
                     lh = lam[hit_rows]
                     s_hit, c = markov.bridge_draw(
                         model, s_lo[:, hit_rows], s_hi[:, hit_rows], lh * frac * span,
-                        lh * (1.0 - frac) * span, rng.standard_normal((p, hit_rows.size)))
+                        lh * (1.0 - frac) * span, streams.normal(g, 0, HIT_BRIDGE, p))
                     determined += int(np.count_nonzero(c))
                     slots, kept = None, None
                     if keep_values:

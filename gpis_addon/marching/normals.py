@@ -54,6 +54,14 @@ def slot_cross_covariance(kernel, directions, t_hit, slots, n):
     return cross
 
 
+def _slot_sum(values):
+    """``values`` (C, ..., R) summed over the slots, one slot after the other."""
+    total = values[0].copy()
+    for j in range(1, values.shape[0]):
+        total += values[j]
+    return total
+
+
 def conditional_gradient_sample(kernel, directions, t_hit, slots, chol, w, n, z):
     """Sample ``grad g(x*)`` given each ray's conditioning slots (batched).
 
@@ -65,20 +73,24 @@ def conditional_gradient_sample(kernel, directions, t_hit, slots, chol, w, n, z)
     every slot is a value on the ray itself, ``C_j = gamma_j A d`` and
     ``P = (L^{-1} gamma) (A d)^T``: one triangular solve instead of three.
     """
+    # Sums over the slots run in slot order (``_slot_sum``), so the result
+    # does not depend on how far the rays' slots are padded with zeros.
     if "e" not in slots:
         ad = directions @ kernel.precision.T
         lag = t_hit[:, None] - slots["t"]
         r = np.abs(lag) * np.sqrt(kernel.direction_scale(directions))[:, None]
         gamma = kernel.variance * kernel.dphi_over_r(r) * lag
         gamma[np.arange(lag.shape[1])[None, :] >= n[:, None]] = 0.0
-        pg = solve_lower(rays_last(chol), np.ascontiguousarray(gamma.T), gamma.shape[1]).T
-        mean = np.einsum("ri,ri->r", pg, w)[:, None] * ad
-        reduction = np.einsum("ri,ri->r", pg, pg)[:, None, None] * (ad[:, :, None] * ad[:, None, :])
+        pg = solve_lower(rays_last(chol), np.ascontiguousarray(gamma.T), gamma.shape[1])
+        w_last = np.ascontiguousarray(w.T)
+        mean = _slot_sum(pg * w_last)[:, None] * ad
+        reduction = _slot_sum(pg * pg)[:, None, None] * (ad[:, :, None] * ad[:, None, :])
     else:
         cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
-        p = np.moveaxis(solve_lower(rays_last(chol), np.moveaxis(cross, 0, 2), cross.shape[1]), 2, 0)
-        mean = np.einsum("rik,ri->rk", p, w)
-        reduction = np.einsum("rik,ril->rkl", p, p)
+        p = solve_lower(rays_last(chol), np.moveaxis(cross, 0, 2), cross.shape[1])
+        w_last = np.ascontiguousarray(w.T)
+        mean = _slot_sum(p * w_last[:, None]).T
+        reduction = np.moveaxis(_slot_sum(p[:, :, None] * p[:, None, :]), 2, 0)
     cov = kernel.gradient_covariance()[None] - reduction
     vals, vecs = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
     return mean + np.einsum("rkl,rl->rk", vecs, np.sqrt(np.maximum(vals, 0.0)) * z)

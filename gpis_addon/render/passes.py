@@ -66,7 +66,9 @@ from .film import (BACKGROUND_DEPTH, PASS_CHANNELS, PASSES, SHADED_PASSES, Film,
 from .integrator import Shading, shade_rays
 from .materials import Material
 from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blocks
-from .scene import Scene, checked_fields
+from ..gp.sampler import window_slack
+from ..marching.adaptive import DEFAULT_N_MAX
+from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
            "checked_fields", "estimated_memory", "render_passes"]
@@ -197,8 +199,10 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
     samples and their fold), their float32
     output and the float64 jitter of one sample; per tile and worker
     process: the rays and one march result per object, and with a shaded
-    pass the path state and the kept memories of a run of tiles. The
-    marcher's own working set is not included.
+    pass the path state and the kept memories of a run of tiles, and the
+    adaptive marcher's working set of ``scene.ADAPTIVE_BATCH`` rays (its
+    factors and their refactoring: about three ``(C, C)`` float64 blocks per
+    ray at the default window's capacity ``C``).
     """
     names = checked_passes(passes)
     if isinstance(samples, (tuple, list)):
@@ -209,6 +213,8 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
     per_pixel = (films * 8 * summed_values_per_pixel(names)
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
     per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
+    window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
+    per_tile += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * ADAPTIVE_BATCH
     if any(n in SHADED_PASSES for n in names):
         per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE * SHADING_TILES * n_objects
     workers = validation.positive_int("workers", workers)
@@ -232,20 +238,54 @@ class _TileSums:
     march_time: float
 
 
-def _render_tile(scene, camera, names, seed, march_args, shading, holdouts, piece):
-    """March the tiles of ``piece = (px, py, sample, tile)`` (jittered pixel
-    positions of consecutive tiles from ``tile`` on, of one sample) against
-    the ``scene`` (one march per tile and object), shade them together when
-    ``shading`` is given, and return their ``_TileSums``; a ray whose nearest
-    hit is on a field of ``holdouts`` counts as a miss."""
-    px, py, sample, tile = piece
-    origins, directions, t_min, t_max = camera.rays(px, py)
-    n = origins.shape[0]
+def _render_tiles(scene, camera, names, seed, march_args, shading, holdouts, pieces):
+    """March the runs of tiles ``pieces`` (a list of ``(px, py, sample, tile)``:
+    jittered pixel positions of consecutive tiles from ``tile`` on, of one
+    sample) against the ``scene``, shade them when ``shading`` is given, and
+    return one ``_TileSums`` per piece; a ray whose nearest hit is on a field
+    of ``holdouts`` counts as a miss.
+
+    Without a shading the rays of all pieces are marched together: each
+    tile keeps its own random streams (``Scene.intersect``), so the result is
+    that of marching the pieces one by one, and the marcher's per-step cost
+    is shared by more rays."""
+    if shading is not None or len(pieces) == 1:
+        return [_render_group(scene, camera, names, seed, march_args, shading, holdouts, [piece])[0]
+                for piece in pieces]
+    return _render_group(scene, camera, names, seed, march_args, shading, holdouts, pieces)
+
+
+def _render_group(scene, camera, names, seed, march_args, shading, holdouts, pieces):
+    rays = [camera.rays(px, py) for px, py, _, _ in pieces]
+    origins, directions, t_min, t_max = (np.concatenate(parts) for parts in zip(*rays))
+    sizes = [r[0].shape[0] for r in rays]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    bounds, tile_of = [], []
+    for (_, _, sample, tile), lo, size in zip(pieces, offsets, sizes):
+        for j, c in enumerate(range(0, size, RAYS_PER_TILE)):
+            bounds.append((lo + c, lo + min(c + RAYS_PER_TILE, size)))
+            tile_of.append((sample, tile + j))
     hits, gp_samples, march_time = scene.intersect(
-        origins, directions, t_min, t_max,
-        seed_of=lambda k, j: _tile_seed(seed, sample, k, tile + j), chunk=RAYS_PER_TILE,
+        origins, directions, t_min, t_max, bounds=bounds,
+        seed_of=lambda k, i: _tile_seed(seed, tile_of[i][0], k, tile_of[i][1]),
         keep_memory=shading is not None and shading.needs_memory, **march_args)
-    counts = {key: sum(getattr(r, f"n_{key}") for r in hits.results)
+    sums = []
+    for (_, _, sample, tile), lo, size in zip(pieces, offsets, sizes):
+        rows = slice(lo, lo + size)
+        part = hits.rows(rows)
+        samples = gp_samples[rows]
+        share = march_time * size / offsets[-1]
+        sums.append(_piece_sums(scene, camera, names, seed, march_args, shading, holdouts,
+                                directions[rows], origins[rows], part, samples, share, (sample, tile)))
+    return sums
+
+
+def _piece_sums(scene, camera, names, seed, march_args, shading, holdouts, directions, origins,
+                hits, gp_samples, march_time, sample_tile):
+    """The ``_TileSums`` of one piece's rays from their nearest ``hits``."""
+    sample, tile = sample_tile
+    n = origins.shape[0]
+    counts = {key: sum(int(np.count_nonzero(getattr(r, key))) for r in hits.results)
               for key in ("culled", "truncated", "pruned")}
     hit = hits.hit & ~np.isin(hits.obj, list(holdouts))
     position = np.where(hit[:, None], hits.position, 0.0)
@@ -256,7 +296,7 @@ def _render_tile(scene, camera, names, seed, march_args, shading, holdouts, piec
         radiance, secondary, shading_counts = shade_rays(
             scene.fields, shading, origins, directions, hits, (seed, sample, tile), secondary_args)
         march_time += time.perf_counter() - start
-        gp_samples += secondary
+        gp_samples = gp_samples + secondary
         counts.update(shading_counts)
     depth = np.zeros(n)
     if "Depth" in names:
@@ -275,16 +315,19 @@ def _render_tile(scene, camera, names, seed, march_args, shading, holdouts, piec
     return _TileSums(hit.astype(np.float64), ray_sums(names, values), counts, march_time)
 
 
-def _pieces(camera, seed, units, tiles, tile_size):
-    """The ``_render_tile`` pieces of ``units`` ((sample, tile) pairs, in order):
-    the jitter of each sample is drawn once, when its first unit comes."""
+def _pieces(camera, seed, batches, tiles, tile_size):
+    """The ``_render_tiles`` pieces of ``batches`` (lists of (sample, tile) units, in
+    order): the jitter of each sample is drawn once, when its first unit comes."""
     jitter_sample = None
-    for s, t in units:
-        if jitter_sample != s:
-            px, py = camera.pixel_samples(1, seed, first_sample=s)
-            jitter_sample, px, py = s, px.reshape(-1), py.reshape(-1)
-        tile = tiles[t]
-        yield px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE
+    for batch in batches:
+        pieces = []
+        for s, t in batch:
+            if jitter_sample != s:
+                px, py = camera.pixel_samples(1, seed, first_sample=s)
+                jitter_sample, px, py = s, px.reshape(-1), py.reshape(-1)
+            tile = tiles[t]
+            pieces.append((px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE))
+        yield pieces
 
 
 def _block_counts(blocks, count_keys):
@@ -421,12 +464,13 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     batches = list(_batches(sample_range, tiles, max_rays_per_batch))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
-    task = functools.partial(_render_tile, scene, camera, names, seed, march_args, shading,
+    task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
                              holdouts)
-    results = workers_module.ordered_map(task, _pieces(camera, seed, units, tiles, tile_size),
+    results = workers_module.ordered_map(task, _pieces(camera, seed, batches, tiles, tile_size),
                                          workers, should_stop=should_stop, executor=executor)
     try:
-        for u, ((s, t), tile_sums) in enumerate(zip(units, results)):
+        per_unit = (tile_sums for batch_sums in results for tile_sums in batch_sums)
+        for u, ((s, t), tile_sums) in enumerate(zip(units, per_unit)):
             tile = tiles[t]
             current.add_tile(tile, tile_sums.hits, tile_sums.sums, tile_sums.counts)
             march_time += tile_sums.march_time

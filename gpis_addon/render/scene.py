@@ -14,6 +14,7 @@ import numpy as np
 from ..field import GPIS
 from ..marching.march import MarchResult, march
 from ..marching.memory import HitMemory
+from ..marching.streams import ray_keys
 from ..validation import ArgumentError
 
 
@@ -46,6 +47,18 @@ def joined_results(results):
         for name in vars(joined.memory):
             setattr(joined.memory, name, np.concatenate([getattr(r.memory, name) for r in results]))
     return joined
+
+
+def _result_rows(result, rows):
+    """A ``MarchResult`` of the rays ``rows`` (a slice) of ``result`` (views)."""
+    part = MarchResult(0, result.method)
+    for name, value in vars(result).items():
+        setattr(part, name, value[rows] if isinstance(value, np.ndarray) else value)
+    if result.memory is not None:
+        part.memory = HitMemory(0)
+        for name, value in vars(result.memory).items():
+            setattr(part.memory, name, value[rows])
+    return part
 
 
 @dataclass
@@ -86,6 +99,18 @@ class Hits:
     def hit(self):
         return self.obj >= 0
 
+    def rows(self, rows):
+        """The hits of the rays ``rows`` (a slice), with their objects' results."""
+        if rows.indices(self.obj.shape[0]) == (0, self.obj.shape[0], 1):
+            return self
+        return Hits([_result_rows(r, rows) for r in self.results], self.obj[rows], self.t[rows],
+                    self.position[rows], self.normal[rows], self.inconsistent[rows])
+
+
+# Rays per batch of the adaptive marcher in a render: its working set is
+# about 2 KiB per ray at the default window.
+ADAPTIVE_BATCH = 32768
+
 
 class Scene:
     """The GPIS objects ``fields`` (a list of ``GPIS``) of a render."""
@@ -96,26 +121,37 @@ class Scene:
     def __len__(self):
         return len(self.fields)
 
-    def intersect(self, origins, directions, t_min, t_max, seed_of, chunk, **march_args):
+    def intersect(self, origins, directions, t_min, t_max, seed_of, bounds, **march_args):
         """March the rays against every object and take the nearest hits.
 
-        The rays are marched in consecutive chunks of ``chunk`` rays, chunk
-        ``j`` of object ``k`` with the seed ``seed_of(k, j)``, so that the
-        result does not depend on how callers group their rays.
-        ``march_args`` go to every ``march``. Returns ``(hits, samples,
-        march_time)``: the ``Hits``, the GP samples drawn per ray over all
-        objects, and the seconds spent marching.
+        ``bounds`` splits the rays into ranges ``(lo, hi)``; range ``i`` of
+        object ``k`` draws from the seed ``seed_of(k, i)``, so that the result
+        does not depend on how callers group their ranges. The adaptive
+        marcher takes every range in one call, each ray with its own stream
+        key (``march(keys=...)``), in batches of ``ADAPTIVE_BATCH`` rays: the
+        per-step cost of a batch is then shared by more rays. The uniform
+        marcher marches range by range. ``march_args`` go to every
+        ``march``. Returns ``(hits, samples, march_time)``: the ``Hits``, the
+        GP samples drawn per ray over all objects, and the seconds spent
+        marching.
         """
         n = origins.shape[0]
         samples = np.zeros(n)
         results = []
         start = time.perf_counter()
+        adaptive = march_args.get("method", "adaptive") == "adaptive"
         for k, f in enumerate(self.fields):
-            parts = [march(f, origins[lo:lo + chunk], directions[lo:lo + chunk],
-                           t_min=t_min[lo:lo + chunk], t_max=t_max[lo:lo + chunk],
-                           seed=seed_of(k, j), **march_args)
-                     for j, lo in enumerate(range(0, n, chunk))]
-            r = parts[0] if len(parts) == 1 else joined_results(parts)
+            if adaptive:
+                keys = np.concatenate([ray_keys(seed_of(k, i), hi - lo)
+                                       for i, (lo, hi) in enumerate(bounds)])
+                args = dict(march_args)
+                args.setdefault("batch_size", ADAPTIVE_BATCH)
+                r = march(f, origins, directions, t_min=t_min, t_max=t_max, keys=keys, **args)
+            else:
+                parts = [march(f, origins[lo:hi], directions[lo:hi], t_min=t_min[lo:hi],
+                               t_max=t_max[lo:hi], seed=seed_of(k, i), **march_args)
+                         for i, (lo, hi) in enumerate(bounds)]
+                r = parts[0] if len(parts) == 1 else joined_results(parts)
             results.append(r)
             samples += r.n_samples
         return Hits.nearest(results), samples, time.perf_counter() - start

@@ -1,0 +1,78 @@
+"""Counter-based random streams, one per ray.
+
+The normal drawn for a ray's ``c``-th value depends only on the ray's key
+and ``c``, not on which other rays share its batch or when finished rays
+leave the working set. So rays may be marched in batches of any size and
+grouped in any way (several render tiles at once) with the same result.
+
+Each ray has a 64-bit key; the ``j``-th 64-bit word of its stream is
+``mix(key + j * G)``, with ``mix`` the SplitMix64 finaliser and ``G`` the
+64-bit golden-ratio increment (Steele, Lea and Flood, "Fast splittable
+pseudorandom number generators", OOPSLA 2014). Keys are themselves SplitMix64
+outputs of the seed and the ray's index, so two rays' words coincide only if
+their keys differ by a multiple of ``G`` within the counters used, which for
+random 64-bit keys has probability below ``rays^2 * words / 2^64``.
+
+A standard normal is made from two words by Box-Muller: with ``u1`` in
+(0, 1] and ``u2`` in [0, 1) taken from the top 53 bits,
+``z = sqrt(-2 ln u1) cos(2 pi u2)`` is exactly N(0, 1) for uniform ``u1``,
+``u2`` (tails reach 8.6 sigma at 53 bits).
+
+Words are addressed by ``(stream, counter, j)``: ``stream`` (< 256) names
+what the normal is for (a marcher's value draws, its bridge draws, the
+gradient at a hit), ``counter`` the ray's draw number and ``j < p`` the
+component of a ``p``-vector draw.
+"""
+
+import numpy as np
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
+_STREAM_SHIFT = np.uint64(56)
+
+VALUES, BRIDGES, START, START_KNOWN, HIT_BRIDGE, GRADIENT, BACKWARD = range(7)
+
+
+def _mix(x):
+    """SplitMix64 finaliser of a uint64 array (wrapping arithmetic)."""
+    x = (x ^ (x >> _S30)) * _M1
+    x = (x ^ (x >> _S27)) * _M2
+    return x ^ (x >> _S31)
+
+
+def ray_keys(seed, n, first=0):
+    """Keys of rays ``first .. first + n - 1`` of the stream family ``seed`` (an int >= 0)."""
+    base = _mix(np.array([int(seed) % 2**64], dtype=np.uint64))
+    index = np.arange(first + 1, first + n + 1, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        return _mix(base + index * _GOLDEN)
+
+
+class RayStreams:
+    """The random streams of a batch of rays, given their keys ((R,) uint64)."""
+
+    def __init__(self, keys):
+        self.keys = np.asarray(keys, dtype=np.uint64)
+
+    def subset(self, rows):
+        return RayStreams(self.keys[rows])
+
+    def normal(self, rows, counter, stream=VALUES, p=None):
+        """Standard normals of rays ``rows`` at their draw numbers ``counter``.
+
+        Shape ``(len(rows),)``, or ``(p, len(rows))`` for a ``p``-vector draw.
+        ``rows`` may be ``slice(None)`` for every ray; ``counter`` is an int or
+        an int array of the rows' shape.
+        """
+        keys = self.keys[rows]
+        width = 1 if p is None else int(p)
+        counter = np.broadcast_to(np.asarray(counter, dtype=np.int64), keys.shape).astype(np.uint64)
+        with np.errstate(over="ignore"):
+            base = (np.uint64(stream) << _STREAM_SHIFT) + counter * np.uint64(2 * width)
+            j = np.arange(1, 2 * width + 1, dtype=np.uint64)[:, None]
+            words = _mix(keys + (base + j) * _GOLDEN)
+        u = (words >> _S11).astype(np.float64) * 2.0**-53
+        z = np.sqrt(-2.0 * np.log1p(-u[:width])) * np.cos(2.0 * np.pi * u[width:])
+        return z[0] if p is None else z
