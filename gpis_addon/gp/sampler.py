@@ -395,10 +395,10 @@ class OnlineSampler:
         masked out, since scattering into the rays axis costs more than the
         arithmetic.
         """
-        m = int(self.n[rows].max())
         whole = 4 * rows.size >= self.n_rays
         cols = slice(None) if whole else rows
         n = self.n[cols]
+        m = int(n.max())
         pick = np.maximum(n - keep, 0) + np.arange(keep)[:, None]
         t = np.take_along_axis(self.slots["t"][:m, cols], pick, axis=0)
         y = np.take_along_axis(self.slots["y"][:m, cols], pick, axis=0)

@@ -40,6 +40,7 @@ from ..gp import bounds
 from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
 from ..workers import Stopped
+from . import bracket
 from .streams import VALUES
 
 
@@ -193,20 +194,15 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         local_rate=lip + ceta * sqrt_m[idx],
         t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
         count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
-        lo_t=t_cur.copy(), lo_f=f_cur.copy(), hi_t=t_cur.copy(), hi_f=f_cur.copy(),
-        lo_g=f_cur.copy(), hi_g=f_cur.copy(), last_side=np.zeros(idx.size, dtype=np.int64),
-        alive=np.ones(idx.size, dtype=bool))
+        alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
     behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_cur)
     if np.any(behind):
         t_back = np.where(behind, t_before[idx], t_cur)
         mu_back = mean.value(o + t_back[:, None] * d)
         f_back = sampler.draw(t_back, mu_back, streams.normal(idx, 1, VALUES), behind)
-        bracket = behind & (np.signbit(f_back) == np.signbit(mu_cur))
         rays.count += behind
-        rays.refining = bracket
-        rays.lo_t = np.where(bracket, t_back, rays.lo_t)
-        rays.lo_f = np.where(bracket, f_back, rays.lo_f)
-        rays.lo_g = np.where(bracket, f_back, rays.lo_g)
+        rays.refining = behind & (np.signbit(f_back) == np.signbit(mu_cur))
+        bracket.open_behind(rays, rays.refining, t_back, f_back)
     # Hit rays keep their rows (untouched) until the next compaction, so their
     # conditioning states are handed to ``on_hit`` together, just before it.
     pending = []
@@ -225,30 +221,17 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         signed_mu = np.where(w.f_cur >= 0.0, w.mu_cur, -w.mu_cur)
         step = np.maximum(np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate), w.floor)
         t_march = np.minimum(w.t_cur + step, w.t_max)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            width = w.hi_t - w.lo_t
-            probe = w.lo_t + np.clip(w.lo_g / (w.lo_g - w.hi_g), 0.01, 0.99) * width
+        probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)
         mu_next = mean.value(w.o + t_next[:, None] * w.d)
         f_next = sampler.draw(t_next, mu_next, streams.normal(w.index, w.count, VALUES), w.alive)
         w.count += w.alive
 
-        sign_next = np.signbit(f_next)
         marching = w.alive & ~w.refining
-        crossed = marching & (sign_next != np.signbit(w.f_cur))
+        crossed = marching & (np.signbit(f_next) != np.signbit(w.f_cur))
         probed = w.alive & w.refining
-        converged = probed & (np.abs(f_next) * width <= np.abs(w.hi_f - w.lo_f) * w.tol)
-        move_lo = probed & (sign_next == np.signbit(w.lo_f))
-        move_hi = probed & ~move_lo
-        # A new bracket [t_cur, t_next]; or Illinois: the end that stays is halved in weight.
-        w.lo_t = np.where(crossed, w.t_cur, np.where(move_lo, t_next, w.lo_t))
-        w.lo_f = np.where(crossed, w.f_cur, np.where(move_lo, f_next, w.lo_f))
-        w.hi_t = np.where(crossed | move_hi, t_next, w.hi_t)
-        w.hi_f = np.where(crossed | move_hi, f_next, w.hi_f)
-        w.hi_g = np.where(crossed | move_hi, f_next, np.where(move_lo & (w.last_side == 1), 0.5 * w.hi_g, w.hi_g))
-        w.lo_g = np.where(crossed, w.f_cur, np.where(move_lo, f_next,
-                                                      np.where(move_hi & (w.last_side == -1), 0.5 * w.lo_g, w.lo_g)))
-        w.last_side = np.where(move_lo, 1, np.where(move_hi, -1, np.where(crossed, 0, w.last_side)))
+        converged = bracket.converged(w, probed, f_next, width, w.tol)
+        bracket.update(w, crossed, probed, w.t_cur, w.f_cur, t_next, f_next)
         w.refining |= crossed
 
         advanced = marching & ~crossed
@@ -264,10 +247,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)
             if hit_rows.size:
-                lo_t, lo_f, hi_t, hi_f = w.lo_t[hit_rows], w.lo_f[hit_rows], w.hi_t[hit_rows], w.hi_f[hit_rows]
                 g = w.index[hit_rows]
-                out.t[g] = lo_t + lo_f / (lo_f - hi_f) * (hi_t - lo_t)
-                out.slope[g] = (hi_f - lo_f) / (hi_t - lo_t)
+                out.t[g], out.slope[g], _ = bracket.hits(w, hit_rows)
                 pending.append(hit_rows)
             out.n_samples[w.index[rows]] = w.count[rows]
             out.truncated[w.index[np.flatnonzero(capped)]] = True

@@ -25,7 +25,8 @@ conditional law, then the first sample is a forward step.
 import numpy as np
 
 from ..gp import bounds, markov
-from .adaptive import BatchResult, band_start, crossed_before_start, step_constants
+from . import bracket
+from .adaptive import BatchResult, RayArrays, band_start, crossed_before_start, step_constants
 from .memory import MAX_POINTS
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
 from ..validation import ArgumentError
@@ -134,24 +135,21 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         return out
 
     o, d = origins[idx], directions[idx]
-    tmax, lam = t_max[idx], rate[idx]
-    fl, tl, bd, sm = floor[idx], tol[idx], band[idx], sqrt_m[idx]
     t_cur = t_start[idx]
     mu_cur = mean.value(o + t_cur[:, None] * d)
-    s_cur, determined = _initial_state(model, sigma, lam, None if start is None else start.subset(idx),
+    s_cur, determined = _initial_state(model, sigma, rate[idx], None if start is None else start.subset(idx),
                                        t_cur, streams, idx)
     f_cur = mu_cur + sigma * s_cur[0]
-    count = np.ones(idx.size, dtype=np.int64)
-    refining = np.zeros(idx.size, dtype=bool)
-    lo_t, lo_f = t_cur.copy(), f_cur.copy()
-    hi_t, hi_f = t_cur.copy(), f_cur.copy()
-    lo_g, hi_g = lo_f.copy(), hi_f.copy()
+    w = RayArrays(index=idx, o=o, d=d, t_max=t_max[idx], lam=rate[idx], floor=floor[idx], tol=tol[idx],
+                  band=band[idx], sqrt_m=sqrt_m[idx], t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
+                  count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
+                  alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
+    # The states (p, R) have the rays on their last axis, so they are kept beside ``w``.
     s_lo, s_hi = s_cur.copy(), s_cur.copy()
-    last_side = np.zeros(idx.size, dtype=np.int8)
     if keep_values:
-        ring_t = np.zeros((idx.size, MAX_POINTS))
-        ring_y = np.zeros((idx.size, MAX_POINTS))
-        ring_t[:, 0], ring_y[:, 0] = t_cur, f_cur - mu_cur
+        w.ring_t = np.zeros((idx.size, MAX_POINTS))
+        w.ring_y = np.zeros((idx.size, MAX_POINTS))
+        w.ring_t[:, 0], w.ring_y[:, 0] = t_cur, f_cur - mu_cur
     behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_cur)
     if start is not None:
         behind &= start.subset(idx).k == 0
@@ -161,126 +159,91 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         # derivatives negated.
         t_back = np.where(behind, t_before[idx], t_cur)
         flip = np.array([1.0, -1.0, 1.0])[:p, None]
-        s_back, c = markov.forward_draw(model, flip * s_cur, lam * (t_cur - t_back),
+        s_back, c = markov.forward_draw(model, flip * s_cur, w.lam * (t_cur - t_back),
                                         streams.normal(idx, 0, BACKWARD, p))
         s_back *= flip
         determined += int(np.count_nonzero(c & behind))
         mu_back = mean.value(o + t_back[:, None] * d)
         f_back = mu_back + sigma * s_back[0]
-        bracket = behind & (np.signbit(f_back) == np.signbit(mu_cur))
-        count += behind
-        refining = bracket
-        lo_t = np.where(bracket, t_back, lo_t)
-        lo_f = np.where(bracket, f_back, lo_f)
-        lo_g = np.where(bracket, f_back, lo_g)
-        s_lo = np.where(bracket, s_back, s_lo)
+        w.count += behind
+        w.refining = behind & (np.signbit(f_back) == np.signbit(mu_cur))
+        bracket.open_behind(w, w.refining, t_back, f_back)
+        s_lo = np.where(w.refining, s_back, s_lo)
         if keep_values:
-            ring_t[:, 1] = np.where(behind, t_back, 0.0)
-            ring_y[:, 1] = np.where(behind, f_back - mu_back, 0.0)
+            w.ring_t[:, 1] = np.where(behind, t_back, 0.0)
+            w.ring_y[:, 1] = np.where(behind, f_back - mu_back, 0.0)
 
-    alive = np.ones(idx.size, dtype=bool)
-    while idx.size:
-        step = bounds.step_length(f_cur, mu_cur, sigma, sm, lip, bd / sigma, ceta)
-        t_march = np.minimum(t_cur + np.maximum(step, fl), tmax)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            width = hi_t - lo_t
-            probe = lo_t + np.clip(lo_g / (lo_g - hi_g), 0.01, 0.99) * width
-        t_next = np.where(refining, probe, t_march)
-        mu_next = mean.value(o + t_next[:, None] * d)
+    while w.index.size:
+        step = bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta)
+        t_march = np.minimum(w.t_cur + np.maximum(step, w.floor), w.t_max)
+        probe, width = bracket.probe_points(w)
+        t_next = np.where(w.refining, probe, t_march)
+        mu_next = mean.value(w.o + t_next[:, None] * w.d)
         # Every row steps forward (rows that refine or are done only waste
         # arithmetic, which is cheaper than gathering the others); refining
         # rows are then redrawn as bridges.
-        br = np.flatnonzero(refining)
-        s_next, c = markov.forward_draw(model, s_cur, lam * (t_next - t_cur), streams.normal(idx, count, VALUES, p))
-        determined += int(np.count_nonzero(c & alive & ~refining))
+        br = np.flatnonzero(w.refining)
+        s_next, c = markov.forward_draw(model, s_cur, w.lam * (t_next - w.t_cur),
+                                        streams.normal(w.index, w.count, VALUES, p))
+        determined += int(np.count_nonzero(c & w.alive & ~w.refining))
         if br.size:
             s_next[:, br], c = markov.bridge_draw(
-                model, s_lo[:, br], s_hi[:, br], lam[br] * (t_next[br] - lo_t[br]),
-                lam[br] * (hi_t[br] - t_next[br]), streams.normal(idx[br], count[br], BRIDGES, p))
+                model, s_lo[:, br], s_hi[:, br], w.lam[br] * (t_next[br] - w.lo_t[br]),
+                w.lam[br] * (w.hi_t[br] - t_next[br]), streams.normal(w.index[br], w.count[br], BRIDGES, p))
             determined += int(np.count_nonzero(c))
         f_next = mu_next + sigma * s_next[0]
         if keep_values:
-            col = count % MAX_POINTS
-            rows = np.flatnonzero(alive)
-            ring_t[rows, col[rows]] = t_next[rows]
-            ring_y[rows, col[rows]] = f_next[rows] - mu_next[rows]
-        count += alive
+            col = w.count % MAX_POINTS
+            rows = np.flatnonzero(w.alive)
+            w.ring_t[rows, col[rows]] = t_next[rows]
+            w.ring_y[rows, col[rows]] = f_next[rows] - mu_next[rows]
+        w.count += w.alive
 
-        crossed = alive & ~refining & (np.signbit(f_next) != np.signbit(f_cur))
-        hi_t = np.where(crossed, t_next, hi_t)
-        hi_f = np.where(crossed, f_next, hi_f)
-        lo_t = np.where(crossed, t_cur, lo_t)
-        lo_f = np.where(crossed, f_cur, lo_f)
-        s_hi = np.where(crossed, s_next, s_hi)
-        s_lo = np.where(crossed, s_cur, s_lo)
-        lo_g = np.where(crossed, lo_f, lo_g)
-        hi_g = np.where(crossed, hi_f, hi_g)
-        last_side = np.where(crossed, 0, last_side)
-        probed = alive & refining
-        converged = probed & (np.abs(f_next) * width <= np.abs(hi_f - lo_f) * tl)
+        crossed = w.alive & ~w.refining & (np.signbit(f_next) != np.signbit(w.f_cur))
+        probed = w.alive & w.refining
+        converged = bracket.converged(w, probed, f_next, width, w.tol)
+        move_lo, move_hi = bracket.update(w, crossed, probed, w.t_cur, w.f_cur, t_next, f_next)
+        s_lo = np.where(crossed, s_cur, np.where(move_lo, s_next, s_lo))
+        s_hi = np.where(crossed | move_hi, s_next, s_hi)
+        w.refining |= crossed
 
-        same_as_lo = np.signbit(f_next) == np.signbit(lo_f)
-        move_lo = probed & same_as_lo
-        move_hi = probed & ~same_as_lo
-        lo_t = np.where(move_lo, t_next, lo_t)
-        lo_f = np.where(move_lo, f_next, lo_f)
-        s_lo = np.where(move_lo, s_next, s_lo)
-        hi_t = np.where(move_hi, t_next, hi_t)
-        hi_f = np.where(move_hi, f_next, hi_f)
-        s_hi = np.where(move_hi, s_next, s_hi)
-        hi_g = np.where(move_hi, f_next, np.where(move_lo & (last_side == 1), 0.5 * hi_g, hi_g))
-        lo_g = np.where(move_lo, f_next, np.where(move_hi & (last_side == -1), 0.5 * lo_g, lo_g))
-        last_side = np.where(move_lo, 1, np.where(move_hi, -1, last_side))
-        refining |= crossed
-
-        advanced = alive & ~refining
-        t_cur = np.where(advanced, t_next, t_cur)
-        f_cur = np.where(advanced, f_next, f_cur)
-        mu_cur = np.where(advanced, mu_next, mu_cur)
+        advanced = w.alive & ~w.refining
+        w.t_cur = np.where(advanced, t_next, w.t_cur)
+        w.f_cur = np.where(advanced, f_next, w.f_cur)
+        w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
         s_cur = np.where(advanced, s_next, s_cur)
 
-        hit = alive & refining & (converged | (hi_t - lo_t <= tl))
-        missed = advanced & (t_cur >= tmax)
-        capped = alive & ~hit & ~missed & (count >= max_samples)
+        hit = w.alive & w.refining & (converged | (w.hi_t - w.lo_t <= w.tol))
+        missed = advanced & (w.t_cur >= w.t_max)
+        capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
         done = hit | missed | capped
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)
             if hit_rows.size:
-                frac = lo_f[hit_rows] / (lo_f[hit_rows] - hi_f[hit_rows])
-                span = hi_t[hit_rows] - lo_t[hit_rows]
-                g = idx[hit_rows]
-                out.t[g] = lo_t[hit_rows] + frac * span
-                out.slope[g] = (hi_f[hit_rows] - lo_f[hit_rows]) / span
+                g = w.index[hit_rows]
+                out.t[g], out.slope[g], frac = bracket.hits(w, hit_rows)
                 if on_hit is not None:
-                    lh = lam[hit_rows]
+                    lh = w.lam[hit_rows]
+                    span = w.hi_t[hit_rows] - w.lo_t[hit_rows]
                     s_hit, c = markov.bridge_draw(
                         model, s_lo[:, hit_rows], s_hi[:, hit_rows], lh * frac * span,
                         lh * (1.0 - frac) * span, streams.normal(g, 0, HIT_BRIDGE, p))
                     determined += int(np.count_nonzero(c))
                     slots, kept = None, None
                     if keep_values:
-                        slots = {"t": ring_t[hit_rows], "y": ring_y[hit_rows]}
-                        kept = np.minimum(count[hit_rows], MAX_POINTS)
+                        slots = {"t": w.ring_t[hit_rows], "y": w.ring_y[hit_rows]}
+                        kept = np.minimum(w.count[hit_rows], MAX_POINTS)
                     on_hit(g, sigma * lh * s_hit[1], slots, kept)
-            out.n_samples[idx[rows]] = count[rows]
-            out.truncated[idx[capped]] = True
-            alive &= ~done
-            refining &= ~done
-        n_dead = idx.size - np.count_nonzero(alive)
-        if n_dead == 0 or 4 * n_dead < idx.size:
+            out.n_samples[w.index[rows]] = w.count[rows]
+            out.truncated[w.index[np.flatnonzero(capped)]] = True
+            w.alive &= ~done
+            w.refining &= ~done
+        n_dead = w.index.size - np.count_nonzero(w.alive)
+        if n_dead == 0 or 4 * n_dead < w.index.size:
             continue
-        keep = alive
-        idx = idx[keep]
-        o, d, tmax, lam = o[keep], d[keep], tmax[keep], lam[keep]
-        fl, tl, bd, sm = fl[keep], tl[keep], bd[keep], sm[keep]
-        t_cur, f_cur, mu_cur, s_cur = t_cur[keep], f_cur[keep], mu_cur[keep], s_cur[:, keep]
-        count, refining = count[keep], refining[keep]
-        lo_t, lo_f, hi_t, hi_f = lo_t[keep], lo_f[keep], hi_t[keep], hi_f[keep]
-        lo_g, hi_g, last_side = lo_g[keep], hi_g[keep], last_side[keep]
-        s_lo, s_hi = s_lo[:, keep], s_hi[:, keep]
-        if keep_values:
-            ring_t, ring_y = ring_t[keep], ring_y[keep]
-        alive = alive[keep]
+        keep = w.alive
+        s_cur, s_lo, s_hi = s_cur[:, keep], s_lo[:, keep], s_hi[:, keep]
+        w.take(keep)
     out.determined = determined
     return out
