@@ -14,8 +14,9 @@ and the modifier expresses the vertices in that object's local space, so
 the baked surface sits where the GPIS is and moves with the same transform.
 
 From the UI the numerical work runs in a worker thread while a modal timer
-shows progress; Esc stops after the current realization and keeps the ones
-finished. In background mode, and from scripts, it runs in ``execute``.
+shows progress. Esc stops within about a second while the signed distance
+grid is built or the sampler is prepared (nothing is created), and after the
+current realization while realizations are drawn, keeping the ones finished. In background mode, and from scripts, it runs in ``execute``.
 Bad settings are reported before anything is created; a failure while
 baking removes whatever this run created.
 """
@@ -37,6 +38,7 @@ from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MeshSDF
 from ..gpis_addon.realization.grid import RealizationSampler
 from ..gpis_addon.validation import ArgumentError
+from ..gpis_addon.workers import Stopped
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
 from .render_job import StatusText, read_sdf_resolution
@@ -177,30 +179,37 @@ class BakeJob(StatusText):
     def run(self, progress=None):
         """Draw and write the realizations; ``progress(fraction) -> False`` stops early.
 
-        Returns the list of :class:`BakedGrid` written (shorter when stopped).
+        ``progress`` is called about once a second in the SDF build and the
+        sampler's preparation, and before each realization (``_BakeProgress``);
+        a stop there returns at once, a stop asked while a realization is drawn
+        takes effect after it. Returns the list of :class:`BakedGrid` written
+        (shorter when stopped, empty when stopped before the first).
         """
         source = self.source
+        relay = _BakeProgress(progress, self.count)
+        hook = relay if progress is not None else None
         self.set_status(f"signed distance of '{source.name}'")
         try:
             sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution,
-                          workers=self.workers)
+                          workers=self.workers, progress=hook)
             gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
             sampler = RealizationSampler(gpis, resolution=self.resolution,
                                          max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)
+            relay.phase(1)
+            self.set_status(f"circulant embedding on a {'x'.join(map(str, sampler.shape))} grid")
+            sampler.prepare(progress=hook)
         except ArgumentError as exc:
             raise SceneError(f"GPIS object '{source.name}': {exc}") from None
-        steps = self.count + 1
-        if progress is not None and not progress(1.0 / (steps + 1)):
+        except Stopped:
             return []
-        self.set_status(f"circulant embedding on a {'x'.join(map(str, sampler.shape))} grid")
-        sampler.prepare()
         folder = self._output_folder()
         rng = np.random.default_rng(self.seed)
         baked = []
         for index in range(self.count):
-            if progress is not None and not progress((index + 2) / (steps + 1)):
-                break
+            relay.phase(index + 2)
             self.set_status(f"realization {index + 1}/{self.count}")
+            if hook is not None and not hook(0.0):
+                break
             grid = sampler.draw(rng)
             path = self._new_path(folder, index)
             self.written.append(path)
@@ -208,6 +217,24 @@ class BakeJob(StatusText):
             baked.append(BakedGrid(path, index, grid.values.shape, float(grid.spacing[0]),
                                    grid.clipped_weight, grid.exact))
         return baked
+
+
+class _BakeProgress:
+    """The bake's ``progress(fraction) -> False`` over its phases: of
+    ``count + 2`` equal parts of the bar, the SDF build fills the first, the
+    sampler's preparation the second, and realization ``i`` (from 0) part
+    ``i + 2``; ``phase(k)`` moves to part ``k``."""
+
+    def __init__(self, progress, count):
+        self.progress = progress
+        self.parts = count + 2
+        self.part = 0
+
+    def phase(self, part):
+        self.part = part
+
+    def __call__(self, fraction):
+        return self.progress((self.part + min(max(float(fraction), 0.0), 1.0)) / self.parts)
 
 
 def read_job(context, operator):

@@ -111,3 +111,34 @@ def test_realization_prepare_stops_between_slabs():
     assert elapsed < STOP_BOUND
     with pytest.raises(ValueError, match="^should_stop"):
         sampler.prepare(should_stop=1)
+
+
+def test_realization_prepare_reports_its_progress_and_stops_on_false():
+    """``prepare(progress=...)``: fractions rise through [0, 1] over the mean's
+    slabs and the covariance's; ``False`` stops it at that call, and a later
+    ``prepare`` still completes."""
+    from gpis_addon.realization.grid import RealizationSampler
+    from gpis_addon.workers import Stopped
+
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.1))
+    sampler = RealizationSampler(field, resolution=64)
+    fractions = []
+    sampler.prepare(progress=lambda fraction: fractions.append(fraction))
+    assert len(fractions) >= 4 and fractions == sorted(fractions)
+    assert 0.0 <= fractions[0] and fractions[-1] <= 1.0
+
+    stopped = RealizationSampler(field, resolution=64)
+    calls = []
+
+    def stop_at_the_third_call(fraction):
+        calls.append(fraction)
+        return len(calls) < 3
+
+    with pytest.raises(Stopped):
+        stopped.prepare(progress=stop_at_the_third_call)
+    assert len(calls) == 3
+    stopped.prepare()
+    assert np.array_equal(stopped.draw(np.random.default_rng(1)).values,
+                          sampler.draw(np.random.default_rng(1)).values)
+    with pytest.raises(ValueError, match="^progress"):
+        RealizationSampler(field, resolution=8).prepare(progress=2)

@@ -53,7 +53,7 @@ from scipy.stats import norm
 
 from .. import validation
 from ..limits import MEMORY_LIMIT
-from ..workers import Stopped
+from ..workers import Stopped, report
 
 DEFAULT_RESOLUTION = 64
 NODES_PER_LENGTHSCALE = 4
@@ -201,16 +201,41 @@ def _torus_ladder(shape, correlation_range, budget):
     return ladder
 
 
-def _check_stop(should_stop):
-    if should_stop is not None and should_stop():
-        raise Stopped("realization sampling stopped on request")
+class _Checkpoints:
+    """Stop checks of a long computation, and its progress over stages of [0, 1].
+
+    ``stage(lo, hi)`` maps the fraction of the current stage onto
+    ``[lo, hi]``; calling the object with that fraction asks ``should_stop()``
+    and reports ``progress(lo + (hi - lo) fraction)``, and raises ``Stopped``
+    when the first says True or the second returns False.
+    """
+
+    def __init__(self, should_stop=None, progress=None):
+        for name, hook in (("should_stop", should_stop), ("progress", progress)):
+            if hook is not None and not callable(hook):
+                raise validation.ArgumentError(f"{name} must be a callable or None")
+        self.should_stop, self.progress = should_stop, progress
+        self.lo, self.hi = 0.0, 1.0
+        self.last = 0.0  # the last fraction reported
+
+    def stage(self, lo, hi):
+        self.lo, self.hi = float(lo), float(hi)
+
+    def __call__(self, fraction=0.0):
+        if self.should_stop is not None and self.should_stop():
+            raise Stopped("realization sampling stopped on request")
+        self.last = self.lo + (self.hi - self.lo) * min(max(fraction, 0.0), 1.0)
+        if self.progress is not None:
+            report(self.progress, self.last)
 
 
-def _wrapped_covariance(kernel, torus, spacing, should_stop=None):
+def _wrapped_covariance(kernel, torus, spacing, check):
     """``c(j) = k(h j~)`` on the torus.
 
-    Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``; the other half
-    follows from ``k(-d) = k(d)``: ``c(j) = c(-j mod m)``.
+    Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``, ``check(fraction)``
+    before each (these slabs are the first half of the torus's stage, its FFT
+    the second); the other half follows from ``k(-d) = k(d)``:
+    ``c(j) = c(-j mod m)``.
     """
     offsets = []
     for m in torus:
@@ -221,7 +246,7 @@ def _wrapped_covariance(kernel, torus, spacing, should_stop=None):
     slab = max(1, _CHUNK_POINTS // (torus[1] * torus[2]))
     dyz = np.stack(np.meshgrid(offsets[1], offsets[2], indexing="ij"), axis=-1)
     for start in range(0, half, slab):
-        _check_stop(should_stop)
+        check(0.5 * start / half)
         x = offsets[0][start:min(start + slab, half)]
         delta = np.empty((x.size, torus[1], torus[2], 3))
         delta[..., 0] = x[:, None, None]
@@ -243,9 +268,9 @@ def _half_spectrum_weights(m_last):
     return w
 
 
-def _spectrum(kernel, torus, spacing, should_stop=None):
+def _spectrum(kernel, torus, spacing, check):
     """Eigenvalues of the torus covariance (half spectrum) and their clipped weight."""
-    c = _wrapped_covariance(kernel, torus, spacing, should_stop)
+    c = _wrapped_covariance(kernel, torus, spacing, check)
     lam = scipy.fft.rfftn(c, workers=-1).real
     del c
     weights = _half_spectrum_weights(torus[2])
@@ -307,22 +332,31 @@ class RealizationSampler:
         self.estimated_bytes = grid_bytes + _torus_bytes(self._ladder[-1])
         self._prepared = False
 
-    def prepare(self, should_stop=None):
+    def prepare(self, should_stop=None, progress=None):
         """Evaluate the mean on the grid and factor the torus covariance (once).
 
         ``should_stop()`` (no argument) is asked between slabs of the mean and
         of the covariance and between tori; True raises
         ``gpis_addon.workers.Stopped`` (the FFTs themselves run to their end).
+        ``progress(fraction)`` is called at the same points with the fraction
+        done, counted in nodes: the grid's for the mean, then the first
+        torus's (its covariance slabs, then its FFT); each larger torus tried
+        after it takes half of what is left. ``progress`` returning False
+        stops like ``should_stop``.
         """
         if self._prepared:
             return
-        if should_stop is not None and not callable(should_stop):
-            raise validation.ArgumentError("should_stop must be a callable or None")
-        self._mean_grid = self._evaluate_mean(should_stop)
-        for torus in self._ladder:
-            _check_stop(should_stop)
-            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0],
-                                                         should_stop)
+        check = _Checkpoints(should_stop, progress)
+        grid_nodes = float(np.prod(self.shape))
+        check.stage(0.0, grid_nodes / (grid_nodes + float(np.prod(self._ladder[0]))))
+        self._mean_grid = self._evaluate_mean(check)
+        for step, torus in enumerate(self._ladder):
+            if step == 0:
+                check.stage(check.hi, 1.0)
+            else:
+                check.stage(check.last, 0.5 * (1.0 + check.last))
+            check(0.0)
+            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0], check)
             if not significant:
                 break
         np.maximum(lam, 0.0, out=lam)
@@ -331,14 +365,14 @@ class RealizationSampler:
         self.clipped_weight = clipped_weight
         self._prepared = True
 
-    def _evaluate_mean(self, should_stop=None):
+    def _evaluate_mean(self, check):
         nx, ny, nz = self.shape
         axes = [self.origin[a] + self.spacing[a] * np.arange(n) for a, n in enumerate(self.shape)]
         yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 2)
         out = np.empty(self.shape)
         slab = max(1, _CHUNK_POINTS // (ny * nz))
         for start in range(0, nx, slab):
-            _check_stop(should_stop)
+            check(start / nx)
             x = axes[0][start:start + slab]
             points = np.empty((x.size, ny * nz, 3))
             points[..., 0] = x[:, None]

@@ -155,27 +155,47 @@ def gpis_sphere(empty_file, tmp_path):
     return sphere
 
 
-def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extension):
-    """The modal path: the numerical part in a thread, Esc between realizations."""
+def _worker_pressing_escape(extension, settings, when):
+    """The modal path's job in its worker thread, with Esc pressed at the first
+    progress call for which ``when(status)`` holds (status: the job's status line).
+
+    Returns the module, the job, the finished worker, every fraction reported
+    with the status at that call, and how many calls came after the Esc."""
     sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
-    settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
     job = sample_mesh.read_job(bpy.context, settings)
-    assert job.workers == bpy.context.scene.render.threads
     worker = importlib.import_module(extension + ".operators.render_operator").Worker(job)
     progress = worker._progress
-    fractions = []
+    calls = []
+    after = []
 
-    def press_escape_on_the_second_realization(fraction):
-        fractions.append(fraction)
-        if len(fractions) == 3:
+    def press_escape(fraction):
+        status = job.get_status()
+        calls.append((fraction, status))
+        if worker.cancel_requested:
+            after.append(fraction)
+        elif when(status):
             worker.cancel_requested = True
         return progress(fraction)
 
-    worker._progress = press_escape_on_the_second_realization
+    worker._progress = press_escape
     worker.thread.start()
     worker.thread.join()
+    return sample_mesh, job, worker, calls, len(after)
+
+
+def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extension):
+    """The modal path: the numerical part in a thread, Esc pressed once the
+    first realization is finished and kept; the stop comes before the second."""
+    settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
+    sample_mesh, job, worker, calls, after = _worker_pressing_escape(
+        extension, settings, lambda status: status == "realization 2/3")
+    assert job.workers == bpy.context.scene.render.threads
     assert worker.error is None
-    assert len(worker.result) == 1 and fractions == sorted(fractions)
+    assert len(worker.result) == 1 and after == 0
+    fractions = [fraction for fraction, _ in calls]
+    assert fractions == sorted(fractions) and 0.0 <= fractions[0] and fractions[-1] <= 1.0
+    statuses = [status for _, status in calls]
+    assert statuses[0].startswith("signed distance") and "realization 1/3" in statuses
     (baked,) = sample_mesh.bake_objects(job, worker.result)
     _check_clean_and_closed(baked)
     level, text = sample_mesh.summary(job, worker.result, stopped=True)
@@ -183,6 +203,52 @@ def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extensio
     folder = job.created_directory
     job.discard_files(keep=False)
     assert not os.path.exists(folder)
+
+
+@pytest.mark.parametrize("part, phase", [(0, "signed distance"), (1, "circulant embedding")])
+def test_escape_while_building_stops_at_once_and_creates_nothing(gpis_sphere, extension, tmp_path,
+                                                                 part, phase):
+    """Esc during the SDF build or the sampler's preparation (part ``part`` of
+    the bar's ``count + 2``): the job stops inside that phase, at the progress
+    call that saw the Esc (they come about a second apart), writes no file,
+    and the operator's finish creates no object and leaves no folder."""
+    blender_scenes.set_render(sdf_resolution=96)
+    folder = tmp_path / "volumes"
+    settings = SimpleNamespace(resolution=48, count=2, seed=0, keep_volume=True,
+                               volume_directory=str(folder))
+    before = _counts()
+    folders = _temporary_folders()
+    sample_mesh, job, worker, calls, after = _worker_pressing_escape(
+        extension, settings, lambda status: status.startswith(phase))
+    assert worker.error is None
+    assert worker.result == [] and job.written == []
+    assert after == 0, "the progress call that saw the Esc stopped the job"
+    assert job.get_status().startswith(phase), "nothing after the phase ran"
+    ((escaped, _),) = [call for call in calls if call[1].startswith(phase)]
+    assert part / 4 <= escaped < (part + 1) / 4, "before the end of the phase"
+    assert sample_mesh.bake_objects(job, worker.result) == []
+    job.discard_files(keep=False)
+    assert _counts() == before and not _baked("Sphere")
+    assert not folder.exists() and _temporary_folders() == folders
+    level, text = sample_mesh.summary(job, worker.result, stopped=True)
+    assert level == "WARNING" and "stopped before any realization" in text
+
+
+def test_build_and_preparation_report_progress_inside_their_phase(gpis_sphere, extension):
+    """Both phases before the first realization call ``progress`` with
+    fractions inside their own part of the bar (the first and second of
+    ``count + 2`` parts), not only once at their end."""
+    blender_scenes.set_render(sdf_resolution=96)
+    settings = SimpleNamespace(resolution=48, count=2, seed=0, keep_volume=False, volume_directory="")
+    _, _, worker, calls, _ = _worker_pressing_escape(extension, settings, lambda status: False)
+    assert worker.error is None and len(worker.result) == 2
+    parts = 2 + 2
+    building = [f for f, status in calls if status.startswith("signed distance")]
+    preparing = [f for f, status in calls if status.startswith("circulant embedding")]
+    assert len(building) >= 2 and all(0.0 <= f <= 1 / parts for f in building)
+    assert len(preparing) >= 2 and all(1 / parts <= f <= 2 / parts for f in preparing)
+    assert any(0.0 < f < 1 / parts for f in building)
+    assert any(1 / parts < f < 2 / parts for f in preparing)
 
 
 def _deselect_all(sphere):
