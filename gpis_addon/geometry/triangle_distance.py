@@ -11,6 +11,18 @@ again exhaustive (and slower far from the mesh). The point-triangle distance
 is the Voronoi-region method (Ericson, Real-Time Collision Detection, 5.1.5),
 vectorised.
 
+Flat triangles. With ``A`` the angle at ``a``, the Gram determinant is
+``g = |ab|^2 |ac|^2 - (ab . ac)^2 = |ab x ac|^2 = |ab|^2 |ac|^2 sin^2 A``;
+it is taken from the cross product, since the difference cancels to 0 for a
+sliver. The face region's barycentrics are ratios of differences of
+products over ``g``, whose rounding errors move the closest point by about
+``eps |ap| / sin^2 A``. A triangle with ``sin^2 A <= FLAT`` (a sliver or
+needle that mesh clean-up kept: its area is not zero to rounding) is
+therefore treated as its three edges: every point of it lies within
+``L sin A <= L sqrt(FLAT)`` of them (``L`` its longest edge), so its
+distance is found to within that, and exactly when it is collinear.
+``FLAT = 1e-10`` balances the two errors at about ``1e-5 L``.
+
 The pseudonormals of the sign rule live here too (``closest_features``): the
 face normal ``n_t`` for a closest point inside a face, the sum of the two
 face normals at an edge, and ``sum_t alpha_t n_t`` (``alpha_t`` the angle of
@@ -33,15 +45,17 @@ _K_STAGES = (16, 64)
 CHUNK = 1 << 13
 _WORKERS = 2
 _MAX_SAMPLES = 4_000_000
+FLAT = 1e-10
 
 
-def _closest_on_triangles(ap, ab, ac, aa, bb, cc, gram, inv_gram, inv_aa, inv_cc, inv_bc2):
+def _closest_on_triangles(ap, ab, ac, aa, bb, cc, gram, inv_gram, inv_aa, inv_cc, inv_bc2, flat):
     """Closest point of each triangle ``a + v ab + w ac`` to ``p = a + ap``.
 
     Voronoi-region method with ``d1 = ab.ap``, ``d2 = ac.ap``; the other
     dot products follow from ``aa = |ab|^2, bb = ab.ac, cc = |ac|^2``.
-    Returns ``(v, w, region)``, region 0 face, 1/2/3 vertex a/b/c,
-    4/5/6 edge ab/bc/ca.
+    Flat triangles (``flat`` nonzero; module docstring) take the closest of
+    their three edges. Returns ``(v, w, region)``, region 0 face, 1/2/3
+    vertex a/b/c, 4/5/6 edge ab/bc/ca.
     """
     d1 = (ab * ap).sum(0)
     d2 = (ac * ap).sum(0)
@@ -69,7 +83,34 @@ def _closest_on_triangles(ap, ab, ac, aa, bb, cc, gram, inv_gram, inv_aa, inv_cc
     v, w, region = np.where(m, 1.0, v), np.where(m, 0.0, w), np.where(m, 2, region)
     m = (d1 <= 0) & (d2 <= 0)
     v, w, region = np.where(m, 0.0, v), np.where(m, 0.0, w), np.where(m, 1, region)
+    k = np.flatnonzero(flat)
+    if k.size:
+        v[k], w[k], region[k] = _closest_on_edges(ap[:, k], ab[:, k], ac[:, k], d1[k], d2[k],
+                                                  inv_aa[k], inv_cc[k], inv_bc2[k])
     return v, w, region
+
+
+def _closest_on_edges(ap, ab, ac, d1, d2, inv_aa, inv_cc, inv_bc2):
+    """The closest point of the edges ab, bc, ca of each triangle to ``a + ap``,
+    as ``(v, w, region)`` like ``_closest_on_triangles``: on edge ab the point
+    ``a + s ab`` with ``s = clip(ab.ap / |ab|^2, 0, 1)``, and alike on the others;
+    an end point of an edge is a vertex region."""
+    bc = ac - ab
+    s_ab = np.clip(d1 * inv_aa, 0.0, 1.0)
+    s_ca = np.clip(d2 * inv_cc, 0.0, 1.0)
+    s_bc = np.clip(((ap - ab) * bc).sum(0) * inv_bc2, 0.0, 1.0)
+    vs = np.stack([s_ab, np.zeros_like(s_ca), 1.0 - s_bc])
+    ws = np.stack([np.zeros_like(s_ab), s_ca, s_bc])
+    r = ap[None] - vs[:, None] * ab[None] - ws[:, None] * ac[None]
+    best = np.argmin((r * r).sum(1), axis=0)
+    column = np.arange(best.size)
+    s = np.stack([s_ab, s_ca, s_bc])[best, column]
+    # edge ab: vertex a at s = 0, b at 1; ca: a at 0, c at 1; bc: b at 0, c at 1
+    at_start = np.array([1, 1, 2])[best]
+    at_end = np.array([2, 3, 3])[best]
+    inside = np.array([4, 6, 5])[best]
+    region = np.where(s <= 0.0, at_start, np.where(s >= 1.0, at_end, inside)).astype(np.int8)
+    return vs[best, column], ws[best, column], region
 
 
 class TriangleDistance:
@@ -80,12 +121,14 @@ class TriangleDistance:
         a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
         ab, ac, bc = b - a, c - a, c - b
         aa, bb, cc = (ab * ab).sum(1), (ab * ac).sum(1), (ac * ac).sum(1)
-        gram = aa * cc - bb * bb
+        normal = np.cross(ab, ac)
+        gram = (normal * normal).sum(1)
+        flat = gram <= FLAT * aa * cc
+        inv_gram = np.divide(1.0, gram, out=np.zeros_like(gram), where=~flat)
         # Per-triangle data for the distance kernel, one row per triangle.
         self._tri_cols = np.ascontiguousarray(np.column_stack([
-            a, ab, ac, aa, bb, cc, gram, 1.0 / gram, 1.0 / aa, 1.0 / cc, 1.0 / (bc * bc).sum(1),
+            a, ab, ac, aa, bb, cc, gram, inv_gram, 1.0 / aa, 1.0 / cc, 1.0 / (bc * bc).sum(1), flat,
         ]).T)
-        normal = np.cross(ab, ac)
         self._normals = normal / np.linalg.norm(normal, axis=1, keepdims=True)
         self._corners = np.stack([a, b, c], axis=1)
         used = v[np.unique(t)]
@@ -158,7 +201,7 @@ class TriangleDistance:
             d = self._tri_cols[:, tri[s:s + CHUNK]]
             ap = points[s:s + CHUNK].T - d[0:3]
             ab, ac = d[3:6], d[6:9]
-            v, w, _ = _closest_on_triangles(ap, ab, ac, *d[9:17])
+            v, w, _ = _closest_on_triangles(ap, ab, ac, *d[9:18])
             r = ap - v * ab - w * ac
             out[s:s + CHUNK] = (r * r).sum(0)
         return out
@@ -226,7 +269,7 @@ class TriangleDistance:
         """Closest points on the given triangles and their pseudonormals."""
         d = self._tri_cols[:, tri]
         ap = x.T - d[0:3]
-        v, w, region = _closest_on_triangles(ap, d[3:6], d[6:9], *d[9:17])
+        v, w, region = _closest_on_triangles(ap, d[3:6], d[6:9], *d[9:18])
         closest = d[0:3] + v * d[3:6] + w * d[6:9]
         t = self.triangles[tri]
         te = self._tri_edges[tri]
