@@ -14,9 +14,10 @@ and the modifier expresses the vertices in that object's local space, so
 the baked surface sits where the GPIS is and moves with the same transform.
 
 From the UI the numerical work runs in a worker thread while a modal timer
-shows progress. Esc stops within about a second while the signed distance
-grid is built or the sampler is prepared (nothing is created), and after the
-current realization while realizations are drawn, keeping the ones finished. In background mode, and from scripts, it runs in ``execute``.
+shows progress. Esc stops within about a second in every phase: while the
+signed distance grid is built or the sampler is prepared nothing is
+created; while realizations are drawn the finished ones are kept and the
+one being drawn is dropped. In background mode, and from scripts, it runs in ``execute``.
 Bad settings are reported before anything is created; a failure while
 baking removes whatever this run created.
 """
@@ -179,11 +180,12 @@ class BakeJob(StatusText):
     def run(self, progress=None):
         """Draw and write the realizations; ``progress(fraction) -> False`` stops early.
 
-        ``progress`` is called about once a second in the SDF build and the
-        sampler's preparation, and before each realization (``_BakeProgress``);
-        a stop there returns at once, a stop asked while a realization is drawn
-        takes effect after it. Returns the list of :class:`BakedGrid` written
-        (shorter when stopped, empty when stopped before the first).
+        ``progress`` is called about once a second or more often in every
+        phase: the SDF build, the sampler's preparation and each realization
+        (``_BakeProgress``). A stop ends the phase at once; the realizations
+        finished before it are kept, the one being drawn is dropped. Returns
+        the list of :class:`BakedGrid` written (shorter when stopped, empty
+        when stopped before the first).
         """
         source = self.source
         relay = _BakeProgress(progress, self.count)
@@ -208,9 +210,10 @@ class BakeJob(StatusText):
         for index in range(self.count):
             relay.phase(index + 2)
             self.set_status(f"realization {index + 1}/{self.count}")
-            if hook is not None and not hook(0.0):
+            try:
+                grid = sampler.draw(rng, progress=hook)
+            except Stopped:
                 break
-            grid = sampler.draw(rng)
             path = self._new_path(folder, index)
             self.written.append(path)
             write_vdb(self.openvdb, grid, path)

@@ -253,3 +253,47 @@ def test_memory_refusal_gives_the_needed_size():
     small = RealizationSampler(FIELD, resolution=16)
     with pytest.raises(ValueError, match="^max_bytes"):
         RealizationSampler(FIELD, resolution=16, max_bytes=small.estimated_bytes / 100)
+
+
+@pytest.mark.parametrize("slab_nodes", [1 << 22, 1000])
+def test_slab_by_slab_transforms_equal_the_whole_array_transforms(monkeypatch, slab_nodes):
+    """The spectrum and a draw, computed axis by axis in slabs, equal scipy's
+    3-D ``rfftn`` / ``irfftn`` of the same covariance and the same noise
+    (``standard_normal(torus_shape)`` from the same seed) to round-off."""
+    import scipy.fft
+
+    from gpis_addon.realization import grid as grid_module
+
+    monkeypatch.setattr(grid_module, "_FFT_SLAB_NODES", slab_nodes)
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), Matern52(0.3, (0.45, 0.3, 0.25), rotation=rotation(2)))
+    sampler = RealizationSampler(field, resolution=11)
+    sampler.prepare()
+    torus = sampler.torus_shape
+    c = grid_module._wrapped_covariance(sampler.kernel, torus, sampler.spacing[0], lambda f: None)
+    lam = scipy.fft.rfftn(c).real
+    assert np.allclose(sampler._sqrt_lam ** 2, np.maximum(lam, 0.0), rtol=0, atol=1e-12 * lam.max())
+    noise = np.random.default_rng(3).standard_normal(torus)
+    g = scipy.fft.irfftn(scipy.fft.rfftn(noise) * sampler._sqrt_lam, s=torus)
+    nx, ny, nz = sampler.shape
+    expected = g[:nx, :ny, :nz] + sampler._mean_grid
+    drawn = sampler.draw(np.random.default_rng(3)).values
+    assert np.max(np.abs(drawn - expected)) <= 1e-12 * field.kernel.sigma
+
+
+def test_a_draw_reports_progress_and_stops_between_slabs(monkeypatch):
+    from gpis_addon.realization import grid as grid_module
+    from gpis_addon.workers import Stopped
+
+    monkeypatch.setattr(grid_module, "_FFT_SLAB_NODES", 1000)
+    sampler = RealizationSampler(FIELD, resolution=12)
+    sampler.prepare()
+    fractions = []
+    sampler.draw(np.random.default_rng(0), progress=lambda f: fractions.append(f))
+    assert len(fractions) > 10 and fractions == sorted(fractions)
+    assert fractions[0] == 0.0 and fractions[-1] < 1.0
+    calls = []
+    with pytest.raises(Stopped):
+        sampler.draw(np.random.default_rng(0), progress=lambda f: calls.append(f) or len(calls) < 5)
+    assert len(calls) == 5
+    with pytest.raises(Stopped):
+        sampler.draw(np.random.default_rng(0), should_stop=lambda: True)

@@ -71,6 +71,8 @@ TORUS_BYTES_PER_NODE = 32
 GRID_BYTES_PER_NODE = 24
 # Points per slab when the kernel or the mean is evaluated.
 _CHUNK_POINTS = 1 << 18
+# Torus nodes per slab of the axis-by-axis FFTs: a few tenths of a second.
+_FFT_SLAB_NODES = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -232,10 +234,10 @@ class _Checkpoints:
 def _wrapped_covariance(kernel, torus, spacing, check):
     """``c(j) = k(h j~)`` on the torus.
 
-    Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``, ``check(fraction)``
-    before each (these slabs are the first half of the torus's stage, its FFT
-    the second); the other half follows from ``k(-d) = k(d)``:
-    ``c(j) = c(-j mod m)``.
+    Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``; the other half
+    follows from ``k(-d) = k(d)``: ``c(j) = c(-j mod m)``. ``check(fraction)``
+    is called before each slab of rows, computed or mirrored: the rows fill
+    the first half of the torus's stage of ``prepare``, its FFT the second.
     """
     offsets = []
     for m in torus:
@@ -246,7 +248,7 @@ def _wrapped_covariance(kernel, torus, spacing, check):
     slab = max(1, _CHUNK_POINTS // (torus[1] * torus[2]))
     dyz = np.stack(np.meshgrid(offsets[1], offsets[2], indexing="ij"), axis=-1)
     for start in range(0, half, slab):
-        check(0.5 * start / half)
+        check(0.5 * start / torus[0])
         x = offsets[0][start:min(start + slab, half)]
         delta = np.empty((x.size, torus[1], torus[2], 3))
         delta[..., 0] = x[:, None, None]
@@ -255,6 +257,8 @@ def _wrapped_covariance(kernel, torus, spacing, check):
     flip1 = (-np.arange(torus[1])) % torus[1]
     flip2 = (-np.arange(torus[2])) % torus[2]
     for j0 in range(half, torus[0]):
+        if (j0 - half) % slab == 0:
+            check(0.5 * j0 / torus[0])
         c[j0] = c[torus[0] - j0][np.ix_(flip1, flip2)]
     return c
 
@@ -268,16 +272,67 @@ def _half_spectrum_weights(m_last):
     return w
 
 
+def _slabs(length, nodes_per_index):
+    """``(start, stop)`` ranges of ``range(length)`` of about ``_FFT_SLAB_NODES`` nodes each."""
+    step = max(1, _FFT_SLAB_NODES // max(1, nodes_per_index))
+    return [(start, min(start + step, length)) for start in range(0, length, step)]
+
+
+def _rows_forward(real_rows, torus, check):
+    """``rfft`` along axis 2, then ``fft`` along axis 1, slab by slab along axis 0.
+
+    ``real_rows(start, stop)`` gives the real torus array's rows
+    ``[start, stop)``; ``check(fraction)`` is called before each slab. Returns
+    the complex ``(m0, m1, m2 // 2 + 1)`` array, transformed along axes 1 and 2.
+    """
+    m0, m1, m2 = torus
+    out = np.empty((m0, m1, m2 // 2 + 1), dtype=np.complex128)
+    slabs = _slabs(m0, m1 * m2)
+    for k, (start, stop) in enumerate(slabs):
+        check(k / len(slabs))
+        part = scipy.fft.rfft(real_rows(start, stop), axis=2, workers=-1)
+        out[start:stop] = scipy.fft.fft(part, axis=1, workers=-1, overwrite_x=True)
+    return out
+
+
 def _spectrum(kernel, torus, spacing, check):
-    """Eigenvalues of the torus covariance (half spectrum) and their clipped weight."""
+    """Eigenvalues of the torus covariance (half spectrum) and their clipped weight.
+
+    ``lambda = rfftn(c)``, computed axis by axis (the DFT is separable, and
+    this is how ``rfftn`` itself proceeds) in slabs, with ``check(fraction)``
+    between slabs, so a stop never waits for a whole 3-D transform.
+    """
     c = _wrapped_covariance(kernel, torus, spacing, check)
-    lam = scipy.fft.rfftn(c, workers=-1).real
+    rows = _slabs(torus[0], torus[1] * torus[2])
+    columns = _slabs(torus[1], torus[0] * (torus[2] // 2 + 1))
+    total = 2 * len(rows) + len(columns)
+    spectrum = _rows_forward(lambda start, stop: c[start:stop], torus,
+                             lambda f: check(0.5 + 0.5 * f * len(rows) / total))
     del c
+    for k, (start, stop) in enumerate(columns):
+        check(0.5 + 0.5 * (len(rows) + k) / total)
+        spectrum[:, start:stop] = scipy.fft.fft(spectrum[:, start:stop], axis=0, workers=-1)
+    lam = spectrum.real
     weights = _half_spectrum_weights(torus[2])
-    total = float(np.sum(np.abs(lam) * weights))
-    clipped = float(np.sum(np.maximum(-lam, 0.0) * weights))
-    significant = float(lam.min()) < -ROUNDOFF * float(lam.max())
-    return lam, (clipped / total if total > 0.0 else 0.0), significant
+    summed, clipped, smallest, largest = 0.0, 0.0, np.inf, -np.inf
+    for k, (start, stop) in enumerate(rows):
+        check(0.5 + 0.5 * (len(rows) + len(columns) + k) / total)
+        part = lam[start:stop]
+        summed += float(np.sum(np.abs(part) * weights))
+        clipped += float(np.sum(np.maximum(-part, 0.0) * weights))
+        smallest, largest = min(smallest, float(part.min())), max(largest, float(part.max()))
+    significant = smallest < -ROUNDOFF * largest
+    return lam, (clipped / summed if summed > 0.0 else 0.0), significant
+
+
+def _clipped_square_root(lam, check):
+    """``sqrt(max(lam, 0))`` in place, slab by slab along axis 0."""
+    for start, stop in _slabs(lam.shape[0], lam.shape[1] * lam.shape[2]):
+        check(1.0)
+        part = lam[start:stop]
+        np.maximum(part, 0.0, out=part)
+        np.sqrt(part, out=part)
+    return lam
 
 
 class RealizationSampler:
@@ -335,9 +390,9 @@ class RealizationSampler:
     def prepare(self, should_stop=None, progress=None):
         """Evaluate the mean on the grid and factor the torus covariance (once).
 
-        ``should_stop()`` (no argument) is asked between slabs of the mean and
-        of the covariance and between tori; True raises
-        ``gpis_addon.workers.Stopped`` (the FFTs themselves run to their end).
+        ``should_stop()`` (no argument) is asked between slabs of the mean, of
+        the covariance and of its FFT (``_spectrum``), and between tori; True
+        raises ``gpis_addon.workers.Stopped``.
         ``progress(fraction)`` is called at the same points with the fraction
         done, counted in nodes: the grid's for the mean, then the first
         torus's (its covariance slabs, then its FFT); each larger torus tried
@@ -359,8 +414,7 @@ class RealizationSampler:
             lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0], check)
             if not significant:
                 break
-        np.maximum(lam, 0.0, out=lam)
-        self._sqrt_lam = np.sqrt(lam, out=lam)
+        self._sqrt_lam = _clipped_square_root(lam, check)
         self.torus_shape = torus
         self.clipped_weight = clipped_weight
         self._prepared = True
@@ -383,15 +437,47 @@ class RealizationSampler:
             raise validation.ArgumentError("field: the mean is not finite on the grid")
         return out
 
-    def draw(self, rng):
-        """One realization; ``rng`` is a ``numpy.random.Generator``."""
-        self.prepare()
-        spectrum = scipy.fft.rfftn(rng.standard_normal(self.torus_shape), workers=-1)
-        spectrum *= self._sqrt_lam
-        g = scipy.fft.irfftn(spectrum, s=self.torus_shape, workers=-1, overwrite_x=True)
-        del spectrum
+    def draw(self, rng, should_stop=None, progress=None):
+        """One realization; ``rng`` is a ``numpy.random.Generator``.
+
+        ``g = irfftn(sqrt(lambda) rfftn(W))`` for white noise ``W`` on the
+        torus, restricted to the grid, computed axis by axis in slabs of about
+        ``_FFT_SLAB_NODES`` nodes: the noise is drawn and transformed along
+        axes 2 and 1 slab by slab along axis 0; then, slab by slab along axis
+        1, transformed along axis 0, scaled by ``sqrt(lambda)`` and transformed
+        back along axis 0, keeping the ``nx`` rows of the grid; last, those
+        rows are transformed back along axes 1 and 2, keeping the grid's
+        ``ny`` columns and ``nz`` layers. The noise comes from ``rng`` in row
+        order, as one ``standard_normal(torus_shape)`` would give it.
+        ``should_stop`` and ``progress`` are asked before each slab as in
+        ``prepare`` (``progress`` counts the slabs of this draw; an unprepared
+        sampler is first prepared with ``should_stop`` alone); a stop raises
+        ``Stopped`` and ``rng`` has then advanced.
+        """
+        self.prepare(should_stop)
+        check = _Checkpoints(should_stop, progress)
+        m0, m1, m2 = self.torus_shape
         nx, ny, nz = self.shape
-        values = g[:nx, :ny, :nz] + self._mean_grid
+        rows = _slabs(m0, m1 * m2)
+        columns = _slabs(m1, m0 * (m2 // 2 + 1))
+        back = _slabs(nx, m1 * m2)
+        total = float(len(rows) + len(columns) + len(back))
+        check.stage(0.0, len(rows) / total)
+        spectrum = _rows_forward(lambda start, stop: rng.standard_normal((stop - start, m1, m2)),
+                                 self.torus_shape, check)
+        check.stage(0.0, 1.0)
+        for k, (start, stop) in enumerate(columns):
+            check((len(rows) + k) / total)
+            part = scipy.fft.fft(spectrum[:, start:stop], axis=0, workers=-1)
+            part *= self._sqrt_lam[:, start:stop]
+            spectrum[:nx, start:stop] = scipy.fft.ifft(part, axis=0, workers=-1, overwrite_x=True)[:nx]
+        values = np.empty(self.shape)
+        for k, (start, stop) in enumerate(back):
+            check((len(rows) + len(columns) + k) / total)
+            part = scipy.fft.ifft(spectrum[start:stop], axis=1, workers=-1)[:, :ny]
+            g = scipy.fft.irfft(part, n=m2, axis=2, workers=-1)
+            values[start:stop] = g[:, :, :nz] + self._mean_grid[start:stop]
+        del spectrum
         return RealizationGrid(
             values=values,
             origin=self.origin.copy(),

@@ -157,7 +157,8 @@ def gpis_sphere(empty_file, tmp_path):
 
 def _worker_pressing_escape(extension, settings, when):
     """The modal path's job in its worker thread, with Esc pressed at the first
-    progress call for which ``when(status)`` holds (status: the job's status line).
+    progress call for which ``when(fraction, status)`` holds (status: the job's
+    status line at that call).
 
     Returns the module, the job, the finished worker, every fraction reported
     with the status at that call, and how many calls came after the Esc."""
@@ -173,7 +174,7 @@ def _worker_pressing_escape(extension, settings, when):
         calls.append((fraction, status))
         if worker.cancel_requested:
             after.append(fraction)
-        elif when(status):
+        elif when(fraction, status):
             worker.cancel_requested = True
         return progress(fraction)
 
@@ -183,15 +184,18 @@ def _worker_pressing_escape(extension, settings, when):
     return sample_mesh, job, worker, calls, len(after)
 
 
-def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extension):
-    """The modal path: the numerical part in a thread, Esc pressed once the
-    first realization is finished and kept; the stop comes before the second."""
+def test_worker_thread_stops_inside_a_realization_keeping_the_finished_ones(gpis_sphere, extension):
+    """The modal path: the numerical part in a thread, Esc pressed while the
+    second realization is being drawn (inside its part of the bar, after its
+    first slab): the draw stops there, the first realization is kept."""
     settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
     sample_mesh, job, worker, calls, after = _worker_pressing_escape(
-        extension, settings, lambda status: status == "realization 2/3")
+        extension, settings,
+        lambda fraction, status: status == "realization 2/3" and fraction > 3 / 5)
     assert job.workers == bpy.context.scene.render.threads
     assert worker.error is None
-    assert len(worker.result) == 1 and after == 0
+    assert len(worker.result) == 1 and after == 0 and len(job.written) == 1
+    assert job.get_status() == "realization 2/3", "the stop came inside the second realization"
     fractions = [fraction for fraction, _ in calls]
     assert fractions == sorted(fractions) and 0.0 <= fractions[0] and fractions[-1] <= 1.0
     statuses = [status for _, status in calls]
@@ -219,7 +223,7 @@ def test_escape_while_building_stops_at_once_and_creates_nothing(gpis_sphere, ex
     before = _counts()
     folders = _temporary_folders()
     sample_mesh, job, worker, calls, after = _worker_pressing_escape(
-        extension, settings, lambda status: status.startswith(phase))
+        extension, settings, lambda fraction, status: status.startswith(phase))
     assert worker.error is None
     assert worker.result == [] and job.written == []
     assert after == 0, "the progress call that saw the Esc stopped the job"
@@ -234,21 +238,23 @@ def test_escape_while_building_stops_at_once_and_creates_nothing(gpis_sphere, ex
     assert level == "WARNING" and "stopped before any realization" in text
 
 
-def test_build_and_preparation_report_progress_inside_their_phase(gpis_sphere, extension):
-    """Both phases before the first realization call ``progress`` with
-    fractions inside their own part of the bar (the first and second of
-    ``count + 2`` parts), not only once at their end."""
+def test_every_phase_reports_progress_inside_its_part_of_the_bar(gpis_sphere, extension):
+    """The SDF build, the sampler's preparation and each realization call
+    ``progress`` with fractions inside their own part of the bar (parts 0, 1
+    and ``i + 2`` of ``count + 2``), more than once: not only at their end."""
     blender_scenes.set_render(sdf_resolution=96)
     settings = SimpleNamespace(resolution=48, count=2, seed=0, keep_volume=False, volume_directory="")
-    _, _, worker, calls, _ = _worker_pressing_escape(extension, settings, lambda status: False)
+    _, _, worker, calls, _ = _worker_pressing_escape(extension, settings,
+                                                    lambda fraction, status: False)
     assert worker.error is None and len(worker.result) == 2
-    parts = 2 + 2
-    building = [f for f, status in calls if status.startswith("signed distance")]
-    preparing = [f for f, status in calls if status.startswith("circulant embedding")]
-    assert len(building) >= 2 and all(0.0 <= f <= 1 / parts for f in building)
-    assert len(preparing) >= 2 and all(1 / parts <= f <= 2 / parts for f in preparing)
-    assert any(0.0 < f < 1 / parts for f in building)
-    assert any(1 / parts < f < 2 / parts for f in preparing)
+    parts = settings.count + 2
+    phases = ["signed distance", "circulant embedding"] + [
+        f"realization {i + 1}/{settings.count}" for i in range(settings.count)]
+    for part, phase in enumerate(phases):
+        inside = [f for f, status in calls if status.startswith(phase)]
+        assert len(inside) >= 2, phase
+        assert all(part / parts <= f <= (part + 1) / parts for f in inside), phase
+        assert any(part / parts < f < (part + 1) / parts for f in inside), phase
 
 
 def _deselect_all(sphere):
