@@ -1,7 +1,8 @@
 """``gpis.sample_mesh``: bake realizations of the active GPIS object as meshes.
 
 Each realization of ``f = a * sdf + b + g`` (the field the renderer draws,
-with the scene's SDF Resolution) is drawn exactly in law on a grid covering
+with the scene's SDF Resolution; the signed distance is truncated only
+beyond the band, ``realization_band``) is drawn exactly in law on a grid covering
 the band where the surface can be (``gpis_addon.realization.grid``), written to an
 OpenVDB file as ``density = -f`` (positive inside, as Blender's Volume to
 Mesh modifier expects: it keeps values above its threshold, here 0), and
@@ -42,7 +43,7 @@ from ..gpis_addon.validation import ArgumentError
 from ..gpis_addon.workers import Stopped
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
-from .render_job import StatusText, read_sdf_resolution
+from .render_job import BAND_SIGMAS, StatusText, read_sdf_resolution
 from .render_operator import JobOperator
 from .scene_reading import SceneError
 
@@ -177,6 +178,29 @@ class BakeJob(StatusText):
             shutil.rmtree(self.created_directory, ignore_errors=True)
             self.created_directory = None
 
+    def prepared_sampler(self, progress=None, relay=None):
+        """The source's SDF grid and the prepared ``RealizationSampler`` of its
+        field; ``progress(fraction) -> False`` raises ``Stopped`` (``relay``, a
+        ``_BakeProgress``, is moved to the preparation's part of the bar).
+
+        The grid truncates the signed distance at ``B = realization_band``,
+        so the mean is exact wherever the sampler's band can reach."""
+        source = self.source
+        self.set_status(f"signed distance of '{source.name}'")
+        try:
+            sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution,
+                          band=realization_band(source), workers=self.workers, progress=progress)
+            gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
+            sampler = RealizationSampler(gpis, resolution=self.resolution,
+                                         max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)
+            if relay is not None:
+                relay.phase(1)
+            self.set_status(f"circulant embedding on a {'x'.join(map(str, sampler.shape))} grid")
+            sampler.prepare(progress=progress)
+        except ArgumentError as exc:
+            raise SceneError(f"GPIS object '{source.name}': {exc}") from None
+        return sampler
+
     def run(self, progress=None):
         """Draw and write the realizations; ``progress(fraction) -> False`` stops early.
 
@@ -187,21 +211,10 @@ class BakeJob(StatusText):
         the list of :class:`BakedGrid` written (shorter when stopped, empty
         when stopped before the first).
         """
-        source = self.source
         relay = _BakeProgress(progress, self.count)
         hook = relay if progress is not None else None
-        self.set_status(f"signed distance of '{source.name}'")
         try:
-            sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution,
-                          workers=self.workers, progress=hook)
-            gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
-            sampler = RealizationSampler(gpis, resolution=self.resolution,
-                                         max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)
-            relay.phase(1)
-            self.set_status(f"circulant embedding on a {'x'.join(map(str, sampler.shape))} grid")
-            sampler.prepare(progress=hook)
-        except ArgumentError as exc:
-            raise SceneError(f"GPIS object '{source.name}': {exc}") from None
+            sampler = self.prepared_sampler(hook, relay)
         except Stopped:
             return []
         folder = self._output_folder()
@@ -238,6 +251,19 @@ class _BakeProgress:
 
     def __call__(self, fraction):
         return self.progress((self.part + min(max(float(fraction), 0.0), 1.0)) / self.parts)
+
+
+def realization_band(source):
+    """Truncation half-width ``B`` of the source's SDF grid for its realizations.
+
+    The mean is ``a clamp(sdf, -B, B) + b``; where the clamp acts it is
+    ``a B + b`` outside and ``b - a B`` inside. With
+    ``a B = BAND_SIGMAS sigma + |b|`` both are at least ``BAND_SIGMAS sigma``
+    away from zero, beyond the sampler's band ``|mu| <= Phi^-1(1 - 1e-6) sigma``
+    (4.75 sigma), so inside that band the mean is the untruncated one.
+    """
+    kernel = source.kernel
+    return (BAND_SIGMAS * kernel.sigma + abs(source.mean_offset)) / source.mean_scale
 
 
 def read_job(context, operator):

@@ -257,6 +257,32 @@ def test_every_phase_reports_progress_inside_its_part_of_the_bar(gpis_sphere, ex
         assert any(part / parts < f < (part + 1) / parts for f in inside), phase
 
 
+def test_the_realization_mean_is_the_untruncated_signed_distance_in_the_band(empty_file,
+                                                                             extension):
+    """With a wide band (sigma 0.3: the sampler's band is 1.42, most of the
+    sphere's inside and a thick shell), the mean on the sampler's grid is
+    ``a sdf + b`` of the exact distance wherever ``|mu| <= band``: the SDF grid's
+    truncation lies beyond it. Bound: the trilinear interpolant of node values
+    within ``[d, d + sqrt(3) h]`` (the far field's overestimate) of a
+    1-Lipschitz ``d`` is within ``2 sqrt(3) h`` of ``d``; truncating at the
+    default ``6 h`` would be off by up to about 1 here."""
+    sphere = blender_scenes.add_gpis_uv_sphere(sigma=0.3, lengthscale=0.3, segments=48, rings=24)
+    sphere.gpis.mean_offset = 0.1
+    blender_scenes.set_render(sdf_resolution=48)
+    sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
+    settings = SimpleNamespace(resolution=16, count=1, seed=0, keep_volume=False, volume_directory="")
+    sampler = sample_mesh.read_job(bpy.context, settings).prepared_sampler()
+    mean = sampler.mean
+    axes = [sampler.origin[a] + sampler.spacing[a] * np.arange(n) for a, n in enumerate(sampler.shape)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    some = np.random.default_rng(0).choice(len(nodes), 3000, replace=False)
+    exact = mean.scale * mean.inner.exact_value(nodes[some]) + mean.offset
+    in_band = np.abs(exact) <= sampler.band_width
+    assert in_band.mean() > 0.2 and exact[in_band].min() < -0.6
+    error = np.abs(sampler._mean_grid.reshape(-1)[some] - exact)[in_band]
+    assert error.max() <= 2 * math.sqrt(3) * mean.scale * mean.inner.spacing
+
+
 def _deselect_all(sphere):
     bpy.context.view_layer.objects.active = None
 
@@ -278,9 +304,9 @@ def _set(name, value):
 
 
 def _shrink_to_nothing(sphere):
-    """mu = clamp(sdf, -B, B) + 0.5 >= 0.2 everywhere (B = 6 SDF cells ~ 0.3): 20 sigma."""
+    """mu = sdf + 1.5 >= 0.5 everywhere (the sphere's radius is 1): 50 sigma."""
     sphere.gpis.sigma = 0.01
-    sphere.gpis.mean_offset = 0.5
+    sphere.gpis.mean_offset = 1.5
 
 
 CASES = {
