@@ -2,11 +2,12 @@
 
 Each realization of ``f = a * sdf + b + g`` (the field the renderer draws,
 with the scene's SDF Resolution; the signed distance is truncated only
-beyond the band, ``realization_band``) is drawn exactly in law on a grid covering
-the band where the surface can be (``gpis_addon.realization.grid``), written to an
-OpenVDB file as ``density = -f`` (positive inside, as Blender's Volume to
-Mesh modifier expects: it keeps values above its threshold, here 0), and
-meshed by that modifier at the grid's own voxel size with adaptivity 0.
+beyond the band, ``realization_band``) is drawn exactly in law on a grid
+covering the band where the surface can be (``gpis_addon.realization.grid``),
+written to an OpenVDB file as ``density = -f`` (positive inside, as
+Blender's Volume to Mesh modifier expects: it keeps values above its
+threshold, here 0), and meshed by that modifier at the grid's own voxel size
+with adaptivity 0.
 
 Transforms: the field lives in world space. The OpenVDB grid carries the
 world position of its voxels and its Volume object keeps the identity
@@ -18,7 +19,8 @@ From the UI the numerical work runs in a worker thread while a modal timer
 shows progress. Esc stops within about a second in every phase: while the
 signed distance grid is built or the sampler is prepared nothing is
 created; while realizations are drawn the finished ones are kept and the
-one being drawn is dropped. In background mode, and from scripts, it runs in ``execute``.
+one being drawn is dropped. In background mode, and from scripts, it runs
+in ``execute``.
 Bad settings are reported before anything is created; a failure while
 baking removes whatever this run created.
 """
@@ -262,8 +264,7 @@ def realization_band(source):
     away from zero, beyond the sampler's band ``|mu| <= Phi^-1(1 - 1e-6) sigma``
     (4.75 sigma), so inside that band the mean is the untruncated one.
     """
-    kernel = source.kernel
-    return (BAND_SIGMAS * kernel.sigma + abs(source.mean_offset)) / source.mean_scale
+    return (BAND_SIGMAS * source.kernel.sigma + abs(source.mean_offset)) / source.mean_scale
 
 
 def read_job(context, operator):

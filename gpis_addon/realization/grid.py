@@ -63,9 +63,11 @@ CORRELATION_CUTOFF = 1e-12
 TORUS_GROWTH = 2.0 ** (1.0 / 3.0)
 # Negative eigenvalues smaller than this times the largest are FFT round-off.
 ROUNDOFF = 1e-12
-# Peak bytes per torus node while drawing: half spectrum of sqrt(lambda) (4),
-# white noise (8), its complex half spectrum (8), the inverse transform (8),
-# and FFT work space; measured peak 25-30 with tracemalloc.
+# Peak bytes per torus node: sqrt(lambda), the real part of a complex half
+# spectrum (8), and the complex half spectrum being transformed (8), plus
+# slabs and FFT work space (while preparing: the covariance (8) and its half
+# spectrum (8)). 32 is the bound of the earlier whole-array transforms, whose
+# measured peak was 25-30 with tracemalloc; the slab-wise ones need less.
 TORUS_BYTES_PER_NODE = 32
 # Per grid node: the mean on the grid, the realization, a slab of points.
 GRID_BYTES_PER_NODE = 24

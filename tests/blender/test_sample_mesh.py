@@ -229,7 +229,8 @@ def test_escape_while_building_stops_at_once_and_creates_nothing(gpis_sphere, ex
     assert after == 0, "the progress call that saw the Esc stopped the job"
     assert job.get_status().startswith(phase), "nothing after the phase ran"
     ((escaped, _),) = [call for call in calls if call[1].startswith(phase)]
-    assert part / 4 <= escaped < (part + 1) / 4, "before the end of the phase"
+    parts = settings.count + 2
+    assert part / parts <= escaped < (part + 1) / parts, "before the end of the phase"
     assert sample_mesh.bake_objects(job, worker.result) == []
     job.discard_files(keep=False)
     assert _counts() == before and not _baked("Sphere")
