@@ -142,3 +142,23 @@ def test_realization_prepare_reports_its_progress_and_stops_on_false():
                           sampler.draw(np.random.default_rng(1)).values)
     with pytest.raises(ValueError, match="^progress"):
         RealizationSampler(field, resolution=8).prepare(progress=2)
+
+
+def test_realization_draw_stops_between_fft_slabs():
+    """A draw on a 270^3 torus (about 20 M nodes, over a second) stops
+    between the slabs of its transforms, not after the whole draw."""
+    from gpis_addon.realization.grid import RealizationSampler
+    from gpis_addon.workers import Stopped
+
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.3))
+    sampler = RealizationSampler(field, resolution=128)
+    sampler.prepare()
+    calls = []
+    stop = StopLater(0.2)
+    with pytest.raises(Stopped):
+        sampler.draw(np.random.default_rng(0), should_stop=stop,
+                     progress=lambda fraction: calls.append(fraction))
+    elapsed = stop.seconds_since_request()
+    print(f"realization draw on a {sampler.torus_shape} torus stopped {elapsed:.2f} s after the "
+          f"request, at {100 * calls[-1]:.0f}% of the draw")
+    assert elapsed < STOP_BOUND
