@@ -1,6 +1,7 @@
 """Stopping on request: the time from the request to the stop, measured and
-bounded, for the render loop, in process and with worker processes. The
-mesh SDF build has its own in tests/test_mesh_sdf.py."""
+bounded, for the render loop, in process and with worker processes, and for
+the realization sampler's preparation and draws. The mesh SDF build has its
+own in tests/test_mesh_sdf.py."""
 
 import threading
 import time
