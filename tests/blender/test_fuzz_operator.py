@@ -17,6 +17,12 @@ never with another exception or a traceback.  A case still running after
 CASE_SECONDS is stopped by a timer signal and reported as a failure (a hang,
 not a slow render: tiny renders take well under a second).
 
+The same scenes feed ``gpis.sample_mesh`` (``test_fuzz_sample_mesh``, marked
+slow): the first GPIS mesh is baked once at a random coarse resolution and
+must end with new, valid mesh objects whose vertices are finite, or with a
+refusal naming its cause and the file unchanged. Its default run bakes
+DEFAULT_BAKE_CASES cases.
+
 The default run is a fixed-seed sample of DEFAULT_CASES cases whose priors
 keep the SDF band within a few object sizes; ``GPIS_FUZZ_CASES=200`` runs
 that many cases over the panel's full soft ranges (``GPIS_FUZZ_SEED`` picks
@@ -35,6 +41,7 @@ import pytest
 from mathutils import Vector
 
 DEFAULT_CASES = 16
+DEFAULT_BAKE_CASES = 8
 CASES = int(os.environ.get("GPIS_FUZZ_CASES", DEFAULT_CASES))
 FIRST_SEED = int(os.environ.get("GPIS_FUZZ_SEED", 0))
 WIDE = "GPIS_FUZZ_CASES" in os.environ
@@ -45,6 +52,8 @@ PASSES = ("Alpha", "Depth", "Normal", "Position", "Samples")
 REFUSAL = re.compile(r"^Error: (GPIS object '[^']+'|GPIS render settings|Camera '[^']+'|"
                      r"Scene '[^']+'|The active camera|The render needs about|The light|Light '|"
                      r"World)")
+BAKE_REFUSAL = re.compile(r"^Error: (GPIS object '[^']+'|GPIS sample mesh|GPIS render settings|"
+                          r"GPIS is not enabled|The active object|No active object)")
 ID_COLLECTIONS = ("objects", "meshes", "images", "cameras", "lights", "materials", "volumes",
                   "textures", "node_groups", "worlds", "collections")
 
@@ -306,4 +315,75 @@ def test_fuzz_operator(extension, empty_file, capfd):
             print("  FAILED: " + failure)
     assert not failures, failures
     # Both outcomes occur in the fixed sample, so it exercises both paths.
+    assert outcomes["finished"] > 0 and outcomes["refused"] > 0
+
+
+def bake_case(seed, capfd):
+    """Build case ``seed`` and bake its first GPIS mesh: ("finished" | "refused", detail)."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    description = build_scene(seed)
+    rng = np.random.default_rng(seed + 10**6)
+    sources = [o for o in bpy.context.scene.objects if o.type == "MESH" and o.gpis.enabled]
+    if sources:
+        bpy.context.view_layer.objects.active = sources[0]
+    resolution = int(rng.integers(6, 25))
+    before = _snapshot()
+    capfd.readouterr()
+    previous = signal.signal(signal.SIGALRM, _on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, CASE_SECONDS)
+    try:
+        outcome = bpy.ops.gpis.sample_mesh(resolution=resolution, count=1, seed=seed)
+        error = None
+    except RuntimeError as exc:
+        outcome, error = None, str(exc)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
+    output = capfd.readouterr()
+    where = f"bake {seed} (resolution {resolution}; {description})"
+    assert "Traceback" not in output.out + output.err, f"{where}: {output.out}{output.err}"
+    assert "CaseTimedOut" not in (error or ""), f"{where}: {error}"
+    if error is not None:
+        assert BAKE_REFUSAL.match(error), f"{where}: not a refusal naming its cause: {error}"
+        assert " failed: " not in error, f"{where}: {error}"
+        assert _snapshot() == before, f"{where}: the refusal changed the file"
+        return "refused", error.strip()
+    assert outcome == {"FINISHED"}, f"{where}: {outcome}"
+    baked = [o for o in bpy.data.objects if o.name not in before["objects"]]
+    assert baked and all(o.type == "MESH" for o in baked), f"{where}: {baked}"
+    for obj in baked:
+        mesh = obj.data
+        co = np.empty(3 * len(mesh.vertices))
+        mesh.vertices.foreach_get("co", co)
+        assert len(mesh.polygons) > 0 and np.all(np.isfinite(co)), where
+        assert mesh.validate(verbose=False) is False, f"{where}: validate() found something to fix"
+    return "finished", description
+
+
+@pytest.mark.slow  # about 45 s: a rational quadratic kernel's torus grows to the memory limit
+def test_fuzz_sample_mesh(extension, empty_file, capfd):
+    start = time.perf_counter()
+    cases = CASES if WIDE else DEFAULT_BAKE_CASES
+    outcomes = {"finished": 0, "refused": 0, "failed": 0}
+    refusals = set()
+    failures = []
+    for seed in range(FIRST_SEED, FIRST_SEED + cases):
+        try:
+            kind, detail = bake_case(seed, capfd)
+        except AssertionError as exc:
+            kind = "failed"
+            failures.append(str(exc).splitlines()[0])
+        outcomes[kind] += 1
+        if kind == "refused":
+            refusals.add(re.sub(r"'[^']*'", "'...'", detail))
+    elapsed = time.perf_counter() - start
+    with capfd.disabled():
+        print(f"\nbake fuzz: {cases} cases (seeds {FIRST_SEED}..{FIRST_SEED + cases - 1}: "
+              f"{outcomes['finished']} finished, {outcomes['refused']} refused, "
+              f"{outcomes['failed']} failed) in {elapsed:.1f} s")
+        for refusal in sorted(refusals):
+            print("  refused: " + refusal)
+        for failure in failures:
+            print("  FAILED: " + failure)
+    assert not failures, failures
     assert outcomes["finished"] > 0 and outcomes["refused"] > 0
