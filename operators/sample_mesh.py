@@ -1,11 +1,13 @@
 """``gpis.sample_mesh``: bake realizations of the active GPIS object as meshes.
 
 Each realization of ``f = a * sdf + b + g`` (the field the renderer draws,
-with the scene's SDF Resolution) is drawn exactly in law on a grid covering
-the band where the surface can be (``gpis_addon.realization.grid``), written to an
-OpenVDB file as ``density = -f`` (positive inside, as Blender's Volume to
-Mesh modifier expects: it keeps values above its threshold, here 0), and
-meshed by that modifier at the grid's own voxel size with adaptivity 0.
+with the scene's SDF Resolution; the signed distance is truncated only
+beyond the band, ``realization_band``) is drawn exactly in law on a grid
+covering the band where the surface can be (``gpis_addon.realization.grid``),
+written to an OpenVDB file as ``density = -f`` (positive inside, as
+Blender's Volume to Mesh modifier expects: it keeps values above its
+threshold, here 0), and meshed by that modifier at the grid's own voxel size
+with adaptivity 0.
 
 Transforms: the field lives in world space. The OpenVDB grid carries the
 world position of its voxels and its Volume object keeps the identity
@@ -14,8 +16,11 @@ and the modifier expresses the vertices in that object's local space, so
 the baked surface sits where the GPIS is and moves with the same transform.
 
 From the UI the numerical work runs in a worker thread while a modal timer
-shows progress; Esc stops after the current realization and keeps the ones
-finished. In background mode, and from scripts, it runs in ``execute``.
+shows progress. Esc stops within about a second in every phase: while the
+signed distance grid is built or the sampler is prepared nothing is
+created; while realizations are drawn the finished ones are kept and the
+one being drawn is dropped. In background mode, and from scripts, it runs
+in ``execute``.
 Bad settings are reported before anything is created; a failure while
 baking removes whatever this run created.
 """
@@ -37,9 +42,10 @@ from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MeshSDF
 from ..gpis_addon.realization.grid import RealizationSampler
 from ..gpis_addon.validation import ArgumentError
+from ..gpis_addon.workers import Stopped
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
-from .render_job import StatusText, read_sdf_resolution
+from .render_job import BAND_SIGMAS, StatusText, read_sdf_resolution
 from .render_operator import JobOperator
 from .scene_reading import SceneError
 
@@ -174,40 +180,91 @@ class BakeJob(StatusText):
             shutil.rmtree(self.created_directory, ignore_errors=True)
             self.created_directory = None
 
-    def run(self, progress=None):
-        """Draw and write the realizations; ``progress(fraction) -> False`` stops early.
+    def prepared_sampler(self, progress=None, relay=None):
+        """The source's SDF grid and the prepared ``RealizationSampler`` of its
+        field; ``progress(fraction) -> False`` raises ``Stopped`` (``relay``, a
+        ``_BakeProgress``, is moved to the preparation's part of the bar).
 
-        Returns the list of :class:`BakedGrid` written (shorter when stopped).
-        """
+        The grid truncates the signed distance at ``B = realization_band``,
+        so the mean is exact wherever the sampler's band can reach."""
         source = self.source
         self.set_status(f"signed distance of '{source.name}'")
         try:
             sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution,
-                          workers=self.workers)
+                          band=realization_band(source), workers=self.workers, progress=progress)
             gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
             sampler = RealizationSampler(gpis, resolution=self.resolution,
                                          max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)
+            if relay is not None:
+                relay.phase(1)
+            self.set_status(f"circulant embedding on a {'x'.join(map(str, sampler.shape))} grid")
+            sampler.prepare(progress=progress)
         except ArgumentError as exc:
             raise SceneError(f"GPIS object '{source.name}': {exc}") from None
-        steps = self.count + 1
-        if progress is not None and not progress(1.0 / (steps + 1)):
+        return sampler
+
+    def run(self, progress=None):
+        """Draw and write the realizations; ``progress(fraction) -> False`` stops early.
+
+        ``progress`` is called about once a second or more often in every
+        phase: the SDF build, the sampler's preparation and each realization
+        (``_BakeProgress``). A stop ends the phase at once; the realizations
+        finished before it are kept, the one being drawn is dropped. Returns
+        the list of :class:`BakedGrid` written (shorter when stopped, empty
+        when stopped before the first).
+        """
+        relay = _BakeProgress(progress, self.count)
+        hook = relay if progress is not None else None
+        try:
+            sampler = self.prepared_sampler(hook, relay)
+        except Stopped:
             return []
-        self.set_status(f"circulant embedding on a {'x'.join(map(str, sampler.shape))} grid")
-        sampler.prepare()
         folder = self._output_folder()
         rng = np.random.default_rng(self.seed)
         baked = []
         for index in range(self.count):
-            if progress is not None and not progress((index + 2) / (steps + 1)):
-                break
+            relay.phase(index + 2)
             self.set_status(f"realization {index + 1}/{self.count}")
-            grid = sampler.draw(rng)
+            try:
+                grid = sampler.draw(rng, progress=hook)
+            except Stopped:
+                break
             path = self._new_path(folder, index)
             self.written.append(path)
             write_vdb(self.openvdb, grid, path)
             baked.append(BakedGrid(path, index, grid.values.shape, float(grid.spacing[0]),
                                    grid.clipped_weight, grid.exact))
         return baked
+
+
+class _BakeProgress:
+    """The bake's ``progress(fraction) -> False`` over its phases: of
+    ``count + 2`` equal parts of the bar, the SDF build fills the first, the
+    sampler's preparation the second, and realization ``i`` (from 0) part
+    ``i + 2``; ``phase(k)`` moves to part ``k``."""
+
+    def __init__(self, progress, count):
+        self.progress = progress
+        self.parts = count + 2
+        self.part = 0
+
+    def phase(self, part):
+        self.part = part
+
+    def __call__(self, fraction):
+        return self.progress((self.part + min(max(float(fraction), 0.0), 1.0)) / self.parts)
+
+
+def realization_band(source):
+    """Truncation half-width ``B`` of the source's SDF grid for its realizations.
+
+    The mean is ``a clamp(sdf, -B, B) + b``; where the clamp acts it is
+    ``a B + b`` outside and ``b - a B`` inside. With
+    ``a B = BAND_SIGMAS sigma + |b|`` both are at least ``BAND_SIGMAS sigma``
+    away from zero, beyond the sampler's band ``|mu| <= Phi^-1(1 - 1e-6) sigma``
+    (4.75 sigma), so inside that band the mean is the untruncated one.
+    """
+    return (BAND_SIGMAS * source.kernel.sigma + abs(source.mean_offset)) / source.mean_scale
 
 
 def read_job(context, operator):

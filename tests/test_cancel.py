@@ -1,6 +1,7 @@
 """Stopping on request: the time from the request to the stop, measured and
-bounded, for the render loop, in process and with worker processes. The
-mesh SDF build has its own in tests/test_mesh_sdf.py."""
+bounded, for the render loop, in process and with worker processes, and for
+the realization sampler's preparation and draws. The mesh SDF build has its
+own in tests/test_mesh_sdf.py."""
 
 import threading
 import time
@@ -111,3 +112,54 @@ def test_realization_prepare_stops_between_slabs():
     assert elapsed < STOP_BOUND
     with pytest.raises(ValueError, match="^should_stop"):
         sampler.prepare(should_stop=1)
+
+
+def test_realization_prepare_reports_its_progress_and_stops_on_false():
+    """``prepare(progress=...)``: fractions rise through [0, 1] over the mean's
+    slabs and the covariance's; ``False`` stops it at that call, and a later
+    ``prepare`` still completes."""
+    from gpis_addon.realization.grid import RealizationSampler
+    from gpis_addon.workers import Stopped
+
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.1))
+    sampler = RealizationSampler(field, resolution=64)
+    fractions = []
+    sampler.prepare(progress=lambda fraction: fractions.append(fraction))
+    assert len(fractions) >= 4 and fractions == sorted(fractions)
+    assert 0.0 <= fractions[0] and fractions[-1] <= 1.0
+
+    stopped = RealizationSampler(field, resolution=64)
+    calls = []
+
+    def stop_at_the_third_call(fraction):
+        calls.append(fraction)
+        return len(calls) < 3
+
+    with pytest.raises(Stopped):
+        stopped.prepare(progress=stop_at_the_third_call)
+    assert len(calls) == 3
+    stopped.prepare()
+    assert np.array_equal(stopped.draw(np.random.default_rng(1)).values,
+                          sampler.draw(np.random.default_rng(1)).values)
+    with pytest.raises(ValueError, match="^progress"):
+        RealizationSampler(field, resolution=8).prepare(progress=2)
+
+
+def test_realization_draw_stops_between_fft_slabs():
+    """A draw on a 270^3 torus (about 20 M nodes, over a second) stops
+    between the slabs of its transforms, not after the whole draw."""
+    from gpis_addon.realization.grid import RealizationSampler
+    from gpis_addon.workers import Stopped
+
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.3))
+    sampler = RealizationSampler(field, resolution=128)
+    sampler.prepare()
+    calls = []
+    stop = StopLater(0.2)
+    with pytest.raises(Stopped):
+        sampler.draw(np.random.default_rng(0), should_stop=stop,
+                     progress=lambda fraction: calls.append(fraction))
+    elapsed = stop.seconds_since_request()
+    print(f"realization draw on a {sampler.torus_shape} torus stopped {elapsed:.2f} s after the "
+          f"request, at {100 * calls[-1]:.0f}% of the draw")
+    assert elapsed < STOP_BOUND

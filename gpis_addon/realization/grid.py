@@ -53,7 +53,7 @@ from scipy.stats import norm
 
 from .. import validation
 from ..limits import MEMORY_LIMIT
-from ..workers import Stopped
+from ..workers import Stopped, report
 
 DEFAULT_RESOLUTION = 64
 NODES_PER_LENGTHSCALE = 4
@@ -63,14 +63,18 @@ CORRELATION_CUTOFF = 1e-12
 TORUS_GROWTH = 2.0 ** (1.0 / 3.0)
 # Negative eigenvalues smaller than this times the largest are FFT round-off.
 ROUNDOFF = 1e-12
-# Peak bytes per torus node while drawing: half spectrum of sqrt(lambda) (4),
-# white noise (8), its complex half spectrum (8), the inverse transform (8),
-# and FFT work space; measured peak 25-30 with tracemalloc.
+# Peak bytes per torus node: sqrt(lambda), the real part of a complex half
+# spectrum (8), and the complex half spectrum being transformed (8), plus
+# slabs and FFT work space (while preparing: the covariance (8) and its half
+# spectrum (8)). 32 is the bound of the earlier whole-array transforms, whose
+# measured peak was 25-30 with tracemalloc; the slab-wise ones need less.
 TORUS_BYTES_PER_NODE = 32
 # Per grid node: the mean on the grid, the realization, a slab of points.
 GRID_BYTES_PER_NODE = 24
 # Points per slab when the kernel or the mean is evaluated.
 _CHUNK_POINTS = 1 << 18
+# Torus nodes per slab of the axis-by-axis FFTs: a few tenths of a second.
+_FFT_SLAB_NODES = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -201,16 +205,41 @@ def _torus_ladder(shape, correlation_range, budget):
     return ladder
 
 
-def _check_stop(should_stop):
-    if should_stop is not None and should_stop():
-        raise Stopped("realization sampling stopped on request")
+class _Checkpoints:
+    """Stop checks of a long computation, and its progress over stages of [0, 1].
+
+    ``stage(lo, hi)`` maps the fraction of the current stage onto
+    ``[lo, hi]``; calling the object with that fraction asks ``should_stop()``
+    and reports ``progress(lo + (hi - lo) fraction)``, and raises ``Stopped``
+    when the first says True or the second returns False.
+    """
+
+    def __init__(self, should_stop=None, progress=None):
+        for name, hook in (("should_stop", should_stop), ("progress", progress)):
+            if hook is not None and not callable(hook):
+                raise validation.ArgumentError(f"{name} must be a callable or None")
+        self.should_stop, self.progress = should_stop, progress
+        self.lo, self.hi = 0.0, 1.0
+        self.last = 0.0  # the last fraction reported
+
+    def stage(self, lo, hi):
+        self.lo, self.hi = float(lo), float(hi)
+
+    def __call__(self, fraction=0.0):
+        if self.should_stop is not None and self.should_stop():
+            raise Stopped("realization sampling stopped on request")
+        self.last = self.lo + (self.hi - self.lo) * min(max(fraction, 0.0), 1.0)
+        if self.progress is not None:
+            report(self.progress, self.last)
 
 
-def _wrapped_covariance(kernel, torus, spacing, should_stop=None):
+def _wrapped_covariance(kernel, torus, spacing, check):
     """``c(j) = k(h j~)`` on the torus.
 
     Built slab by slab along axis 0 for ``j_0 <= m_0 / 2``; the other half
-    follows from ``k(-d) = k(d)``: ``c(j) = c(-j mod m)``.
+    follows from ``k(-d) = k(d)``: ``c(j) = c(-j mod m)``. ``check(fraction)``
+    is called before each slab of rows, computed or mirrored: the rows fill
+    the first half of the torus's stage of ``prepare``, its FFT the second.
     """
     offsets = []
     for m in torus:
@@ -221,7 +250,7 @@ def _wrapped_covariance(kernel, torus, spacing, should_stop=None):
     slab = max(1, _CHUNK_POINTS // (torus[1] * torus[2]))
     dyz = np.stack(np.meshgrid(offsets[1], offsets[2], indexing="ij"), axis=-1)
     for start in range(0, half, slab):
-        _check_stop(should_stop)
+        check(0.5 * start / torus[0])
         x = offsets[0][start:min(start + slab, half)]
         delta = np.empty((x.size, torus[1], torus[2], 3))
         delta[..., 0] = x[:, None, None]
@@ -230,6 +259,8 @@ def _wrapped_covariance(kernel, torus, spacing, should_stop=None):
     flip1 = (-np.arange(torus[1])) % torus[1]
     flip2 = (-np.arange(torus[2])) % torus[2]
     for j0 in range(half, torus[0]):
+        if (j0 - half) % slab == 0:
+            check(0.5 * j0 / torus[0])
         c[j0] = c[torus[0] - j0][np.ix_(flip1, flip2)]
     return c
 
@@ -243,16 +274,67 @@ def _half_spectrum_weights(m_last):
     return w
 
 
-def _spectrum(kernel, torus, spacing, should_stop=None):
-    """Eigenvalues of the torus covariance (half spectrum) and their clipped weight."""
-    c = _wrapped_covariance(kernel, torus, spacing, should_stop)
-    lam = scipy.fft.rfftn(c, workers=-1).real
+def _slabs(length, nodes_per_index):
+    """``(start, stop)`` ranges of ``range(length)`` of about ``_FFT_SLAB_NODES`` nodes each."""
+    step = max(1, _FFT_SLAB_NODES // max(1, nodes_per_index))
+    return [(start, min(start + step, length)) for start in range(0, length, step)]
+
+
+def _rows_forward(real_rows, torus, check):
+    """``rfft`` along axis 2, then ``fft`` along axis 1, slab by slab along axis 0.
+
+    ``real_rows(start, stop)`` gives the real torus array's rows
+    ``[start, stop)``; ``check(fraction)`` is called before each slab. Returns
+    the complex ``(m0, m1, m2 // 2 + 1)`` array, transformed along axes 1 and 2.
+    """
+    m0, m1, m2 = torus
+    out = np.empty((m0, m1, m2 // 2 + 1), dtype=np.complex128)
+    slabs = _slabs(m0, m1 * m2)
+    for k, (start, stop) in enumerate(slabs):
+        check(k / len(slabs))
+        part = scipy.fft.rfft(real_rows(start, stop), axis=2, workers=-1)
+        out[start:stop] = scipy.fft.fft(part, axis=1, workers=-1, overwrite_x=True)
+    return out
+
+
+def _spectrum(kernel, torus, spacing, check):
+    """Eigenvalues of the torus covariance (half spectrum) and their clipped weight.
+
+    ``lambda = rfftn(c)``, computed axis by axis (the DFT is separable, and
+    this is how ``rfftn`` itself proceeds) in slabs, with ``check(fraction)``
+    between slabs, so a stop never waits for a whole 3-D transform.
+    """
+    c = _wrapped_covariance(kernel, torus, spacing, check)
+    rows = _slabs(torus[0], torus[1] * torus[2])
+    columns = _slabs(torus[1], torus[0] * (torus[2] // 2 + 1))
+    total = 2 * len(rows) + len(columns)
+    spectrum = _rows_forward(lambda start, stop: c[start:stop], torus,
+                             lambda f: check(0.5 + 0.5 * f * len(rows) / total))
     del c
+    for k, (start, stop) in enumerate(columns):
+        check(0.5 + 0.5 * (len(rows) + k) / total)
+        spectrum[:, start:stop] = scipy.fft.fft(spectrum[:, start:stop], axis=0, workers=-1)
+    lam = spectrum.real
     weights = _half_spectrum_weights(torus[2])
-    total = float(np.sum(np.abs(lam) * weights))
-    clipped = float(np.sum(np.maximum(-lam, 0.0) * weights))
-    significant = float(lam.min()) < -ROUNDOFF * float(lam.max())
-    return lam, (clipped / total if total > 0.0 else 0.0), significant
+    summed, clipped, smallest, largest = 0.0, 0.0, np.inf, -np.inf
+    for k, (start, stop) in enumerate(rows):
+        check(0.5 + 0.5 * (len(rows) + len(columns) + k) / total)
+        part = lam[start:stop]
+        summed += float(np.sum(np.abs(part) * weights))
+        clipped += float(np.sum(np.maximum(-part, 0.0) * weights))
+        smallest, largest = min(smallest, float(part.min())), max(largest, float(part.max()))
+    significant = smallest < -ROUNDOFF * largest
+    return lam, (clipped / summed if summed > 0.0 else 0.0), significant
+
+
+def _clipped_square_root(lam, check):
+    """``sqrt(max(lam, 0))`` in place, slab by slab along axis 0."""
+    for start, stop in _slabs(lam.shape[0], lam.shape[1] * lam.shape[2]):
+        check(1.0)
+        part = lam[start:stop]
+        np.maximum(part, 0.0, out=part)
+        np.sqrt(part, out=part)
+    return lam
 
 
 class RealizationSampler:
@@ -307,38 +389,46 @@ class RealizationSampler:
         self.estimated_bytes = grid_bytes + _torus_bytes(self._ladder[-1])
         self._prepared = False
 
-    def prepare(self, should_stop=None):
+    def prepare(self, should_stop=None, progress=None):
         """Evaluate the mean on the grid and factor the torus covariance (once).
 
-        ``should_stop()`` (no argument) is asked between slabs of the mean and
-        of the covariance and between tori; True raises
-        ``gpis_addon.workers.Stopped`` (the FFTs themselves run to their end).
+        ``should_stop()`` (no argument) is asked between slabs of the mean, of
+        the covariance and of its FFT (``_spectrum``), and between tori; True
+        raises ``gpis_addon.workers.Stopped``.
+        ``progress(fraction)`` is called at the same points with the fraction
+        done, counted in nodes: the grid's for the mean, then the first
+        torus's (its covariance slabs, then its FFT); each larger torus tried
+        after it takes half of what is left. ``progress`` returning False
+        stops like ``should_stop``.
         """
         if self._prepared:
             return
-        if should_stop is not None and not callable(should_stop):
-            raise validation.ArgumentError("should_stop must be a callable or None")
-        self._mean_grid = self._evaluate_mean(should_stop)
-        for torus in self._ladder:
-            _check_stop(should_stop)
-            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0],
-                                                         should_stop)
+        check = _Checkpoints(should_stop, progress)
+        grid_nodes = float(np.prod(self.shape))
+        check.stage(0.0, grid_nodes / (grid_nodes + float(np.prod(self._ladder[0]))))
+        self._mean_grid = self._evaluate_mean(check)
+        for step, torus in enumerate(self._ladder):
+            if step == 0:
+                check.stage(check.hi, 1.0)
+            else:
+                check.stage(check.last, 0.5 * (1.0 + check.last))
+            check(0.0)
+            lam, clipped_weight, significant = _spectrum(self.kernel, torus, self.spacing[0], check)
             if not significant:
                 break
-        np.maximum(lam, 0.0, out=lam)
-        self._sqrt_lam = np.sqrt(lam, out=lam)
+        self._sqrt_lam = _clipped_square_root(lam, check)
         self.torus_shape = torus
         self.clipped_weight = clipped_weight
         self._prepared = True
 
-    def _evaluate_mean(self, should_stop=None):
+    def _evaluate_mean(self, check):
         nx, ny, nz = self.shape
         axes = [self.origin[a] + self.spacing[a] * np.arange(n) for a, n in enumerate(self.shape)]
         yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 2)
         out = np.empty(self.shape)
         slab = max(1, _CHUNK_POINTS // (ny * nz))
         for start in range(0, nx, slab):
-            _check_stop(should_stop)
+            check(start / nx)
             x = axes[0][start:start + slab]
             points = np.empty((x.size, ny * nz, 3))
             points[..., 0] = x[:, None]
@@ -349,15 +439,47 @@ class RealizationSampler:
             raise validation.ArgumentError("field: the mean is not finite on the grid")
         return out
 
-    def draw(self, rng):
-        """One realization; ``rng`` is a ``numpy.random.Generator``."""
-        self.prepare()
-        spectrum = scipy.fft.rfftn(rng.standard_normal(self.torus_shape), workers=-1)
-        spectrum *= self._sqrt_lam
-        g = scipy.fft.irfftn(spectrum, s=self.torus_shape, workers=-1, overwrite_x=True)
-        del spectrum
+    def draw(self, rng, should_stop=None, progress=None):
+        """One realization; ``rng`` is a ``numpy.random.Generator``.
+
+        ``g = irfftn(sqrt(lambda) rfftn(W))`` for white noise ``W`` on the
+        torus, restricted to the grid, computed axis by axis in slabs of about
+        ``_FFT_SLAB_NODES`` nodes: the noise is drawn and transformed along
+        axes 2 and 1 slab by slab along axis 0; then, slab by slab along axis
+        1, transformed along axis 0, scaled by ``sqrt(lambda)`` and transformed
+        back along axis 0, keeping the ``nx`` rows of the grid; last, those
+        rows are transformed back along axes 1 and 2, keeping the grid's
+        ``ny`` columns and ``nz`` layers. The noise comes from ``rng`` in row
+        order, as one ``standard_normal(torus_shape)`` would give it.
+        ``should_stop`` and ``progress`` are asked before each slab as in
+        ``prepare`` (``progress`` counts the slabs of this draw; an unprepared
+        sampler is first prepared with ``should_stop`` alone); a stop raises
+        ``Stopped`` and ``rng`` has then advanced.
+        """
+        self.prepare(should_stop)
+        check = _Checkpoints(should_stop, progress)
+        m0, m1, m2 = self.torus_shape
         nx, ny, nz = self.shape
-        values = g[:nx, :ny, :nz] + self._mean_grid
+        rows = _slabs(m0, m1 * m2)
+        columns = _slabs(m1, m0 * (m2 // 2 + 1))
+        back = _slabs(nx, m1 * m2)
+        total = float(len(rows) + len(columns) + len(back))
+        check.stage(0.0, len(rows) / total)
+        spectrum = _rows_forward(lambda start, stop: rng.standard_normal((stop - start, m1, m2)),
+                                 self.torus_shape, check)
+        check.stage(0.0, 1.0)
+        for k, (start, stop) in enumerate(columns):
+            check((len(rows) + k) / total)
+            part = scipy.fft.fft(spectrum[:, start:stop], axis=0, workers=-1)
+            part *= self._sqrt_lam[:, start:stop]
+            spectrum[:nx, start:stop] = scipy.fft.ifft(part, axis=0, workers=-1, overwrite_x=True)[:nx]
+        values = np.empty(self.shape)
+        for k, (start, stop) in enumerate(back):
+            check((len(rows) + len(columns) + k) / total)
+            part = scipy.fft.ifft(spectrum[start:stop], axis=1, workers=-1)[:, :ny]
+            g = scipy.fft.irfft(part, n=m2, axis=2, workers=-1)
+            values[start:stop] = g[:, :, :nz] + self._mean_grid[start:stop]
+        del spectrum
         return RealizationGrid(
             values=values,
             origin=self.origin.copy(),

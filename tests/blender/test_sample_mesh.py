@@ -155,27 +155,51 @@ def gpis_sphere(empty_file, tmp_path):
     return sphere
 
 
-def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extension):
-    """The modal path: the numerical part in a thread, Esc between realizations."""
+def _worker_pressing_escape(extension, settings, when):
+    """The modal path's job in its worker thread, with Esc pressed at the first
+    progress call for which ``when(fraction, status)`` holds (status: the job's
+    status line at that call).
+
+    Returns the module, the job, the finished worker, every fraction reported
+    with the status at that call, and how many calls came after the Esc."""
     sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
-    settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
     job = sample_mesh.read_job(bpy.context, settings)
-    assert job.workers == bpy.context.scene.render.threads
     worker = importlib.import_module(extension + ".operators.render_operator").Worker(job)
     progress = worker._progress
-    fractions = []
+    calls = []
+    after = []
 
-    def press_escape_on_the_second_realization(fraction):
-        fractions.append(fraction)
-        if len(fractions) == 3:
+    def press_escape(fraction):
+        status = job.get_status()
+        calls.append((fraction, status))
+        if worker.cancel_requested:
+            after.append(fraction)
+        elif when(fraction, status):
             worker.cancel_requested = True
         return progress(fraction)
 
-    worker._progress = press_escape_on_the_second_realization
+    worker._progress = press_escape
     worker.thread.start()
     worker.thread.join()
+    return sample_mesh, job, worker, calls, len(after)
+
+
+def test_worker_thread_stops_inside_a_realization_keeping_the_finished_ones(gpis_sphere, extension):
+    """The modal path: the numerical part in a thread, Esc pressed while the
+    second realization is being drawn (inside its part of the bar, after its
+    first slab): the draw stops there, the first realization is kept."""
+    settings = SimpleNamespace(resolution=12, count=3, seed=0, keep_volume=False, volume_directory="")
+    sample_mesh, job, worker, calls, after = _worker_pressing_escape(
+        extension, settings,
+        lambda fraction, status: status == "realization 2/3" and fraction > 3 / 5)
+    assert job.workers == bpy.context.scene.render.threads
     assert worker.error is None
-    assert len(worker.result) == 1 and fractions == sorted(fractions)
+    assert len(worker.result) == 1 and after == 0 and len(job.written) == 1
+    assert job.get_status() == "realization 2/3", "the stop came inside the second realization"
+    fractions = [fraction for fraction, _ in calls]
+    assert fractions == sorted(fractions) and 0.0 <= fractions[0] and fractions[-1] <= 1.0
+    statuses = [status for _, status in calls]
+    assert statuses[0].startswith("signed distance") and "realization 1/3" in statuses
     (baked,) = sample_mesh.bake_objects(job, worker.result)
     _check_clean_and_closed(baked)
     level, text = sample_mesh.summary(job, worker.result, stopped=True)
@@ -183,6 +207,81 @@ def test_worker_thread_stops_after_the_current_realization(gpis_sphere, extensio
     folder = job.created_directory
     job.discard_files(keep=False)
     assert not os.path.exists(folder)
+
+
+@pytest.mark.parametrize("part, phase", [(0, "signed distance"), (1, "circulant embedding")])
+def test_escape_while_building_stops_at_once_and_creates_nothing(gpis_sphere, extension, tmp_path,
+                                                                 part, phase):
+    """Esc during the SDF build or the sampler's preparation (part ``part`` of
+    the bar's ``count + 2``): the job stops inside that phase, at the progress
+    call that saw the Esc (they come about a second apart), writes no file,
+    and the operator's finish creates no object and leaves no folder."""
+    blender_scenes.set_render(sdf_resolution=96)
+    folder = tmp_path / "volumes"
+    settings = SimpleNamespace(resolution=48, count=2, seed=0, keep_volume=True,
+                               volume_directory=str(folder))
+    before = _counts()
+    folders = _temporary_folders()
+    sample_mesh, job, worker, calls, after = _worker_pressing_escape(
+        extension, settings, lambda fraction, status: status.startswith(phase))
+    assert worker.error is None
+    assert worker.result == [] and job.written == []
+    assert after == 0, "the progress call that saw the Esc stopped the job"
+    assert job.get_status().startswith(phase), "nothing after the phase ran"
+    ((escaped, _),) = [call for call in calls if call[1].startswith(phase)]
+    parts = settings.count + 2
+    assert part / parts <= escaped < (part + 1) / parts, "before the end of the phase"
+    assert sample_mesh.bake_objects(job, worker.result) == []
+    job.discard_files(keep=False)
+    assert _counts() == before and not _baked("Sphere")
+    assert not folder.exists() and _temporary_folders() == folders
+    level, text = sample_mesh.summary(job, worker.result, stopped=True)
+    assert level == "WARNING" and "stopped before any realization" in text
+
+
+def test_every_phase_reports_progress_inside_its_part_of_the_bar(gpis_sphere, extension):
+    """The SDF build, the sampler's preparation and each realization call
+    ``progress`` with fractions inside their own part of the bar (parts 0, 1
+    and ``i + 2`` of ``count + 2``), more than once: not only at their end."""
+    blender_scenes.set_render(sdf_resolution=96)
+    settings = SimpleNamespace(resolution=48, count=2, seed=0, keep_volume=False, volume_directory="")
+    _, _, worker, calls, _ = _worker_pressing_escape(extension, settings,
+                                                    lambda fraction, status: False)
+    assert worker.error is None and len(worker.result) == 2
+    parts = settings.count + 2
+    phases = ["signed distance", "circulant embedding"] + [
+        f"realization {i + 1}/{settings.count}" for i in range(settings.count)]
+    for part, phase in enumerate(phases):
+        inside = [f for f, status in calls if status.startswith(phase)]
+        assert len(inside) >= 2, phase
+        assert all(part / parts <= f <= (part + 1) / parts for f in inside), phase
+        assert any(part / parts < f < (part + 1) / parts for f in inside), phase
+
+
+def test_the_realization_mean_is_the_untruncated_signed_distance_in_the_band(empty_file,
+                                                                             extension):
+    """With a wide band (sigma 0.3: the sampler's band is 1.42, most of the
+    sphere's inside and a thick shell), the mean on the sampler's grid is
+    ``a sdf + b`` of the exact distance wherever ``|mu| <= band``: the SDF grid's
+    truncation lies beyond it. Bound: the trilinear interpolant of node values
+    within ``[d, d + sqrt(3) h]`` (the far field's overestimate) of a
+    1-Lipschitz ``d`` is within ``2 sqrt(3) h`` of ``d``; truncating at the
+    default ``6 h`` would be off by up to about 1 here."""
+    sphere = blender_scenes.add_gpis_uv_sphere(sigma=0.3, lengthscale=0.3, segments=48, rings=24)
+    sphere.gpis.mean_offset = 0.1
+    blender_scenes.set_render(sdf_resolution=48)
+    sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
+    settings = SimpleNamespace(resolution=16, count=1, seed=0, keep_volume=False, volume_directory="")
+    sampler = sample_mesh.read_job(bpy.context, settings).prepared_sampler()
+    mean = sampler.mean
+    axes = [sampler.origin[a] + sampler.spacing[a] * np.arange(n) for a, n in enumerate(sampler.shape)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    some = np.random.default_rng(0).choice(len(nodes), 3000, replace=False)
+    exact = mean.scale * mean.inner.exact_value(nodes[some]) + mean.offset
+    in_band = np.abs(exact) <= sampler.band_width
+    assert in_band.mean() > 0.2 and exact[in_band].min() < -0.6
+    error = np.abs(sampler._mean_grid.reshape(-1)[some] - exact)[in_band]
+    assert error.max() <= 2 * math.sqrt(3) * mean.scale * mean.inner.spacing
 
 
 def _deselect_all(sphere):
@@ -206,9 +305,9 @@ def _set(name, value):
 
 
 def _shrink_to_nothing(sphere):
-    """mu = clamp(sdf, -B, B) + 0.5 >= 0.2 everywhere (B = 6 SDF cells ~ 0.3): 20 sigma."""
+    """mu = sdf + 1.5 >= 0.5 everywhere (the sphere's radius is 1): 50 sigma."""
     sphere.gpis.sigma = 0.01
-    sphere.gpis.mean_offset = 0.5
+    sphere.gpis.mean_offset = 1.5
 
 
 CASES = {
