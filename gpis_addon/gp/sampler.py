@@ -399,34 +399,40 @@ class OnlineSampler:
         cols = slice(None) if whole else rows
         n = self.n[cols]
         m = int(n.max())
+        r = n.shape[0]
         pick = np.maximum(n - keep, 0) + np.arange(keep)[:, None]
         t = np.take_along_axis(self.slots["t"][:m, cols], pick, axis=0)
         y = np.take_along_axis(self.slots["y"][:m, cols], pick, axis=0)
-        k = self.variance * self.phi(np.abs(t[:, None] - t[None]) * self.sqrt_a[cols])
-        k[np.arange(keep), np.arange(keep)] += self.variance * self.nugget
-        block = np.zeros((m, m, t.shape[1]))
-        block[np.arange(m), np.arange(m)] = 1.0
+        below_i, below_j = np.tril_indices(keep, -1)
+        k = np.empty((keep, keep, r))
+        k[below_i, below_j] = self.variance * self.phi(np.abs(t[below_i] - t[below_j]) * self.sqrt_a[cols])
+        chol = np.zeros((keep, keep, r))
         for j in range(keep):
-            lj = block[j, :j]
-            block[j, j] = np.sqrt(np.maximum(k[j, j] - rays_einsum("ir,ir->r", lj, lj),
-                                             self.nugget * self.variance))
+            lj = chol[j, :j]
+            chol[j, j] = np.sqrt(np.maximum(self.variance * (1.0 + self.nugget) - rays_einsum("ir,ir->r", lj, lj),
+                                            self.nugget * self.variance))
             if j + 1 < keep:
-                block[j + 1:keep, j] = (k[j + 1:, j] - rays_einsum("air,ir->ar", block[j + 1:keep, :j], lj)) / block[j, j]
-        w = np.zeros((m, t.shape[1]))
-        w[:keep] = solve_lower(block, y, keep)
+                chol[j + 1:, j] = (k[j + 1:, j] - rays_einsum("air,ir->ar", chol[j + 1:, :j], lj)) / chol[j, j]
+        # Past the kept points the factor is the identity and the residuals are zero.
+        rest = np.zeros((m - keep, m, r))
+        rest[np.arange(m - keep), np.arange(keep, m)] = 1.0
+        w = np.zeros((m, r))
+        w[:keep] = solve_lower(chol, y, keep)
         new = {}
         for name, values in (("t", t), ("y", y)):
-            new[name] = np.zeros((m, t.shape[1]))
+            new[name] = np.zeros((m, r))
             new[name][:keep] = values
         if whole:
             cut = np.zeros(self.n_rays, dtype=bool)
             cut[rows] = True
-            np.copyto(self.factor[:m, :m], block, where=cut)
+            np.copyto(self.factor[:keep, :keep], chol, where=cut)
+            np.copyto(self.factor[keep:m, :m], rest, where=cut)
             np.copyto(self.whitened[:m], w, where=cut)
             for name in new:
                 np.copyto(self.slots[name][:m], new[name], where=cut)
         else:
-            self.factor[:m, :m, rows] = block
+            self.factor[:keep, :keep, rows] = chol
+            self.factor[keep:m, :m, rows] = rest
             self.whitened[:m, rows] = w
             for name in new:
                 self.slots[name][:m, rows] = new[name]
