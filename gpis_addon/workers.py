@@ -71,6 +71,12 @@ START_METHODS = ("fork", "spawn")
 DASK_NO_WORKER_SECONDS = 60.0
 # Seconds between checks of the Dask cluster while a piece is awaited.
 _DASK_POLL_SECONDS = 0.25
+# Dask settings (``dask.config.set``) for a cluster started from Python, e.g. a
+# ``LocalCluster``. The nanny gives its workers ``MALLOC_TRIM_THRESHOLD_=65536``;
+# fixing any malloc threshold turns off glibc's dynamic mmap threshold, so every
+# numpy temporary above 128 KiB becomes a fresh mmap (zeroed pages, one fault
+# each) and the marcher ran about 1.3x slower. None drops the variable.
+DASK_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 _task = None
 

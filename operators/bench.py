@@ -73,7 +73,10 @@ def _client(stack, args):
         return stack.enter_context(cli.dask_client(args.scheduler))
     if args.local_cluster is None:
         return None
+    import dask
     import distributed
+    workers = cli.extension_module("gpis_addon.workers")
+    stack.enter_context(dask.config.set(workers.DASK_WORKER_CONFIG))
     cluster = stack.enter_context(distributed.LocalCluster(
         n_workers=args.local_cluster, processes=True, threads_per_worker=1,
         dashboard_address=None, scheduler_port=0, silence_logs=40))

@@ -87,12 +87,22 @@ def test_a_thread_pool_gives_the_single_process_passes(single):
 @pytest.fixture(scope="module")
 def cluster():
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
-                                  dashboard_address=None, scheduler_port=0,
-                                  silence_logs=40) as local:
-        with distributed.Client(local) as client:
-            client.wait_for_workers(1, timeout=CLUSTER_WAIT)
-            yield local, client
+    import dask
+    from gpis_addon.workers import DASK_WORKER_CONFIG
+    # held while the cluster lives: the workers it restarts get it too
+    with dask.config.set(DASK_WORKER_CONFIG):
+        with distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
+                                      dashboard_address=None, scheduler_port=0,
+                                      silence_logs=40) as local:
+            with distributed.Client(local) as client:
+                client.wait_for_workers(1, timeout=CLUSTER_WAIT)
+                yield local, client
+
+
+def test_dask_workers_keep_the_dynamic_malloc_thresholds(cluster):
+    # a fixed malloc threshold would make each numpy temporary above 128 KiB a fresh mmap
+    env = cluster[1].run(lambda: {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")})
+    assert env and all(not variables for variables in env.values())
 
 
 def scaled(cluster, n):
