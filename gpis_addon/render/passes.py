@@ -319,7 +319,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
                   max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
                   march_options=None, shading=None, workers=1, on_sample=None,
-                  should_stop=None, holdouts=(), sample_range=None, executor=None):
+                  should_stop=None, holdouts=(), sample_range=None, executor=None,
+                  on_piece=None):
     """Render ``passes`` of the GPIS objects ``fields`` seen by ``camera``.
 
     ``samples`` camera samples per pixel (each a jittered ray); ``method``,
@@ -346,6 +347,10 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     ``distributed`` client) runs the runs of tiles instead of the worker
     processes, with the same passes (``workers`` then only sizes the memory
     estimate); a cancel cancels its pieces not finished.
+    ``on_piece(done, total)`` is called as each piece (one tile of one sample, the
+    unit the workers or the executor run) is added to the
+    passes, with the pieces added so far and those of the whole render:
+    ``done`` goes 1, 2, ..., ``total`` unless the render stops.
     ``sample_range = (start, stop)`` with ``0 <= start < stop <= samples``
     renders samples ``start`` to ``stop - 1`` of the ``samples`` only (the
     passes are then their means; ``samples_done`` counts them) and fills
@@ -383,6 +388,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise validation.ArgumentError("on_sample must be a callable or None")
     if should_stop is not None and not callable(should_stop):
         raise validation.ArgumentError("should_stop must be a callable or None")
+    if on_piece is not None and not callable(on_piece):
+        raise validation.ArgumentError("on_piece must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
     needed = estimated_memory(camera, names, len(fields), workers, sample_range)
@@ -432,6 +439,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
             march_time += tile_sums.march_time
             march_calls += len(fields) * -(-(tile.stop - tile.start) // RAYS_PER_TILE)
             rays_done += tile.stop - tile.start
+            if on_piece is not None:
+                on_piece(u + 1, len(units))
             if t == len(tiles) - 1:
                 stack.push(s, current)
                 current = Film(n_pixels, names, count_keys)
