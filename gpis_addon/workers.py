@@ -33,13 +33,16 @@ Any ``concurrent.futures.Executor`` can run the pieces instead
 task (fields with their SDF grids, camera, shading) is scattered to every
 worker once, and each piece carries only its own rays; the workers need the
 core (this package, numpy and scipy), never Blender. ``distributed`` is
-never imported here: a client is recognised only when its module is loaded.
+imported only by ``connect_scheduler``: a client is recognised only when its
+module is loaded.
 """
 
 import collections
 import concurrent.futures
 import contextlib
 import ctypes
+import importlib.util
+import json
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -212,6 +215,43 @@ for name in names:
         package.__path__ = [folder]
         sys.modules[name] = package
 """
+
+
+class SchedulerError(Exception):
+    """No Dask client could be had: ``distributed`` is missing or the scheduler
+    did not answer."""
+
+
+def dask_installed():
+    """True when the ``distributed`` package can be found (it is not imported)."""
+    try:
+        return importlib.util.find_spec("distributed") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def connect_scheduler(address, timeout):
+    """A ``distributed.Client`` of the Dask scheduler at ``address``
+    (``tcp://host:port``, or the path of a scheduler file), within ``timeout``
+    seconds; SchedulerError naming the address otherwise."""
+    try:
+        import distributed
+    except ImportError:
+        raise SchedulerError("a Dask scheduler needs the distributed package "
+                             "(pip install distributed)") from None
+    where = address
+    if os.path.isfile(address):
+        try:
+            with open(address, encoding="utf-8") as scheduler_file:
+                address = json.load(scheduler_file)["address"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SchedulerError(f"{where} is not a Dask scheduler file (the JSON file "
+                                 f"'dask scheduler --scheduler-file' writes): {exc!r}") from None
+        where = f"{address} (from {where})"
+    try:
+        return distributed.Client(address, timeout=timeout)
+    except Exception as exc:  # an unreachable host, a malformed address
+        raise SchedulerError(f"cannot reach the Dask scheduler {where}: {exc}") from None
 
 
 def _call(task, piece):

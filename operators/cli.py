@@ -43,6 +43,7 @@ import shutil
 import sys
 import time
 
+from gpis_addon import workers
 from gpis_addon.render.film import PASSES as PASS_NAMES
 
 from . import source_extension
@@ -272,16 +273,9 @@ def dask_client(address):
     """A ``distributed.Client`` of the scheduler at ``address`` (an address or a
     scheduler file); SystemExit with a message when it cannot be had."""
     try:
-        import distributed
-    except ImportError:
-        raise SystemExit("error: --scheduler needs the distributed package "
-                         "(pip install distributed)") from None
-    try:
-        if os.path.isfile(address):
-            return distributed.Client(scheduler_file=address, timeout=SCHEDULER_TIMEOUT)
-        return distributed.Client(address, timeout=SCHEDULER_TIMEOUT)
-    except (OSError, TimeoutError) as exc:
-        raise SystemExit(f"error: cannot reach the Dask scheduler {address}: {exc}") from None
+        return workers.connect_scheduler(address, SCHEDULER_TIMEOUT)
+    except workers.SchedulerError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def _progress_bar():

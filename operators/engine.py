@@ -70,10 +70,18 @@ class FrameRender:
         self.fraction = 0.0
         self.samples_done = 0
         self.gp_samples = 0
+        self.pieces = None  # (done, total) on a cluster
 
     def run(self):
         """The ``RenderResult`` of the frame, or None when stopped while building
-        the fields (SceneError on a problem the core finds)."""
+        the fields (SceneError on a problem the core finds). With a Dask
+        Scheduler the grids and the render run on its cluster."""
+        if self.job.scheduler is not None:
+            self._show_stats(f"Connecting to {self.job.scheduler}")
+        with self.job.on_cluster():
+            return self._run()
+
+    def _run(self):
         job = self.job
         fields = []
         for k, obj in enumerate(job.objects):
@@ -90,6 +98,8 @@ class FrameRender:
         try:
             result = render_passes(fields, job.camera, progress=self._progress,
                                    on_sample=self._on_sample, max_rays_per_batch=RAYS_PER_TILE,
+                                   executor=job.executor,
+                                   on_piece=self._on_piece if job.executor is not None else None,
                                    **job.render_kwargs())
         except ArgumentError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
@@ -125,6 +135,8 @@ class FrameRender:
         """The statistics line: frame, phase, samples, GP samples/s, time left."""
         info = [f"Frame {self.frame}", phase,
                 f"Sample {self.samples_done}/{self.job.options.samples}"]
+        if self.pieces is not None:
+            info.append(f"Pieces {self.pieces[0]}/{self.pieces[1]} on the cluster")
         if self.march_start is not None and self.samples_done:
             elapsed = time.perf_counter() - self.march_start
             info.append(f"{self.gp_samples / max(elapsed, 1e-9):,.0f} GP samples/s")
@@ -147,6 +159,10 @@ class FrameRender:
         self.engine.update_progress(SDF_SHARE + (1.0 - SDF_SHARE) * fraction)
         self._show_stats("Marching")
         return not self.stopped()
+
+    def _on_piece(self, done, total):
+        self.pieces = (done, total)
+        self._show_stats("Marching")
 
     def _on_sample(self, samples_done, counts, passes):
         self.samples_done = samples_done
@@ -186,7 +202,7 @@ class GPISRenderEngine(bpy.types.RenderEngine):
             if scene.render.use_border:
                 raise SceneError("GPIS renders whole frames: turn off Output properties > "
                                  "Format > Render Region")
-            job = read_engine_job(depsgraph)
+            job = read_engine_job(depsgraph, cluster=True)
             if (job.camera.width, job.camera.height) != (self.resolution_x, self.resolution_y):
                 raise SceneError(f"GPIS renders whole frames: {job.camera.width} x "
                                  f"{job.camera.height} pixels, but Blender asks for "

@@ -11,7 +11,7 @@ import numpy as np
 from ..gpis_addon.gp.kernels import SquaredExponential
 from ..gpis_addon.render.materials import Material
 from ..gpis_addon.render.passes import BACKGROUND_DEPTH, PASS_CHANNELS
-from .render_job import RenderJob, read_sdf_resolution
+from .render_job import RenderJob, read_scheduler, read_sdf_resolution
 from .scene_lighting import read_shading
 from .scene_reading import (
     GPISObject,
@@ -154,13 +154,15 @@ def read_holdouts(view_layer, depsgraph):
     return holdouts
 
 
-def read_engine_job(depsgraph, camera=None, workers=None):
+def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
     """The ``EngineJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
     problem): the readers of ``render_job.read_job`` on the evaluated scene, with the
     passes of the view layer, the seed of the frame, no output file, and the
     meshes of the view layer's Holdout collections as holdouts (``read_holdouts``).
     ``camera`` (a core ``Camera``) and ``workers`` replace the scene camera and
-    its Performance > Threads when given (the viewport's view, one process)."""
+    its Performance > Threads when given (the viewport's view, one process).
+    With ``cluster`` the job runs on the scene's Dask Scheduler when it has one
+    (``render_job.read_scheduler``)."""
     scene = depsgraph.scene_eval
     view_layer = depsgraph.view_layer
     settings = scene.gpis_render
@@ -177,5 +179,7 @@ def read_engine_job(depsgraph, camera=None, workers=None):
     shading = None
     if settings.pass_combined or settings.pass_combined_error:
         shading = read_shading(scene, view_layer, depsgraph, objects)
+    scheduler, ignored_scheduler = read_scheduler(settings) if cluster else (None, "")
     return EngineJob(camera, objects, options, sdf_resolution, None, shading,
+                     scheduler=scheduler, ignored_scheduler=ignored_scheduler,
                      holdouts=frozenset(range(len(objects) - len(holdouts), len(objects))))

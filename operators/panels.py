@@ -9,6 +9,7 @@ to those of the panels that apply to it (``engine_panels``).
 
 import bpy
 
+from ..gpis_addon.workers import dask_installed
 from .cost_estimate import stored_estimate
 from .engine_job import ENGINE_ID
 from .properties import PASS_PROPERTIES
@@ -151,6 +152,8 @@ class RENDER_PT_gpis(bpy.types.Panel):
         render = context.scene.render
         col.prop(render, "threads_mode", text="Processes")
         _inactive_unless(col, render.threads_mode == "FIXED").prop(render, "threads")
+        if dask_installed():
+            col.prop(settings, "scheduler")
 
         col = layout.column(heading="Baked Passes", align=True)
         for _, prop in PASS_PROPERTIES:

@@ -203,6 +203,14 @@ class GPISRenderSettings(bpy.types.PropertyGroup):
         subtype="FILE_PATH",
         options=_BLEND_RELATIVE_PATH,
     )
+    scheduler: StringProperty(
+        name="Scheduler",
+        description="Dask scheduler (tcp://host:8786, or a scheduler file) whose cluster "
+                    "builds the signed distance grids and renders; empty uses this "
+                    "computer's worker processes. Shown when the distributed package is "
+                    "installed, ignored otherwise",
+        default="",
+    )
     sdf_resolution: IntProperty(
         name="SDF Resolution",
         description="Grid resolution of the mesh signed distance along the longest axis",

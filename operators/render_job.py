@@ -7,6 +7,7 @@ object's prior is ``f = a * sdf + b + g`` with ``sdf`` the signed distance of
 its world-space mesh on a grid (``MeshSDF``), truncated at ``sdf_band``.
 """
 
+import contextlib
 import os
 import threading
 from dataclasses import dataclass, field
@@ -16,11 +17,13 @@ from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION, MeshSDF
 from ..gpis_addon.render.cost import check_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
-from ..gpis_addon.workers import Stopped
+from ..gpis_addon.workers import (SchedulerError, Stopped, connect_scheduler, dask_installed,
+                                  executor_slots)
 from ..gpis_addon.validation import ArgumentError
 from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
+    absolute_path,
     check_memory,
     prepare_folder,
     read_camera,
@@ -39,6 +42,23 @@ MAX_SDF_RESOLUTION = 1024
 BAND_SIGMAS = 6.0
 # A render estimated to take longer than this is refused before it starts.
 MAX_RENDER_SECONDS = 3600.0
+# Seconds a job waits for its Dask scheduler to answer before it fails.
+SCHEDULER_TIMEOUT = 10.0
+
+
+def read_scheduler(settings):
+    """``(address, ignored)`` of ``Scene.gpis_render``'s Scheduler: the Dask
+    scheduler to run on (None: the worker processes), and the address set but
+    ignored because ``distributed`` is not installed ("" if none). A path
+    starting with "//" (a scheduler file) is made absolute."""
+    address = settings.scheduler.strip()
+    if not address:
+        return None, ""
+    if not dask_installed():
+        return None, address
+    if address.startswith("//"):
+        address = absolute_path("GPIS render settings", address, "the scheduler file")
+    return address, ""
 
 
 def read_sdf_resolution(settings):
@@ -105,8 +125,10 @@ class RenderJob(StatusText):
     shading: object = None    # gpis_addon.render.integrator.Shading when a Combined pass is rendered
     created_folders: tuple = ()  # folders made for the output (scene_reading.prepare_folder)
     # runs the pieces of the SDF grids and the render (a concurrent.futures.Executor
-    # or a Dask client); None: the worker processes
+    # or a Dask client); None: the worker processes, or the cluster of ``scheduler``
     executor: object = None
+    scheduler: object = None        # Dask scheduler address or file (read_scheduler), or None
+    ignored_scheduler: str = ""     # the Scheduler set without distributed installed
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -118,7 +140,42 @@ class RenderJob(StatusText):
     @property
     def warnings(self):
         """The user's warnings about the scene (open meshes), reported when the job starts."""
-        return [obj.warning for obj in self.objects if obj.warning is not None]
+        warnings = [obj.warning for obj in self.objects if obj.warning is not None]
+        if self.ignored_scheduler:
+            warnings.append(f"Scheduler '{self.ignored_scheduler}' ignored: the distributed "
+                            "package is not installed; rendered with the worker processes")
+        return warnings
+
+    @contextlib.contextmanager
+    def on_cluster(self):
+        """While inside, ``executor`` is a client of the job's Dask ``scheduler``
+        (when it has one and no executor is set), closed on exit. SceneError
+        when the scheduler does not answer within ``SCHEDULER_TIMEOUT`` seconds."""
+        if self.scheduler is None or self.executor is not None:
+            yield self.executor
+            return
+        self.set_status(f"connecting to the Dask scheduler {self.scheduler}")
+        try:
+            client = connect_scheduler(self.scheduler, SCHEDULER_TIMEOUT)
+        except SchedulerError as exc:
+            raise SceneError(f"GPIS render settings: {exc}") from None
+        self.executor = client
+        try:
+            yield client
+        finally:
+            self.executor = None
+            client.close()
+
+    def piece_status(self, detail):
+        """An ``on_piece(done, total)`` callback of ``render_passes`` that shows
+        the pieces done in the status line on a cluster (None without one)."""
+        if self.executor is None:
+            return None
+        where = self.scheduler or "the executor"
+
+        def show(done, total):
+            self.set_status(f"marching on {where}: {done}/{total} pieces ({detail})")
+        return show
 
     def build_fields(self, progress=None):
         """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError,
@@ -143,9 +200,11 @@ class RenderJob(StatusText):
         naming the setting to change when it is above ``MAX_RENDER_SECONDS``."""
         options = self.options
         try:
+            workers = (options.workers if self.executor is None
+                       else executor_slots(self.executor))
             return check_render_cost(fields, self.camera, options.samples, MAX_RENDER_SECONDS,
                                      method=options.method, eta=options.eta,
-                                     n_steps=options.n_steps, workers=options.workers)
+                                     n_steps=options.n_steps, workers=workers)
         except ArgumentError as exc:
             names = ", ".join(f"'{obj.name}'" for obj in self.objects)
             raise SceneError(f"GPIS object {names}: {exc}") from None
@@ -155,17 +214,21 @@ class RenderJob(StatusText):
         stops early (between pieces of about a second in every phase).
         ``render_options`` (e.g. ``sample_range``) go to ``render_passes``."""
         relay = _ProgressRelay(progress) if progress is not None else None
-        fields = self.build_fields(relay.building if relay else None)
-        self.set_status("estimating the cost")
-        cost = self.check_cost(fields)
-        self.set_status(f"marching ({cost.describe()})")
-        try:
-            return render_passes(fields, self.camera, progress=relay.marching if relay else None,
-                                 should_stop=relay.should_stop if relay else None,
-                                 shading=self.shading, executor=self.executor,
-                                 **self.options.as_kwargs(), **render_options)
-        except ArgumentError as exc:  # the core names the offending argument
-            raise SceneError(f"GPIS render: {exc}") from None
+        with self.on_cluster():
+            fields = self.build_fields(relay.building if relay else None)
+            self.set_status("estimating the cost")
+            cost = self.check_cost(fields)
+            self.set_status(f"marching ({cost.describe()})")
+            try:
+                return render_passes(fields, self.camera,
+                                     progress=relay.marching if relay else None,
+                                     should_stop=relay.should_stop if relay else None,
+                                     shading=self.shading, executor=self.executor,
+                                     on_piece=self.piece_status(
+                                         f"about {cost.gp_samples:.3g} GP samples"),
+                                     **self.options.as_kwargs(), **render_options)
+            except ArgumentError as exc:  # the core names the offending argument
+                raise SceneError(f"GPIS render: {exc}") from None
 
 
 def read_job(context, output=True):
@@ -184,8 +247,10 @@ def read_job(context, output=True):
     shading = None
     if any(name in SHADED_PASSES for name in options.passes):
         shading = read_shading(scene, context.view_layer, depsgraph, objects)
+    scheduler, ignored_scheduler = read_scheduler(settings)
     created = ()
     if output_path is not None:  # last: nothing is created when another check fails
         created = prepare_folder("GPIS render settings", os.path.dirname(output_path))
     return RenderJob(camera, objects, options, sdf_resolution, output_path, shading,
-                     created_folders=created)
+                     created_folders=created, scheduler=scheduler,
+                     ignored_scheduler=ignored_scheduler)

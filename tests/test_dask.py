@@ -105,6 +105,23 @@ def test_dask_workers_keep_the_dynamic_malloc_thresholds(cluster):
     assert env and all(not variables for variables in env.values())
 
 
+def test_connect_scheduler_by_address_or_scheduler_file(cluster, tmp_path):
+    import json
+    from gpis_addon.workers import SchedulerError, connect_scheduler
+    address = cluster[1].scheduler.address
+    scheduler_file = tmp_path / "scheduler.json"
+    scheduler_file.write_text(json.dumps({"address": address, "type": "Scheduler"}))
+    for where in (address, str(scheduler_file)):
+        with connect_scheduler(where, CLUSTER_WAIT) as client:
+            assert client.scheduler.address == address
+    not_one = tmp_path / "notes.txt"
+    not_one.write_text("tcp://nowhere")
+    with pytest.raises(SchedulerError, match="notes.txt is not a Dask scheduler file"):
+        connect_scheduler(str(not_one), 1)
+    with pytest.raises(SchedulerError, match="cannot reach the Dask scheduler no address"):
+        connect_scheduler("no address", 1)
+
+
 def scaled(cluster, n):
     local, client = cluster
     if len(client.nthreads()) != n:
@@ -131,6 +148,17 @@ def test_dask_builds_the_same_mesh_sdf(cluster):
     local = MeshSDF(v, t, resolution=MIN_RESOLUTION)
     remote = MeshSDF(v, t, resolution=MIN_RESOLUTION, executor=client)
     assert np.array_equal(remote._grid, local._grid)
+
+
+@pytest.mark.slow
+def test_dask_render_reports_every_piece_in_order(cluster):
+    client = scaled(cluster, 2) if len(cluster[1].nthreads()) < 2 else cluster[1]
+    seen = []
+    # 160 x 128 pixels: 3 tiles of RAYS_PER_TILE rays per sample
+    result = render_passes(fields(), camera(160, 128), samples=3, passes=PLAIN, seed=4,
+                           executor=client, on_piece=lambda done, total: seen.append((done, total)))
+    assert result.samples_done == 3
+    assert seen == [(k, 9) for k in range(1, 10)]
 
 
 def wait_until_idle(client):
