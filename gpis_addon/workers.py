@@ -30,9 +30,10 @@ of waiting for them.
 Any ``concurrent.futures.Executor`` can run the pieces instead
 (``ordered_map(executor=...)``). A Dask ``distributed`` client (a
 ``distributed.Client`` or its ``get_executor()``) is driven directly: the
-task (fields with their SDF grids, camera, shading) is scattered to every
-worker once, and each piece carries only its own rays; the workers need the
-core (this package, numpy and scipy), never Blender. ``distributed`` is
+task (fields with their SDF grids, camera, shading) goes to every worker
+once (one Dask task the workers fetch from one another), and each piece
+carries only its own rays; the workers need the core (this package, numpy
+and scipy), never Blender. ``distributed`` is
 imported only by ``connect_scheduler``: a client is recognised only when its
 module is loaded.
 """
@@ -53,6 +54,7 @@ import tempfile
 import threading
 import time
 import types
+import warnings
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
@@ -74,12 +76,18 @@ START_METHODS = ("fork", "spawn")
 DASK_NO_WORKER_SECONDS = 60.0
 # Seconds between checks of the Dask cluster while a piece is awaited.
 _DASK_POLL_SECONDS = 0.25
-# Dask settings (``dask.config.set``) for a cluster started from Python, e.g. a
-# ``LocalCluster``. The nanny gives its workers ``MALLOC_TRIM_THRESHOLD_=65536``;
-# fixing any malloc threshold turns off glibc's dynamic mmap threshold, so every
-# numpy temporary above 128 KiB becomes a fresh mmap (zeroed pages, one fault
-# each) and the marcher ran about 1.3x slower. None drops the variable.
-DASK_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+# Dask settings (``dask.config.set``) for a cluster started from Python on this
+# machine, e.g. a ``LocalCluster``: its workers get the environment of this
+# process, as the built-in worker processes do (None drops a variable the
+# nanny would set). The nanny's ``MALLOC_TRIM_THRESHOLD_=65536`` fixes a malloc
+# threshold, which turns off glibc's dynamic mmap threshold: every numpy
+# temporary above 128 KiB then becomes a fresh mmap (zeroed pages, one fault
+# each), and the marcher ran about 1.3x slower. Its one-thread BLAS settings
+# change the bits of the dense factorizations of the uniform marcher (OpenBLAS
+# splits them by thread), so the passes would differ from this machine's.
+DASK_WORKER_CONFIG = {f"distributed.nanny.pre-spawn-environ.{name}": None
+                      for name in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS",
+                                   "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
 
 _task = None
 
@@ -254,6 +262,10 @@ def connect_scheduler(address, timeout):
         raise SchedulerError(f"cannot reach the Dask scheduler {where}: {exc}") from None
 
 
+def _identity(value):
+    return value
+
+
 def _call(task, piece):
     return task(piece)
 
@@ -282,8 +294,8 @@ def executor_slots(executor):
 
 
 def _dask_map(task, pieces, client, should_stop=None):
-    """``ordered_map`` on a Dask cluster: the task is scattered once to all
-    workers; a worker lost mid-piece has its pieces rerun elsewhere (Dask's
+    """``ordered_map`` on a Dask cluster: the task goes once to each worker; a
+    worker lost mid-piece has its pieces rerun elsewhere (Dask's
     retries) and a piece whose workers keep dying raises RuntimeError, as does
     a cluster left without workers for ``DASK_NO_WORKER_SECONDS``."""
     package = __name__.rpartition(".")[0]
@@ -294,11 +306,13 @@ def _dask_map(task, pieces, client, should_stop=None):
     no_workers = RuntimeError(
         f"the Dask cluster at {client.scheduler.address} has had no worker for "
         f"{DASK_NO_WORKER_SECONDS:.0f} s; start workers (dask worker {client.scheduler.address})")
-    try:
-        task_future = client.scatter(task, broadcast=True, hash=False,
-                                     timeout=DASK_NO_WORKER_SECONDS)
-    except TimeoutError:
-        raise no_workers from None
+    # The task is a computed key, not scattered data: the workers fetch it from one
+    # another when their first piece needs it, and when every worker holding it
+    # is lost it is computed again from the scheduler's copy. (A broadcast scatter
+    # waits for ever on a worker that dies while it replicates.)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sending large graph")
+        task_future = client.submit(_identity, task, pure=False)
     pending = collections.deque()
     pieces = iter(pieces)
     ahead = _AHEAD_PER_WORKER * executor_slots(client)

@@ -22,7 +22,7 @@ With ``--scheduler`` (a Dask scheduler's address or file) or
 one thread each, started here) the pieces run on that cluster instead, and
 "march CPU s" is the CPU time of its workers. A last table gives the pieces
 sent (with ``--pieces`` also without a cluster), the mean wall time per piece (march s x workers / pieces), and the
-bytes that cross the network: the task scattered once per worker, one piece
+bytes that cross the network: the task sent once per worker, one piece
 (an 8192-ray tile's jittered positions) and one piece's result.
 """
 

@@ -8,6 +8,7 @@ processes, one thread each), scaled up from 1 to 3 workers.
 
 import os
 import signal
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -49,6 +50,9 @@ def shading():
                    world=(0.1, 0.1, 0.1), max_bounces=1)
 
 
+UNIFORM_64 = dict(samples=2, method="uniform", n_steps=64)
+
+
 def plain(**kw):
     kw.setdefault("samples", 6)
     return render_passes(fields(), camera(), passes=PLAIN, seed=4, **kw)
@@ -67,7 +71,7 @@ def assert_same_passes(a, b):
 
 @pytest.fixture(scope="module")
 def single():
-    return {"plain": plain(), "shaded": shaded()}
+    return {"plain": plain(), "shaded": shaded(), "uniform": plain(**UNIFORM_64)}
 
 
 def test_a_thread_pool_gives_the_single_process_passes(single):
@@ -99,10 +103,14 @@ def cluster():
                 yield local, client
 
 
-def test_dask_workers_keep_the_dynamic_malloc_thresholds(cluster):
-    # a fixed malloc threshold would make each numpy temporary above 128 KiB a fresh mmap
-    env = cluster[1].run(lambda: {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")})
-    assert env and all(not variables for variables in env.values())
+def test_dask_workers_get_this_processs_environment(cluster):
+    # no fixed malloc threshold (each numpy temporary above 128 KiB would be a fresh
+    # mmap), and the BLAS threads of this process (they change the dense factorizations)
+    names = ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
+             "OPENBLAS_NUM_THREADS")
+    here = {name: os.environ.get(name) for name in names}
+    env = cluster[1].run(lambda: {name: os.environ.get(name) for name in names})
+    assert env and all(variables == here for variables in env.values())
 
 
 def test_connect_scheduler_by_address_or_scheduler_file(cluster, tmp_path):
@@ -139,6 +147,8 @@ def test_dask_passes_equal_the_single_process_render(cluster, single, n_workers)
     assert_same_passes(result.passes, single["plain"].passes)
     assert result.stats["workers"] == n_workers
     assert_same_passes(shaded(executor=client.get_executor()).passes, single["shaded"].passes)
+    # dense factorizations of 64 points, split by OpenBLAS according to its threads
+    assert_same_passes(plain(executor=client, **UNIFORM_64).passes, single["uniform"].passes)
 
 
 def test_dask_builds_the_same_mesh_sdf(cluster):
@@ -159,6 +169,86 @@ def test_dask_render_reports_every_piece_in_order(cluster):
                            executor=client, on_piece=lambda done, total: seen.append((done, total)))
     assert result.samples_done == 3
     assert seen == [(k, 9) for k in range(1, 10)]
+
+
+def without_times(value):
+    """A study's result without its clock readings (they differ between runs)."""
+    if isinstance(value, dict):
+        return {k: without_times(v) for k, v in value.items() if "time" not in k}
+    if isinstance(value, list):
+        return [without_times(v) for v in value]
+    return value
+
+
+def test_dask_study_equals_the_default_run(cluster):
+    from test_study import SMALL_OPTIONS, small_scene
+    from gpis_addon.study import run as study
+    client = scaled(cluster, 2) if len(cluster[1].nthreads()) < 2 else cluster[1]
+    scene_fields, scene_camera = small_scene(8)
+    options = study.StudyOptions(**dict(SMALL_OPTIONS, reference_batch_samples=4,
+                                        sample_counts=(1, 2), etas=(1e-2,), n_steps=(8,),
+                                        crop_size=4))
+    here = study.run_study(scene_fields, scene_camera, options)
+    remote = study.run_study(scene_fields, scene_camera, options, executor=client)
+    assert not here.cancelled and not remote.cancelled
+    assert len(here.rows) == 4 and here.crop is not None  # 2 settings x 2 sample counts
+    for name in ("rows", "reference", "crop"):
+        assert without_times(getattr(remote, name)) == without_times(getattr(here, name)), name
+
+
+def kill_a_worker(client, monkeypatch, when):
+    """SIGKILL one of the cluster's workers during the next map: ``"before the task"``
+    just before the task is submitted, ``"while a piece runs"`` as soon as the
+    scheduler sees one running. Returns the list that gets the killed pid."""
+    pids = client.run(os.getpid)
+    submit = client.submit
+    killed = []
+
+    def kill_the_first_running():
+        deadline = time.monotonic() + CLUSTER_WAIT
+        while time.monotonic() < deadline:
+            running = [w for w, keys in client.processing().items()
+                       if any(str(key).startswith("_call") for key in keys)]
+            if running:
+                os.kill(pids[running[0]], signal.SIGKILL)
+                killed.append(pids[running[0]])
+                return
+            time.sleep(0.01)
+
+    def counted(*args, **kwargs):
+        if when == "before the task" and not killed:
+            os.kill(pids[min(pids)], signal.SIGKILL)
+            killed.append(pids[min(pids)])
+        future = submit(*args, **kwargs)
+        if when == "while a piece runs" and not watcher.is_alive() and not killed:
+            watcher.start()
+        return future
+
+    watcher = threading.Thread(target=kill_the_first_running, daemon=True)
+    monkeypatch.setattr(client, "submit", counted)
+    return killed, watcher
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("when", ["before the task", "while a piece runs"])
+def test_dask_worker_killed_during_the_mesh_sdf_build_gives_the_same_grid(cluster, monkeypatch,
+                                                                          when):
+    from test_mesh_sdf import box_mesh
+    client = scaled(cluster, 3)
+    v, t = box_mesh(0.5)
+    # 3 pieces of band distances (one per worker), of about half a second each
+    kw = dict(resolution=128, workers=3)
+    local = MeshSDF(v, t, **kw)
+    killed, watcher = kill_a_worker(client, monkeypatch, when)
+    remote = MeshSDF(v, t, executor=client, **kw)
+    monkeypatch.undo()
+    if watcher.ident is not None:
+        watcher.join()
+    assert killed
+    assert np.array_equal(remote._grid, local._grid)
+    # the nanny restarted the worker
+    client.wait_for_workers(3, timeout=CLUSTER_WAIT)
+    assert killed[0] not in client.run(os.getpid).values()
 
 
 def wait_until_idle(client):
