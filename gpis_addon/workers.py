@@ -210,7 +210,8 @@ def _main_without_file():
 
 # Run on each Dask worker when the core is a subpackage (inside Blender): the
 # packages above it become stand-ins over the folder of the worker's own
-# ``gpis_addon``, so that the core's modules keep their names there.
+# ``gpis_addon``, so that the core's modules keep their names there. It runs
+# in a worker plugin, so that a worker the nanny starts again gets it too.
 _DASK_STUBS = """
 import importlib.util, os, sys, types
 spec = importlib.util.find_spec("gpis_addon")
@@ -262,6 +263,25 @@ def connect_scheduler(address, timeout):
         raise SchedulerError(f"cannot reach the Dask scheduler {where}: {exc}") from None
 
 
+def _stubs_plugin(names):
+    """A Dask worker plugin running ``_DASK_STUBS`` for the packages ``names`` on
+    every worker, present and future. Its class is made here, so that it is
+    pickled by value: the workers cannot import this module under its name
+    before the stand-ins exist."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class PackageStubs(WorkerPlugin):
+        idempotent = True
+
+        def __init__(self, source, names):
+            self.source, self.names = source, names
+
+        def setup(self, worker):
+            exec(self.source, {"names": self.names})
+
+    return PackageStubs(_DASK_STUBS, names)
+
+
 def _identity(value):
     return value
 
@@ -301,8 +321,8 @@ def _dask_map(task, pieces, client, should_stop=None):
     package = __name__.rpartition(".")[0]
     above = package.split(".")[:-1]
     if above:
-        client.run(exec, _DASK_STUBS,
-                   {"names": [".".join(above[:k]) for k in range(1, len(above) + 1)]})
+        names = [".".join(above[:k]) for k in range(1, len(above) + 1)]
+        client.register_plugin(_stubs_plugin(names), name=f"gpis-stubs-{package}")
     no_workers = RuntimeError(
         f"the Dask cluster at {client.scheduler.address} has had no worker for "
         f"{DASK_NO_WORKER_SECONDS:.0f} s; start workers (dask worker {client.scheduler.address})")

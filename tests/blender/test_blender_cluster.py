@@ -142,3 +142,30 @@ def test_a_scheduler_that_does_not_answer_is_reported(extension, scene, monkeypa
         bpy.ops.gpis.render_passes()
     with pytest.raises(RuntimeError, match=message):
         bpy.ops.render.render(write_still=True)
+
+
+def test_f12_survives_its_only_worker_killed(extension, scene, address, monkeypatch):  # noqa: F811
+    import os
+    import signal
+
+    bpy.ops.render.render(write_still=True)
+    local = read_exr(scene.render.filepath)
+    engine = module(extension, "operators.engine")
+    on_piece = engine.FrameRender._on_piece
+    with distributed.Client(address) as client:
+        pids = list(client.run(os.getpid).values())
+    killed = []
+
+    def kill_at_the_first(self, done, total):
+        if not killed:
+            os.kill(pids[0], signal.SIGKILL)
+            killed.append(pids[0])
+        on_piece(self, done, total)
+
+    monkeypatch.setattr(engine.FrameRender, "_on_piece", kill_at_the_first)
+    scene.gpis_render.scheduler = address
+    # the pieces left wait for the worker the nanny starts again, which must load
+    # the extension's core under its Blender name to run them
+    bpy.ops.render.render(write_still=True)
+    assert killed == pids[:1]
+    assert_same_passes(read_exr(scene.render.filepath), local)
