@@ -33,9 +33,8 @@ Any ``concurrent.futures.Executor`` can run the pieces instead
 task (fields with their SDF grids, camera, shading) goes to every worker
 once (one Dask task the workers fetch from one another), and each piece
 carries only its own rays; the workers need the core (this package, numpy
-and scipy), never Blender. ``distributed`` is
-imported only by ``connect_scheduler``: a client is recognised only when its
-module is loaded.
+and scipy), never Blender. ``distributed`` is imported only by
+``connect_scheduler``: a client is recognised only when its module is loaded.
 """
 
 import collections
