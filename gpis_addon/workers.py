@@ -30,16 +30,19 @@ of waiting for them.
 Any ``concurrent.futures.Executor`` can run the pieces instead
 (``ordered_map(executor=...)``). A Dask ``distributed`` client (a
 ``distributed.Client`` or its ``get_executor()``) is driven directly: the
-task (fields with their SDF grids, camera, shading) is scattered to every
-worker once, and each piece carries only its own rays; the workers need the
-core (this package, numpy and scipy), never Blender. ``distributed`` is
-never imported here: a client is recognised only when its module is loaded.
+task (fields with their SDF grids, camera, shading) goes to every worker
+once (one Dask task the workers fetch from one another), and each piece
+carries only its own rays; the workers need the core (this package, numpy
+and scipy), never Blender. ``distributed`` is imported only by
+``connect_scheduler``: a client is recognised only when its module is loaded.
 """
 
 import collections
 import concurrent.futures
 import contextlib
 import ctypes
+import importlib.util
+import json
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -50,6 +53,7 @@ import tempfile
 import threading
 import time
 import types
+import warnings
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
@@ -71,6 +75,18 @@ START_METHODS = ("fork", "spawn")
 DASK_NO_WORKER_SECONDS = 60.0
 # Seconds between checks of the Dask cluster while a piece is awaited.
 _DASK_POLL_SECONDS = 0.25
+# Dask settings (``dask.config.set``) for a cluster started from Python on this
+# machine, e.g. a ``LocalCluster``: its workers get the environment of this
+# process, as the built-in worker processes do (None drops a variable the
+# nanny would set). The nanny's ``MALLOC_TRIM_THRESHOLD_=65536`` fixes a malloc
+# threshold, which turns off glibc's dynamic mmap threshold: every numpy
+# temporary above 128 KiB then becomes a fresh mmap (zeroed pages, one fault
+# each), and the marcher ran about 1.3x slower. Its one-thread BLAS settings
+# change the bits of the dense factorizations of the uniform marcher (OpenBLAS
+# splits them by thread), so the passes would differ from this machine's.
+DASK_WORKER_CONFIG = {f"distributed.nanny.pre-spawn-environ.{name}": None
+                      for name in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS",
+                                   "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
 
 _task = None
 
@@ -193,7 +209,8 @@ def _main_without_file():
 
 # Run on each Dask worker when the core is a subpackage (inside Blender): the
 # packages above it become stand-ins over the folder of the worker's own
-# ``gpis_addon``, so that the core's modules keep their names there.
+# ``gpis_addon``, so that the core's modules keep their names there. It runs
+# in a worker plugin, so that a worker the nanny starts again gets it too.
 _DASK_STUBS = """
 import importlib.util, os, sys, types
 spec = importlib.util.find_spec("gpis_addon")
@@ -206,6 +223,66 @@ for name in names:
         package.__path__ = [folder]
         sys.modules[name] = package
 """
+
+
+class SchedulerError(Exception):
+    """No Dask client could be had: ``distributed`` is missing or the scheduler
+    did not answer."""
+
+
+def dask_installed():
+    """True when the ``distributed`` package can be found (it is not imported)."""
+    try:
+        return importlib.util.find_spec("distributed") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def connect_scheduler(address, timeout):
+    """A ``distributed.Client`` of the Dask scheduler at ``address``
+    (``tcp://host:port``, or the path of a scheduler file), within ``timeout``
+    seconds; SchedulerError naming the address otherwise."""
+    try:
+        import distributed
+    except ImportError:
+        raise SchedulerError("a Dask scheduler needs the distributed package "
+                             "(pip install distributed)") from None
+    where = address
+    if os.path.isfile(address):
+        try:
+            with open(address, encoding="utf-8") as scheduler_file:
+                address = json.load(scheduler_file)["address"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SchedulerError(f"{where} is not a Dask scheduler file (the JSON file "
+                                 f"'dask scheduler --scheduler-file' writes): {exc!r}") from None
+        where = f"{address} (from {where})"
+    try:
+        return distributed.Client(address, timeout=timeout)
+    except Exception as exc:  # an unreachable host, a malformed address
+        raise SchedulerError(f"cannot reach the Dask scheduler {where}: {exc}") from None
+
+
+def _stubs_plugin(names):
+    """A Dask worker plugin running ``_DASK_STUBS`` for the packages ``names`` on
+    every worker, present and future. Its class is made here, so that it is
+    pickled by value: the workers cannot import this module under its name
+    before the stand-ins exist."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class PackageStubs(WorkerPlugin):
+        idempotent = True
+
+        def __init__(self, source, names):
+            self.source, self.names = source, names
+
+        def setup(self, worker):
+            exec(self.source, {"names": self.names})
+
+    return PackageStubs(_DASK_STUBS, names)
+
+
+def _identity(value):
+    return value
 
 
 def _call(task, piece):
@@ -236,23 +313,25 @@ def executor_slots(executor):
 
 
 def _dask_map(task, pieces, client, should_stop=None):
-    """``ordered_map`` on a Dask cluster: the task is scattered once to all
-    workers; a worker lost mid-piece has its pieces rerun elsewhere (Dask's
+    """``ordered_map`` on a Dask cluster: the task goes once to each worker; a
+    worker lost mid-piece has its pieces rerun elsewhere (Dask's
     retries) and a piece whose workers keep dying raises RuntimeError, as does
     a cluster left without workers for ``DASK_NO_WORKER_SECONDS``."""
     package = __name__.rpartition(".")[0]
     above = package.split(".")[:-1]
     if above:
-        client.run(exec, _DASK_STUBS,
-                   {"names": [".".join(above[:k]) for k in range(1, len(above) + 1)]})
+        names = [".".join(above[:k]) for k in range(1, len(above) + 1)]
+        client.register_plugin(_stubs_plugin(names), name=f"gpis-stubs-{package}")
     no_workers = RuntimeError(
         f"the Dask cluster at {client.scheduler.address} has had no worker for "
         f"{DASK_NO_WORKER_SECONDS:.0f} s; start workers (dask worker {client.scheduler.address})")
-    try:
-        task_future = client.scatter(task, broadcast=True, hash=False,
-                                     timeout=DASK_NO_WORKER_SECONDS)
-    except TimeoutError:
-        raise no_workers from None
+    # The task is a computed key, not scattered data: the workers fetch it from one
+    # another when their first piece needs it, and when every worker holding it
+    # is lost it is computed again from the scheduler's copy. (A broadcast scatter
+    # waits for ever on a worker that dies while it replicates.)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sending large graph")
+        task_future = client.submit(_identity, task, pure=False)
     pending = collections.deque()
     pieces = iter(pieces)
     ahead = _AHEAD_PER_WORKER * executor_slots(client)

@@ -22,7 +22,7 @@ With ``--scheduler`` (a Dask scheduler's address or file) or
 one thread each, started here) the pieces run on that cluster instead, and
 "march CPU s" is the CPU time of its workers. A last table gives the pieces
 sent (with ``--pieces`` also without a cluster), the mean wall time per piece (march s x workers / pieces), and the
-bytes that cross the network: the task scattered once per worker, one piece
+bytes that cross the network: the task sent once per worker, one piece
 (an 8192-ray tile's jittered positions) and one piece's result.
 """
 
@@ -73,7 +73,10 @@ def _client(stack, args):
         return stack.enter_context(cli.dask_client(args.scheduler))
     if args.local_cluster is None:
         return None
+    import dask
     import distributed
+    workers = cli.extension_module("gpis_addon.workers")
+    stack.enter_context(dask.config.set(workers.DASK_WORKER_CONFIG))
     cluster = stack.enter_context(distributed.LocalCluster(
         n_workers=args.local_cluster, processes=True, threads_per_worker=1,
         dashboard_address=None, scheduler_port=0, silence_logs=40))
