@@ -1,7 +1,8 @@
 """Stopping on request: the time from the request to the stop, measured and
 bounded, for the render loop, in process and with worker processes, and for
-the realization sampler's preparation and draws. The mesh SDF build has its
-own in tests/test_mesh_sdf.py."""
+the realization sampler's preparation and draws, and for the mesh SDF build
+after its scatter (far distances, signs, Lipschitz constant); the scatter's
+own is in tests/test_mesh_sdf.py."""
 
 import threading
 import time
@@ -163,3 +164,76 @@ def test_realization_draw_stops_between_fft_slabs():
     print(f"realization draw on a {sampler.torus_shape} torus stopped {elapsed:.2f} s after the "
           f"request, at {100 * calls[-1]:.0f}% of the draw")
     assert elapsed < STOP_BOUND
+
+
+class StopAfterFraction:
+    """``progress(fraction)`` of a build that requests a stop ``delay`` seconds
+    after the first fraction at or above ``start``, and answers False from then."""
+
+    def __init__(self, start, delay):
+        self.start, self.delay = start, delay
+        self.requested_at = None
+        self.fractions = []
+        self._timer = None
+
+    def __call__(self, fraction):
+        self.fractions.append(fraction)
+        if self._timer is None and fraction >= self.start:
+            self._timer = threading.Timer(self.delay, self._request)
+            self._timer.start()
+        return self.requested_at is None
+
+    def _request(self):
+        self.requested_at = time.perf_counter()
+
+
+@pytest.mark.parametrize("workers, sign", [(1, "pseudonormal"), (2, "pseudonormal"), (1, "winding")])
+def test_mesh_sdf_build_stops_after_the_scatter(workers, sign):
+    """A stop requested while the far distances and signs of a wide band are
+    computed (after the scatter: the distance transform, the far candidates,
+    the labels and votes, or the winding number's curtain) ends the build
+    there, not at its end."""
+    from gpis_addon.geometry.mesh_sdf import MeshSDF
+    from gpis_addon.geometry.narrow_band import _SCATTER_DONE
+    from gpis_addon.workers import Stopped
+    from meshes import torus
+
+    v, t = torus(1.0, 0.35, 100, 50, u_span=2 * np.pi if sign == "pseudonormal" else 1.9 * np.pi)
+    progress = StopAfterFraction(_SCATTER_DONE, 0.5)
+    with pytest.raises(Stopped):
+        try:
+            MeshSDF(v, t, resolution=192, band=1.0, sign=sign, workers=workers, progress=progress)
+        finally:
+            stopped_at = time.perf_counter()
+            if progress._timer is not None:
+                progress._timer.cancel()
+    elapsed = stopped_at - progress.requested_at
+    print(f"SDF build ({sign}, {workers} worker(s)) stopped {elapsed:.2f} s after the request, "
+          f"at {100 * progress.fractions[-1]:.1f}% of the build")
+    assert _SCATTER_DONE <= progress.fractions[-1] < 1.0
+    assert elapsed < STOP_BOUND
+    assert_no_worker_left()
+
+
+@pytest.mark.parametrize("sign", ["pseudonormal", "winding"])
+def test_mesh_sdf_build_stops_in_each_phase_after_the_scatter(sign):
+    """Each phase after the scatter reports before its slabs: a False answer
+    at the first report of the far distances, of the signs (the curtain term
+    under the winding rule) and of the Lipschitz constant stops the build at
+    that report, before its end."""
+    from gpis_addon.geometry.mesh_sdf import MeshSDF
+    from gpis_addon.geometry.narrow_band import _FAR_DONE, _SCATTER_DONE, _SIGNS_DONE
+    from gpis_addon.workers import Stopped
+    from meshes import torus
+
+    v, t = torus(1.0, 0.35, 40, 20, u_span=2 * np.pi if sign == "pseudonormal" else 1.9 * np.pi)
+    for start in (_SCATTER_DONE, _FAR_DONE, _SIGNS_DONE):
+        seen = []
+
+        def progress(fraction):
+            seen.append(fraction)
+            return fraction < start
+
+        with pytest.raises(Stopped):
+            MeshSDF(v, t, resolution=64, band=1.0, sign=sign, progress=progress)
+        assert start <= seen[-1] < 1.0 and all(f < start for f in seen[:-1])

@@ -637,3 +637,31 @@ def test_a_stopped_build_raises_soon_after_the_request(workers, sign):
     print(f"build stopped {stop_seconds:.2f} s after the request")
     assert stop_seconds < 10.0
     assert_no_worker_left()
+
+
+@pytest.mark.parametrize("sign, band", [("pseudonormal", 1.0), ("pseudonormal", None), ("winding", 1.0)])
+def test_grid_built_in_small_slabs_equals_the_grid_built_in_one(monkeypatch, sign, band):
+    """After the scatter, the far distances, signs, values and the Lipschitz
+    constant go by slabs and chunks with a report before each; every step is
+    elementwise, a minimum or an integer vote count, so slabs of a few nodes
+    give the grid of a single slab bit for bit."""
+    import gpis_addon.geometry.narrow_band as narrow_band
+
+    v, t = torus(1.0, 0.35, 40, 20, u_span=2 * np.pi if sign == "pseudonormal" else 1.9 * np.pi)
+
+    def build(size):
+        for name in ("_SLAB_NODES", "_BAND_CHUNK", "_FAR_CHUNK", "_LIPSCHITZ_SLAB"):
+            monkeypatch.setattr(narrow_band, name, size)
+        fractions = []
+        sdf = MeshSDF(v, t, resolution=40, sign=sign, band=band,
+                      progress=lambda fraction: fractions.append(fraction))
+        return sdf, fractions
+
+    whole, few = build(1 << 40)
+    sliced, many = build(97)
+    assert sliced.sign_rule == sign and (sliced.exact_band < sliced.band) == (band is not None)
+    assert whole._grid.tobytes() == sliced._grid.tobytes()
+    assert whole.lipschitz == sliced.lipschitz
+    after_scatter = [f for f in many if f >= narrow_band._SCATTER_DONE]
+    assert len(after_scatter) > 100 + len([f for f in few if f >= narrow_band._SCATTER_DONE])
+    assert many == sorted(many) and many[-1] == 1.0

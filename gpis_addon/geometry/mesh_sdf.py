@@ -158,7 +158,7 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         self._tree = None
         self._grid = self._sample_grid(workers, progress, executor)
         self._flat = self._grid.reshape(-1)
-        self.grid_lipschitz = self._grid_lipschitz()
+        self.grid_lipschitz = self._grid_lipschitz(progress)
         self.lipschitz = max(self.grid_lipschitz, 1.0)
         faces = np.concatenate([self._grid[[0, -1]].ravel(), self._grid[:, [0, -1]].ravel(),
                                 self._grid[:, :, [0, -1]].ravel()])

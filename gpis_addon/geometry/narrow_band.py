@@ -49,7 +49,7 @@ from scipy import ndimage
 
 from ..workers import ordered_map, report
 from .mesh_checks import directed_edges
-from .winding import expand_ranges
+from .winding import CURTAIN_PAIRS, expand_ranges
 
 DEFAULT_RESOLUTION = 128
 # Default truncation band, in grid spacings.
@@ -69,10 +69,20 @@ _FAR_CHUNK = 1 << 16
 # Prism columns per piece of the scatter: about a second of work, so that a
 # stop (checked between pieces, also with worker processes) is prompt.
 _PIECE_COLUMNS = 1 << 17
-# Fractions of the build done after the scatter and after the far distances.
-_SCATTER_DONE, _FAR_DONE = 0.7, 0.95
+# Fractions of the build done after the scatter, the far distances and the signs.
+_SCATTER_DONE, _FAR_DONE, _SIGNS_DONE = 0.7, 0.95, 0.98
+# Nodes per slab of the sign and value steps, and band nodes per chunk of
+# their signs: a fraction of a second each.
+_SLAB_NODES, _BAND_CHUNK = 1 << 21, 1 << 18
 _SCATTER_BUDGET = 1 << 18
 _LIPSCHITZ_SLAB = 16
+
+
+def _rescaled(progress, lo, hi):
+    """``progress`` with the fractions ``[_FAR_DONE, 1]`` of a phase mapped onto ``[lo, hi]``."""
+    if progress is None:
+        return None
+    return lambda fraction: progress(lo + (fraction - _FAR_DONE) * (hi - lo) / (1.0 - _FAR_DONE))
 
 
 class NarrowBandGrid:
@@ -102,7 +112,8 @@ class NarrowBandGrid:
         self.box = (self.origin.copy(), self.origin + (shape - 1) * h)
 
     def _grid_winding(self, progress=None):
-        """Winding number at every grid node: one upward scan per column."""
+        """Winding number at every grid node: one upward scan per column, then
+        the curtain term by slabs of nodes; ``progress`` as in ``_curtain_winding``."""
         nx, ny, nz = self.shape
         gx, gy = np.meshgrid(self._axes[0], self._axes[1], indexing="ij")
         line, z, s = self._vertical_crossings(gx.ravel(), gy.ravel(), cell=self.spacing)
@@ -112,8 +123,18 @@ class NarrowBandGrid:
         acc = np.bincount(line[ok] * nz + below[ok], weights=s[ok], minlength=nx * ny * nz)
         count = np.cumsum(acc.reshape(nx * ny, nz)[:, ::-1], axis=1)[:, ::-1].reshape(self.shape)
         if self._boundary_mult.size:
-            nodes = self._node_points(np.arange(count.size))
-            count = count - self._curtain_winding(nodes, progress).reshape(self.shape)
+            # Slabs of whole curtain chunks: the chunks, and so the sums, are
+            # those of one call over all nodes.
+            n = count.size
+            step = max(1, CURTAIN_PAIRS // self._boundary_mult.size)
+            slab = step * max(1, _SLAB_NODES // step)
+            curtain = np.empty(n)
+            for a in range(0, n, slab):
+                b = min(a + slab, n)
+                part = _rescaled(progress, _FAR_DONE + (1.0 - _FAR_DONE) * a / n,
+                                 _FAR_DONE + (1.0 - _FAR_DONE) * b / n)
+                curtain[a:b] = self._curtain_winding(self._node_points(np.arange(a, b)), part)
+            count = count - curtain.reshape(self.shape)
         return count
 
     # ---------------------------------------------------------------- grid
@@ -343,41 +364,77 @@ class NarrowBandGrid:
         return z_lo, z_hi, empty
 
     def _sample_grid(self, workers, progress=None, executor=None):
-        """The node values; ``progress(fraction) -> False`` raises ``Stopped``."""
+        """The node values; ``progress(fraction) -> False`` raises ``Stopped``.
+
+        After the scatter and the far distances, the signs and the values are
+        set slab by slab (``_SLAB_NODES`` nodes, a fraction of a second each),
+        reporting between slabs; every step is elementwise or an integer vote
+        count, so the values do not depend on the slabs.
+        """
         B, E = self.band, self.exact_band
         best, nearest = self._band_distances(workers, progress, executor)
         band = best <= E * E
-        flat = np.flatnonzero(band)
+        far_distance = self._far_distances(band, nearest, progress) if E < B else None
         values = np.empty(self.shape)
-        d = np.sqrt(best[flat])
-        far_distance = self._far_distances(band, nearest, progress) if E < B else B
+        flat = np.flatnonzero(band)
         if self.sign_rule == "winding":
-            inside = self._grid_winding(progress) > 0.5
-            values[...] = np.clip(np.where(inside, -far_distance, far_distance), -B, B)
-            values.flat[flat] = np.clip(np.where(inside.flat[flat], -d, d), -B, B)
+            inside = self._grid_winding(_rescaled(progress, _FAR_DONE, _SIGNS_DONE)) > 0.5
+            for rows in self._slabs(progress, _SIGNS_DONE):
+                far = B if far_distance is None else far_distance[rows]
+                values[rows] = np.clip(np.where(inside[rows], -far, far), -B, B)
+            for part in self._chunks(flat.size, progress, _SIGNS_DONE):
+                nodes = flat[part]
+                d = np.sqrt(best[nodes])
+                values.flat[nodes] = np.clip(np.where(inside.flat[nodes], -d, d), -B, B)
             return values
-        nodes = self._node_points(flat)
-        closest, normal = self._closest_features(nodes, nearest[flat])
-        inside_band = ((nodes - closest) * normal).sum(1) < 0
-        values.flat[flat] = np.clip(np.where(inside_band, -d, d), -B, B)
+        for part in self._chunks(flat.size, progress, _FAR_DONE):
+            nodes = flat[part]
+            points = self._node_points(nodes)
+            d = np.sqrt(best[nodes])
+            closest, normal = self._closest_features(points, nearest[nodes])
+            inside_band = ((points - closest) * normal).sum(1) < 0
+            values.flat[nodes] = np.clip(np.where(inside_band, -d, d), -B, B)
+        del flat, best
         cand = band.reshape(self.shape)
         labels, n_labels = ndimage.label(~cand)
+        report(progress, _FAR_DONE)
         votes = np.zeros(n_labels + 1)
-        sign = np.sign(values)
         for axis in range(3):
             lo = [slice(None)] * 3
             hi = [slice(None)] * 3
             lo[axis], hi[axis] = slice(0, -1), slice(1, None)
             lo, hi = tuple(lo), tuple(hi)
             for far, near in ((lo, hi), (hi, lo)):
-                m = (labels[far] > 0) & cand[near]
-                votes += np.bincount(labels[far][m], weights=sign[near][m], minlength=n_labels + 1)
+                far_labels, near_band, near_values = labels[far], cand[near], values[near]
+                for rows in self._slabs(progress, _FAR_DONE, far_labels.shape[0]):
+                    m = (far_labels[rows] > 0) & near_band[rows]
+                    votes += np.bincount(far_labels[rows][m], weights=np.sign(near_values[rows][m]),
+                                         minlength=n_labels + 1)
         far_sign = np.where(votes < 0, -1.0, 1.0)
-        if E < B:
-            values[~cand] = far_sign[labels[~cand]] * np.minimum(far_distance[~cand], B)
-        else:
-            values[~cand] = B * far_sign[labels[~cand]]
+        for rows in self._slabs(progress, _SIGNS_DONE):
+            outside_band = ~cand[rows]
+            sign = far_sign[labels[rows][outside_band]]
+            if far_distance is None:
+                values[rows][outside_band] = B * sign
+            else:
+                values[rows][outside_band] = sign * np.minimum(far_distance[rows][outside_band], B)
         return values
+
+    def _slabs(self, progress, fraction, rows=None):
+        """Row ranges along the first axis of about ``_SLAB_NODES`` nodes, with
+        ``report(progress, fraction)`` before each."""
+        rows = self.shape[0] if rows is None else rows
+        step = max(1, _SLAB_NODES // (self.shape[1] * self.shape[2]))
+        for s in range(0, rows, step):
+            report(progress, fraction)
+            yield slice(s, min(s + step, rows))
+
+    @staticmethod
+    def _chunks(size, progress, fraction):
+        """Ranges of ``_BAND_CHUNK`` items, with ``report(progress, fraction)`` before each."""
+        for s in range(0, size, _BAND_CHUNK):
+            report(progress, fraction)
+            yield slice(s, s + _BAND_CHUNK)
 
     def _far_distances(self, band, nearest, progress=None):
         """Distances ``d~`` of the nodes beyond the exact band, on the grid's shape.
@@ -385,46 +442,42 @@ class NarrowBandGrid:
         A node ``x`` beyond ``E`` takes the distance to the nearest of a few
         candidate triangles: that of its nearest band node (exact Euclidean
         distance transform of the band mask), then those its six neighbours
-        took. The first alone gives ``d(x) <= d~(x) <= d(x) + sqrt(3) h``
-        (module docstring); the neighbours' candidates can only lower ``d~``
-        towards ``d`` and smooth it from node to node. Band nodes hold 0 here;
-        the caller overwrites them.
+        took (the node itself on the grid's faces). The first alone gives
+        ``d(x) <= d~(x) <= d(x) + sqrt(3) h`` (module docstring); the
+        neighbours' candidates can only lower ``d~`` towards ``d`` and smooth
+        it from node to node. Band nodes hold 0 here; the caller overwrites
+        them. The distance transform is one call (its last pass along the
+        third axis needs the first two passes of every slice); the rest goes
+        in slabs and chunks with a report before each.
         """
         far = ~band.reshape(self.shape)
         out = np.zeros(self.shape)
         if not far.any():
             return out
         index = ndimage.distance_transform_edt(far, return_distances=False, return_indices=True)
-        source = np.ravel_multi_index(tuple(index), self.shape)
+        triangle = np.empty(self.shape, dtype=nearest.dtype)
+        for rows in self._slabs(progress, _SCATTER_DONE):
+            triangle[rows] = nearest[np.ravel_multi_index(tuple(index[:, rows]), self.shape)]
         del index
-        triangle = nearest[source]
-        del source
         far_flat = np.flatnonzero(far)
-        best = np.full(far_flat.size, np.inf)
-        candidates = [triangle]
-        for axis in range(3):
-            for shift in (1, -1):
-                candidate = np.roll(triangle, shift, axis=axis)
-                edge = [slice(None)] * 3
-                edge[axis] = 0 if shift == 1 else -1
-                candidate[tuple(edge)] = triangle[tuple(edge)]
-                candidates.append(candidate)
-        for k, candidate in enumerate(candidates):
-            fraction = _SCATTER_DONE + (_FAR_DONE - _SCATTER_DONE) * k / len(candidates)
-            self._improve(far_flat, candidate.ravel()[far_flat], best, progress, fraction)
-        out.flat[far_flat] = np.sqrt(best)
+        del far
+        upper = np.asarray(self.shape) - 1
+        for s in range(0, far_flat.size, _FAR_CHUNK):
+            report(progress, _SCATTER_DONE + (_FAR_DONE - _SCATTER_DONE) * s / far_flat.size)
+            nodes = far_flat[s:s + _FAR_CHUNK]
+            ijk = np.stack(np.unravel_index(nodes, self.shape))
+            points = np.column_stack([self._axes[k][ijk[k]] for k in range(3)])
+            best = self._pair_sqdist(points, triangle.flat[nodes])
+            for axis in range(3):
+                for shift in (1, -1):
+                    near = ijk.copy()
+                    near[axis] = np.clip(near[axis] - shift, 0, upper[axis])
+                    candidate = triangle.flat[np.ravel_multi_index(tuple(near), self.shape)]
+                    np.minimum(best, self._pair_sqdist(points, candidate), out=best)
+            out.flat[nodes] = np.sqrt(best)
         return out
 
-    def _improve(self, nodes, candidate, best, progress, fraction):
-        """Lower ``best`` (squared distances of ``nodes``) to their ``candidate``
-        triangles; ``report(progress, fraction)`` per chunk."""
-        for s in range(0, nodes.size, _FAR_CHUNK):
-            report(progress, fraction)
-            part = slice(s, s + _FAR_CHUNK)
-            d2 = self._pair_sqdist(self._node_points(nodes[part]), candidate[part])
-            np.minimum(best[part], d2, out=best[part])
-
-    def _grid_lipschitz(self):
+    def _grid_lipschitz(self, progress=None):
         r"""Exact Lipschitz constant of the trilinear interpolant.
 
         In a cell scaled to ``[0, 1]^3``, ``f_u = a(v, w)`` does not depend on
@@ -439,11 +492,12 @@ class NarrowBandGrid:
         piecewise smooth, so its Lipschitz constant is the largest gradient
         norm over all cells: ``max_cells max_corners sqrt(Dx^2 + Dy^2 +
         Dz^2) / h`` with ``D`` the node differences along the three edges
-        meeting at the corner.
+        meeting at the corner. ``report(progress, fraction)`` before each slab.
         """
         g = self._grid
         best = 0.0
         for s in range(0, g.shape[0] - 1, _LIPSCHITZ_SLAB):
+            report(progress, _SIGNS_DONE + (1.0 - _SIGNS_DONE) * s / (g.shape[0] - 1))
             slab = g[s:s + _LIPSCHITZ_SLAB + 1]
             dx2, dy2, dz2 = np.diff(slab, axis=0) ** 2, np.diff(slab, axis=1) ** 2, np.diff(slab, axis=2) ** 2
             nx, ny, nz = dx2.shape[0], dy2.shape[1], dz2.shape[2]

@@ -40,6 +40,8 @@ from .triangle_distance import CHUNK
 
 # Fraction of a mesh SDF build done when the grid's curtain term starts.
 _FAR_DONE = 0.95
+# Point-edge pairs per chunk of the curtain term.
+CURTAIN_PAIRS = 1 << 15
 
 
 def _curtain_solid_angles(a, b, x):
@@ -107,7 +109,7 @@ class WindingNumber:
         n_e = self._boundary_mult.size
         if n_e == 0:
             return out
-        step = max(1, (1 << 15) // n_e)
+        step = max(1, CURTAIN_PAIRS // n_e)
         for s in range(0, len(x), step):
             report(progress, _FAR_DONE + (1.0 - _FAR_DONE) * s / len(x))
             omega = _curtain_solid_angles(self._boundary_a, self._boundary_b, x[s:s + step].T)
