@@ -31,10 +31,11 @@ from .scene_reading import (
 )
 
 MAX_SDF_RESOLUTION = 1024
-# The SDF grid stores clamp(sdf, -B, B): beyond B the mean is B, not the true
-# distance, so B must be where the GP can no longer reach zero.  With
-# a * B + b = 6 sigma, Rice's formula puts the expected number of zero
-# crossings of g below -6 sigma at about exp(-18) / (2 pi) ~ 2.4e-9 per
+# The SDF grid stores clamp(sdf, -B, B): where the clamp acts the mean is
+# b + a B outside and b - a B inside instead of a * sdf + b, so both must be
+# where the GP can no longer reach zero.  With a B = 6 sigma + |b| both are
+# at least 6 sigma from zero, and Rice's formula puts the expected number of
+# zero crossings of g below -6 sigma at about exp(-18) / (2 pi) ~ 2.4e-9 per
 # lengthscale of ray: none in a render.
 BAND_SIGMAS = 6.0
 # A render estimated to take longer than this is refused before it starts.
@@ -51,9 +52,15 @@ def read_sdf_resolution(settings):
 
 
 def sdf_band(obj):
-    """Truncation half-width B of an object's SDF grid (None: the grid's default)."""
-    band = (BAND_SIGMAS * obj.kernel.sigma - obj.mean_offset) / obj.mean_scale
-    return band if band > 0.0 else None
+    """Truncation half-width ``B = (BAND_SIGMAS sigma + |b|) / a`` of an object's
+    SDF grid, for its mean ``a * sdf + b``.
+
+    The grid must be exact wherever ``|a * sdf + b| <= BAND_SIGMAS sigma``, that
+    is for ``sdf`` in ``[(-BAND_SIGMAS sigma - b) / a, (BAND_SIGMAS sigma - b) / a]``;
+    ``B`` is the larger of the two ends' magnitudes, so the clamped mean
+    ``b +- a B`` is at least ``BAND_SIGMAS sigma`` from zero on both sides.
+    """
+    return (BAND_SIGMAS * obj.kernel.sigma + abs(obj.mean_offset)) / obj.mean_scale
 
 
 class BuildStopped(SceneError):

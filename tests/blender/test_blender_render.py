@@ -139,8 +139,8 @@ def reference_passes(extension, objects, method="adaptive"):
             kernel = kernels.RationalQuadratic(g.sigma, lengthscale, g.rq_alpha, rotation=rotation)
         else:
             kernel = kernels.SquaredExponential(g.sigma, lengthscale, rotation=rotation)
-        # The documented truncation: a * B + b = BAND_SIGMAS * sigma.
-        band = (render_job.BAND_SIGMAS * g.sigma - g.mean_offset) / g.mean_scale
+        # The documented truncation: a * B = BAND_SIGMAS * sigma + |b|.
+        band = (render_job.BAND_SIGMAS * g.sigma + abs(g.mean_offset)) / g.mean_scale
         sdf = mesh_sdf.MeshSDF(vertices, triangles, resolution=SDF_RESOLUTION, band=band)
         fields.append(field.GPIS(means.AffineMean(sdf, g.mean_scale, g.mean_offset), kernel))
     return render.render_passes(fields, camera, samples=SAMPLES, passes=PASSES, method=method,
