@@ -173,7 +173,8 @@ def read_engine_job(depsgraph, camera=None, workers=None):
     objects = read_gpis_objects(scene, view_layer, depsgraph)
     holdouts = read_holdouts(view_layer, depsgraph)
     objects += holdouts
-    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers)
+    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
+                 options.samples)
     shading = None
     if settings.pass_combined or settings.pass_combined_error:
         shading = read_shading(scene, view_layer, depsgraph, objects)

@@ -315,3 +315,33 @@ def test_esc_inside_a_signed_distance_grid_stops_it(extension, scene, esc):
     bpy.ops.render.render(write_still=True)
     assert esc["fields"] == 0 and esc["samples"] == 0 and esc["calls_after_break"] == 1
     assert not read_exr(scene.render.filepath)["Combined"].any()
+
+
+def test_the_memory_check_counts_the_blocks_of_every_sample(extension, scene, monkeypatch):
+    """The engine renders all the samples of a frame in one run, so its memory
+    check counts their film blocks (``parts.max_blocks``) as the render
+    operator's does, and a limit between the estimate of one sample and that
+    of the frame's samples refuses the frame."""
+    scene_reading = module(extension, "operators.scene_reading")
+    engine_job = module(extension, "operators.engine_job")
+    render_job = module(extension, "operators.render_job")
+    real = scene_reading.estimated_memory
+    calls = []
+    monkeypatch.setattr(scene_reading, "estimated_memory",
+                        lambda *args: calls.append(args) or real(*args))
+    scene.gpis_render.samples = 64
+    job = engine_job.read_engine_job(bpy.context.evaluated_depsgraph_get())
+    render_job.read_job(bpy.context, output=False)
+    (engine_call, operator_call) = calls
+    assert engine_call[4] == operator_call[4] == 64
+    camera, passes, n_objects, workers, _ = engine_call
+    one, every = real(camera, passes, n_objects, workers, 1), real(*engine_call)
+    assert every > one
+    # check_memory adds the images and the SDF grids, the same for both.
+    others = (camera.width * camera.height * scene_reading.BYTES_PER_IMAGE_PIXEL * len(passes)
+              + n_objects * (job.sdf_resolution + 1) ** 3 * scene_reading.BYTES_PER_SDF_NODE)
+    monkeypatch.setattr(scene_reading, "estimated_memory", real)
+    monkeypatch.setattr(scene_reading, "MEMORY_LIMIT_BYTES", others + (one + every) // 2)
+    scene_reading.check_memory(camera, passes, job.sdf_resolution, n_objects, workers, 1)
+    with pytest.raises(RuntimeError, match="The render needs about"):
+        bpy.ops.render.render(write_still=True)
