@@ -288,6 +288,7 @@ class NarrowBandGrid:
         bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
         best = np.full(int(shape.prod()), np.inf)
         nearest = np.full(best.size, -1, dtype=np.int32)
+        report(progress, 0.0)
         results = ordered_map(scatter, zip(bounds[:-1], bounds[1:]), workers, executor=executor)
         try:
             for k, (nodes, part_best, part_nearest) in enumerate(results):
