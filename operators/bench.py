@@ -100,13 +100,14 @@ def _transfer_row(method, render, fields, job, result, march_seconds):
     tile_size = render.RAYS_PER_TILE * (render.SHADING_TILES if shading is not None else 1)
     n_pixels = job.camera.width * job.camera.height
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
-    piece = next(render._pieces(job.camera, job.options.seed, [(0, 0)], tiles, tile_size))
+    batches = list(render._batches((0, job.options.samples), tiles, render.MAX_RAYS_PER_BATCH))
+    piece = next(render._pieces(job.camera, job.options.seed, batches[:1], tiles, tile_size))
     march_args = dict(method=job.options.method, eta=job.options.eta,
                       n_steps=job.options.n_steps, n_max=job.options.n_max,
                       normals="Normal" in names or shading is not None)
-    one = render._render_tile(render.Scene(fields), job.camera, names, job.options.seed,
-                              march_args, shading, frozenset(), piece)
-    pieces = job.options.samples * len(tiles)
+    one = render._render_tiles(render.Scene(fields), job.camera, names, job.options.seed,
+                               march_args, shading, frozenset(), piece)
+    pieces = len(batches)
     slots = result.stats["workers"]
     return (method, pieces, f"{march_seconds * slots / pieces:.2f}",
             f"{len(pickle.dumps(task, protocol=pickle.HIGHEST_PROTOCOL)) / 2**20:.2f}",

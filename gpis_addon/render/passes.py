@@ -78,6 +78,8 @@ MARCH_STREAM = 1
 # Tiles shaded together (a batch of a shaded render holds at least one run).
 SHADING_TILES = 4
 DEFAULT_MEMORY_LIMIT = MEMORY_LIMIT
+# Most camera rays of one piece of work (a batch of tiles).
+MAX_RAYS_PER_BATCH = 65536
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
@@ -360,7 +362,7 @@ def _batches(sample_range, tiles, max_rays):
 
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
-                  max_rays_per_batch=65536, memory_limit=DEFAULT_MEMORY_LIMIT,
+                  max_rays_per_batch=MAX_RAYS_PER_BATCH, memory_limit=DEFAULT_MEMORY_LIMIT,
                   march_options=None, shading=None, workers=1, on_sample=None,
                   should_stop=None, holdouts=(), sample_range=None, executor=None,
                   on_piece=None):
