@@ -69,15 +69,19 @@ def assert_same_passes(a, b):
         assert np.array_equal(a[name], b[name]), name
 
 
-def assert_same_uniform_passes(a, b, max_pixels=0.02):
+def assert_same_uniform_passes(a, b, max_pixels=0.02, rounding=1e-3):
     """The uniform method factors its 65 x 65 covariances with LAPACK, whose
-    rounding can change with another process's BLAS threads (README, Dask): a
-    last-bit change can move one sample's crossing to the next grid point, so a
-    few pixels may differ; every other pixel is bit-identical."""
+    rounding can change with another process's BLAS setup (README, Dask). The
+    normals, conditioned through that nearly singular factor (condition number
+    up to 65 / nugget), amplify a last-bit change to visible digits, so values
+    may differ within ``rounding``; a last-bit change can also move one
+    sample's crossing to the next grid point, so at most ``max_pixels`` of the
+    pixels may differ by more."""
     assert a.keys() == b.keys()
     for name in a:
-        differs = np.any((a[name] != b[name]).reshape(a[name].shape[0], a[name].shape[1], -1), axis=2)
-        assert differs.mean() <= max_pixels, (name, int(differs.sum()))
+        gap = np.abs(a[name].astype(np.float64) - b[name]).reshape(a[name].shape[0], a[name].shape[1], -1)
+        differs = np.any(gap > rounding, axis=2)
+        assert differs.mean() <= max_pixels, (name, int(differs.sum()), float(gap.max()))
 
 
 @pytest.fixture(scope="module")
