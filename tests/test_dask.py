@@ -6,6 +6,8 @@ for bit. The Dask tests share one ``distributed.LocalCluster`` (worker
 processes, one thread each), scaled up from 1 to 3 workers.
 """
 
+import concurrent.futures
+import multiprocessing
 import os
 import signal
 import threading
@@ -86,7 +88,12 @@ def assert_same_uniform_passes(a, b, max_pixels=0.02, rounding=1e-3):
 
 @pytest.fixture(scope="module")
 def single():
-    return {"plain": plain(), "shaded": shaded(), "uniform": plain(**UNIFORM_64)}
+    # The uniform reference is rendered in a process started like the cluster's
+    # workers (spawned, with this process's environment), so that its BLAS is set
+    # up as theirs: this test process's own BLAS may have been set up otherwise.
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        uniform = plain(executor=pool, **UNIFORM_64)
+    return {"plain": plain(), "shaded": shaded(), "uniform": uniform}
 
 
 def test_a_thread_pool_gives_the_single_process_passes(single):
