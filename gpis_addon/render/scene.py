@@ -109,9 +109,10 @@ class Hits:
                     self.position[rows], self.normal[rows], self.inconsistent[rows])
 
 
-# Most rays per batch of the adaptive marcher in a render, and the bytes a
-# batch's Cholesky factors may take (C x C float64 per ray at capacity C: at
-# the default window about 29000 rays, with exact conditioning about 450).
+# Most and fewest rays per batch of the adaptive marcher in a render, and the
+# bytes a batch's Cholesky factors may take (C x C float64 per ray at capacity
+# C): 29127 rays at the default window; with exact conditioning (C = 97) the
+# fewest, 1024 rays, whose factors take 77 MiB.
 ADAPTIVE_BATCH = 32768
 RAYS_PER_BATCH_MIN = 1024
 FACTOR_BYTES = 2**25
@@ -119,7 +120,8 @@ FACTOR_BYTES = 2**25
 
 def adaptive_batch(n_max=None, max_points=96):
     """Rays per adaptive batch for ``march``'s ``n_max`` and ``max_points``: at most
-    ``ADAPTIVE_BATCH``, at least one tile, and factors within ``FACTOR_BYTES``."""
+    ``ADAPTIVE_BATCH``, at least ``RAYS_PER_BATCH_MIN``, and factors within
+    ``FACTOR_BYTES`` where that minimum allows."""
     if n_max is None:
         n_max = DEFAULT_N_MAX
     capacity = max_points + 1 if n_max == 0 else n_max + window_slack(n_max)
