@@ -152,6 +152,35 @@ def crossed_before_start(t_before, t_start, f_start, mu_start):
     return (t_before < t_start) & (np.signbit(f_start) != np.signbit(mu_start))
 
 
+def settle(w, advanced, t_next, f_next, mu_next, converged, max_samples):
+    """Move the ``advanced`` rays of the working set ``w`` to ``t_next`` and sort out
+    which rays are done. Returns ``(hit, capped, done)``: rays whose bracket
+    converged (or is shorter than ``tol``), rays that reached ``max_samples``,
+    and every finished ray (those, and rays past ``t_max``)."""
+    w.t_cur = np.where(advanced, t_next, w.t_cur)
+    w.f_cur = np.where(advanced, f_next, w.f_cur)
+    w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
+    hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= w.tol))
+    missed = advanced & (w.t_cur >= w.t_max)
+    capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
+    return hit, capped, hit | missed | capped
+
+
+def retire(out, w, rows, capped, done):
+    """Record the sample counts of the finished ``rows`` (and which were ``capped``) in
+    the ``BatchResult`` ``out``; their rows stay in ``w``, no longer alive."""
+    out.n_samples[w.index[rows]] = w.count[rows]
+    out.truncated[w.index[np.flatnonzero(capped)]] = True
+    w.alive &= ~done
+    w.refining &= ~done
+
+
+def compaction_due(w):
+    """Whether a quarter of the working set ``w`` has finished: then it is compacted."""
+    n_dead = w.index.size - np.count_nonzero(w.alive)
+    return n_dead > 0 and 4 * n_dead >= w.index.size
+
+
 def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max=None,
                    floor_fraction=0.1, refine_fraction=1e-3, max_samples=100000,
                    max_points=96, on_hit=None, memory=None, should_stop=None):
@@ -234,15 +263,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         bracket.update(w, crossed, probed, w.t_cur, w.f_cur, t_next, f_next)
         w.refining |= crossed
 
-        advanced = marching & ~crossed
-        w.t_cur = np.where(advanced, t_next, w.t_cur)
-        w.f_cur = np.where(advanced, f_next, w.f_cur)
-        w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
-
-        hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= w.tol))
-        missed = advanced & (w.t_cur >= w.t_max)
-        capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
-        done = hit | missed | capped
+        hit, capped, done = settle(w, marching & ~crossed, t_next, f_next, mu_next, converged,
+                                   max_samples)
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)
@@ -250,15 +272,11 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
                 g = w.index[hit_rows]
                 out.t[g], out.slope[g], _ = bracket.hits(w, hit_rows)
                 pending.append(hit_rows)
-            out.n_samples[w.index[rows]] = w.count[rows]
-            out.truncated[w.index[np.flatnonzero(capped)]] = True
             out.pruned[w.index[rows]] = sampler.pruned[rows]
             # Finished rays stay in the arrays until the next compaction: their
             # draws cost arithmetic but leave the sampler untouched (``alive``).
-            w.alive &= ~done
-            w.refining &= ~done
-        n_dead = w.index.size - np.count_nonzero(w.alive)
-        if n_dead == 0 or 4 * n_dead < w.index.size:
+            retire(out, w, rows, capped, done)
+        if not compaction_due(w):
             continue
         if pending:
             report_hits(np.concatenate(pending))

@@ -26,7 +26,8 @@ import numpy as np
 
 from ..gp import bounds, markov
 from . import bracket
-from .adaptive import BatchResult, RayArrays, band_start, crossed_before_start, step_constants
+from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, retire,
+                       settle, step_constants)
 from .memory import MAX_POINTS
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
 from ..validation import ArgumentError
@@ -208,15 +209,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         w.refining |= crossed
 
         advanced = w.alive & ~w.refining
-        w.t_cur = np.where(advanced, t_next, w.t_cur)
-        w.f_cur = np.where(advanced, f_next, w.f_cur)
-        w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
         s_cur = np.where(advanced, s_next, s_cur)
-
-        hit = w.alive & w.refining & (converged | (w.hi_t - w.lo_t <= w.tol))
-        missed = advanced & (w.t_cur >= w.t_max)
-        capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
-        done = hit | missed | capped
+        hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples)
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)
@@ -235,12 +229,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                         slots = {"t": w.ring_t[hit_rows], "y": w.ring_y[hit_rows]}
                         kept = np.minimum(w.count[hit_rows], MAX_POINTS)
                     on_hit(g, sigma * lh * s_hit[1], slots, kept)
-            out.n_samples[w.index[rows]] = w.count[rows]
-            out.truncated[w.index[np.flatnonzero(capped)]] = True
-            w.alive &= ~done
-            w.refining &= ~done
-        n_dead = w.index.size - np.count_nonzero(w.alive)
-        if n_dead == 0 or 4 * n_dead < w.index.size:
+            retire(out, w, rows, capped, done)
+        if not compaction_due(w):
             continue
         keep = w.alive
         s_cur, s_lo, s_hi = s_cur[:, keep], s_lo[:, keep], s_hi[:, keep]
