@@ -249,6 +249,36 @@ def _on_alarm(signum, frame):
     raise CaseTimedOut(f"still running after {CASE_SECONDS:.0f} s")
 
 
+def _run_case(operator, capfd, where, refusal):
+    """Run ``operator()`` under the case's time bound. Returns ``(error, before)``:
+    the refusal's message (None when it finished) and the file's snapshot from
+    before the run. No traceback may be printed and the bound must hold; a
+    refusal must match ``refusal``, name no failure and leave the file as it
+    was, and anything else must finish."""
+    before = _snapshot()
+    capfd.readouterr()
+    previous = signal.signal(signal.SIGALRM, _on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, CASE_SECONDS)
+    try:
+        outcome = operator()
+        error = None
+    except RuntimeError as exc:
+        outcome, error = None, str(exc)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
+    output = capfd.readouterr()
+    assert "Traceback" not in output.out + output.err, f"{where}: {output.out}{output.err}"
+    assert "CaseTimedOut" not in (error or ""), f"{where}: {error}"
+    if error is not None:
+        assert refusal.match(error), f"{where}: not a refusal naming its cause: {error}"
+        assert " failed: " not in error, f"{where}: {error}"
+        assert _snapshot() == before, f"{where}: the refusal changed the file"
+        return error.strip(), before
+    assert outcome == {"FINISHED"}, f"{where}: {outcome}"
+    return None, before
+
+
 def run_case(seed, capfd):
     """Build and render case ``seed``: ("finished" | "refused", detail)."""
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -258,28 +288,10 @@ def run_case(seed, capfd):
                                       ("Position", True), ("Samples", True),
                                       ("Combined", settings.pass_combined),
                                       ("CombinedError", settings.pass_combined_error)) if on]
-    before = _snapshot()
-    capfd.readouterr()
-    previous = signal.signal(signal.SIGALRM, _on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, CASE_SECONDS)
-    try:
-        outcome = bpy.ops.gpis.render_passes()
-        error = None
-    except RuntimeError as exc:
-        outcome, error = None, str(exc)
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-        signal.signal(signal.SIGALRM, previous)
-    output = capfd.readouterr()
     where = f"case {seed} ({description})"
-    assert "Traceback" not in output.out + output.err, f"{where}: {output.out}{output.err}"
-    assert "CaseTimedOut" not in (error or ""), f"{where}: {error}"
+    error, _ = _run_case(bpy.ops.gpis.render_passes, capfd, where, REFUSAL)
     if error is not None:
-        assert REFUSAL.match(error), f"{where}: not a refusal naming its cause: {error}"
-        assert " failed: " not in error, f"{where}: {error}"
-        assert _snapshot() == before, f"{where}: the refusal changed the file"
-        return "refused", error.strip()
-    assert outcome == {"FINISHED"}, f"{where}: {outcome}"
+        return "refused", error
     for name in expected:
         pixels = _pixels(bpy.data.images["GPIS " + name])
         assert np.all(np.isfinite(pixels)), f"{where}: non-finite {name}"
@@ -327,28 +339,11 @@ def bake_case(seed, capfd):
     if sources:
         bpy.context.view_layer.objects.active = sources[0]
     resolution = int(rng.integers(6, 25))
-    before = _snapshot()
-    capfd.readouterr()
-    previous = signal.signal(signal.SIGALRM, _on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, CASE_SECONDS)
-    try:
-        outcome = bpy.ops.gpis.sample_mesh(resolution=resolution, count=1, seed=seed)
-        error = None
-    except RuntimeError as exc:
-        outcome, error = None, str(exc)
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-        signal.signal(signal.SIGALRM, previous)
-    output = capfd.readouterr()
     where = f"bake {seed} (resolution {resolution}; {description})"
-    assert "Traceback" not in output.out + output.err, f"{where}: {output.out}{output.err}"
-    assert "CaseTimedOut" not in (error or ""), f"{where}: {error}"
+    error, before = _run_case(lambda: bpy.ops.gpis.sample_mesh(resolution=resolution, count=1, seed=seed),
+                              capfd, where, BAKE_REFUSAL)
     if error is not None:
-        assert BAKE_REFUSAL.match(error), f"{where}: not a refusal naming its cause: {error}"
-        assert " failed: " not in error, f"{where}: {error}"
-        assert _snapshot() == before, f"{where}: the refusal changed the file"
-        return "refused", error.strip()
-    assert outcome == {"FINISHED"}, f"{where}: {outcome}"
+        return "refused", error
     baked = [o for o in bpy.data.objects if o.name not in before["objects"]]
     assert baked and all(o.type == "MESH" for o in baked), f"{where}: {baked}"
     for obj in baked:
