@@ -9,8 +9,9 @@ from gpis_addon.marching.streams import GRADIENT, VALUES, RayStreams, ray_keys
 
 
 def test_stream_normals_are_independent_standard_normals():
-    """KS against N(0, 1) and correlations between draws, rays and streams, at
-    200000 values: the correlation's standard error is 1/sqrt(n) = 0.0022."""
+    """KS against N(0, 1) and correlations between draws, rays, streams and the
+    two halves of a pair, at 200000 values: under independence a sample
+    correlation's standard error is 1/sqrt(n) = 0.0022."""
     n = 200000
     s = RayStreams(ray_keys(12345, n))
     z0 = s.normal(slice(None), 0)
@@ -20,7 +21,10 @@ def test_stream_normals_are_independent_standard_normals():
     for z in (z0, z1, g.ravel()):
         assert stats.kstest(z, "norm").pvalue > 1e-3
     bound = 5.0 / np.sqrt(n)
-    for a, b in ((z0, z1), (z0, g[0]), (g[0], g[1]), (z0[:-1], z0[1:])):
+    # g[0] and g[2] are the cosine and sine of one Box-Muller pair: their
+    # squares are correlated unless they are independent.
+    for a, b in ((z0, z1), (z0, g[0]), (g[0], g[1]), (g[0], g[2]), (g[0] ** 2, g[2] ** 2),
+                 (z0[:-1], z0[1:])):
         assert abs(np.corrcoef(a, b)[0, 1]) < bound
     other = RayStreams(ray_keys(12346, n)).normal(slice(None), 0)
     assert abs(np.corrcoef(z0, other)[0, 1]) < bound

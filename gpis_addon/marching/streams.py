@@ -13,15 +13,19 @@ outputs of the seed and the ray's index, so two rays' words coincide only if
 their keys differ by a multiple of ``G`` within the counters used, which for
 random 64-bit keys has probability below ``rays^2 * words / 2^64``.
 
-A standard normal is made from two words by Box-Muller: with ``u1`` in
-(0, 1] and ``u2`` in [0, 1) taken from the top 53 bits,
-``z = sqrt(-2 ln u1) cos(2 pi u2)`` is exactly N(0, 1) for uniform ``u1``,
-``u2`` (tails reach 8.6 sigma at 53 bits).
+Standard normals are made from pairs of words by Box-Muller: with ``u1``
+in (0, 1] and ``u2`` in [0, 1) taken from the top 53 bits, ``r = sqrt(-2 ln
+u1)`` and ``theta = 2 pi u2``, ``r cos theta`` and ``r sin theta`` are two
+independent exact N(0, 1) for uniform ``u1``, ``u2`` (tails reach 8.6 sigma
+at 53 bits); they are formed from ``t = tan(theta / 2)`` as
+``cos theta = (1 - t^2) / (1 + t^2)``, ``sin theta = 2 t / (1 + t^2)``.
 
 Words are addressed by ``(stream, counter, j)``: ``stream`` (< 256) names
 what the normal is for (a marcher's value draws, its bridge draws, the
-gradient at a hit), ``counter`` the ray's draw number and ``j < p`` the
-component of a ``p``-vector draw.
+gradient at a hit), ``counter`` the ray's draw number and ``j`` the word of
+that draw. A ``p``-vector draw takes ``ceil(p / 2)`` pairs, words ``j <
+2 ceil(p / 2)`` (``u1`` of every pair, then ``u2``), and returns the cosines
+then the sines; a scalar draw takes the cosine of one pair.
 """
 
 import numpy as np
@@ -36,10 +40,13 @@ VALUES, BRIDGES, START, START_KNOWN, HIT_BRIDGE, GRADIENT, BACKWARD = range(7)
 
 
 def _mix(x):
-    """SplitMix64 finaliser of a uint64 array (wrapping arithmetic)."""
-    x = (x ^ (x >> _S30)) * _M1
-    x = (x ^ (x >> _S27)) * _M2
-    return x ^ (x >> _S31)
+    """SplitMix64 finaliser of a uint64 array (wrapping arithmetic), in place."""
+    x ^= x >> _S30
+    x *= _M1
+    x ^= x >> _S27
+    x *= _M2
+    x ^= x >> _S31
+    return x
 
 
 def ray_keys(seed, n, first=0):
@@ -68,11 +75,27 @@ class RayStreams:
         """
         keys = self.keys[rows]
         width = 1 if p is None else int(p)
-        counter = np.broadcast_to(np.asarray(counter, dtype=np.int64), keys.shape).astype(np.uint64)
+        pairs = (width + 1) // 2
+        counter = np.asarray(counter, dtype=np.int64).astype(np.uint64)
         with np.errstate(over="ignore"):
-            base = (np.uint64(stream) << _STREAM_SHIFT) + counter * np.uint64(2 * width)
-            j = np.arange(1, 2 * width + 1, dtype=np.uint64)[:, None]
-            words = _mix(keys + (base + j) * _GOLDEN)
-        u = (words >> _S11).astype(np.float64) * 2.0**-53
-        z = np.sqrt(-2.0 * np.log1p(-u[:width])) * np.cos(2.0 * np.pi * u[width:])
-        return z[0] if p is None else z
+            base = (np.uint64(stream) << _STREAM_SHIFT) + counter * np.uint64(2 * pairs)
+            base = base * _GOLDEN + keys
+            words = np.empty((2 * pairs,) + keys.shape, dtype=np.uint64)
+            for j in range(2 * pairs):
+                np.add(base, np.uint64(j + 1) * _GOLDEN, out=words[j])
+            _mix(words)
+        words >>= _S11
+        u = words.view(np.int64).astype(np.float64)
+        u *= 2.0**-53
+        radius = np.sqrt(-2.0 * np.log1p(-u[:pairs]))
+        # cos and sin of theta = 2 phi from t = tan(phi), phi = pi u2 (numpy's
+        # float64 tan is vectorised, its cos and sin are not).
+        t = np.tan(np.pi * u[pairs:])
+        t2 = t * t
+        radius /= 1.0 + t2
+        if p is None:
+            return radius[0] * (1.0 - t2[0])
+        z = np.empty((2 * pairs,) + keys.shape)
+        np.multiply(radius, 1.0 - t2, out=z[:pairs])
+        np.multiply(radius, 2.0 * t, out=z[pairs:])
+        return z[:width]
