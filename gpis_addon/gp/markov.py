@@ -167,40 +167,43 @@ class MaternStateSpace:
 
     def noise(self, x):
         """``Q(x) = P - A P A^T``, ``(p, p, R)``, each entry to full relative precision."""
-        q = self.step(x)[1]
-        for i in range(self.order):
-            for j in range(i + 1, self.order):
-                q[i, j] = q[j, i]
-        return q
+        low = self.step(x)[1]
+        return np.array([[low[max(i, j)][min(i, j)] for j in range(self.order)] for i in range(self.order)])
 
     def step(self, x):
-        """``(A(x), Q(x))`` sharing the powers of ``x`` and ``e^{-x}``; only the
-        lower triangle of ``Q`` is filled (all that ``cholesky`` reads)."""
+        """``(A(x), Q(x))``: ``A`` (p, p, R) and the lower triangle of ``Q`` as
+        nested rows ``Q[i][j]`` (R,), ``j <= i`` (all that ``cholesky`` reads).
+
+        Steps below ``SERIES_BELOW`` take ``Q`` from its series, the others
+        from ``P - e^{-2x} Pi(x)``; each polynomial is evaluated by Horner's
+        rule, entry by entry for every ray at once."""
         x = np.asarray(x, dtype=np.float64)
         p = self.order
-        deg = max(self._a_coef.shape[1], self._pi_low.shape[1])
-        powers = np.empty((deg, x.shape[0]))
-        powers[0] = 1.0
-        for k in range(1, deg):
-            np.multiply(powers[k - 1], x, out=powers[k])
         e = np.exp(-x)
-        A = combine(self._a_coef, powers[:self._a_coef.shape[1]])
+        A = horner(self._a_coef, x)
         A *= e
-        low = combine(self._pi_low, powers[:self._pi_low.shape[1]])
-        e *= e
-        low *= e
+        small = x < SERIES_BELOW
+        if not small.any():
+            low = self._regular_noise(x, e)
+        elif small.all():
+            low = horner(self._q_low, x)
+        else:
+            big = np.flatnonzero(~small)
+            small = np.flatnonzero(small)
+            low = np.empty((self._q_low.shape[0], x.shape[0]))
+            low[:, big] = self._regular_noise(x[big], e[big])
+            low[:, small] = horner(self._q_low, x[small])
+        rows = [[] for _ in range(p)]
+        for k, i in enumerate(self._rows):
+            rows[i].append(low[k])
+        return A.reshape(p, p, -1), rows
+
+    def _regular_noise(self, x, e):
+        """The lower triangle of ``Q = P - e^{-2x} Pi(x)`` (no cancellation for ``x >= SERIES_BELOW``)."""
+        low = horner(self._pi_low, x)
+        low *= e * e
         np.subtract(self._p_low[:, None], low, out=low)
-        small = np.flatnonzero(x < SERIES_BELOW)
-        if small.size:
-            xs = x[small]
-            sp = np.empty((SERIES_TERMS + 1, small.size))
-            sp[0] = 1.0
-            for k in range(1, SERIES_TERMS + 1):
-                np.multiply(sp[k - 1], xs, out=sp[k])
-            low[:, small] = combine(self._q_low, sp)
-        Q = np.zeros((p, p, x.shape[0]))
-        Q[self._rows, self._cols] = low
-        return A.reshape(p, p, -1), Q
+        return low
 
 
 def _factorial(n):
@@ -224,6 +227,18 @@ def _coefficients(polys):
 MODELS = {"matern32": MaternStateSpace(2), "matern52": MaternStateSpace(3)}
 
 
+def horner(coef, x):
+    """``sum_k coef[:, k] x^k`` (m, R) for constant coefficients ``coef`` (m, K)
+    and ``x`` (R,), by Horner's rule in place. Elementwise, so that a ray's
+    result does not depend on how many rays share the call."""
+    out = np.empty((coef.shape[0], x.shape[0]))
+    out[:] = coef[:, -1:]
+    for k in range(coef.shape[1] - 2, -1, -1):
+        out *= x
+        out += coef[:, k:k + 1]
+    return out
+
+
 def combine(coef, v):
     """``coef @ v`` for a small constant ``(m, K)`` matrix and ``v`` (K, R), summed
     term by term: unlike BLAS, whose blocking depends on ``R``, a ray's result
@@ -242,26 +257,30 @@ def model_for(kernel):
 
 
 def cholesky(m):
-    """Lower Cholesky factors of ``(p, p, R)`` PSD matrices (lower triangle read);
-    returns ``(L, clamped)``.
+    """Lower Cholesky factors of PSD matrices ``m`` (p, p, R), of which only the
+    lower triangle ``m[i][j]``, ``j <= i``, is read (nested rows will do);
+    returns ``(L, clamped)``, ``L`` (p, p, R).
 
     A pivot ``d_j <= PIVOT_FLOOR * m_jj`` (rounding, or a step of zero
     length) gets a zero column; ``clamped`` (R,) marks the matrices with one.
     """
-    p = m.shape[0]
-    L = np.zeros_like(m)
+    p = len(m)
+    L = np.empty((p, p) + m[0][0].shape)
+    for i in range(p - 1):
+        L[i, i + 1:] = 0.0
     bad = None
     for j in range(p):
-        d = m[j, j].copy()
+        d = m[j][j].copy()
         for k in range(j):
             d -= L[j, k] * L[j, k]
-        ok = d > PIVOT_FLOOR * m[j, j]
+        ok = d > PIVOT_FLOOR * m[j][j]
         bad = ~ok if bad is None else bad | ~ok
-        np.sqrt(d, out=L[j, j], where=ok)
+        d[~ok] = 0.0
+        np.sqrt(d, out=L[j, j])
         if j + 1 < p:
-            inv = np.divide(1.0, L[j, j], out=np.zeros_like(d), where=ok)
+            inv = np.divide(1.0, L[j, j], out=d, where=ok)
             for i in range(j + 1, p):
-                acc = m[i, j].copy()
+                acc = m[i][j].copy()
                 for k in range(j):
                     acc -= L[i, k] * L[j, k]
                 np.multiply(acc, inv, out=L[i, j])

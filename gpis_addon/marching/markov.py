@@ -181,12 +181,14 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         t_next = np.where(w.refining, probe, t_march)
         mu_next = mean.value(w.o + t_next[:, None] * w.d)
         # Every row steps forward (rows that refine or are done only waste
-        # arithmetic, which is cheaper than gathering the others); refining
-        # rows are then redrawn as bridges.
+        # arithmetic, which is cheaper than gathering the others; they step
+        # by x = 1, off the short-step series); refining rows are then
+        # redrawn as bridges.
         br = np.flatnonzero(w.refining)
-        s_next, c = markov.forward_draw(model, s_cur, w.lam * (t_next - w.t_cur),
-                                        streams.normal(w.index, w.count, VALUES, p))
-        determined += int(np.count_nonzero(c & w.alive & ~w.refining))
+        marching = w.alive & ~w.refining
+        x_step = np.where(marching, w.lam * (t_next - w.t_cur), 1.0)
+        s_next, c = markov.forward_draw(model, s_cur, x_step, streams.normal(w.index, w.count, VALUES, p))
+        determined += int(np.count_nonzero(c & marching))
         if br.size:
             s_next[:, br], c = markov.bridge_draw(
                 model, s_lo[:, br], s_hi[:, br], w.lam[br] * (t_next[br] - w.lo_t[br]),
