@@ -28,6 +28,8 @@ from .streams import GRADIENT, RayStreams, ray_keys
 from .uniform import march_uniform
 
 METHODS = ("adaptive", "uniform")
+BATCH = 8192
+MARKOV_BATCH = 32768
 
 
 class MarchResult:
@@ -146,7 +148,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
           refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
-          batch_size=8192, memory=None, keep_memory=False, markov=True, should_stop=None,
+          batch_size=None, memory=None, keep_memory=False, markov=True, should_stop=None,
           band_clip=True, keys=None):
     """Find the first zero crossing of an independent GPIS realization per ray.
 
@@ -169,7 +171,9 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     floor and the refinement tolerance as fractions of the lengthscale along
     the ray; ``max_samples`` caps the samples of one ray; ``max_points``
     caps the exact conditioning set when ``n_max`` is None (rays past it are
-    pruned and counted); rays are processed ``batch_size`` at a time.
+    pruned and counted); rays are processed ``batch_size`` at a time
+    (``None``: ``MARKOV_BATCH`` rays with the state-space sampler, whose
+    working set is a few vectors per ray, else ``BATCH``).
     ``keep_memory=True`` stores in ``result.memory`` what secondary rays
     need to stay on the realization (``gpis_addon.marching.memory``); ``memory`` (a
     ``RayMemory`` from ``secondary_memory``) conditions the rays on it.
@@ -184,9 +188,6 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
-    batch_size = validation.positive_int("batch_size", batch_size)
-    if method == "uniform":
-        batch_size = min(batch_size, max(16, 2**27 // (8 * (n_steps + 1) ** 2)))
     start = time.perf_counter()
     result = MarchResult(o.shape[0], method)
     if memory is not None:
@@ -200,6 +201,11 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         start_state = start_from_memory(field.kernel, o, d, tmin, memory)
         use_markov = start_state is not None
     result.sampler = "markov" if use_markov else ("cholesky" if method == "adaptive" else "grid")
+    if batch_size is None:
+        batch_size = MARKOV_BATCH if use_markov else BATCH
+    batch_size = validation.positive_int("batch_size", batch_size)
+    if method == "uniform":
+        batch_size = min(batch_size, max(16, 2**27 // (8 * (n_steps + 1) ** 2)))
     if method == "adaptive":
         keys = _checked_keys(keys, o.shape[0]) if keys is not None else ray_keys(seed, o.shape[0])
     for b, lo in enumerate(range(0, o.shape[0], batch_size)):
