@@ -23,7 +23,7 @@ from ..gp import markov as state_space
 from ..field import GPIS
 from .markov import march_markov, start_from_memory
 from .memory import HitMemory, RayMemory
-from .normals import conditional_gradient_sample, consistent_normals
+from .normals import conditional_gradient_sample, consistent_normals, split_prior_gradient
 from .streams import GRADIENT, RayStreams, ray_keys
 from .uniform import march_uniform
 
@@ -277,32 +277,18 @@ class _HitRecorder:
 
 
 class _MarkovHitRecorder(_HitRecorder):
-    """Hits of the state-space marcher: the gradient from the along-ray derivative.
-
-    With ``b = A d`` and ``a = d^T A d``, every value and derivative on the
-    ray has a cross-covariance with ``grad g(x*)`` parallel to ``b``
-    (``Cov(grad g(x), g(x + tau d)) = -(b / a) k_d'(tau)``). Hence
-    ``xi = grad g - (b / a) g'(t*)`` is independent of the ray, and
-
-        grad g(x*) = (b / a) g'(t*) + xi,
-        xi ~ N(0, sigma^2 c_0 (A - b b^T / a))      (c_0 = -phi''(0)),
-
-    drawn as ``sigma sqrt(c_0) (v - b (d . v) / a)`` with ``v = R z``,
-    ``R R^T = A``. For an isotropic kernel ``b / a = d`` and ``xi`` is the
-    prior draw ``N(0, sigma^2 c_0 / l^2 (I - d d^T))`` of the transverse part.
+    """Hits of the state-space marcher: the gradient from the along-ray
+    derivative ``g'(t*)`` drawn at the hit and the part of the gradient that
+    the ray does not inform (``split_prior_gradient``):
+    ``grad g(x*) = (b / a) g'(t*) + sigma sqrt(c_0) xi``. For an isotropic
+    kernel ``b / a = d`` and ``xi`` is the prior draw of the transverse part.
     """
 
     def __call__(self, indices, along, slots, n):
         if self.want_normals:
-            kernel = self.field.kernel
-            d = self.d[indices]
-            b = d @ kernel.precision.T
-            a = np.einsum("ri,ri->r", d, b)
-            root = kernel.rotation @ np.diag(1.0 / kernel.lengthscale)
-            v = self.gradient_normals(indices) @ root.T
-            xi = v - b * (np.einsum("ri,ri->r", d, v) / a)[:, None]
-            scale = kernel.sigma * np.sqrt(kernel.curvature)
-            self.gp_gradient[indices] = b * (along / a)[:, None] + scale * xi
+            b, a, transverse, _ = split_prior_gradient(self.field.kernel, self.d[indices],
+                                                       self.gradient_normals(indices))
+            self.gp_gradient[indices] = b * (along / a)[:, None] + transverse
         if self.memory_out is not None:
             self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)
 

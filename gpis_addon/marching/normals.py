@@ -62,35 +62,61 @@ def _slot_sum(values):
     return total
 
 
+def split_prior_gradient(kernel, directions, z):
+    """The part of ``grad g(x*)`` that no value on the ray informs.
+
+    With ``b = A d``, ``a = d^T A d`` and ``v = R z`` (``R R^T = A``, ``z``
+    (R, 3) standard normals), ``xi = v - b (d . v) / a`` and ``zeta = (d .
+    v) / sqrt(a)`` are independent, ``xi ~ N(0, A - b b^T / a)`` and ``zeta
+    ~ N(0, 1)``. Every value and derivative on the ray has a cross-covariance
+    with ``grad g(x*)`` parallel to ``b``, so
+
+        grad g(x*) = (b / a) g'(t*) + sigma sqrt(c_0) xi    (c_0 = -phi''(0))
+
+    with ``xi`` independent of the ray: only the along-ray derivative ``g'``
+    needs conditioning. Returns ``(b, a, sigma sqrt(c_0) xi, zeta)``.
+    """
+    b = directions @ kernel.precision.T
+    a = np.einsum("ri,ri->r", directions, b)
+    v = z @ (kernel.rotation @ np.diag(1.0 / kernel.lengthscale)).T
+    along = np.einsum("ri,ri->r", directions, v)
+    xi = v - b * (along / a)[:, None]
+    return b, a, kernel.sigma * np.sqrt(kernel.curvature) * xi, along / np.sqrt(a)
+
+
 def conditional_gradient_sample(kernel, directions, t_hit, slots, chol, w, n, z):
     """Sample ``grad g(x*)`` given each ray's conditioning slots (batched).
 
     ``slots`` as kept by ``OnlineSampler`` (at least ``t``), ``chol`` (the factor ``L``,
     (R, C, C)), ``w`` (R, C), ``n`` (R,); ``z`` (R, 3) standard normals.
-    With ``P = L^{-1} C``: mean ``P^T w``, covariance ``Sigma_0 - P^T P``, drawn as
-    ``mean + V sqrt(max(lambda, 0)) z`` from its eigen-decomposition, so a
-    covariance that rounds to singular still gives a finite sample. When
-    every slot is a value on the ray itself, ``C_j = gamma_j A d`` and
-    ``P = (L^{-1} gamma) (A d)^T``: one triangular solve instead of three.
+    With ``P = L^{-1} C``: mean ``P^T w``, covariance ``Sigma_0 - P^T P``.
+
+    When every slot is a value on the ray itself, ``C_j = gamma_j b`` (``b =
+    A d``) and only the along-ray derivative is conditioned
+    (``split_prior_gradient``): with ``p = L^{-1} gamma``, ``g'(t*) | ray ~
+    N(a p . w, sigma^2 c_0 a - a^2 |p|^2)``, one triangular solve and no
+    matrix decomposition. Otherwise the covariance is drawn as ``mean + V
+    sqrt(max(lambda, 0)) z`` from its eigen-decomposition. Either way a
+    covariance that rounds to singular still gives a finite sample.
     """
     # Sums over the slots run in slot order (``_slot_sum``), so the result
     # does not depend on how far the rays' slots are padded with zeros.
     if "e" not in slots:
-        ad = directions @ kernel.precision.T
+        b, a, transverse, zeta = split_prior_gradient(kernel, directions, z)
         lag = t_hit[:, None] - slots["t"]
-        r = np.abs(lag) * np.sqrt(kernel.direction_scale(directions))[:, None]
+        r = np.abs(lag) * np.sqrt(a)[:, None]
         gamma = kernel.variance * kernel.dphi_over_r(r) * lag
         gamma[np.arange(lag.shape[1])[None, :] >= n[:, None]] = 0.0
         pg = solve_lower(rays_last(chol), np.ascontiguousarray(gamma.T), gamma.shape[1])
         w_last = np.ascontiguousarray(w.T)
-        mean = _slot_sum(pg * w_last)[:, None] * ad
-        reduction = _slot_sum(pg * pg)[:, None, None] * (ad[:, :, None] * ad[:, None, :])
-    else:
-        cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
-        p = solve_lower(rays_last(chol), np.moveaxis(cross, 0, 2), cross.shape[1])
-        w_last = np.ascontiguousarray(w.T)
-        mean = _slot_sum(p * w_last[:, None]).T
-        reduction = np.moveaxis(_slot_sum(p[:, :, None] * p[:, None, :]), 2, 0)
+        var = kernel.variance * kernel.curvature * a - a * a * _slot_sum(pg * pg)
+        slope = a * _slot_sum(pg * w_last) + np.sqrt(np.maximum(var, 0.0)) * zeta
+        return b * (slope / a)[:, None] + transverse
+    cross = slot_cross_covariance(kernel, directions, t_hit, slots, n)
+    p = solve_lower(rays_last(chol), np.moveaxis(cross, 0, 2), cross.shape[1])
+    w_last = np.ascontiguousarray(w.T)
+    mean = _slot_sum(p * w_last[:, None]).T
+    reduction = np.moveaxis(_slot_sum(p[:, :, None] * p[:, None, :]), 2, 0)
     cov = kernel.gradient_covariance()[None] - reduction
     vals, vecs = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
     return mean + np.einsum("rkl,rl->rk", vecs, np.sqrt(np.maximum(vals, 0.0)) * z)
