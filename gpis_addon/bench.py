@@ -116,6 +116,16 @@ def fmt(name, r, scale):
             f"{r['rps'] / 1e3:>8.1f} | {wall:>8.2f} | {r['ks']:.4f} | {r['p']:.3f} |")
 
 
+def warm_up():
+    """March a few rays with every sampler once, so that no timed row pays the
+    process's one-off costs (first allocations, first calls)."""
+    o, d = rays(2048)
+    for kernel in (SquaredExponential(0.1, 0.1), Matern52(0.1, 0.1)):
+        field = GPIS(SphereSDF([0, 0, 0], 1.0), kernel)
+        march(field, o, d, 0.0, 3.0, seed=1, method="adaptive", eta=1e-3)
+        march(field, o, d, 0.0, 3.0, seed=1, method="uniform", n_steps=32)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rays", type=int, default=65536)
@@ -130,6 +140,7 @@ def main(argv=None):
                         help="also run the long-chord case on this many rays")
     parser.add_argument("--only-long-chord", action="store_true", help="skip the canonical cases")
     args = parser.parse_args(argv)
+    warm_up()
     if args.long_chord:
         l = LONG_CHORD["lengthscale"]
         settings = [(f"uniform N={n} segment={seg}l", dict(method="uniform", n_steps=n, segment_length=seg * l))
