@@ -157,19 +157,24 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     if np.any(behind):
         # Stationary Gaussian processes are reversible: run backwards, the
         # state (g, g', g'') steps with the forward law and its odd
-        # derivatives negated.
-        t_back = np.where(behind, t_before[idx], t_cur)
+        # derivatives negated. Only the rays that need it are drawn.
+        rows = np.flatnonzero(behind)
+        t_back = t_cur.copy()
+        t_back[rows] = t_before[idx[rows]]
         flip = np.array([1.0, -1.0, 1.0])[:p, None]
-        s_back, c = markov.forward_draw(model, flip * s_cur, w.lam * (t_cur - t_back),
-                                        streams.normal(idx, 0, BACKWARD, p))
+        s_back, c = markov.forward_draw(model, flip * s_cur[:, rows], w.lam[rows] * (t_cur[rows] - t_back[rows]),
+                                        streams.normal(idx[rows], 0, BACKWARD, p))
         s_back *= flip
-        determined += int(np.count_nonzero(c & behind))
-        mu_back = mean.value(o + t_back[:, None] * d)
-        f_back = mu_back + sigma * s_back[0]
+        determined += int(np.count_nonzero(c))
+        mu_back = mu_cur.copy()
+        mu_back[rows] = mean.value(o[rows] + t_back[rows, None] * d[rows])
+        f_back = f_cur.copy()
+        f_back[rows] = mu_back[rows] + sigma * s_back[0]
         w.count += behind
         w.refining = behind & (np.signbit(f_back) == np.signbit(mu_cur))
         bracket.open_behind(w, w.refining, t_back, f_back)
-        s_lo = np.where(w.refining, s_back, s_lo)
+        back_lo = w.refining[rows]
+        s_lo[:, rows[back_lo]] = s_back[:, back_lo]
         if keep_values:
             w.ring_t[:, 1] = np.where(behind, t_back, 0.0)
             w.ring_y[:, 1] = np.where(behind, f_back - mu_back, 0.0)
