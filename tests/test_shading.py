@@ -185,6 +185,68 @@ def test_runs_of_shaded_tiles_do_not_depend_on_the_batch_size():
     assert a.stats["bounce1_rays"] > RAYS_PER_TILE
 
 
+MOVED_COUNTS = ("march_time", "wall_time", "workers")
+
+
+@pytest.mark.parametrize("method, model", [("adaptive", "renewal+"), ("adaptive", "global"),
+                                           ("adaptive", "none"), ("uniform", "renewal+")])
+def test_runs_shaded_together_give_the_image_of_runs_shaded_alone(method, model):
+    """Three samples of a one-run image of more than half a tile: batches of one
+    run, or all three shaded together (each stage of the three runs marched in
+    one call per object)."""
+    near = GPIS(SphereSDF([0.3, 0.2, 0.8], 0.35), SquaredExponential(0.03, 0.2))
+    far = sphere(sigma=0.05, lengthscale=0.25)
+    lights = [SunLight(unit([0.6, 0.3, 1.0]), 2.0),
+              PointLight([1.5, -1.0, 2.0], 150.0, radius=0.1)]
+    shading = Shading(materials=[Material((0.8, 0.7, 0.6), mirror=0.3), Material((0.6, 0.8, 0.7))],
+                      lights=lights, world=(0.1, 0.1, 0.1), max_bounces=3, memory_model=model)
+    camera = camera_at(z=3.0, width=66, height=64)
+    assert RAYS_PER_TILE < 2 * 66 * 64 and 3 * 66 * 64 <= RAYS_PER_TILE * SHADING_TILES
+    kw = dict(samples=3, seed=7, method=method, n_steps=16)
+    alone = render([near, far], shading, camera, max_rays_per_batch=RAYS_PER_TILE, **kw)
+    together = render([near, far], shading, camera, max_rays_per_batch=65536, **kw)
+    for name in SHADED:
+        np.testing.assert_array_equal(alone.passes[name], together.passes[name])
+    assert ({k: v for k, v in alone.stats.items() if k not in MOVED_COUNTS}
+            == {k: v for k, v in together.stats.items() if k not in MOVED_COUNTS})
+    assert alone.stats["bounce3_rays"] > 0 and alone.stats["shadow_rays_blocked"] > 0
+    assert alone.stats["mirror_vertices"] > 0
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential, Matern32])
+def test_runs_that_see_different_objects_are_shaded_together_as_alone(kernel):
+    """One run sees only the left sphere, the other only the right one: marched
+    together, the rays of a run without memory on an object keep the sampler they
+    have alone (no memory), the others theirs (memory of the object they leave)."""
+    from gpis_addon.render.passes import _render_tiles
+    from gpis_addon.render.sampling import ray_sphere
+    from gpis_addon.render.scene import Scene
+    left = GPIS(SphereSDF([-0.9, 0.0, 0.0], 0.45), kernel(0.03, 0.2))
+    right = GPIS(SphereSDF([0.9, 0.0, 0.0], 0.45), kernel(0.03, 0.2))
+    shading = Shading(materials=[Material((0.8, 0.8, 0.8)), Material((0.7, 0.7, 0.9), mirror=0.5)],
+                      lights=[SunLight(unit([0.2, 0.5, 1.0]), 2.0)], world=(0.2, 0.2, 0.2),
+                      max_bounces=2)
+    camera = camera_at(z=3.5, width=48, height=24)
+    px, py = (v.reshape(-1) for v in camera.pixel_samples(1, 3))
+    columns = np.tile(np.arange(camera.width), camera.height)
+    sides = [columns < camera.width // 3, columns >= 2 * camera.width // 3]
+    pieces = [(px[side], py[side], 0, k * SHADING_TILES) for k, side in enumerate(sides)]
+    for (x, y, _, _), other in zip(pieces, (right, left)):
+        o, d, _, _ = camera.rays(x, y)
+        assert np.all(np.isinf(ray_sphere(o, d, other.mean.center, other.mean.radius + 0.2)))
+    march_args = dict(method="adaptive", eta=1e-3, n_steps=32, n_max=None, normals=True)
+    args = (Scene([left, right]), camera, SHADED, 3, march_args, shading, frozenset())
+    together = _render_tiles(*args, pieces)
+    alone = [_render_tiles(*args, [piece])[0] for piece in pieces]
+    for a, b in zip(alone, together):
+        np.testing.assert_array_equal(a.hits, b.hits)
+        assert a.sums.keys() == b.sums.keys()
+        for name in a.sums:
+            np.testing.assert_array_equal(a.sums[name], b.sums[name])
+        assert a.counts == b.counts
+        assert a.counts["hits"] > 0 and a.counts["bounce2_rays"] > 0
+
+
 def test_combined_error_is_the_standard_error_of_the_pixel_mean():
     """With two samples the standard error is |L0 - L1| / 2, L0 the one-sample image."""
     shading = Shading(materials=[Material((0.8, 0.8, 0.8))], lights=[SunLight([0, 0, 1], 2.0)],

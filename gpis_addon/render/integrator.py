@@ -53,12 +53,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation
+from ..gp import markov as state_space
 from ..marching.march import march
+from ..marching.markov import start_from_memory
 from ..marching.memory import MEMORY_MODELS, START_OFFSET, RayMemory, secondary_memory
+from ..marching.streams import ray_keys
 from .lights import Light
 from .materials import Material
 from .sampling import cosine_hemisphere, reflect
-from .scene import Hits
+from .scene import Hits, scattered_results
 
 SHADING_STREAM = 2
 _SHADOW, _CONTINUATION, _CHOICES = 0, 1, 2
@@ -173,6 +176,9 @@ class _Source:
     def __init__(self, results, obj, row):
         self.results, self.obj, self.row = results, obj, row
 
+    def take(self, rows):
+        return _Source(self.results, self.obj[rows], self.row[rows])
+
 
 def _padded_memory(source, k, directions, model):
     """``RayMemory`` for all rays of a march on object ``k``: the rays that
@@ -192,14 +198,38 @@ def _padded_memory(source, k, directions, model):
     return RayMemory(points, values, deriv, dirs, count)
 
 
-class _Tracer:
-    """One tile's paths; ``run`` fills ``radiance``, ``samples`` and ``counts``."""
+def _run_slices(run, n_runs):
+    """``(r, slice)`` of every run present in ``run`` (non-decreasing run indices)."""
+    edges = np.searchsorted(run, np.arange(n_runs + 1))
+    return [(r, slice(edges[r], edges[r + 1])) for r in range(n_runs) if edges[r + 1] > edges[r]]
 
-    def __init__(self, fields, shading, key, march_args):
+
+class _Tracer:
+    """The paths of one or more runs of tiles; ``run`` fills ``radiance``,
+    ``samples`` and ``counts``.
+
+    ``keys[r]`` is the key ``(seed, sample, tile)`` of run ``r``, and
+    ``run_of_ray`` the run of each camera ray (non-decreasing: the runs'
+    rays are consecutive). Every stage keeps its rays ordered by run and,
+    within a run, in the order that run alone would give them, and ray
+    ``i`` of run ``r`` in a stage draws from the stream ``i`` of that run's
+    stage seed (``march(keys=...)`` with ``gpis_addon.marching.streams.ray_keys``):
+    the adaptive marcher then marches the stage of all runs in one call per
+    object with the result of marching each run alone. Rays whose runs would
+    be marched with another sampler on their own (a run without memory on
+    the object, or one the state-space sampler could not start) are marched
+    in a call of their own; the uniform marcher marches run by run.
+    ``counts[name]`` holds one counter per run.
+    """
+
+    def __init__(self, fields, shading, keys, run_of_ray, march_args):
         self.fields = fields
         self.shading = shading
-        self.key = key
+        self.keys = list(keys)
+        self.n_runs = len(self.keys)
+        self.run_of_ray = np.asarray(run_of_ray, dtype=np.int64)
         self.march_args = march_args
+        self.adaptive = march_args.get("method", "adaptive") == "adaptive"
         self.colors = np.array([m.color for m in shading.materials])
         self.mirror = np.array([m.mirror for m in shading.materials])
         self.offsets = np.array([START_OFFSET * f.kernel.min_lengthscale for f in fields])
@@ -209,11 +239,64 @@ class _Tracer:
         self.has_diffuse = any(m.has_diffuse for m in shading.materials)
         self.lights = [light for light in shading.lights if light.emits]
         self.hittable = [light for light in self.lights if not light.delta]
-        self.counts = dict.fromkeys(shading.count_keys, 0)
+        self.counts = {key: np.zeros(self.n_runs, dtype=np.int64) for key in shading.count_keys}
 
-    def _march(self, origins, directions, t_max, source, depth, purpose, normals, keep_memory,
+    def _per_run(self, run, weights=None):
+        """Rays (or ``weights`` summed) per run, for the runs ``run`` of some rays."""
+        counts = np.bincount(run, weights=weights, minlength=self.n_runs)
+        return counts.astype(np.int64) if weights is not None else counts
+
+    def _stage_keys(self, run, depth, purpose, k):
+        """Stream keys of rays of runs ``run`` (non-decreasing): ray ``i`` of run ``r``
+        gets key ``i`` of the seed of ``(r, depth, purpose, k)``."""
+        return np.concatenate([ray_keys(_seed(self.keys[r], depth, purpose, k), sl.stop - sl.start)
+                               for r, sl in _run_slices(run, self.n_runs)])
+
+    def _sampler_class(self, f, k, origins, directions, t_min, source, run, model):
+        """Per run present in ``run``, what decides the sampler its rays would get on
+        their own: whether they carry memory on object ``k`` and, with memory, whether
+        the state-space sampler can start from it."""
+        classes = {}
+        markov_possible = (self.adaptive and self.march_args.get("markov", True)
+                           and state_space.model_for(f.kernel) is not None)
+        for r, sl in _run_slices(run, self.n_runs):
+            if not (self.shading.needs_memory and np.any(source.obj[sl] == k)):
+                label = 0
+            elif markov_possible and start_from_memory(
+                    f.kernel, origins[sl], directions[sl], t_min[sl],
+                    _padded_memory(source.take(sl), k, directions[sl], model)) is None:
+                label = 2
+            else:
+                label = 1
+            classes.setdefault(label if self.adaptive else (label, r), []).append(sl)
+        return list(classes.values())
+
+    def _march_object(self, k, f, origins, directions, t_min, t_max, source, run, depth, purpose,
+                      normals, keep_memory):
+        """March the rays of runs ``run`` against object ``k``; one ``MarchResult`` for all."""
+        model = self.shading.memory_model
+        parts = []
+        for slices in self._sampler_class(f, k, origins, directions, t_min, source, run, model):
+            rows = np.concatenate([np.arange(sl.start, sl.stop) for sl in slices])
+            sub = source.take(rows)
+            memory = (_padded_memory(sub, k, directions[rows], model)
+                      if self.shading.needs_memory else None)
+            if self.adaptive:
+                stream = dict(keys=self._stage_keys(run[rows], depth, purpose, k))
+            else:
+                stream = dict(seed=_seed(self.keys[run[rows[0]]], depth, purpose, k))
+            r = march(f, origins[rows], directions[rows], t_min=t_min[rows], t_max=t_max[rows],
+                      normals=normals, keep_memory=keep_memory, memory=memory, **stream,
+                      **self.march_args)
+            parts.append((rows, r))
+        if len(parts) == 1:
+            return parts[0][1]
+        return scattered_results(origins.shape[0], parts)
+
+    def _march(self, origins, directions, t_max, source, run, depth, purpose, normals, keep_memory,
                shadow=False):
-        """March rays against every object; returns the results and the GP samples per ray.
+        """March rays (of runs ``run``) against every object; returns the results
+        and the GP samples per ray.
 
         For ``shadow`` rays the objects are marched in turn, a ray already
         blocked is not marched again, and the blocked mask is returned
@@ -221,23 +304,20 @@ class _Tracer:
         """
         n = origins.shape[0]
         t_min = np.where(source.obj >= 0, self.offsets[np.maximum(source.obj, 0)], 0.0)
-        model = self.shading.memory_model
         samples = np.zeros(n, dtype=np.int64)
         results = []
         blocked = np.zeros(n, dtype=bool)
         for k, f in enumerate(self.fields):
             rows = np.flatnonzero(~blocked) if shadow else np.arange(n)
+            marched = self._per_run(run[rows])
             if shadow:
-                self.counts["shadow_marches_saved"] += n - rows.size
+                self.counts["shadow_marches_saved"] += self._per_run(run) - marched
                 if rows.size == 0:
                     continue
-            sub = _Source(source.results, source.obj[rows], source.row[rows])
-            memory = (_padded_memory(sub, k, directions[rows], model)
-                      if self.shading.needs_memory else None)
-            r = march(f, origins[rows], directions[rows], t_min=t_min[rows], t_max=t_max[rows],
-                      seed=_seed(self.key, depth, purpose, k), normals=normals,
-                      keep_memory=keep_memory, memory=memory, **self.march_args)
-            self.counts["secondary_march_calls"] += 1
+            r = self._march_object(k, f, origins[rows], directions[rows], t_min[rows], t_max[rows],
+                                   source.take(rows), run[rows], depth, purpose, normals,
+                                   keep_memory)
+            self.counts["secondary_march_calls"] += marched > 0
             samples[rows] += r.n_samples
             if shadow:
                 blocked[rows[r.hit]] = True
@@ -251,6 +331,7 @@ class _Tracer:
     def _direct_light(self, depth, path_ray, beta, obj, pos, n_s, source, u):
         """Shadow rays of the lights at the vertices; adds their contributions."""
         c = self.counts
+        run = self.run_of_ray[path_ray]
         diffuse = (1.0 - self.mirror[obj])[:, None] * self.colors[obj] / np.pi
         groups = []
         for j, light in enumerate(self.lights):
@@ -258,25 +339,29 @@ class _Tracer:
             cos = np.einsum("ij,ij->i", w, n_s)
             contribution = beta * diffuse * weight * np.maximum(cos, 0.0)[:, None]
             useful = np.flatnonzero(np.any(contribution > 0.0, axis=1))
-            c["shadow_rays_skipped"] += pos.shape[0] - useful.size
+            c["shadow_rays_skipped"] += self._per_run(run) - self._per_run(run[useful])
             groups.append((useful, w[useful], dist[useful], contribution[useful]))
         rows = np.concatenate([g[0] for g in groups])
         if rows.size == 0:
             return
-        directions = np.concatenate([g[1] for g in groups])
-        t_max = np.minimum(np.concatenate([g[2] for g in groups]), self.shading.ray_length)
-        contribution = np.concatenate([g[3] for g in groups])
-        src = _Source(source.results, source.obj[rows], source.row[rows])
-        blocked, samples = self._march(pos[rows], directions, t_max, src, depth, _SHADOW,
-                                       normals=False, keep_memory=False, shadow=True)
+        # Light by light within each run, runs in order: the order of each run alone.
+        order = np.argsort(run[rows], kind="stable")
+        rows = rows[order]
+        directions = np.concatenate([g[1] for g in groups])[order]
+        t_max = np.minimum(np.concatenate([g[2] for g in groups])[order], self.shading.ray_length)
+        contribution = np.concatenate([g[3] for g in groups])[order]
+        blocked, samples = self._march(pos[rows], directions, t_max, source.take(rows), run[rows],
+                                       depth, _SHADOW, normals=False, keep_memory=False,
+                                       shadow=True)
         free = ~blocked
-        c["shadow_rays_blocked"] += int(np.count_nonzero(blocked))
+        c["shadow_rays_blocked"] += self._per_run(run[rows[blocked]])
         np.add.at(self.radiance, path_ray[rows[free]], contribution[free])
         self._add_samples(path_ray[rows], samples)
-        c["shadow_rays"] += rows.size
-        c["shadow_samples"] += int(samples.sum())
-        c[f"shadow{depth}_rays"] += rows.size
-        c[f"shadow{depth}_samples"] += int(samples.sum())
+        rays, drawn = self._per_run(run[rows]), self._per_run(run[rows], samples)
+        c["shadow_rays"] += rays
+        c["shadow_samples"] += drawn
+        c[f"shadow{depth}_rays"] += rays
+        c[f"shadow{depth}_samples"] += drawn
 
     def _gather_light_hits(self, origins, directions, t_next, beta, path_ray):
         """Radiance of finite lights seen by mirror rays before their next hit
@@ -287,13 +372,22 @@ class _Tracer:
             if np.any(seen):
                 np.add.at(self.radiance, path_ray[seen], beta[seen] * radiance[seen])
 
+    def _uniforms(self, path_ray, depth):
+        """The uniform numbers of the vertices ``path_ray`` at ``depth``: one
+        stream per run, drawn for that run's vertices in order."""
+        u = np.empty((path_ray.size, 2 * len(self.lights) + 4))
+        for r, sl in _run_slices(self.run_of_ray[path_ray], self.n_runs):
+            rng = np.random.default_rng(_seed(self.keys[r], depth, _CHOICES, 0))
+            u[sl] = rng.random((sl.stop - sl.start, u.shape[1]))
+        return u
+
     def run(self, origins, directions, hits):
         n = origins.shape[0]
         self.radiance = np.zeros((n, 3))
         self.samples = np.zeros(n, dtype=np.int64)
         path_ray = np.flatnonzero(hits.obj >= 0)
         if not (self.lights or self.world_emits):
-            self.counts["paths_skipped"] += path_ray.size
+            self.counts["paths_skipped"] += self._per_run(self.run_of_ray[path_ray])
             return
         beta = np.ones((path_ray.size, 3))
         d_in = directions[path_ray]
@@ -302,13 +396,14 @@ class _Tracer:
         source = _Source(hits.results, obj, path_ray)
         shadows = bool(self.lights) and self.has_diffuse
         max_bounces = self.shading.max_bounces
+        c = self.counts
         for depth in range(max_bounces + 1):
             if path_ray.size == 0:
                 break
+            run = self.run_of_ray[path_ray]
             flip = np.einsum("ij,ij->i", nrm, d_in) > 0.0
             n_s = np.where(flip[:, None], -nrm, nrm)
-            rng = np.random.default_rng(_seed(self.key, depth, _CHOICES, 0))
-            u = rng.random((path_ray.size, 2 * len(self.lights) + 4))
+            u = self._uniforms(path_ray, depth)
             if shadows:
                 self._direct_light(depth, path_ray, beta, obj, pos, n_s, source, u)
             last = depth == max_bounces
@@ -324,11 +419,11 @@ class _Tracer:
             if not last and depth + 1 >= self.shading.russian_roulette_depth:
                 q = np.minimum(beta.max(axis=1), 1.0)
                 survive = u[:, -3] < q
-                self.counts["roulette_terminated"] += int(np.count_nonzero(alive & ~survive))
+                c["roulette_terminated"] += self._per_run(run[alive & ~survive])
                 alive &= survive
                 beta = beta / np.where(alive, q, 1.0)[:, None]
             if last:
-                self.counts["environment_rays_skipped"] += int(np.count_nonzero(~alive))
+                c["environment_rays_skipped"] += self._per_run(run[~alive])
             keep = np.flatnonzero(alive)
             if keep.size == 0:
                 break
@@ -336,19 +431,21 @@ class _Tracer:
             lobe = mirror_lobe[keep]
             if self.has_mirror and np.any(lobe):
                 new_d[lobe] = reflect(d_in[keep][lobe], n_s[keep][lobe])
-                self.counts["mirror_vertices"] += int(np.count_nonzero(lobe))
+                c["mirror_vertices"] += self._per_run(run[keep][lobe])
             path_ray, beta, obj, pos = path_ray[keep], beta[keep], obj[keep], pos[keep]
-            src = _Source(source.results, source.obj[keep], source.row[keep])
+            run = run[keep]
             results, samples = self._march(pos, new_d, np.full(keep.size, self.shading.ray_length),
-                                           src, depth, _CONTINUATION, normals=not last,
+                                           source.take(keep), run, depth, _CONTINUATION,
+                                           normals=not last,
                                            keep_memory=not last and self.shading.needs_memory)
             self._add_samples(path_ray, samples)
+            rays, drawn = self._per_run(run), self._per_run(run, samples)
             kind = "environment" if last else "bounce"
-            self.counts[f"{kind}_rays"] += keep.size
-            self.counts[f"{kind}_samples"] += int(samples.sum())
+            c[f"{kind}_rays"] += rays
+            c[f"{kind}_samples"] += drawn
             if not last:
-                self.counts[f"bounce{depth + 1}_rays"] += keep.size
-                self.counts[f"bounce{depth + 1}_samples"] += int(samples.sum())
+                c[f"bounce{depth + 1}_rays"] += rays
+                c[f"bounce{depth + 1}_samples"] += drawn
             nxt = Hits.nearest(results)
             escaped = nxt.obj < 0
             if self.world_emits and np.any(escaped):
@@ -365,17 +462,26 @@ class _Tracer:
             source = _Source(results, obj, hit)
 
 
-def shade_rays(fields, shading, origins, directions, hits, key, march_args):
+def shade_rays(fields, shading, origins, directions, hits, runs, march_args):
     """Radiance (R, 3) of camera rays whose nearest hits are ``hits``.
 
     ``hits`` is the ``scene.Hits`` of one ``MarchResult`` per field for the rays
     ``origins``/``directions`` (marched with normals, and with
-    ``keep_memory=True`` unless the memory model is ``none``); ``key`` is
-    ``(seed, sample, tile)`` (see the module docstring); ``march_args`` go
-    to every secondary ``march`` (method, eta, ...). Returns ``(radiance,
-    samples, counts)``: the GP samples of the secondary rays of each camera
-    ray (R,) and the counters of ``shading.count_keys``.
+    ``keep_memory=True`` unless the memory model is ``none``). The rays are
+    one or more runs of tiles, consecutive: ``runs`` lists ``(key, size)``
+    per run, ``key`` being ``(seed, sample, tile)`` (see the module
+    docstring); each run's radiance is the one it has when shaded alone.
+    ``march_args`` go to every secondary ``march`` (method, eta, ...).
+    Returns ``(radiance, samples, counts)``: the GP samples of the
+    secondary rays of each camera ray (R,) and, per run, a dict of the
+    counters of ``shading.count_keys``.
     """
-    tracer = _Tracer(fields, shading, key, march_args)
+    keys = [key for key, _ in runs]
+    sizes = [size for _, size in runs]
+    if sum(sizes) != origins.shape[0]:
+        raise validation.ArgumentError(f"runs hold {sum(sizes)} rays, not {origins.shape[0]}")
+    tracer = _Tracer(fields, shading, keys, np.repeat(np.arange(len(runs)), sizes), march_args)
     tracer.run(origins, directions, hits)
-    return tracer.radiance, tracer.samples, tracer.counts
+    counts = [{key: int(values[r]) for key, values in tracer.counts.items()}
+              for r in range(len(runs))]
+    return tracer.radiance, tracer.samples, counts

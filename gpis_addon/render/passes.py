@@ -247,17 +247,12 @@ def _render_tiles(scene, camera, names, seed, march_args, shading, holdouts, pie
     return one ``_TileSums`` per piece; a ray whose nearest hit is on a field
     of ``holdouts`` counts as a miss.
 
-    Without a shading the rays of all pieces are marched together: each
-    tile keeps its own random streams (``Scene.intersect``), so the result is
-    that of marching the pieces one by one, and the marcher's per-step cost
-    is shared by more rays."""
-    if shading is not None or len(pieces) == 1:
-        return [_render_group(scene, camera, names, seed, march_args, shading, holdouts, [piece])[0]
-                for piece in pieces]
-    return _render_group(scene, camera, names, seed, march_args, shading, holdouts, pieces)
-
-
-def _render_group(scene, camera, names, seed, march_args, shading, holdouts, pieces):
+    The rays of all pieces are marched together, and with a shading their
+    secondary rays are traced together, stage by stage: each tile keeps its
+    own random streams (``Scene.intersect``) and each run its own shading
+    streams (``integrator.shade_rays``), so the result is that of rendering
+    the pieces one by one, and the marcher's per-step cost is shared by
+    more rays."""
     rays = [camera.rays(px, py) for px, py, _, _ in pieces]
     origins, directions, t_min, t_max = (np.concatenate(parts) for parts in zip(*rays))
     sizes = [r[0].shape[0] for r in rays]
@@ -271,35 +266,35 @@ def _render_group(scene, camera, names, seed, march_args, shading, holdouts, pie
         origins, directions, t_min, t_max, bounds=bounds,
         seed_of=lambda k, i: _tile_seed(seed, tile_of[i][0], k, tile_of[i][1]),
         keep_memory=shading is not None and shading.needs_memory, **march_args)
-    sums = []
-    for (_, _, sample, tile), lo, size in zip(pieces, offsets, sizes):
-        rows = slice(lo, lo + size)
-        part = hits.rows(rows)
-        samples = gp_samples[rows]
-        share = march_time * size / offsets[-1]
-        sums.append(_piece_sums(scene, camera, names, seed, march_args, shading, holdouts,
-                                directions[rows], origins[rows], part, samples, share, (sample, tile)))
-    return sums
-
-
-def _piece_sums(scene, camera, names, seed, march_args, shading, holdouts, directions, origins,
-                hits, gp_samples, march_time, sample_tile):
-    """The ``_TileSums`` of one piece's rays from their nearest ``hits``."""
-    sample, tile = sample_tile
-    n = origins.shape[0]
-    counts = {key: sum(int(np.count_nonzero(getattr(r, key))) for r in hits.results)
-              for key in ("culled", "truncated", "pruned")}
-    hit = hits.hit & ~np.isin(hits.obj, list(holdouts))
-    position = np.where(hit[:, None], hits.position, 0.0)
-    radiance = None
+    radiance, shading_counts = None, [{} for _ in pieces]
     if shading is not None:
         start = time.perf_counter()
         secondary_args = {k: v for k, v in march_args.items() if k != "normals"}
+        runs = [((seed, sample, tile), size) for (_, _, sample, tile), size in zip(pieces, sizes)]
         radiance, secondary, shading_counts = shade_rays(
-            scene.fields, shading, origins, directions, hits, (seed, sample, tile), secondary_args)
+            scene.fields, shading, origins, directions, hits, runs, secondary_args)
         march_time += time.perf_counter() - start
         gp_samples = gp_samples + secondary
-        counts.update(shading_counts)
+    sums = []
+    for lo, size, counts in zip(offsets, sizes, shading_counts):
+        rows = slice(lo, lo + size)
+        share = march_time * size / offsets[-1]
+        sums.append(_piece_sums(camera, names, holdouts, directions[rows], hits.rows(rows),
+                                gp_samples[rows], None if radiance is None else radiance[rows],
+                                counts, share))
+    return sums
+
+
+def _piece_sums(camera, names, holdouts, directions, hits, gp_samples, radiance, shading_counts,
+                march_time):
+    """The ``_TileSums`` of one piece's rays from their nearest ``hits``, their
+    radiance (None without a shading) and the counters of their shading."""
+    n = directions.shape[0]
+    counts = {key: sum(int(np.count_nonzero(getattr(r, key))) for r in hits.results)
+              for key in ("culled", "truncated", "pruned")}
+    counts.update(shading_counts)
+    hit = hits.hit & ~np.isin(hits.obj, list(holdouts))
+    position = np.where(hit[:, None], hits.position, 0.0)
     depth = np.zeros(n)
     if "Depth" in names:
         depth[hit] = camera.planar_depth(position[hit])

@@ -51,6 +51,24 @@ def joined_results(results):
     return joined
 
 
+def scattered_results(n, parts):
+    """One ``MarchResult`` of ``n`` rays from ``parts``, a list of ``(rows, result)``
+    whose index arrays ``rows`` cover ``0 .. n - 1`` once (memory included)."""
+    whole = MarchResult(n, parts[0][1].method)
+    for name, value in vars(whole).items():
+        if isinstance(value, np.ndarray):
+            for rows, r in parts:
+                value[rows] = getattr(r, name)
+    whole.determined = sum(r.determined for _, r in parts)
+    whole.wall_time = sum(r.wall_time for _, r in parts)
+    if all(r.memory is not None for _, r in parts):
+        whole.memory = HitMemory(n)
+        for name, value in vars(whole.memory).items():
+            for rows, r in parts:
+                value[rows] = getattr(r.memory, name)
+    return whole
+
+
 def _result_rows(result, rows):
     """A ``MarchResult`` of the rays ``rows`` (a slice) of ``result`` (views)."""
     part = MarchResult(0, result.method)
