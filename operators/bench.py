@@ -23,7 +23,8 @@ one thread each, started here) the pieces run on that cluster instead, and
 "march CPU s" is the CPU time of its workers. A last table gives the pieces
 sent (with ``--pieces`` also without a cluster), the mean wall time per piece (march s x workers / pieces), and the
 bytes that cross the network: the task sent once per worker, one piece
-(an 8192-ray tile's jittered positions) and one piece's result.
+(the jittered positions of its tiles: 65536 rays, or with ``--combined``
+the runs of ``gpis_addon.render.passes.shaded_rays_per_batch``) and one piece's result.
 """
 
 import argparse
@@ -100,7 +101,8 @@ def _transfer_row(method, render, fields, job, result, march_seconds):
     tile_size = render.RAYS_PER_TILE * (render.SHADING_TILES if shading is not None else 1)
     n_pixels = job.camera.width * job.camera.height
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
-    batches = list(render._batches((0, job.options.samples), tiles, render.MAX_RAYS_PER_BATCH))
+    batches = list(render._batches((0, job.options.samples), tiles, render._rays_per_batch(
+        None, shading is not None, job.options.workers)))
     piece = next(render._pieces(job.camera, job.options.seed, batches[:1], tiles, tile_size))
     march_args = dict(method=job.options.method, eta=job.options.eta,
                       n_steps=job.options.n_steps, n_max=job.options.n_max,

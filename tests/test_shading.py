@@ -247,6 +247,18 @@ def test_runs_that_see_different_objects_are_shaded_together_as_alone(kernel):
         assert a.counts["hits"] > 0 and a.counts["bounce2_rays"] > 0
 
 
+def test_shaded_pieces_hold_fewer_runs_with_more_workers():
+    from gpis_addon.render.passes import estimated_memory, shaded_rays_per_batch
+    run = RAYS_PER_TILE * SHADING_TILES
+    assert [shaded_rays_per_batch(w) // run for w in (1, 2, 4, 8, 16, 64)] == [8, 8, 4, 2, 1, 1]
+    camera = camera_at(width=512, height=512)
+    assert estimated_memory(camera, SHADED, workers=4) == \
+        estimated_memory(camera, SHADED, workers=4, max_rays_per_batch=4 * run)
+    assert estimated_memory(camera, SHADED, max_rays_per_batch=2 * run) > \
+        estimated_memory(camera, SHADED, max_rays_per_batch=run) == \
+        estimated_memory(camera, SHADED, max_rays_per_batch=RAYS_PER_TILE)
+
+
 def test_combined_error_is_the_standard_error_of_the_pixel_mean():
     """With two samples the standard error is |L0 - L1| / 2, L0 the one-sample image."""
     shading = Shading(materials=[Material((0.8, 0.8, 0.8))], lights=[SunLight([0, 0, 1], 2.0)],

@@ -35,7 +35,7 @@ marched without normals, only to gather the world and lights (an
 
 All rays of one stage (the shadow rays of a vertex depth, the
 continuation rays) are marched together, with one ``march`` call per
-object. Only what the scene needs is computed, and what is skipped is
+object, also over several runs of tiles shaded together. Only what the scene needs is computed, and what is skipped is
 counted (``COUNT_KEYS``): no shadow ray where a light cannot contribute
 (below the horizon, outside a spot's cone, behind an area light, a pure
 mirror), no shadow ray through later objects once an earlier one blocks
@@ -43,9 +43,13 @@ it, no mirror or light-hit code in a scene without mirror materials, no
 path at all when the scene has nothing that emits.
 
 Randomness is tied to the work: stage ``(vertex depth, purpose, object)``
-of tile ``t`` of camera sample ``s`` uses the seed drawn from
-``SeedSequence(seed, spawn_key=(SHADING_STREAM, s, t, depth, purpose,
-object))``, so a render does not depend on how tiles are batched.
+of the run of tiles starting at tile ``t`` of camera sample ``s`` uses the
+seed drawn from ``SeedSequence(seed, spawn_key=(SHADING_STREAM, s, t, depth,
+purpose, object))``; with the adaptive marcher, ray ``i`` of the run in
+that stage draws from the ``i``-th stream of that seed
+(``gpis_addon.marching.streams.ray_keys``), with the uniform one the run is
+marched alone with that seed. So a render does not depend on how tiles are
+batched, nor on which runs are shaded together.
 """
 
 from dataclasses import dataclass

@@ -71,15 +71,19 @@ from ..marching.adaptive import DEFAULT_N_MAX
 from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
-           "checked_fields", "estimated_memory", "render_passes"]
+           "checked_fields", "estimated_memory", "render_passes", "shaded_rays_per_batch"]
 
 RAYS_PER_TILE = 8192
 MARCH_STREAM = 1
 # Tiles shaded together (a batch of a shaded render holds at least one run).
 SHADING_TILES = 4
 DEFAULT_MEMORY_LIMIT = MEMORY_LIMIT
-# Most camera rays of one piece of work (a batch of tiles).
+# Most camera rays of one piece of work (a batch of tiles) without a shaded pass.
 MAX_RAYS_PER_BATCH = 65536
+# With a shaded pass: the camera rays of the pieces all workers hold at once,
+# and the most runs of one piece (see shaded_rays_per_batch).
+SHADED_RAYS_IN_FLIGHT = 2**19
+MAX_RUNS_PER_BATCH = 8
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
@@ -192,21 +196,50 @@ def _checked_holdouts(holdouts, n_fields):
     return indices
 
 
-def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
+def shaded_rays_per_batch(workers):
+    """Default ``max_rays_per_batch`` of a shaded render with ``workers`` processes:
+    ``SHADED_RAYS_IN_FLIGHT / workers`` camera rays in whole runs of
+    ``SHADING_TILES`` tiles, at least one run and at most ``MAX_RUNS_PER_BATCH``.
+
+    The runs of a piece are shaded together, so that the deep stages of the
+    path tracer (a few hundred rays per run) share the marcher's per-step
+    cost; dividing by the workers keeps the memory of all pieces in flight
+    (``estimated_memory``) the same whatever their number.
+    """
+    run = RAYS_PER_TILE * SHADING_TILES
+    runs = SHADED_RAYS_IN_FLIGHT // (validation.positive_int("workers", workers) * run)
+    return run * min(max(runs, 1), MAX_RUNS_PER_BATCH)
+
+
+def _rays_per_batch(max_rays_per_batch, shaded, workers):
+    """The most camera rays of a batch: ``max_rays_per_batch`` (None: the default
+    of the render), and at least one tile, or one run of tiles when ``shaded``."""
+    if max_rays_per_batch is None:
+        max_rays_per_batch = shaded_rays_per_batch(workers) if shaded else MAX_RAYS_PER_BATCH
+    rays = validation.positive_int("max_rays_per_batch", max_rays_per_batch, minimum=RAYS_PER_TILE)
+    return max(rays, RAYS_PER_TILE * SHADING_TILES) if shaded else rays
+
+
+def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays_per_batch=None):
     """Bytes the render keeps in memory for ``camera``'s image (an estimate).
 
     ``samples`` is the number of samples rendered, or their range ``(start,
-    stop)``. Per pixel: the float64 sums of the passes (the sample being
+    stop)``; ``max_rays_per_batch`` that of ``render_passes`` (None: its
+    default). Per pixel: the float64 sums of the passes (the sample being
     rendered, at most ``parts.max_blocks(start, stop)`` blocks of finished
     samples and their fold), their float32
-    output and the float64 jitter of one sample; per tile and worker
-    process: the rays and one march result per object, and with a shaded
-    pass the path state and the kept memories of a run of tiles, and the
-    adaptive marcher's working set of ``scene.ADAPTIVE_BATCH`` rays (its
-    factors and their refactoring: about three ``(C, C)`` float64 blocks per
-    ray at the default window's capacity ``C``).
+    output and the float64 jitter of one sample; per piece of work and
+    worker process (a batch of ``max_rays_per_batch`` camera rays, the most
+    it holds): the rays and one march result per
+    object, and with a shaded pass the path state and the kept memories of
+    its runs of tiles, and the adaptive marcher's working set of
+    ``scene.ADAPTIVE_BATCH`` rays (its factors and their refactoring: about
+    three ``(C, C)`` float64 blocks per ray at the default window's
+    capacity ``C``).
     """
     names = checked_passes(passes)
+    workers = validation.positive_int("workers", workers)
+    shaded = any(n in SHADED_PASSES for n in names)
     if isinstance(samples, (tuple, list)):
         start, stop = _checked_sample_range(samples, max(samples))
     else:
@@ -214,13 +247,13 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
     films = 2 + max_blocks(start, stop)
     per_pixel = (films * 8 * summed_values_per_pixel(names)
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
-    per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
+    piece_rays = _rays_per_batch(max_rays_per_batch, shaded, workers)
+    per_piece = 8 * _VALUES_PER_TILE_RAY * piece_rays * (1 + n_objects)
     window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
-    per_tile += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * ADAPTIVE_BATCH
-    if any(n in SHADED_PASSES for n in names):
-        per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE * SHADING_TILES * n_objects
-    workers = validation.positive_int("workers", workers)
-    return camera.width * camera.height * per_pixel + per_tile * workers
+    per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * ADAPTIVE_BATCH
+    if shaded:
+        per_piece += 8 * _VALUES_PER_SHADED_RAY * piece_rays * n_objects
+    return camera.width * camera.height * per_pixel + per_piece * workers
 
 
 def _tile_seed(seed, sample, obj, tile):
@@ -357,7 +390,7 @@ def _batches(sample_range, tiles, max_rays):
 
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
-                  max_rays_per_batch=MAX_RAYS_PER_BATCH, memory_limit=DEFAULT_MEMORY_LIMIT,
+                  max_rays_per_batch=None, memory_limit=DEFAULT_MEMORY_LIMIT,
                   march_options=None, shading=None, workers=1, on_sample=None,
                   should_stop=None, holdouts=(), sample_range=None, executor=None,
                   on_piece=None):
@@ -372,7 +405,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     field): lights, world, bounces and memory model. Work is done in
     batches of whole tiles of at most ``max_rays_per_batch`` rays (at least
     ``RAYS_PER_TILE``, or one run of ``SHADING_TILES`` tiles with a shaded
-    pass); after each batch ``progress(fraction_done)`` is
+    pass; None is ``MAX_RAYS_PER_BATCH``, or ``shaded_rays_per_batch(workers)``
+    with a shaded pass); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
     passes of the camera samples finished by then (an unfinished sample is
     dropped; ``cancelled`` is then True). ``should_stop()`` (no argument, True
@@ -420,8 +454,9 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     sample_range = _checked_sample_range(sample_range, samples)
     n_range = sample_range[1] - sample_range[0]
     seed = validation.positive_int("seed", seed, minimum=0)
-    max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
-                                                 minimum=RAYS_PER_TILE)
+    if max_rays_per_batch is not None:
+        max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
+                                                     minimum=RAYS_PER_TILE)
     if progress is not None and not callable(progress):
         raise validation.ArgumentError("progress must be a callable or None")
     if on_sample is not None and not callable(on_sample):
@@ -432,7 +467,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise validation.ArgumentError("on_piece must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
-    needed = estimated_memory(camera, names, len(fields), workers, sample_range)
+    needed = estimated_memory(camera, names, len(fields), workers, sample_range,
+                              max_rays_per_batch)
     if needed > limit:
         raise validation.ArgumentError(
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
@@ -465,7 +501,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     march_calls = 0
     cancelled = False
     rays_done = 0
-    batches = list(_batches(sample_range, tiles, max_rays_per_batch))
+    batches = list(_batches(sample_range, tiles,
+                            _rays_per_batch(max_rays_per_batch, shading is not None, workers)))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
