@@ -72,22 +72,25 @@ class HitMemory:
     def store(self, index, origins, directions, slots, n):
         """Record the value slots of rays ``index`` (slot arrays of those rays)."""
         t = slots["t"]
-        pos = origins[:, None, :] + t[..., None] * directions[:, None, :]
-        if "e" in slots:
-            pos = pos + slots["e"]
-        valid = np.arange(t.shape[1])[None, :] < n[:, None]
         if "deriv" in slots:
-            valid &= ~slots["deriv"]
+            valid = (np.arange(t.shape[1])[None, :] < n[:, None]) & ~slots["deriv"]
+            # The value slots first, in order.
+            order = np.argsort(~valid, axis=1, kind="stable")
+            count = valid.sum(axis=1)
+        else:
+            # Without derivative slots the first n slots are the values.
+            order, count = None, n
         # Keep the most recent MAX_POINTS value slots, nearest to the hit.
-        order = np.argsort(~valid, axis=1, kind="stable")
-        count = valid.sum(axis=1)
         first = np.maximum(count - MAX_POINTS, 0)
         take = np.minimum(count, MAX_POINTS)
         cols = first[:, None] + np.arange(MAX_POINTS)[None, :]
         cols = np.minimum(cols, t.shape[1] - 1)
-        src = np.take_along_axis(order, cols, axis=1)
+        src = cols if order is None else np.take_along_axis(order, cols, axis=1)
         keep = np.arange(MAX_POINTS)[None, :] < take[:, None]
         rows = np.arange(t.shape[0])[:, None]
+        pos = origins[:, None, :] + t[..., None] * directions[:, None, :]
+        if "e" in slots:
+            pos = pos + slots["e"]
         self.points[index] = np.where(keep[..., None], pos[rows, src], 0.0)
         self.values[index] = np.where(keep, slots["y"][rows, src], 0.0)
         self.count[index] = take
