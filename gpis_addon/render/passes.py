@@ -38,9 +38,10 @@ pass, runs of ``SHADING_TILES`` consecutive tiles (aligned on multiples of
 it) are shaded together, so that the secondary rays of a bounce are
 marched in batches of thousands; the run starting at tile ``t`` uses the
 streams of ``gpis_addon.render.integrator`` keyed by ``(seed, k, t)``. Batches
-group whole tiles (whole runs when shading), so the result does not depend
-on ``max_rays_per_batch``, nor on the number of worker processes (their
-results are added in the same order).
+group whole tiles (whole runs when shading), all marched (and shaded)
+together, each tile and run on its own streams, so the result does not
+depend on ``max_rays_per_batch``, nor on the number of worker processes
+(their results are added in the same order).
 
 The samples of a pixel are added over the canonical dyadic tree of
 ``gpis_addon.render.parts`` (each sample's sums are a leaf; a block of
