@@ -38,9 +38,10 @@ pass, runs of ``SHADING_TILES`` consecutive tiles (aligned on multiples of
 it) are shaded together, so that the secondary rays of a bounce are
 marched in batches of thousands; the run starting at tile ``t`` uses the
 streams of ``gpis_addon.render.integrator`` keyed by ``(seed, k, t)``. Batches
-group whole tiles (whole runs when shading), so the result does not depend
-on ``max_rays_per_batch``, nor on the number of worker processes (their
-results are added in the same order).
+group whole tiles (whole runs when shading), all marched (and shaded)
+together, each tile and run on its own streams, so the result does not
+depend on ``max_rays_per_batch``, nor on the number of worker processes
+(their results are added in the same order).
 
 The samples of a pixel are added over the canonical dyadic tree of
 ``gpis_addon.render.parts`` (each sample's sums are a leaf; a block of
@@ -71,15 +72,19 @@ from ..marching.adaptive import DEFAULT_N_MAX
 from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
-           "checked_fields", "estimated_memory", "render_passes"]
+           "checked_fields", "estimated_memory", "render_passes", "shaded_rays_per_batch"]
 
 RAYS_PER_TILE = 8192
 MARCH_STREAM = 1
 # Tiles shaded together (a batch of a shaded render holds at least one run).
 SHADING_TILES = 4
 DEFAULT_MEMORY_LIMIT = MEMORY_LIMIT
-# Most camera rays of one piece of work (a batch of tiles).
+# Most camera rays of one piece of work (a batch of tiles) without a shaded pass.
 MAX_RAYS_PER_BATCH = 65536
+# With a shaded pass: the camera rays of the pieces all workers hold at once,
+# and the most runs of one piece (see shaded_rays_per_batch).
+SHADED_RAYS_IN_FLIGHT = 2**19
+MAX_RUNS_PER_BATCH = 8
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
@@ -192,21 +197,50 @@ def _checked_holdouts(holdouts, n_fields):
     return indices
 
 
-def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
+def shaded_rays_per_batch(workers):
+    """Default ``max_rays_per_batch`` of a shaded render with ``workers`` processes:
+    ``SHADED_RAYS_IN_FLIGHT / workers`` camera rays in whole runs of
+    ``SHADING_TILES`` tiles, at least one run and at most ``MAX_RUNS_PER_BATCH``.
+
+    The runs of a piece are shaded together, so that the deep stages of the
+    path tracer (a few hundred rays per run) share the marcher's per-step
+    cost; dividing by the workers keeps the memory of all pieces in flight
+    (``estimated_memory``) the same whatever their number.
+    """
+    run = RAYS_PER_TILE * SHADING_TILES
+    runs = SHADED_RAYS_IN_FLIGHT // (validation.positive_int("workers", workers) * run)
+    return run * min(max(runs, 1), MAX_RUNS_PER_BATCH)
+
+
+def _rays_per_batch(max_rays_per_batch, shaded, workers):
+    """The most camera rays of a batch: ``max_rays_per_batch`` (None: the default
+    of the render), and at least one tile, or one run of tiles when ``shaded``."""
+    if max_rays_per_batch is None:
+        max_rays_per_batch = shaded_rays_per_batch(workers) if shaded else MAX_RAYS_PER_BATCH
+    rays = validation.positive_int("max_rays_per_batch", max_rays_per_batch, minimum=RAYS_PER_TILE)
+    return max(rays, RAYS_PER_TILE * SHADING_TILES) if shaded else rays
+
+
+def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays_per_batch=None):
     """Bytes the render keeps in memory for ``camera``'s image (an estimate).
 
     ``samples`` is the number of samples rendered, or their range ``(start,
-    stop)``. Per pixel: the float64 sums of the passes (the sample being
+    stop)``; ``max_rays_per_batch`` that of ``render_passes`` (None: its
+    default). Per pixel: the float64 sums of the passes (the sample being
     rendered, at most ``parts.max_blocks(start, stop)`` blocks of finished
     samples and their fold), their float32
-    output and the float64 jitter of one sample; per tile and worker
-    process: the rays and one march result per object, and with a shaded
-    pass the path state and the kept memories of a run of tiles, and the
-    adaptive marcher's working set of ``scene.ADAPTIVE_BATCH`` rays (its
-    factors and their refactoring: about three ``(C, C)`` float64 blocks per
-    ray at the default window's capacity ``C``).
+    output and the float64 jitter of one sample; per piece of work and
+    worker process (a batch of ``max_rays_per_batch`` camera rays, the most
+    it holds): the rays and one march result per
+    object, and with a shaded pass the path state and the kept memories of
+    its runs of tiles, and the adaptive marcher's working set of
+    ``scene.ADAPTIVE_BATCH`` rays (its factors and their refactoring: about
+    three ``(C, C)`` float64 blocks per ray at the default window's
+    capacity ``C``).
     """
     names = checked_passes(passes)
+    workers = validation.positive_int("workers", workers)
+    shaded = any(n in SHADED_PASSES for n in names)
     if isinstance(samples, (tuple, list)):
         start, stop = _checked_sample_range(samples, max(samples))
     else:
@@ -214,13 +248,13 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1):
     films = 2 + max_blocks(start, stop)
     per_pixel = (films * 8 * summed_values_per_pixel(names)
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
-    per_tile = 8 * _VALUES_PER_TILE_RAY * RAYS_PER_TILE * (1 + n_objects)
+    piece_rays = _rays_per_batch(max_rays_per_batch, shaded, workers)
+    per_piece = 8 * _VALUES_PER_TILE_RAY * piece_rays * (1 + n_objects)
     window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
-    per_tile += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * ADAPTIVE_BATCH
-    if any(n in SHADED_PASSES for n in names):
-        per_tile += 8 * _VALUES_PER_SHADED_RAY * RAYS_PER_TILE * SHADING_TILES * n_objects
-    workers = validation.positive_int("workers", workers)
-    return camera.width * camera.height * per_pixel + per_tile * workers
+    per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * ADAPTIVE_BATCH
+    if shaded:
+        per_piece += 8 * _VALUES_PER_SHADED_RAY * piece_rays * n_objects
+    return camera.width * camera.height * per_pixel + per_piece * workers
 
 
 def _tile_seed(seed, sample, obj, tile):
@@ -247,17 +281,12 @@ def _render_tiles(scene, camera, names, seed, march_args, shading, holdouts, pie
     return one ``_TileSums`` per piece; a ray whose nearest hit is on a field
     of ``holdouts`` counts as a miss.
 
-    Without a shading the rays of all pieces are marched together: each
-    tile keeps its own random streams (``Scene.intersect``), so the result is
-    that of marching the pieces one by one, and the marcher's per-step cost
-    is shared by more rays."""
-    if shading is not None or len(pieces) == 1:
-        return [_render_group(scene, camera, names, seed, march_args, shading, holdouts, [piece])[0]
-                for piece in pieces]
-    return _render_group(scene, camera, names, seed, march_args, shading, holdouts, pieces)
-
-
-def _render_group(scene, camera, names, seed, march_args, shading, holdouts, pieces):
+    The rays of all pieces are marched together, and with a shading their
+    secondary rays are traced together, stage by stage: each tile keeps its
+    own random streams (``Scene.intersect``) and each run its own shading
+    streams (``integrator.shade_rays``), so the result is that of rendering
+    the pieces one by one, and the marcher's per-step cost is shared by
+    more rays."""
     rays = [camera.rays(px, py) for px, py, _, _ in pieces]
     origins, directions, t_min, t_max = (np.concatenate(parts) for parts in zip(*rays))
     sizes = [r[0].shape[0] for r in rays]
@@ -271,35 +300,35 @@ def _render_group(scene, camera, names, seed, march_args, shading, holdouts, pie
         origins, directions, t_min, t_max, bounds=bounds,
         seed_of=lambda k, i: _tile_seed(seed, tile_of[i][0], k, tile_of[i][1]),
         keep_memory=shading is not None and shading.needs_memory, **march_args)
-    sums = []
-    for (_, _, sample, tile), lo, size in zip(pieces, offsets, sizes):
-        rows = slice(lo, lo + size)
-        part = hits.rows(rows)
-        samples = gp_samples[rows]
-        share = march_time * size / offsets[-1]
-        sums.append(_piece_sums(scene, camera, names, seed, march_args, shading, holdouts,
-                                directions[rows], origins[rows], part, samples, share, (sample, tile)))
-    return sums
-
-
-def _piece_sums(scene, camera, names, seed, march_args, shading, holdouts, directions, origins,
-                hits, gp_samples, march_time, sample_tile):
-    """The ``_TileSums`` of one piece's rays from their nearest ``hits``."""
-    sample, tile = sample_tile
-    n = origins.shape[0]
-    counts = {key: sum(int(np.count_nonzero(getattr(r, key))) for r in hits.results)
-              for key in ("culled", "truncated", "pruned")}
-    hit = hits.hit & ~np.isin(hits.obj, list(holdouts))
-    position = np.where(hit[:, None], hits.position, 0.0)
-    radiance = None
+    radiance, shading_counts = None, [{} for _ in pieces]
     if shading is not None:
         start = time.perf_counter()
         secondary_args = {k: v for k, v in march_args.items() if k != "normals"}
+        runs = [((seed, sample, tile), size) for (_, _, sample, tile), size in zip(pieces, sizes)]
         radiance, secondary, shading_counts = shade_rays(
-            scene.fields, shading, origins, directions, hits, (seed, sample, tile), secondary_args)
+            scene.fields, shading, origins, directions, hits, runs, secondary_args)
         march_time += time.perf_counter() - start
         gp_samples = gp_samples + secondary
-        counts.update(shading_counts)
+    sums = []
+    for lo, size, counts in zip(offsets, sizes, shading_counts):
+        rows = slice(lo, lo + size)
+        share = march_time * size / offsets[-1]
+        sums.append(_piece_sums(camera, names, holdouts, directions[rows], hits.rows(rows),
+                                gp_samples[rows], None if radiance is None else radiance[rows],
+                                counts, share))
+    return sums
+
+
+def _piece_sums(camera, names, holdouts, directions, hits, gp_samples, radiance, shading_counts,
+                march_time):
+    """The ``_TileSums`` of one piece's rays from their nearest ``hits``, their
+    radiance (None without a shading) and the counters of their shading."""
+    n = directions.shape[0]
+    counts = {key: sum(int(np.count_nonzero(getattr(r, key))) for r in hits.results)
+              for key in ("culled", "truncated", "pruned")}
+    counts.update(shading_counts)
+    hit = hits.hit & ~np.isin(hits.obj, list(holdouts))
+    position = np.where(hit[:, None], hits.position, 0.0)
     depth = np.zeros(n)
     if "Depth" in names:
         depth[hit] = camera.planar_depth(position[hit])
@@ -362,7 +391,7 @@ def _batches(sample_range, tiles, max_rays):
 
 def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"),
                   method="adaptive", eta=1e-3, n_steps=32, n_max=None, seed=0, progress=None,
-                  max_rays_per_batch=MAX_RAYS_PER_BATCH, memory_limit=DEFAULT_MEMORY_LIMIT,
+                  max_rays_per_batch=None, memory_limit=DEFAULT_MEMORY_LIMIT,
                   march_options=None, shading=None, workers=1, on_sample=None,
                   should_stop=None, holdouts=(), sample_range=None, executor=None,
                   on_piece=None):
@@ -377,7 +406,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     field): lights, world, bounces and memory model. Work is done in
     batches of whole tiles of at most ``max_rays_per_batch`` rays (at least
     ``RAYS_PER_TILE``, or one run of ``SHADING_TILES`` tiles with a shaded
-    pass); after each batch ``progress(fraction_done)`` is
+    pass; None is ``MAX_RAYS_PER_BATCH``, or ``shaded_rays_per_batch(workers)``
+    with a shaded pass); after each batch ``progress(fraction_done)`` is
     called, and if it returns ``False`` the render stops and returns the
     passes of the camera samples finished by then (an unfinished sample is
     dropped; ``cancelled`` is then True). ``should_stop()`` (no argument, True
@@ -425,8 +455,9 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     sample_range = _checked_sample_range(sample_range, samples)
     n_range = sample_range[1] - sample_range[0]
     seed = validation.positive_int("seed", seed, minimum=0)
-    max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
-                                                 minimum=RAYS_PER_TILE)
+    if max_rays_per_batch is not None:
+        max_rays_per_batch = validation.positive_int("max_rays_per_batch", max_rays_per_batch,
+                                                     minimum=RAYS_PER_TILE)
     if progress is not None and not callable(progress):
         raise validation.ArgumentError("progress must be a callable or None")
     if on_sample is not None and not callable(on_sample):
@@ -437,7 +468,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise validation.ArgumentError("on_piece must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
-    needed = estimated_memory(camera, names, len(fields), workers, sample_range)
+    needed = estimated_memory(camera, names, len(fields), workers, sample_range,
+                              max_rays_per_batch)
     if needed > limit:
         raise validation.ArgumentError(
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
@@ -470,7 +502,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     march_calls = 0
     cancelled = False
     rays_done = 0
-    batches = list(_batches(sample_range, tiles, max_rays_per_batch))
+    batches = list(_batches(sample_range, tiles,
+                            _rays_per_batch(max_rays_per_batch, shading is not None, workers)))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
