@@ -96,6 +96,14 @@ def single():
     return {"plain": plain(), "shaded": shaded(), "uniform": uniform}
 
 
+def test_should_stop_is_asked_here_not_sent_with_the_pieces(single):
+    """With an executor ``should_stop`` stays in this process: a callable that
+    cannot be pickled works with a process pool, and changes nothing."""
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        result = plain(executor=pool, should_stop=lambda: False)
+    assert_same_passes(result.passes, single["plain"].passes)
+
+
 def test_a_thread_pool_gives_the_single_process_passes(single):
     with ThreadPoolExecutor(3) as pool:
         assert_same_passes(plain(executor=pool).passes, single["plain"].passes)

@@ -484,8 +484,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
-    if should_stop is not None and workers == 1:
-        march_args["should_stop"] = should_stop  # stops inside a tile's march
+    if should_stop is not None and workers == 1 and executor is None:
+        march_args["should_stop"] = should_stop  # stops inside a tile's march, in this process
     extra_counts = shading.count_keys if shading is not None else ()
 
     H, W = camera.height, camera.width
