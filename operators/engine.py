@@ -12,10 +12,13 @@ without any other thread touching Blender data.  After every finished
 sample the passes of the samples so far are written into the Render Result,
 so the Image Editor fills in progressively.  Esc (``test_break``) is checked
 before each object's signed distance grid, between the pieces of its
-band distances (``MeshSDF(progress=...)``), and after every tile of
-``RAYS_PER_TILE`` camera rays (the smallest batch ``render_passes`` takes,
-which keeps the wait short); it stops the render there, and the finished
-samples stay in the Render Result.
+band distances (``MeshSDF(progress=...)``), and while marching before
+every step of the march (every 0.25 s while worker processes march, which
+are then stopped: ``render_passes(should_stop=...)``); it stops the render
+there, and the finished samples stay in the Render Result. The camera rays
+are marched in ``progressive_rays_per_batch`` batches: as large as the
+core's default, which shares the marcher's per-step cost among many tiles,
+but no larger than one sample, so that each sample shows when it is done.
 
 The seed of frame ``n`` is ``engine_job.frame_seed`` of the scene's GPIS seed and
 ``n``: the frames of an animation are independent realizations, and a frame
@@ -38,7 +41,7 @@ from dataclasses import replace
 
 import bpy
 
-from ..gpis_addon.render.passes import RAYS_PER_TILE, render_passes
+from ..gpis_addon.render.passes import progressive_rays_per_batch, render_passes
 from ..gpis_addon.validation import ArgumentError
 from . import engine_viewport
 from .engine_job import (BUILTIN_PASSES, ENGINE_ID, empty_passes, engine_passes, read_engine_job,
@@ -96,11 +99,13 @@ class FrameRender:
             return self._stopped_before_marching()
         self.march_start = time.perf_counter()
         try:
-            result = render_passes(fields, job.camera, progress=self._progress,
-                                   on_sample=self._on_sample, max_rays_per_batch=RAYS_PER_TILE,
+            kwargs = job.render_kwargs()
+            batch = progressive_rays_per_batch(job.camera, job.shading is not None, kwargs["workers"])
+            result = render_passes(fields, job.camera, progress=self._progress, should_stop=self.stopped,
+                                   on_sample=self._on_sample, max_rays_per_batch=batch,
                                    executor=job.executor,
                                    on_piece=self._on_piece if job.executor is not None else None,
-                                   **job.render_kwargs())
+                                   **kwargs)
         except ArgumentError as exc:  # the core names the offending argument
             raise SceneError(f"GPIS render: {exc}") from None
         if result.samples_done == 0 or result.samples_done != self.samples_done:

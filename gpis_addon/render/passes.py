@@ -72,7 +72,8 @@ from ..marching.adaptive import DEFAULT_N_MAX
 from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
-           "checked_fields", "estimated_memory", "render_passes", "shaded_rays_per_batch"]
+           "checked_fields", "estimated_memory", "progressive_rays_per_batch", "render_passes",
+           "shaded_rays_per_batch"]
 
 RAYS_PER_TILE = 8192
 MARCH_STREAM = 1
@@ -210,6 +211,16 @@ def shaded_rays_per_batch(workers):
     run = RAYS_PER_TILE * SHADING_TILES
     runs = SHADED_RAYS_IN_FLIGHT // (validation.positive_int("workers", workers) * run)
     return run * min(max(runs, 1), MAX_RUNS_PER_BATCH)
+
+
+def progressive_rays_per_batch(camera, shaded, workers=1):
+    """``max_rays_per_batch`` for a render shown sample by sample (F12): the
+    default batch, but at most one camera sample of ``camera``'s image in
+    whole tiles (whole runs of tiles when ``shaded``), so that a sample is
+    finished, and can be shown, when its own rays are."""
+    unit = RAYS_PER_TILE * (SHADING_TILES if shaded else 1)
+    one_sample = -(-camera.width * camera.height // unit) * unit
+    return min(_rays_per_batch(None, shaded, workers), one_sample)
 
 
 def _rays_per_batch(max_rays_per_batch, shaded, workers):

@@ -254,8 +254,8 @@ def esc(extension, monkeypatch):
 
 
 def test_esc_while_marching_keeps_the_finished_samples(extension, scene, esc):
-    # Esc is checked after each batch of RAYS_PER_TILE rays: with two tiles per
-    # sample, sample 1 ends a batch before sample 2 is marched
+    # a batch holds at most one sample (progressive_rays_per_batch): with two
+    # tiles per sample, sample 1 ends a batch before sample 2 is marched
     tile = module(extension, "gpis_addon.render.passes").RAYS_PER_TILE
     scene.render.resolution_x, scene.render.resolution_y = 96, 90
     assert tile < 96 * 90 < 2 * tile
@@ -270,6 +270,27 @@ def test_esc_while_marching_keeps_the_finished_samples(extension, scene, esc):
     for name in ("Depth", "Normal", "Position"):
         np.testing.assert_array_equal(still[name], ref.passes[name], err_msg=name)
     np.testing.assert_array_equal(still["GPIS Samples"], ref.passes["Samples"])
+
+
+def test_esc_is_asked_at_every_step_of_the_march(extension, scene, esc):
+    """Esc is asked before every step of the march, not only between batches
+    (here each batch is one sample of two tiles), so a stop does not wait for
+    the end of a sample."""
+    scene.render.resolution_x, scene.render.resolution_y = 96, 90
+    marching = {}
+
+    def stop(state):
+        if state["fields"] >= 1:
+            marching.setdefault("first", state["checks"])
+        return False
+
+    esc["stop"] = stop
+    bpy.ops.render.render(write_still=True)
+    samples = scene.gpis_render.samples
+    assert esc["samples"] == samples
+    # Checks between batches come to about ten per sample here; a sample's
+    # march takes over a hundred steps.
+    assert esc["checks"] - marching["first"] > 20 * samples
 
 
 @pytest.mark.parametrize("fields_before_esc", [0, 1])
