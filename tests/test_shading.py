@@ -259,6 +259,18 @@ def test_shaded_pieces_hold_fewer_runs_with_more_workers():
         estimated_memory(camera, SHADED, max_rays_per_batch=RAYS_PER_TILE)
 
 
+def test_progressive_batches_hold_at_most_one_sample():
+    """F12's batches: the default, but no more than one sample's whole tiles
+    (or runs of tiles with a shading)."""
+    from gpis_addon.render.passes import MAX_RAYS_PER_BATCH, progressive_rays_per_batch, shaded_rays_per_batch
+    run = RAYS_PER_TILE * SHADING_TILES
+    small, large = camera_at(width=96, height=90), camera_at(width=512, height=512)
+    assert progressive_rays_per_batch(small, False) == 2 * RAYS_PER_TILE
+    assert progressive_rays_per_batch(large, False) == MAX_RAYS_PER_BATCH
+    assert progressive_rays_per_batch(small, True, workers=2) == run
+    assert progressive_rays_per_batch(large, True, workers=2) == shaded_rays_per_batch(2) == 8 * run
+
+
 def test_combined_error_is_the_standard_error_of_the_pixel_mean():
     """With two samples the standard error is |L0 - L1| / 2, L0 the one-sample image."""
     shading = Shading(materials=[Material((0.8, 0.8, 0.8))], lights=[SunLight([0, 0, 1], 2.0)],
