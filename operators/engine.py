@@ -123,13 +123,18 @@ class FrameRender:
         return None
 
     def write(self, passes):
-        """The core ``passes`` into the Render Result (one rectangle: the whole frame)."""
+        """The core ``passes`` into the Render Result (one rectangle: the whole frame).
+
+        Each pass's pixels go in with ``foreach_set`` from the flat float32
+        array (assigning the (W*H, C) array to ``rect`` reads it value by
+        value: 0.1 s per write of a 256 x 256 frame, against 2 ms)."""
         camera = self.job.camera
         result = self.engine.begin_result(0, 0, camera.width, camera.height, layer=self.layer)
         try:
             render_layer = result.layers[0]
             for engine_pass in self.result_passes:
-                render_layer.passes[engine_pass.name].rect = result_pixels(engine_pass, passes)
+                pixels = result_pixels(engine_pass, passes)
+                render_layer.passes[engine_pass.name].rect.foreach_set(pixels.ravel())
         finally:
             self.engine.end_result(result)
 
