@@ -78,12 +78,15 @@ def test_should_stop_must_be_callable():
 
 
 def test_render_stops_inside_a_long_tile():
-    """One tile of 8190 rays with a short lengthscale takes over two minutes
-    to march; a stop requested 1 s in ends it inside the march."""
-    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.2, 0.01))
+    """One tile of 8190 rays with a very short lengthscale, each value
+    conditioned on all its ray's points (``n_max=0``), takes over 20 s to
+    march on this machine (1.2 s with the default window at l = 0.01: too
+    short to be stopped inside); a stop requested 1 s in ends it inside the
+    march."""
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.2, 0.001))
     stop = StopLater(1.0)
     started = time.perf_counter()
-    result = render_passes([field], camera(90, 91), samples=1, should_stop=stop)
+    result = render_passes([field], camera(90, 91), samples=1, should_stop=stop, n_max=0)
     elapsed = stop.seconds_since_request()
     print(f"tile march stopped {elapsed:.2f} s after the request "
           f"({time.perf_counter() - started:.2f} s in)")
