@@ -26,11 +26,10 @@ from gpis_addon.render.integrator import Shading
 from gpis_addon.render.lights import SunLight
 from gpis_addon.render.materials import Material
 from gpis_addon.render.passes import RAYS_PER_TILE, render_passes
+from tests.clusters import CLUSTER_WAIT, one_worker_cluster
 
 PLAIN = ("Alpha", "Depth", "Normal", "Samples")
 SHADED = ("Combined", "CombinedError")
-# Seconds the cluster tests wait for workers to come or tasks to go.
-CLUSTER_WAIT = 120
 
 
 def camera(width=16, height=12):
@@ -120,17 +119,10 @@ def test_a_thread_pool_gives_the_single_process_passes(single):
 
 @pytest.fixture(scope="module")
 def cluster():
-    distributed = pytest.importorskip("distributed")
-    import dask
+    pytest.importorskip("distributed")
     from gpis_addon.workers import DASK_WORKER_CONFIG
-    # held while the cluster lives: the workers it restarts get it too
-    with dask.config.set(DASK_WORKER_CONFIG):
-        with distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
-                                      dashboard_address=None, scheduler_port=0,
-                                      silence_logs=40) as local:
-            with distributed.Client(local) as client:
-                client.wait_for_workers(1, timeout=CLUSTER_WAIT)
-                yield local, client
+    with one_worker_cluster(DASK_WORKER_CONFIG) as (local, client):
+        yield local, client
 
 
 def test_dask_workers_get_this_processs_environment(cluster):

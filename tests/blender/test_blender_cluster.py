@@ -16,11 +16,10 @@ import pytest
 
 from test_blender_engine import read_exr, scene  # noqa: F401 (scene is a fixture)
 from test_blender_settings import _drawn
+from tests.clusters import one_worker_cluster
 
 distributed = pytest.importorskip("distributed")
 
-# Seconds the cluster may take to start its worker.
-CLUSTER_WAIT = 120
 # No scheduler listens on the discard port.
 UNREACHABLE = "tcp://127.0.0.1:9"
 
@@ -31,16 +30,9 @@ def module(extension, name):
 
 @pytest.fixture(scope="module")
 def address(extension):
-    import dask
-
     config = module(extension, "gpis_addon.workers").DASK_WORKER_CONFIG
-    with dask.config.set(config):
-        with distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
-                                      dashboard_address=None, scheduler_port=0,
-                                      silence_logs=40) as cluster:
-            with distributed.Client(cluster) as client:
-                client.wait_for_workers(1, timeout=CLUSTER_WAIT)
-            yield cluster.scheduler_address
+    with one_worker_cluster(config) as (cluster, _):
+        yield cluster.scheduler_address
 
 
 @pytest.fixture
