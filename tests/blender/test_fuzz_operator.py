@@ -302,15 +302,18 @@ def run_case(seed, capfd):
     return "finished", description
 
 
-def test_fuzz_operator(extension, empty_file, capfd):
+def _run_cases(case, cases, label, capfd):
+    """Run ``case(seed, capfd)`` for ``cases`` seeds from ``FIRST_SEED``, print a
+    summary, and return the outcome counts and the failures (every case runs;
+    all failures are listed at the end)."""
     start = time.perf_counter()
     outcomes = {"finished": 0, "refused": 0, "failed": 0}
     refusals = set()
     failures = []
-    for seed in range(FIRST_SEED, FIRST_SEED + CASES):
+    for seed in range(FIRST_SEED, FIRST_SEED + cases):
         try:
-            kind, detail = run_case(seed, capfd)
-        except AssertionError as exc:  # every case runs; all failures are listed at the end
+            kind, detail = case(seed, capfd)
+        except AssertionError as exc:
             kind = "failed"
             failures.append(str(exc).splitlines()[0])
         outcomes[kind] += 1
@@ -318,13 +321,18 @@ def test_fuzz_operator(extension, empty_file, capfd):
             refusals.add(re.sub(r"'[^']*'", "'...'", detail))
     elapsed = time.perf_counter() - start
     with capfd.disabled():
-        print(f"\nfuzz: {CASES} cases (seeds {FIRST_SEED}..{FIRST_SEED + CASES - 1}: "
+        print(f"\n{label}: {cases} cases (seeds {FIRST_SEED}..{FIRST_SEED + cases - 1}: "
               f"{outcomes['finished']} finished, {outcomes['refused']} refused, "
               f"{outcomes['failed']} failed) in {elapsed:.1f} s")
         for refusal in sorted(refusals):
             print("  refused: " + refusal)
         for failure in failures:
             print("  FAILED: " + failure)
+    return outcomes, failures
+
+
+def test_fuzz_operator(extension, empty_file, capfd):
+    outcomes, failures = _run_cases(run_case, CASES, "fuzz", capfd)
     assert not failures, failures
     # Both outcomes occur in the fixed sample, so it exercises both paths.
     assert outcomes["finished"] > 0 and outcomes["refused"] > 0
@@ -357,28 +365,6 @@ def bake_case(seed, capfd):
 
 @pytest.mark.slow  # about 45 s: a rational quadratic kernel's torus grows to the memory limit
 def test_fuzz_sample_mesh(extension, empty_file, capfd):
-    start = time.perf_counter()
-    cases = CASES if WIDE else DEFAULT_BAKE_CASES
-    outcomes = {"finished": 0, "refused": 0, "failed": 0}
-    refusals = set()
-    failures = []
-    for seed in range(FIRST_SEED, FIRST_SEED + cases):
-        try:
-            kind, detail = bake_case(seed, capfd)
-        except AssertionError as exc:
-            kind = "failed"
-            failures.append(str(exc).splitlines()[0])
-        outcomes[kind] += 1
-        if kind == "refused":
-            refusals.add(re.sub(r"'[^']*'", "'...'", detail))
-    elapsed = time.perf_counter() - start
-    with capfd.disabled():
-        print(f"\nbake fuzz: {cases} cases (seeds {FIRST_SEED}..{FIRST_SEED + cases - 1}: "
-              f"{outcomes['finished']} finished, {outcomes['refused']} refused, "
-              f"{outcomes['failed']} failed) in {elapsed:.1f} s")
-        for refusal in sorted(refusals):
-            print("  refused: " + refusal)
-        for failure in failures:
-            print("  FAILED: " + failure)
+    outcomes, failures = _run_cases(bake_case, CASES if WIDE else DEFAULT_BAKE_CASES, "bake fuzz", capfd)
     assert not failures, failures
     assert outcomes["finished"] > 0 and outcomes["refused"] > 0
