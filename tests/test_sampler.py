@@ -5,6 +5,7 @@ import pytest
 
 from gpis_addon import Matern52, RationalQuadratic, SquaredExponential
 from gpis_addon.gp.sampler import OnlineSampler, window_slack
+from gpis_addon.marching.memory import RayMemory
 
 N_DRAWS = 100_000
 
@@ -94,6 +95,67 @@ def test_pruning_keeps_the_exact_factor_of_the_retained_points(n_max, slack):
         assert np.allclose(s.chol[r, :k, :k], L, atol=1e-10)
         assert np.allclose(s.w[r, :k], np.linalg.solve(L, vals[r, -k:] - mu[r, -k:]), atol=1e-8)
         assert np.array_equal(s.chol[r, k:, k:], np.eye(s.capacity - k)) and not np.any(s.w[r, k:])
+
+
+def se_covariance(sigma, l, items):
+    """Exact covariance of values ``g(x)`` and slopes ``u . grad g(x)`` (``u`` None for a
+    value) under the squared exponential: ``sigma^2 e^{-r^2/2}``, ``r = |x - y| / l``,
+    its derivative ``-sigma^2 e^{-r^2/2} u.(x - y) / l^2`` and the slope variance
+    ``sigma^2 / l^2`` (at most one slope per ray, so never two slopes apart)."""
+    K = np.empty((len(items), len(items)))
+    for i, (x, u) in enumerate(items):
+        for j, (y, v) in enumerate(items):
+            e = np.exp(-np.sum((x - y) ** 2) / (2 * l * l))
+            if u is None and v is None:
+                K[i, j] = sigma**2 * e
+            elif u is not None and v is not None:
+                K[i, j] = sigma**2 / l**2
+            else:
+                w, a, b = (u, x, y) if u is not None else (v, y, x)
+                K[i, j] = -sigma**2 * e * (w @ (a - b)) / l**2
+    return K
+
+
+def test_memory_window_keeps_the_exact_factor_of_the_retained_slots():
+    """Rays conditioned on off-ray values and a slope: while the observations are in
+    the window a full window evicts its oldest slot (Givens), afterwards the window is
+    cut on the draw schedule; after every draw the factor and residuals are those of
+    the retained slots, the last n of what the ray was conditioned on."""
+    sigma, l, n_max = 0.8, 0.5, 4
+    kernel = SquaredExponential(sigma, l)
+    rng = np.random.default_rng(3)
+    R = 12
+    d = along_z(R)
+    o = rng.normal(scale=0.2, size=(R, 3))
+    points = o[:, None] + rng.normal(scale=0.3, size=(R, 3, 3))
+    u = rng.normal(size=(R, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    directions = np.zeros((R, 3, 3))
+    directions[:, 2] = u
+    count = np.where(np.arange(R) % 3 == 0, 1, 3)
+    values = rng.normal(scale=0.5, size=(R, 3))
+    mem = RayMemory(points, values, np.tile([False, False, True], (R, 1)), directions, count)
+    s = OnlineSampler(kernel, d, n_max=n_max, memory=True)
+    s.observe(o, mem)
+    assert np.array_equal(s.observed, count)
+    items = [[(points[r, k], u[r] if k == 2 else None) for k in range(count[r])] for r in range(R)]
+    y = [list(values[r, :count[r]]) for r in range(R)]
+    full_seen = False
+    for i in range(3 * n_max + 2):
+        t = np.full(R, 0.05 + 0.15 * i)
+        mu = rng.normal(size=R)
+        full_seen |= bool(np.any(s.n == s.top))
+        f = s.draw(t, mu, rng.standard_normal(R))
+        for r in range(R):
+            items[r].append((o[r] + t[r] * d[r], None))
+            y[r].append(f[r] - mu[r])
+            k = s.n[r]
+            K = se_covariance(sigma, l, items[r][-k:]) + s.nugget * np.diag(
+                [sigma**2 / l**2 if u_ is not None else sigma**2 for _, u_ in items[r][-k:]])
+            L = np.linalg.cholesky(K)
+            assert np.allclose(s.chol[r, :k, :k], L, atol=1e-9), (i, r)
+            assert np.allclose(s.w[r, :k], np.linalg.solve(L, y[r][-k:]), atol=1e-8), (i, r)
+    assert full_seen and np.all(s.observed == 0) and np.all(s.n <= s.top - 1)
 
 
 @pytest.mark.parametrize("slack", [1, None])

@@ -37,8 +37,11 @@ back to its last ``n_max`` points, refactored afresh
 (``OnlineSampler._keep_last``): rays cut on the schedule of their own draws,
 so that a ray's values do not depend on the other rays of its batch, and
 most rays of a batch are cut together, in one pass over the whole batch.
-With ``slack=1`` (samplers with memory, and the exact set capped at
-``max_points``) adding a point beyond the limit evicts the oldest one:
+A ray conditioned on memory observations (off the ray, or a derivative) is
+cut only once they have left its last ``n_max`` points; until then a full
+window (``n_max + slack`` points) evicts its oldest point. With
+``slack=1`` (the exact set capped at ``max_points``) adding a point beyond
+the limit evicts the oldest one:
 writing ``L = [[a, 0], [x, L3]]``, the remaining points have the factor
 ``L3'`` with ``L3' L3'^T = L3 L3^T + x x^T`` (eq. (4)), a rank-1 Cholesky
 update done by Givens rotations in O(n^2) (``OnlineSampler._evict_oldest``).
@@ -146,7 +149,7 @@ class OnlineSampler:
         self.memory = bool(memory)
         if slack is None:
             slack = window_slack(n_max) if n_max is not None else 1
-        self.slack = int(slack) if not self.memory else 1
+        self.slack = int(slack)
         self.top = self.limit + self.slack
         r = self.sqrt_a.shape[0]
         cap = min(max(int(capacity), 2), self.top)
@@ -160,6 +163,7 @@ class OnlineSampler:
         self.n = np.zeros(r, dtype=np.int64)
         self.pruned = np.zeros(r, dtype=bool)
         self.drawn = np.zeros(r, dtype=np.int64)
+        self.observed = np.zeros(r, dtype=np.int64)
         self.determined = 0
 
     @property
@@ -234,6 +238,7 @@ class OnlineSampler:
         self.n = self.n[rows]
         self.pruned = self.pruned[rows]
         self.drawn = self.drawn[rows]
+        self.observed = self.observed[rows]
         self.sqrt_a = self.sqrt_a[rows]
         self.a = self.a[rows]
         self.directions = self.directions[rows]
@@ -294,12 +299,26 @@ class OnlineSampler:
         if self.capacity < self.top and np.any(self.n >= self.capacity):
             self._resize(min(2 * self.capacity, self.top))
 
+    def _evict_if_full(self, active=None):
+        """Rays (of ``active``) whose window is full drop their oldest point (eq. (4)).
+
+        Only rays with memory observations in their window get there: a cut
+        (``_keep_last``) waits until the observations have left the window.
+        """
+        if self.slack > 1 and self.memory:
+            full = self.n >= self.top
+            if active is not None:
+                full &= active
+            if np.any(full):
+                self._evict_oldest(np.flatnonzero(full))
+
     def draw(self, t_new, mu_new, z, active=None):
         """Draw ``f(t_new)`` given standard normals ``z``; returns f (R,).
 
         Rows where ``active`` is False are computed but leave the state as is.
         """
         self._ensure_room()
+        self._evict_if_full(active)
         mean, var, v = self.conditional(t_new, mu_new)
         add = var > self.determined_tol * self.variance
         if active is not None:
@@ -318,7 +337,7 @@ class OnlineSampler:
         self._append(add, v, s, z, fields)
         if self.slack > 1:
             self.drawn += 1 if active is None else active
-            due = (self.drawn % self.slack == 0) & (self.n > self.limit)
+            due = (self.drawn % self.slack == 0) & (self.n - self.limit >= np.maximum(self.observed, 1))
             if active is not None:
                 due &= active
             if np.any(due):
@@ -352,6 +371,7 @@ class OnlineSampler:
             prior = (1.0 + self.nugget) * np.where(
                 is_deriv, self.variance * kern.curvature * np.einsum("ri,ij,rj->r", u, A, u), self.variance)
             self._ensure_room()
+            self._evict_if_full(present)
             m = int(self.n.max(initial=0))
             kv = self._covariance_of_observation(x, is_deriv, u, origins, present, m)
             v = solve_lower(self.factor, kv, m)
@@ -361,6 +381,7 @@ class OnlineSampler:
             z = (memory.values[:, k] - rays_einsum("ir,ir->r", v, self.whitened[:m])) / s
             self._append(add, v, s, z, {"t": t_k, "y": memory.values[:, k], "b": b, "c": c, "p": p, "q": q,
                                         "deriv": is_deriv, "e": e, "u": u})
+        self.observed = self.n.copy()
 
     def _covariance_of_observation(self, x, is_deriv, u, origins, present, m):
         """Covariance of a new observation at ``x`` (value, or ``u . grad g``) with the first ``m`` slots (m, R)."""
@@ -389,7 +410,9 @@ class OnlineSampler:
         state an uninterrupted draw on those points alone would have left.
         The conditional variance of each kept point given the earlier kept ones
         is at least what it was given all its predecessors, so the diagonal
-        stays above ``determined_tol sigma^2``. Values only (no memory slots).
+        stays above ``determined_tol sigma^2``. The kept points are values on
+the ray: ``draw`` cuts a ray only once its memory observations are older
+than them.
         Rays are cut on the schedule of their own draw counts, so most rays
         of a batch are cut together; then every ray is computed and the others
         masked out, since scattering into the rays axis costs more than the
@@ -422,6 +445,8 @@ class OnlineSampler:
         for name, values in (("t", t), ("y", y)):
             new[name] = np.zeros((m, r))
             new[name][:keep] = values
+        # The kept points are values on the ray: their memory fields are zero.
+        memory_fields = MEMORY_FIELDS if self.memory else ()
         if whole:
             cut = np.zeros(self.n_rays, dtype=bool)
             cut[rows] = True
@@ -430,13 +455,19 @@ class OnlineSampler:
             np.copyto(self.whitened[:m], w, where=cut)
             for name in new:
                 np.copyto(self.slots[name][:m], new[name], where=cut)
+            for name in memory_fields:
+                values = self.slots[name][:m]
+                np.copyto(values, np.zeros((), values.dtype), where=cut if values.ndim == 2 else cut[:, None])
         else:
             self.factor[:keep, :keep, rows] = chol
             self.factor[keep:m, :m, rows] = rest
             self.whitened[:m, rows] = w
             for name in new:
                 self.slots[name][:m, rows] = new[name]
+            for name in memory_fields:
+                self.slots[name][:m, rows] = 0
         self.n[rows] = keep
+        self.observed[rows] = 0
         self.pruned[rows] = True
 
     def _evict_oldest(self, rows):
@@ -486,4 +517,5 @@ class OnlineSampler:
             values[:m - 1] = np.where(mask, values[1:m], values[:m - 1])
             values[m - 1] = np.where(mask, 0, values[m - 1])
         self.n[rows] -= 1
+        self.observed[rows] = np.maximum(self.observed[rows] - 1, 0)
         self.pruned[rows] = True
