@@ -51,8 +51,9 @@ update done by Givens rotations in O(n^2) (``OnlineSampler._evict_oldest``).
 factor is then one contiguous ``(j, R)`` block, and the forward substitution
 is ``C`` reductions over such blocks (measured 3-6x faster than rays first at
 n = 8..32). Past each ray's ``n`` points the factor is the identity and the
-residuals are zero. The capacity ``C`` doubles when a ray fills it and is
-the working set is compacted in place (``keep``), so neither copies whole
+residuals and slots are zero, so a new value on the ray writes only its
+``t`` and ``y``. The capacity ``C`` doubles when a ray fills it and the
+working set is compacted in place (``keep``), so neither copies whole
 factors on every draw.
 
 **Memory** (method note section 7). Rays that leave a hit start conditioned
@@ -328,13 +329,8 @@ class OnlineSampler:
             self.determined += int(np.count_nonzero(~add))
         s = np.sqrt(np.where(add, var, 1.0))
         f = np.where(add, mean + s * z, mean)
-        fields = {"t": t_new, "y": f - mu_new}
-        if self.memory:
-            zero = np.zeros_like(t_new)
-            zero3 = np.zeros(t_new.shape + (3,))
-            fields.update(b=zero, c=zero, p=zero, q=zero, deriv=np.zeros(t_new.shape, dtype=bool),
-                          e=zero3, u=zero3)
-        self._append(add, v, s, z, fields)
+        # A value on the ray has zero memory fields, and so has every slot past a ray's count.
+        self._append(add, v, s, z, {"t": t_new, "y": f - mu_new})
         if self.slack > 1:
             self.drawn += 1 if active is None else active
             due = (self.drawn % self.slack == 0) & (self.n - self.limit >= np.maximum(self.observed, 1))
