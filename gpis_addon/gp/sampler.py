@@ -52,9 +52,10 @@ factor is then one contiguous ``(j, R)`` block, and the forward substitution
 is ``C`` reductions over such blocks (measured 3-6x faster than rays first at
 n = 8..32). Past each ray's ``n`` points the factor is the identity and the
 residuals and slots are zero, so a new value on the ray writes only its
-``t`` and ``y``. The capacity ``C`` doubles when a ray fills it and the
-working set is compacted in place (``keep``), so neither copies whole
-factors on every draw.
+``t`` and ``y``. With a window the capacity ``C`` is the full window
+(``n_max + slack``) from the start; without one it starts at 8 and
+doubles when a ray fills it. The working set is compacted in place
+(``keep``), so neither copies whole factors on every draw.
 
 **Memory** (method note section 7). Rays that leave a hit start conditioned
 on observations of the realization they leave (``gpis_addon.marching.memory``): values
@@ -127,7 +128,8 @@ class OnlineSampler:
     ``n_max`` is None: a ray that would exceed it is pruned from then on and
     counted in ``pruned`` (an approximation, reported); ``slack`` is how far a
     window of ``n_max`` grows before it is cut back (module docstring,
-    Pruning). Per slot the sampler
+    Pruning); ``capacity`` the initial slots per ray (default: the window,
+    or 8 without one). Per slot the sampler
     keeps ``t`` (position along the ray) and ``y`` (the residual value
     ``f - mu``, or the derivative residual for a derivative slot); with
     ``memory=True`` also the off-ray geometry of observations (see module
@@ -136,7 +138,7 @@ class OnlineSampler:
     are rays-first views of it.
     """
 
-    def __init__(self, kernel, directions, n_max=None, max_points=96, determined_tol=1e-8, capacity=8,
+    def __init__(self, kernel, directions, n_max=None, max_points=96, determined_tol=1e-8, capacity=None,
                  memory=False, nugget=1e-10, slack=None):
         self.kernel = kernel
         self.phi = kernel.phi
@@ -153,6 +155,8 @@ class OnlineSampler:
         self.slack = int(slack)
         self.top = self.limit + self.slack
         r = self.sqrt_a.shape[0]
+        if capacity is None:
+            capacity = self.top if n_max is not None else 8
         cap = min(max(int(capacity), 2), self.top)
         fields = SLOT_FIELDS + (MEMORY_FIELDS if self.memory else ())
         self.slots = {name: np.zeros((cap, r, 3) if name in VECTOR_FIELDS else (cap, r),
