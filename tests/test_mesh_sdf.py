@@ -464,6 +464,16 @@ def test_band_box_contains_every_point_with_small_mean(torus_sdf, hemisphere):
         assert np.all(tight_lo >= sdf.lo - grow - 1e-12) and np.all(tight_hi <= sdf.hi + grow + 1e-12)
 
 
+def test_kept_band_boxes_are_those_computed_afresh_and_cannot_be_changed(hemisphere):
+    widths = [0.01 * k * hemisphere.band for k in range(20)] + [0.0, 0.05 * hemisphere.band]
+    for width in widths:
+        lo, hi = hemisphere.band_box(width)
+        fresh = hemisphere._band_box(width)
+        assert np.array_equal(lo, fresh[0]) and np.array_equal(hi, fresh[1])
+        lo[:] = np.nan
+        assert np.array_equal(hemisphere.band_box(width)[0], fresh[0])
+
+
 # --------------------------------------------------------------------------
 # Mesh topology and clean-up
 

@@ -276,11 +276,21 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         on cells having a node ``<= width`` and a node ``>= -width``: the box
         is the bounding box of those cells. Outside, ``mu >= b + dist`` with
         ``b`` the smallest boundary value, which adds the grid box dilated by
-        ``width - b`` when ``width >= b``.
+        ``width - b`` when ``width >= b``. Every march asks for it, mostly
+        at the same few widths: the last few boxes are kept.
         """
         width = validation.finite_scalar("width", width)
         if width < 0:
             raise validation.ArgumentError(f"width must be non-negative, got {width!r}")
+        cache = self.__dict__.setdefault("_band_boxes", {})
+        if width not in cache:
+            if len(cache) >= 16:
+                cache.pop(next(iter(cache)))
+            cache[width] = self._band_box(width)
+        lo, hi = cache[width]
+        return lo.copy(), hi.copy()
+
+    def _band_box(self, width):
         g = self._grid
         lo_node, hi_node = g <= width, g >= -width
         lo_cell = np.zeros(tuple(n - 1 for n in self.shape), dtype=bool)
