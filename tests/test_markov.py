@@ -449,3 +449,52 @@ def test_markov_march_with_an_anisotropic_kernel_matches_dense_reference():
     assert res.sampler == "markov"
     p = ks_pvalue(res.t, ref)
     assert p > ALPHA, f"KS p-value {p:.2e}; hit rate {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+
+
+def test_each_secondary_ray_gets_the_sampler_its_own_memory_allows():
+    """``markov_startable`` decides per ray, and a shaded stage groups rays by it: a
+    ray that carries no memory on an object, or on-ray (renewal+) memory, keeps the
+    state-space sampler there, whatever memory the other rays of its run carry."""
+    from gpis_addon.marching.markov import markov_startable
+    from gpis_addon.render.integrator import Shading, _padded_memory, _Source, _Tracer
+    from gpis_addon.render.materials import Material
+
+    rng = np.random.default_rng(4)
+    o = rng.normal(size=(60, 3))
+    o = 3 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = rng.uniform(-0.3, 0.3, size=(60, 3)) - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    matern = GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), Matern52(0.05, 0.3))
+    first = march(matern, o, d, seed=1, keep_memory=True)
+    assert first.n_hits == 60
+    rows = np.arange(60)
+    start = first.position
+    new_d = first.normal
+    renewal = secondary_memory(first, rows, new_d, "renewal+")
+    glob = secondary_memory(first, rows, new_d, "global")
+    t_min = np.full(60, 1e-3 * 0.3)
+    assert np.all(markov_startable(matern.kernel, start, new_d, t_min, renewal))
+    assert not np.any(markov_startable(matern.kernel, start, new_d, t_min, glob))
+    mixed = RayMemory(np.where((rows % 2 == 0)[:, None, None], glob.points, np.pad(
+        renewal.points, ((0, 0), (0, glob.size - renewal.size), (0, 0)))),
+        np.where(rows[:, None] % 2 == 0, glob.values, np.pad(renewal.values, ((0, 0), (0, glob.size - renewal.size)))),
+        np.where(rows[:, None] % 2 == 0, glob.is_derivative,
+                 np.pad(renewal.is_derivative, ((0, 0), (0, glob.size - renewal.size)))),
+        np.where((rows % 2 == 0)[:, None, None], glob.directions, np.pad(
+            renewal.directions, ((0, 0), (0, glob.size - renewal.size), (0, 0)))),
+        np.where(rows % 2 == 0, glob.count, renewal.count))
+    assert np.array_equal(markov_startable(matern.kernel, start, new_d, t_min, mixed), rows % 2 == 1)
+
+    # One run, two objects: rays 0-19 start on object 0, 20-39 on object 1, 40-59 on none.
+    other = GPIS(SphereSDF([5.0, 0.0, 0.0], 1.0), Matern52(0.05, 0.3))
+    obj = np.repeat([0, 1, -1], 20)
+    run = np.zeros(60, dtype=np.int64)
+    for model, on_object_0 in [("global", "cholesky"), ("renewal+", "markov")]:
+        shading = Shading(materials=(Material([0.8, 0.8, 0.8]),) * 2, memory_model=model)
+        tracer = _Tracer([matern, other], shading, [(0, 0, 0)], run, dict(method="adaptive"))
+        source = _Source([first, first], obj, rows)
+        groups = tracer._sampler_class(matern, 0, start, new_d, t_min, source, run, model)
+        assert [g.tolist() for g in groups] == [list(range(20, 60)), list(range(20))], model
+        samplers = [march(matern, start[g], new_d[g], t_min[g], 2.0, seed=2,
+                          memory=_padded_memory(source.take(g), 0, new_d[g], model)).sampler for g in groups]
+        assert samplers == ["markov", on_object_0], model

@@ -49,43 +49,51 @@ class StartState:
         return StartState(self.t0[index], self.known[:, index], self.k[index])
 
 
-def start_from_memory(kernel, origins, directions, t_min, memory):
-    """``StartState`` of rays whose memory is renewal or renewal+ on the ray itself, else None.
-
-    Accepted per ray: no observation; or a value ``g(x0)`` at a point ``x0 =
-    o + t0 d`` of the ray with ``t0 <= t_min``, optionally followed by the
-    derivative along ``+-d`` at the same point. Anything else (``global``
-    memory, points off the ray, other derivative directions) needs the
-    Cholesky sampler.
-    """
+def _on_ray_start(kernel, origins, directions, t_min, memory):
+    """Per ray: whether its memory is renewal or renewal+ on the ray itself
+    (``ok``), with the start ``t0`` and the known ``(g, g')`` there."""
     n = origins.shape[0]
     t0 = np.array(t_min, dtype=np.float64, copy=True)
     known = np.zeros((2, n))
     count = memory.count
-    if np.any(count > 2):
-        return None
+    ok = count <= 2
     if memory.size == 0:
-        return StartState(t0, known, np.zeros(n, dtype=np.int64))
+        return ok, t0, known
     scale = np.sqrt(np.linalg.eigvalsh(kernel.precision).max())
     has = count >= 1
     rel = memory.points[:, 0] - origins
     tp = np.einsum("ri,ri->r", rel, directions)
     off = np.linalg.norm(rel - tp[:, None] * directions, axis=1) * scale
-    ok = ~has | ((off <= ON_RAY_TOLERANCE) & ~memory.is_derivative[:, 0]
-                 & (tp <= t_min + ON_RAY_TOLERANCE / scale))
+    ok &= ~has | ((off <= ON_RAY_TOLERANCE) & ~memory.is_derivative[:, 0]
+                  & (tp <= t_min + ON_RAY_TOLERANCE / scale))
     two = count == 2
-    if np.any(two):
-        if memory.size < 2:
-            return None
+    if memory.size < 2:
+        ok &= ~two
+    elif np.any(two):
         same = np.linalg.norm(memory.points[:, 1] - memory.points[:, 0], axis=1) * scale <= ON_RAY_TOLERANCE
         cos = np.einsum("ri,ri->r", memory.directions[:, 1], directions)
         ok &= ~two | (memory.is_derivative[:, 1] & same & (np.abs(cos) >= 1.0 - 1e-12))
         known[1] = np.where(two, memory.values[:, 1] * np.sign(cos), 0.0)
-    if not np.all(ok):
-        return None
     t0 = np.where(has, np.minimum(tp, t_min), t0)
     known[0] = np.where(has, memory.values[:, 0], 0.0)
-    return StartState(t0, known, count)
+    return ok, t0, known
+
+
+def markov_startable(kernel, origins, directions, t_min, memory):
+    """Rays whose memory the state-space sampler can start from: none; or a value
+    ``g(x0)`` at a point ``x0 = o + t0 d`` of the ray with ``t0 <= t_min``,
+    optionally followed by the derivative along ``+-d`` at the same point.
+    Anything else (``global`` memory, points off the ray, other derivative
+    directions) needs the Cholesky sampler."""
+    return _on_ray_start(kernel, origins, directions, t_min, memory)[0]
+
+
+def start_from_memory(kernel, origins, directions, t_min, memory):
+    """``StartState`` of rays whose memory is all ``markov_startable``, else None."""
+    ok, t0, known = _on_ray_start(kernel, origins, directions, t_min, memory)
+    if not np.all(ok):
+        return None
+    return StartState(t0, known, memory.count.copy())
 
 
 def _initial_state(model, sigma, lam, start, t_cur, streams, idx):

@@ -59,7 +59,7 @@ import numpy as np
 from .. import validation
 from ..gp import markov as state_space
 from ..marching.march import march
-from ..marching.markov import start_from_memory
+from ..marching.markov import markov_startable
 from ..marching.memory import MEMORY_MODELS, START_OFFSET, RayMemory, secondary_memory
 from ..marching.streams import ray_keys
 from .lights import Light
@@ -219,10 +219,10 @@ class _Tracer:
     ``i`` of run ``r`` in a stage draws from the stream ``i`` of that run's
     stage seed (``march(keys=...)`` with ``gpis_addon.marching.streams.ray_keys``):
     the adaptive marcher then marches the stage of all runs in one call per
-    object with the result of marching each run alone. Rays whose runs would
-    be marched with another sampler on their own (a run without memory on
-    the object, or one the state-space sampler could not start) are marched
-    in a call of their own; the uniform marcher marches run by run.
+    object and sampler with the result of marching each run alone. A ray's
+    sampler follows from its own memory (none on the object, memory the
+    state-space sampler can start from, other memory: ``_sampler_class``);
+    the uniform marcher marches run by run.
     ``counts[name]`` holds one counter per run.
     """
 
@@ -257,36 +257,36 @@ class _Tracer:
                                for r, sl in _run_slices(run, self.n_runs)])
 
     def _sampler_class(self, f, k, origins, directions, t_min, source, run, model):
-        """Per run present in ``run``, what decides the sampler its rays would get on
-        their own: whether they carry memory on object ``k`` and, with memory, whether
-        the state-space sampler can start from it."""
-        classes = {}
-        markov_possible = (self.adaptive and self.march_args.get("markov", True)
-                           and state_space.model_for(f.kernel) is not None)
-        for r, sl in _run_slices(run, self.n_runs):
-            if not (self.shading.needs_memory and np.any(source.obj[sl] == k)):
-                label = 0
-            elif markov_possible and start_from_memory(
-                    f.kernel, origins[sl], directions[sl], t_min[sl],
-                    _padded_memory(source.take(sl), k, directions[sl], model)) is None:
-                label = 2
-            else:
-                label = 1
-            classes.setdefault(label if self.adaptive else (label, r), []).append(sl)
-        return list(classes.values())
+        """The rays of a march on object ``k`` grouped by the sampler they get: without
+        memory on ``k``, with memory the state-space sampler can start from, with
+        other memory. Each adaptive ray is classed by its own memory, so that a
+        ray's sampler does not depend on the other rays of its run. The uniform
+        marcher draws a run from one seed: it marches run by run (the rays of a
+        run that carry no memory on ``k`` padded with none)."""
+        if not self.adaptive:
+            return [np.arange(sl.start, sl.stop) for _, sl in _run_slices(run, self.n_runs)]
+        has_memory = (source.obj == k) if self.shading.needs_memory else np.zeros(run.shape, dtype=bool)
+        label = has_memory.astype(np.int64)
+        markov_possible = self.march_args.get("markov", True) and state_space.model_for(f.kernel) is not None
+        own = np.flatnonzero(has_memory)
+        if markov_possible and own.size:
+            memory = _padded_memory(source.take(own), k, directions[own], model)
+            startable = markov_startable(f.kernel, origins[own], directions[own], t_min[own], memory)
+            label[own[~startable]] = 2
+        return [np.flatnonzero(label == c) for c in range(3) if np.any(label == c)]
 
     def _march_object(self, k, f, origins, directions, t_min, t_max, source, run, depth, purpose,
                       normals, keep_memory):
         """March the rays of runs ``run`` against object ``k``; one ``MarchResult`` for all."""
         model = self.shading.memory_model
+        keys = self._stage_keys(run, depth, purpose, k) if self.adaptive else None
         parts = []
-        for slices in self._sampler_class(f, k, origins, directions, t_min, source, run, model):
-            rows = np.concatenate([np.arange(sl.start, sl.stop) for sl in slices])
+        for rows in self._sampler_class(f, k, origins, directions, t_min, source, run, model):
             sub = source.take(rows)
             memory = (_padded_memory(sub, k, directions[rows], model)
                       if self.shading.needs_memory else None)
             if self.adaptive:
-                stream = dict(keys=self._stage_keys(run[rows], depth, purpose, k))
+                stream = dict(keys=keys[rows])
             else:
                 stream = dict(seed=_seed(self.keys[run[rows[0]]], depth, purpose, k))
             r = march(f, origins[rows], directions[rows], t_min=t_min[rows], t_max=t_max[rows],
