@@ -19,6 +19,7 @@ from gpis_addon.study import outputs as study_outputs
 from gpis_addon.study import command_line as study_command_line
 from gpis_addon.study import run as study
 from gpis_addon.study import statistics as study_statistics
+from gpis_addon.study.scenes import SCENES
 from gpis_addon.render.camera import Camera
 from gpis_addon.field import GPIS
 from gpis_addon.gp.kernels import SquaredExponential
@@ -481,3 +482,14 @@ def test_equal_time_ratios_against_the_published_baseline():
     expected = study_statistics.interpolate_log_curve([1.5, 3.0], [1e-1, 5e-2], 2.0) / 1e-3
     assert ratios[1]["published_over_adaptive"] == pytest.approx(expected)
     assert ratios[1]["uniform_over_adaptive"] == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_every_built_in_scene_renders_its_object(name):
+    """Each built-in scene gives fields and a camera of the asked size whose view holds the
+    object: an 8 x 8 Alpha pass in [0, 1] with coverage somewhere."""
+    description, build = SCENES[name]
+    fields, camera = build(8)
+    assert description and camera.width == camera.height == 8
+    alpha = render_passes(fields, camera, samples=1, passes=("Alpha",), seed=3, workers=1).passes["Alpha"]
+    assert np.all((alpha >= 0.0) & (alpha <= 1.0)) and alpha.max() > 0.0

@@ -3,14 +3,16 @@
 Each is a function of the image size returning ``(fields, camera)``:
 spheres at three lengthscales, two surface-like spheres, a plane seen at a
 grazing angle (long chords through a rough surface) and fine volumetric fuzz
-(chords of 100 to 200 lengthscales).
+(chords of 100 to 200 lengthscales), with the squared exponential and with
+Matern 5/2 (whose rays the adaptive marcher draws with the exact
+state-space sampler).
 """
 
 import numpy as np
 
 from ..field import GPIS
 from ..geometry.means import PlaneSDF, SphereSDF
-from ..gp.kernels import SquaredExponential
+from ..gp.kernels import Matern52, SquaredExponential
 from ..render.camera import Camera
 
 
@@ -58,6 +60,10 @@ def _scene_fuzz(size):
     return [GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), SquaredExponential(0.1, 0.01))], _camera(size)
 
 
+def _scene_fuzz_matern(size):
+    return [GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), Matern52(0.1, 0.01))], _camera(size)
+
+
 SCENES = {
     "volumetric": ("a unit sphere, SE kernel sigma 0.1, lengthscale 0.05 (1/20 of the radius)",
                    _scene_volumetric),
@@ -69,4 +75,7 @@ SCENES = {
                 "(rough surface, chords of 20 to 60 lengthscales)", _scene_grazing),
     "fuzz": ("a unit sphere, SE kernel sigma 0.1, lengthscale 0.01 (volumetric fuzz, chords "
              "of 100 to 200 lengthscales)", _scene_fuzz),
+    "fuzz-matern": ("a unit sphere, Matern 5/2 kernel sigma 0.1, lengthscale 0.01 (volumetric fuzz "
+                    "of once-more-differentiable realizations, chords of 100 to 200 lengthscales)",
+                    _scene_fuzz_matern),
 }
