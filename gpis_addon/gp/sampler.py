@@ -426,16 +426,16 @@ than them.
         pick = np.maximum(n - keep, 0) + np.arange(keep)[:, None]
         t = np.take_along_axis(self.slots["t"][:m, cols], pick, axis=0)
         y = np.take_along_axis(self.slots["y"][:m, cols], pick, axis=0)
-        below_i, below_j = np.tril_indices(keep, -1)
-        k = np.empty((keep, keep, r))
-        k[below_i, below_j] = self.variance * self.phi(np.abs(t[below_i] - t[below_j]) * self.sqrt_a[cols])
+        sqrt_a = self.sqrt_a[cols]
         chol = np.zeros((keep, keep, r))
         for j in range(keep):
             lj = chol[j, :j]
             chol[j, j] = np.sqrt(np.maximum(self.variance * (1.0 + self.nugget) - rays_einsum("ir,ir->r", lj, lj),
                                             self.nugget * self.variance))
             if j + 1 < keep:
-                chol[j + 1:, j] = (k[j + 1:, j] - rays_einsum("air,ir->ar", chol[j + 1:, :j], lj)) / chol[j, j]
+                # Column j of K below the diagonal: k(t_i - t_j) for i > j.
+                k_col = self.variance * self.phi(np.abs(t[j + 1:] - t[j]) * sqrt_a)
+                chol[j + 1:, j] = (k_col - rays_einsum("air,ir->ar", chol[j + 1:, :j], lj)) / chol[j, j]
         # Past the kept points the factor is the identity and the residuals are zero.
         rest = np.zeros((m - keep, m, r))
         rest[np.arange(m - keep), np.arange(keep, m)] = 1.0

@@ -75,7 +75,7 @@ SCENES = {
                 "(rough surface, chords of 20 to 60 lengthscales)", _scene_grazing),
     "fuzz": ("a unit sphere, SE kernel sigma 0.1, lengthscale 0.01 (volumetric fuzz, chords "
              "of 100 to 200 lengthscales)", _scene_fuzz),
-    "fuzz-matern": ("a unit sphere, Matern 5/2 kernel sigma 0.1, lengthscale 0.01 (volumetric fuzz "
-                    "of once-more-differentiable realizations, chords of 100 to 200 lengthscales)",
+    "fuzz-matern": ("a unit sphere, Matern 5/2 kernel sigma 0.1, lengthscale 0.01 (volumetric fuzz, "
+                    "twice differentiable realizations, chords of 100 to 200 lengthscales)",
                     _scene_fuzz_matern),
 }
