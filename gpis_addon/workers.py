@@ -41,6 +41,7 @@ import collections
 import concurrent.futures
 import contextlib
 import ctypes
+import gc
 import importlib.util
 import json
 import multiprocessing
@@ -259,7 +260,13 @@ def connect_scheduler(address, timeout):
     try:
         return distributed.Client(address, timeout=timeout)
     except Exception as exc:  # an unreachable host, a malformed address
-        raise SchedulerError(f"cannot reach the Dask scheduler {where}: {exc}") from None
+        message = f"cannot reach the Dask scheduler {where}: {exc}"
+    # The half-made Client lives on in reference cycles through the exception's
+    # frames. Collected at some later moment, its __del__ closes it, and when that
+    # moment falls inside the start of another Client, both wait on distributed's
+    # loop lock for ever. It is collected here, where no Client is starting.
+    gc.collect()
+    raise SchedulerError(message)
 
 
 def _stubs_plugin(names):

@@ -152,6 +152,25 @@ def test_connect_scheduler_by_address_or_scheduler_file(cluster, tmp_path):
         connect_scheduler("no address", 1)
 
 
+def test_a_failed_connection_leaves_no_client_behind():
+    """A Client whose start failed lives on in reference cycles; collected later, its
+    close can run inside the start of the next Client and deadlock on distributed's
+    loop lock. ``connect_scheduler`` collects it before reporting the failure."""
+    import gc
+    distributed = pytest.importorskip("distributed")
+    from gpis_addon.workers import SchedulerError, connect_scheduler
+
+    def clients():
+        return [o for o in gc.get_objects() if isinstance(o, distributed.Client)]
+
+    gc.collect()
+    before = len(clients())
+    for bad in ("tcp://127.0.0.1:9", "no scheduler here"):
+        with pytest.raises(SchedulerError, match="cannot reach the Dask scheduler"):
+            connect_scheduler(bad, 1)
+        assert len(clients()) == before, bad
+
+
 def scaled(cluster, n):
     local, client = cluster
     if len(client.nthreads()) != n:
