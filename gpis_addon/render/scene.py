@@ -38,22 +38,14 @@ def checked_fields(fields):
 
 def joined_results(results):
     """One ``MarchResult`` holding the rays of ``results`` in order (memory included)."""
-    joined = MarchResult(sum(r.n_rays for r in results), results[0].method)
-    for name, value in vars(joined).items():
-        if isinstance(value, np.ndarray):
-            setattr(joined, name, np.concatenate([getattr(r, name) for r in results]))
-    joined.determined = sum(r.determined for r in results)
-    joined.wall_time = sum(r.wall_time for r in results)
-    if all(r.memory is not None for r in results):
-        joined.memory = HitMemory(0)
-        for name in vars(joined.memory):
-            setattr(joined.memory, name, np.concatenate([getattr(r.memory, name) for r in results]))
-    return joined
+    edges = np.cumsum([0] + [r.n_rays for r in results])
+    return scattered_results(int(edges[-1]), [(slice(lo, hi), r) for lo, hi, r
+                                              in zip(edges[:-1], edges[1:], results)])
 
 
 def scattered_results(n, parts):
     """One ``MarchResult`` of ``n`` rays from ``parts``, a list of ``(rows, result)``
-    whose index arrays ``rows`` cover ``0 .. n - 1`` once (memory included)."""
+    whose rows (index arrays or slices) cover ``0 .. n - 1`` once (memory included)."""
     whole = MarchResult(n, parts[0][1].method)
     for name, value in vars(whole).items():
         if isinstance(value, np.ndarray):
