@@ -493,7 +493,8 @@ def test_each_secondary_ray_gets_the_sampler_its_own_memory_allows():
         shading = Shading(materials=(Material([0.8, 0.8, 0.8]),) * 2, memory_model=model)
         tracer = _Tracer([matern, other], shading, [(0, 0, 0)], run, dict(method="adaptive"))
         source = _Source([first, first], obj, rows)
-        groups = tracer._sampler_class(matern, 0, start, new_d, t_min, source, run, model)
+        groups = tracer._sampler_class(matern, 0, start, new_d, t_min, source, run,
+                                       _padded_memory(source, 0, new_d, model))
         assert [g.tolist() for g in groups] == [list(range(20, 60)), list(range(20))], model
         samplers = [march(matern, start[g], new_d[g], t_min[g], 2.0, seed=2,
                           memory=_padded_memory(source.take(g), 0, new_d[g], model)).sampler for g in groups]

@@ -256,42 +256,42 @@ class _Tracer:
         return np.concatenate([ray_keys(_seed(self.keys[r], depth, purpose, k), sl.stop - sl.start)
                                for r, sl in _run_slices(run, self.n_runs)])
 
-    def _sampler_class(self, f, k, origins, directions, t_min, source, run, model):
+    def _sampler_class(self, f, k, origins, directions, t_min, source, run, memory):
         """The rays of a march on object ``k`` grouped by the sampler they get: without
         memory on ``k``, with memory the state-space sampler can start from, with
         other memory. Each adaptive ray is classed by its own memory, so that a
         ray's sampler does not depend on the other rays of its run. The uniform
         marcher draws a run from one seed: it marches run by run (the rays of a
-        run that carry no memory on ``k`` padded with none)."""
+        run that carry no memory on ``k`` padded with none). ``memory`` is the
+        padded memory of all the rays (None when none carries any)."""
         if not self.adaptive:
             return [np.arange(sl.start, sl.stop) for _, sl in _run_slices(run, self.n_runs)]
-        has_memory = (source.obj == k) if self.shading.needs_memory else np.zeros(run.shape, dtype=bool)
-        label = has_memory.astype(np.int64)
+        own = np.flatnonzero(source.obj == k) if memory is not None else np.zeros(0, dtype=np.int64)
+        label = np.zeros(run.shape, dtype=np.int64)
+        label[own] = 1
         markov_possible = self.march_args.get("markov", True) and state_space.model_for(f.kernel) is not None
-        own = np.flatnonzero(has_memory)
         if markov_possible and own.size:
-            memory = _padded_memory(source.take(own), k, directions[own], model)
-            startable = markov_startable(f.kernel, origins[own], directions[own], t_min[own], memory)
+            startable = markov_startable(f.kernel, origins[own], directions[own], t_min[own],
+                                         memory.subset(own))
             label[own[~startable]] = 2
         return [np.flatnonzero(label == c) for c in range(3) if np.any(label == c)]
 
     def _march_object(self, k, f, origins, directions, t_min, t_max, source, run, depth, purpose,
                       normals, keep_memory):
         """March the rays of runs ``run`` against object ``k``; one ``MarchResult`` for all."""
-        model = self.shading.memory_model
+        memory = (_padded_memory(source, k, directions, self.shading.memory_model)
+                  if self.shading.needs_memory else None)
         keys = self._stage_keys(run, depth, purpose, k) if self.adaptive else None
         parts = []
-        for rows in self._sampler_class(f, k, origins, directions, t_min, source, run, model):
-            sub = source.take(rows)
-            memory = (_padded_memory(sub, k, directions[rows], model)
-                      if self.shading.needs_memory else None)
+        for rows in self._sampler_class(f, k, origins, directions, t_min, source, run, memory):
+            carries = memory is not None and np.any(source.obj[rows] == k)
             if self.adaptive:
                 stream = dict(keys=keys[rows])
             else:
                 stream = dict(seed=_seed(self.keys[run[rows[0]]], depth, purpose, k))
             r = march(f, origins[rows], directions[rows], t_min=t_min[rows], t_max=t_max[rows],
-                      normals=normals, keep_memory=keep_memory, memory=memory, **stream,
-                      **self.march_args)
+                      normals=normals, keep_memory=keep_memory,
+                      memory=memory.subset(rows) if carries else None, **stream, **self.march_args)
             parts.append((rows, r))
         if len(parts) == 1:
             return parts[0][1]
