@@ -8,6 +8,7 @@ standard errors.
 """
 
 import csv
+import dataclasses
 import importlib.util
 import math
 import sys
@@ -378,6 +379,17 @@ def test_outputs_are_written(small_study, tmp_path):
         assert rgba.ndim == 3 and rgba.shape[2] == 4 and rgba.dtype == np.float32
     else:
         assert paths["plot"] is None and "matplotlib" in paths["note"]
+
+
+@pytest.mark.skipif(not HAS_MATPLOTLIB, reason="needs matplotlib")
+def test_a_long_title_stays_inside_the_plot(small_study):
+    result, _ = small_study
+    long = dataclasses.replace(result, title="a scene description of many words " * 8)
+    fig = study_outputs._figure(long)
+    fig.canvas.draw()
+    box = fig._suptitle.get_window_extent(fig.canvas.get_renderer())
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height
+    assert fig._suptitle.get_text().replace("\n", " ").split() == long.title.split()
 
 
 def test_without_matplotlib_the_tables_are_still_written(small_study, tmp_path, monkeypatch):

@@ -5,6 +5,7 @@ The tables are written with the csv module; the plot needs matplotlib
 """
 
 import csv
+import textwrap
 import os
 
 import numpy as np
@@ -85,7 +86,9 @@ def _figure(result):
         if p == 0 and ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=6)
     if result.title:
-        fig.suptitle(result.title, fontsize=9)
+        # About 14 characters of 9-point text per inch: wrapped, a long title stays inside the figure.
+        width = int(14 * fig.get_figwidth())
+        fig.suptitle("\n".join(textwrap.wrap(result.title, width)), fontsize=9)
     fig.tight_layout()
     return fig
 
