@@ -15,6 +15,8 @@ holds with probability at least ``1 - eta``, with
             kappa (C_1 sqrt(M) / Lambda_mu + 1) + sqrt(2) erfcinv(kappa eta sqrt(2 / pi)).
 """
 
+import functools
+
 import numpy as np
 from scipy.special import erfcinv
 
@@ -56,6 +58,23 @@ def q_eta(eta, alpha, iterations=100):
         unique, inverse = np.unique(alpha, return_inverse=True)
         if unique.size < alpha.size:
             return q_eta(eta, unique, iterations)[inverse].reshape(alpha.shape)
+    if alpha.size <= _CACHED_BELOW:
+        # A march asks for the same few values again and again (one per kernel and
+        # direction scale): those are kept.
+        values = [_q_eta_of(eta, float(x), iterations) for x in alpha.ravel()]
+        return np.float64(values[0]) if alpha.ndim == 0 else np.reshape(values, alpha.shape)
+    return _golden_section(eta, alpha, iterations)
+
+
+_CACHED_BELOW = 8
+
+
+@functools.lru_cache(maxsize=1024)
+def _q_eta_of(eta, alpha, iterations):
+    return float(_golden_section(eta, np.array([alpha]), iterations)[0])
+
+
+def _golden_section(eta, alpha, iterations):
     c = eta * np.sqrt(2.0 / np.pi)
 
     def h(log_kappa):
