@@ -318,6 +318,42 @@ def test_worker_processes_give_the_same_grid(notch, hemisphere):
     assert np.array_equal(MeshSDF(v, t, resolution=48, workers=2)._grid, notch._grid)
 
 
+def test_an_executor_gets_a_part_of_the_scatter_for_each_of_its_slots(notch):
+    """The scatter is split into at least as many parts as the executor runs at once
+    (not as ``workers``, which an executor does not use), with the same minima."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    class Counting(ThreadPoolExecutor):
+        submitted = 0
+
+        def submit(self, *args, **kwargs):
+            Counting.submitted += 1
+            return super().submit(*args, **kwargs)
+
+    best, nearest = notch._band_distances(1)
+    with Counting(max_workers=3) as pool:
+        part_best, part_nearest = notch._band_distances(1, executor=pool)
+    assert Counting.submitted >= 3
+    assert np.array_equal(best, part_best) and np.array_equal(nearest, part_nearest)
+
+
+def test_worker_processes_give_the_same_far_distances(monkeypatch):
+    """Beyond the exact band the nodes' distances go in chunks to the workers;
+    the grid is that of one process, bit for bit, also in chunks of a few nodes."""
+    import gpis_addon.geometry.narrow_band as narrow_band
+
+    v, t = notched_cube(2.0, subdivisions=2)
+    one = MeshSDF(v, t, resolution=48, band=1.5)
+    assert one.exact_band < one.band
+    monkeypatch.setattr(narrow_band, "_FAR_CHUNK", 4096)
+    fractions = []
+    two = MeshSDF(v, t, resolution=48, band=1.5, workers=2, progress=fractions.append)
+    assert two._grid.tobytes() == one._grid.tobytes()
+    far = [f for f in fractions if narrow_band._SCATTER_DONE < f < narrow_band._FAR_DONE]
+    assert len(far) >= 4 and far == sorted(far)
+    assert_no_worker_left()
+
+
 # --------------------------------------------------------------------------
 # The grid mean
 

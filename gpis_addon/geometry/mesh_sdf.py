@@ -97,8 +97,9 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
         and holds exact distances up to ``min(B, 6 h)``, beyond that within
         ``sqrt(3) h`` above them (``narrow_band``): the build costs the same
         for any ``B`` at least ``L / 2``.
-    workers : processes that compute the distances of the band nodes side by
-        side (``gpis_addon.workers``); the grid does not depend on it.
+    workers : processes that compute the distances of the nodes (in the band
+        and beyond it) side by side (``gpis_addon.workers``); the grid does
+        not depend on it.
     executor : a ``concurrent.futures.Executor`` or a Dask client that
         computes them instead (``gpis_addon.workers.ordered_map``).
     progress : ``progress(fraction)`` is called about once a second while the

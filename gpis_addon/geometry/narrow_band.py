@@ -47,7 +47,7 @@ from types import SimpleNamespace
 import numpy as np
 from scipy import ndimage
 
-from ..workers import ordered_map, report
+from ..workers import executor_slots, ordered_map, report
 from .mesh_checks import directed_edges
 from .winding import CURTAIN_PAIRS, expand_ranges
 
@@ -280,10 +280,12 @@ class NarrowBandGrid:
                                 out=out, offset=offset, band=B + slack, centre=centre,
                                 reach=reach)
         scatter = functools.partial(self._scatter_part, setup)
-        # Triangles in contiguous parts of equal work, at least one per worker;
-        # a node's nearest triangle is the last one reaching its minimum, in
-        # any split. Each part returns only the nodes it reached.
-        n_parts = max(workers, -(-int(ends[-1]) // _PIECE_COLUMNS))
+        # Triangles in contiguous parts of equal work, at least one per worker
+        # (or executor slot); a node's nearest triangle is the last one
+        # reaching its minimum, in any split. Each part returns only the nodes
+        # it reached.
+        slots = workers if executor is None else executor_slots(executor)
+        n_parts = max(slots, -(-int(ends[-1]) // _PIECE_COLUMNS))
         parts = np.searchsorted(ends, ends[-1] * np.arange(1, n_parts) / n_parts, side="right")
         bounds = np.concatenate([[0], parts, [len(columns)]]).astype(int)
         best = np.full(int(shape.prod()), np.inf)
@@ -375,7 +377,8 @@ class NarrowBandGrid:
         B, E = self.band, self.exact_band
         best, nearest = self._band_distances(workers, progress, executor)
         band = best <= E * E
-        far_distance = self._far_distances(band, nearest, progress) if E < B else None
+        far_distance = (self._far_distances(band, nearest, progress, workers, executor)
+                        if E < B else None)
         values = np.empty(self.shape)
         flat = np.flatnonzero(band)
         if self.sign_rule == "winding":
@@ -437,7 +440,7 @@ class NarrowBandGrid:
             report(progress, fraction)
             yield slice(s, s + _BAND_CHUNK)
 
-    def _far_distances(self, band, nearest, progress=None):
+    def _far_distances(self, band, nearest, progress=None, workers=1, executor=None):
         """Distances ``d~`` of the nodes beyond the exact band, on the grid's shape.
 
         A node ``x`` beyond ``E`` takes the distance to the nearest of a few
@@ -449,7 +452,9 @@ class NarrowBandGrid:
         it from node to node. Band nodes hold 0 here; the caller overwrites
         them. The distance transform is one call (its last pass along the
         third axis needs the first two passes of every slice); the rest goes
-        in slabs and chunks with a report before each.
+        in slabs, with a report before each, and in chunks of nodes that
+        ``workers`` processes (or ``executor``) compute side by side, with a
+        report after each; a node's value does not depend on the chunks.
         """
         far = ~band.reshape(self.shape)
         out = np.zeros(self.shape)
@@ -462,21 +467,33 @@ class NarrowBandGrid:
         del index
         far_flat = np.flatnonzero(far)
         del far
-        upper = np.asarray(self.shape) - 1
-        for s in range(0, far_flat.size, _FAR_CHUNK):
-            report(progress, _SCATTER_DONE + (_FAR_DONE - _SCATTER_DONE) * s / far_flat.size)
-            nodes = far_flat[s:s + _FAR_CHUNK]
-            ijk = np.stack(np.unravel_index(nodes, self.shape))
-            points = np.column_stack([self._axes[k][ijk[k]] for k in range(3)])
-            best = self._pair_sqdist(points, triangle.flat[nodes])
-            for axis in range(3):
-                for shift in (1, -1):
-                    near = ijk.copy()
-                    near[axis] = np.clip(near[axis] - shift, 0, upper[axis])
-                    candidate = triangle.flat[np.ravel_multi_index(tuple(near), self.shape)]
-                    np.minimum(best, self._pair_sqdist(points, candidate), out=best)
-            out.flat[nodes] = np.sqrt(best)
+        starts = range(0, far_flat.size, _FAR_CHUNK)
+        report(progress, _SCATTER_DONE)
+        chunk = functools.partial(self._far_chunk, triangle, far_flat)
+        results = ordered_map(chunk, starts, workers, executor=executor)
+        try:
+            for k, (start, distances) in enumerate(zip(starts, results)):
+                out.flat[far_flat[start:start + _FAR_CHUNK]] = distances
+                report(progress, _SCATTER_DONE + (_FAR_DONE - _SCATTER_DONE) * (k + 1) / len(starts))
+        finally:
+            results.close()
         return out
+
+    def _far_chunk(self, triangle, far_flat, start):
+        """``d~`` (``_far_distances``) of the far nodes ``far_flat[start:start + _FAR_CHUNK]``,
+        given the nearest band node's triangle of every node (``triangle``, the grid's shape)."""
+        nodes = far_flat[start:start + _FAR_CHUNK]
+        upper = np.asarray(self.shape) - 1
+        ijk = np.stack(np.unravel_index(nodes, self.shape))
+        points = np.column_stack([self._axes[k][ijk[k]] for k in range(3)])
+        best = self._pair_sqdist(points, triangle.flat[nodes])
+        for axis in range(3):
+            for shift in (1, -1):
+                near = ijk.copy()
+                near[axis] = np.clip(near[axis] - shift, 0, upper[axis])
+                candidate = triangle.flat[np.ravel_multi_index(tuple(near), self.shape)]
+                np.minimum(best, self._pair_sqdist(points, candidate), out=best)
+        return np.sqrt(best)
 
     def _grid_lipschitz(self, progress=None):
         r"""Exact Lipschitz constant of the trilinear interpolant.
