@@ -101,6 +101,34 @@ def report(progress, fraction):
     if progress is not None and progress(float(fraction)) is False:
         raise Stopped(f"stopped at {100 * fraction:.0f}%")
 
+
+def reporting_call(function, progress, fraction):
+    """``function()``, with ``report(progress, fraction)`` every ``0.25`` s while it runs.
+
+    For one long call into compiled code that releases the GIL (a distance
+    transform): it runs in a thread, so that a stop need not wait for it.
+    On a stop the call is left to finish in its thread and its result is
+    dropped. Without ``progress`` it is simply called.
+    """
+    if progress is None:
+        return function()
+    outcome = {}
+
+    def run():
+        try:
+            outcome["value"] = function()
+        except BaseException as exc:  # handed to the caller
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=run, name="gpis-reporting-call", daemon=True)
+    thread.start()
+    while thread.is_alive():
+        report(progress, fraction)
+        thread.join(_STOP_POLL)
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
+
 # Run by a spawned worker before anything of the core is unpickled.
 _SPAWN_BOOTSTRAP = """
 import importlib, pickle, sys, types

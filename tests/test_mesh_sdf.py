@@ -7,6 +7,8 @@ checked against its stated properties: Lipschitz constant, gradient, sign,
 interpolation error bound, band box, behaviour outside the grid.
 """
 
+import time
+
 import numpy as np
 import pytest
 
@@ -658,7 +660,6 @@ def test_a_stopped_build_raises_soon_after_the_request(workers, sign):
     processes, and in the winding rule's curtain term) ends it within seconds."""
     import multiprocessing
     import threading
-    import time
 
     from gpis_addon.geometry.mesh_sdf import Stopped
 
@@ -683,6 +684,29 @@ def test_a_stopped_build_raises_soon_after_the_request(workers, sign):
     print(f"build stopped {stop_seconds:.2f} s after the request")
     assert stop_seconds < 10.0
     assert_no_worker_left()
+
+
+def test_a_stop_during_the_distance_transform_does_not_wait_for_it(monkeypatch):
+    """The distance transform of a wide band is one call of several seconds at
+    high resolutions; a stop requested while it runs ends the build at once."""
+    import threading
+    import gpis_addon.geometry.narrow_band as narrow_band
+    from gpis_addon.workers import Stopped
+
+    started = threading.Event()
+    real = narrow_band.ndimage.distance_transform_edt
+
+    def slow_transform(*args, **kwargs):
+        started.set()
+        time.sleep(3.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(narrow_band.ndimage, "distance_transform_edt", slow_transform)
+    v, t = notched_cube(2.0, subdivisions=2)
+    begin = time.perf_counter()
+    with pytest.raises(Stopped):
+        MeshSDF(v, t, resolution=32, band=1.5, progress=lambda fraction: not started.is_set())
+    assert started.is_set() and time.perf_counter() - begin < 1.5
 
 
 @pytest.mark.parametrize("sign, band", [("pseudonormal", 1.0), ("pseudonormal", None), ("winding", 1.0)])

@@ -242,3 +242,23 @@ def test_workers_end_when_their_parent_is_killed(tmp_path, start_method, no_prct
     finally:
         parent.kill()
         parent.wait()
+
+
+def test_a_reporting_call_returns_its_value_and_reports_while_it_runs():
+    fractions = []
+
+    def slow():
+        time.sleep(0.6)
+        return 42
+
+    assert workers.reporting_call(slow, fractions.append, 0.5) == 42
+    assert len(fractions) >= 2 and set(fractions) == {0.5}
+    assert workers.reporting_call(lambda: 7, None, 0.5) == 7
+
+
+def test_a_reporting_call_raises_what_its_function_raises():
+    def broken():
+        raise ValueError("bad grid")
+
+    with pytest.raises(ValueError, match="bad grid"):
+        workers.reporting_call(broken, lambda fraction: True, 0.1)

@@ -105,9 +105,9 @@ class MeshSDF(TriangleDistance, WindingNumber, NarrowBandGrid, Mean):
     progress : ``progress(fraction)`` is called about once a second while the
         grid is built; if it returns ``False`` the build stops and raises
         ``gpis_addon.workers.Stopped`` (worker processes are terminated).
-        The one longer interval is the single distance transform of a band
-        wider than ``6 h`` (``narrow_band``), linear in the number of grid
-        nodes: a few seconds at resolution 384.
+        During the single distance transform of a band wider than ``6 h``
+        (``narrow_band``; a few seconds at resolution 384) it is called every
+        0.25 s; a stop there leaves the transform to finish in a thread.
 
     Outside the grid box ``G`` (``x_G`` the closest point of ``G``):
     ``mu(x) = max(I(x_G), b + |x - x_G|)`` with ``b`` the smallest node value

@@ -47,7 +47,7 @@ from types import SimpleNamespace
 import numpy as np
 from scipy import ndimage
 
-from ..workers import executor_slots, ordered_map, report
+from ..workers import executor_slots, ordered_map, report, reporting_call
 from .mesh_checks import directed_edges
 from .winding import CURTAIN_PAIRS, expand_ranges
 
@@ -451,7 +451,8 @@ class NarrowBandGrid:
         neighbours' candidates can only lower ``d~`` towards ``d`` and smooth
         it from node to node. Band nodes hold 0 here; the caller overwrites
         them. The distance transform is one call (its last pass along the
-        third axis needs the first two passes of every slice); the rest goes
+        third axis needs the first two passes of every slice), with reports
+        while it runs (``reporting_call``); the rest goes
         in slabs, with a report before each, and in chunks of nodes that
         ``workers`` processes (or ``executor``) compute side by side, with a
         report after each; a node's value does not depend on the chunks.
@@ -460,7 +461,9 @@ class NarrowBandGrid:
         out = np.zeros(self.shape)
         if not far.any():
             return out
-        index = ndimage.distance_transform_edt(far, return_distances=False, return_indices=True)
+        index = reporting_call(lambda: ndimage.distance_transform_edt(far, return_distances=False,
+                                                                      return_indices=True),
+                               progress, _SCATTER_DONE)
         triangle = np.empty(self.shape, dtype=nearest.dtype)
         for rows in self._slabs(progress, _SCATTER_DONE):
             triangle[rows] = nearest[np.ravel_multi_index(tuple(index[:, rows]), self.shape)]
