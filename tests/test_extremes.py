@@ -103,3 +103,30 @@ def test_rays_whose_first_value_is_past_the_surface_still_hit(kernel):
     res = march(field, o, d, 0.0, 10.0, eta=0.5, seed=4)
     assert np.count_nonzero(~res.hit) < 60
     assert np.all(np.abs(np.linalg.norm(res.position[res.hit], axis=1) - 1.0) < 1e-6)
+
+
+def _sphere_rays(n=400, radius=0.8, seed=0):
+    """Rays from (0, 0, -3) at a sphere of ``radius`` at the origin, with the exact
+    distance to it (inf on a miss) and the length of their chord through it."""
+    rng = np.random.default_rng(seed)
+    o = np.tile([0.0, 0.0, -3.0], (n, 1))
+    d = np.column_stack([rng.uniform(-0.35, 0.35, (n, 2)), np.ones(n)])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    od = np.einsum("ri,ri->r", o, d)
+    disc = od**2 - (9.0 - radius**2)
+    root = np.sqrt(np.maximum(disc, 0.0))
+    return o, d, np.where(disc > 0, -od - root, np.inf), 2.0 * root
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential, Matern52])
+@pytest.mark.parametrize("sigma", [1e-15, 1e-20, 1e-30])
+def test_a_vanishing_sigma_gives_the_sharp_surface(kernel, sigma):
+    """As sigma goes to 0 the realizations become the mean's surface. Below
+    about 1e-16 of the distances the step floor was a fraction of an ulp of t,
+    so rays stalled at the surface until max_samples and were counted misses."""
+    o, d, exact, _ = _sphere_rays()
+    res = march(GPIS(SphereSDF([0, 0, 0], 0.8), kernel(sigma, 0.1)), o, d, 0.0, 10.0, max_samples=2000)
+    assert res.n_truncated == 0
+    assert np.array_equal(res.hit, np.isfinite(exact))
+    assert np.abs(res.t[res.hit] - exact[res.hit]).max() < 1e-12
+    assert res.n_samples.max() < 100

@@ -15,7 +15,11 @@ Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.gp.bounds``):
    stalling where ``f`` approaches zero without crossing. It is small against
    the lengthscale (the GP hardly turns within it) and against the band (the
    mean moves by at most a tenth of the band within it, so a floor step
-   cannot jump over the mean's own surface when sigma is small). Inside a
+   cannot jump over the mean's own surface when sigma is small). It is
+   never below ``FLOOR_ULPS`` units in the last place of ``t``
+   (``floor_at``): with sigma below about 1e-16 of the distances a smaller
+   step would not move the ray at all, and the march would stall until
+   ``max_samples``. Inside a
    floor step two crossings can be missed: the floor's error. With the
    default fraction 0.1, first-hit laws match a dense reference at spacing
    l/50 in every regime of ``tests/test_march_law.py``; 0.02 costs 25-35%
@@ -52,6 +56,8 @@ from .streams import VALUES
 # for the squared exponential, Matern 5/2 and rational quadratic kernels,
 # also at 20000 rays (tests/test_march_law.py; figures in the README).
 DEFAULT_N_MAX = 8
+# The step floor in units in the last place of t (module docstring, step 2).
+FLOOR_ULPS = 8.0
 
 
 class BatchResult:
@@ -82,6 +88,11 @@ class RayArrays:
             setattr(self, name, values[keep])
 
 
+def floor_at(floor, t):
+    """The step floor at positions ``t``: ``floor``, or ``FLOOR_ULPS`` ulps of ``t`` if larger."""
+    return np.maximum(floor, FLOOR_ULPS * np.spacing(np.abs(t)))
+
+
 def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_iterations=512):
     """Advance ``t`` along the mean alone while the long-range bound allows steps >= floor.
 
@@ -99,7 +110,7 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
             break
         x = origins[active] + t[active, None] * directions[active]
         step = (np.abs(mean.value(x)) - band[active]) / lipschitz
-        moving = step >= floor[active]
+        moving = step >= floor_at(floor[active], t[active])
         if not np.any(moving):
             break
         stepped = active[moving]
@@ -248,7 +259,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         w = rays
         # Eq. (1) for f(t_i) of either sign: the long-range step uses sign(f) mu.
         signed_mu = np.where(w.f_cur >= 0.0, w.mu_cur, -w.mu_cur)
-        step = np.maximum(np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate), w.floor)
+        step = np.maximum(np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate),
+                          floor_at(w.floor, w.t_cur))
         t_march = np.minimum(w.t_cur + step, w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)

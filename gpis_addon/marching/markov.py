@@ -26,7 +26,7 @@ import numpy as np
 
 from ..gp import bounds, markov
 from . import bracket
-from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, retire,
+from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floor_at, retire,
                        settle, step_constants)
 from .memory import MAX_POINTS
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
@@ -189,7 +189,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
 
     while w.index.size:
         step = bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta)
-        t_march = np.minimum(w.t_cur + np.maximum(step, w.floor), w.t_max)
+        t_march = np.minimum(w.t_cur + np.maximum(step, floor_at(w.floor, w.t_cur)), w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)
         mu_next = mean.value(w.o + t_next[:, None] * w.d)
