@@ -130,3 +130,19 @@ def test_a_vanishing_sigma_gives_the_sharp_surface(kernel, sigma):
     assert np.array_equal(res.hit, np.isfinite(exact))
     assert np.abs(res.t[res.hit] - exact[res.hit]).max() < 1e-12
     assert res.n_samples.max() < 100
+
+
+@pytest.mark.parametrize("segment_length", [None, 0.3])
+def test_uniform_does_not_skip_a_surface_just_inside_the_band_box(segment_length):
+    """The uniform grid starts at a random offset; from the box of the band it
+    used to start inside a near-deterministic sphere on rays near the box's
+    faces (13% of these rays), which then hit its back or missed."""
+    o, d, exact, chord = _sphere_rays()
+    n_steps = 32
+    res = march(GPIS(SphereSDF([0, 0, 0], 0.8), SquaredExponential(1e-6, 0.1)), o, d, 0.0, 10.0,
+                method="uniform", n_steps=n_steps, segment_length=segment_length)
+    spacing = (1.6 + 0.1) / (n_steps - 1) if segment_length is None else segment_length / n_steps
+    resolved = chord > 2.0 * spacing
+    assert resolved.sum() > 150
+    assert np.all(res.hit[resolved])
+    assert np.abs(res.t[resolved] - exact[resolved]).max() < spacing

@@ -1,7 +1,9 @@
 """Uniform-grid baseline of the earlier GPIS renderers (method note section 2).
 
 Per ray, the part of ``[t_min, t_max]`` inside the box that holds the band
-``|mu| <= Q_eta sigma`` is cut into segments (one by default, or of length
+``|mu| <= Q_eta sigma``, started one grid spacing early (so that the first
+point lies outside the box, where f has the mean's sign, whatever the
+offset), is cut into segments (one by default, or of length
 ``segment_length``). Each segment gets ``N`` points ``t_k = s + (k + u) h``
 (``h`` = segment length / N, one offset ``u ~ U(0, 1)`` per ray), drawn
 jointly from ``N(mu, K)`` with a dense Cholesky factor (O(N^3)), conditioned
@@ -61,6 +63,11 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
         band = np.full(n_rays, np.inf)
     if band_clip:
         t0, t1, culled = clip_to_band(mean, origins, directions, t_min, t_max, band)
+        # The grid starts one spacing before the band's box (not before t_min):
+        # its first point, at a random offset, then lies outside the box, where f
+        # has the mean's sign, and a surface just inside the box is not skipped.
+        ahead = (t1 - t0) / (n_steps - 1) if segment_length is None else float(segment_length) / n_steps
+        t0 = np.where(culled, t0, np.maximum(np.broadcast_to(t_min, n_rays), t0 - ahead))
     else:
         if segment_length is None:
             raise ArgumentError("segment_length must be given when band_clip is False")
