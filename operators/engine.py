@@ -213,6 +213,8 @@ class GPISRenderEngine(bpy.types.RenderEngine):
                 raise SceneError("GPIS renders whole frames: turn off Output properties > "
                                  "Format > Render Region")
             job = read_engine_job(depsgraph, cluster=True)
+            for warning in job.warnings:
+                self.report({"WARNING"}, warning)
             if (job.camera.width, job.camera.height) != (self.resolution_x, self.resolution_y):
                 raise SceneError(f"GPIS renders whole frames: {job.camera.width} x "
                                  f"{job.camera.height} pixels, but Blender asks for "

@@ -87,6 +87,14 @@ def test_open_box_warns_in_the_report_and_the_panel(scene, extension, capfd):
     assert np.all(np.abs(centre - 6.0) < 0.2), centre
 
 
+def test_f12_warns_about_an_open_box(scene, extension, capfd):
+    _gpis_mesh("Box", CUBE, CUBE_FACES[:-1])
+    scene.render.engine = "GPIS"
+    capfd.readouterr()
+    bpy.ops.render.render()
+    assert "Warning: GPIS object 'Box' is not closed: 4 boundary edges" in capfd.readouterr().out
+
+
 def test_boundary_edges_are_counted_after_modifiers(scene, extension, capfd):
     box = _gpis_mesh("Box", CUBE, CUBE_FACES[:-1])
     box.modifiers.new("Subdivision", "SUBSURF").levels = 1
