@@ -88,3 +88,14 @@ def test_exponential_kernel_is_refused_by_adaptive_and_accepted_by_uniform():
         march(field, O, D)
     res = march(field, O, D, method="uniform", t_max=6.0, normals=False)
     assert res.n_hits == 4
+
+
+@pytest.mark.parametrize("band_clip", [True, False])
+def test_a_segment_length_that_would_take_too_many_samples_is_refused(band_clip):
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), SquaredExponential(0.1, 0.1))
+    o, d = np.array([[0.0, 0.0, -3.0]]), np.array([[0.0, 0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"segment_length 1e-06 cuts a ray into \d+ segments of 8 points"):
+        march(field, o, d, 0.0, 6.0, method="uniform", n_steps=8, segment_length=1e-6,
+              band_clip=band_clip)
+    assert march(field, o, d, 0.0, 6.0, method="uniform", n_steps=8, segment_length=1e-3,
+                 band_clip=band_clip).n_rays == 1

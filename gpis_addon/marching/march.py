@@ -30,6 +30,8 @@ from .uniform import march_uniform
 METHODS = ("adaptive", "uniform")
 BATCH = 8192
 MARKOV_BATCH = 32768
+# GP samples of one ray at most, by default (``march(max_samples=...)``).
+MAX_SAMPLES = 100000
 
 
 class MarchResult:
@@ -147,7 +149,7 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
 
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
-          refine_fraction=1e-3, max_samples=100000, max_points=96, segment_length=None,
+          refine_fraction=1e-3, max_samples=MAX_SAMPLES, max_points=96, segment_length=None,
           batch_size=None, memory=None, keep_memory=False, markov=True, should_stop=None,
           band_clip=True, keys=None):
     """Find the first zero crossing of an independent GPIS realization per ray.
@@ -169,7 +171,9 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     the separate calls; ``normals=False`` skips all
     gradient work; ``floor_fraction`` and ``refine_fraction`` are the step
     floor and the refinement tolerance as fractions of the lengthscale along
-    the ray; ``max_samples`` caps the samples of one ray; ``max_points``
+    the ray; ``max_samples`` caps the samples of one ray (an adaptive ray that
+    reaches it stops as a miss, counted in ``truncated``; a ``segment_length``
+    that would give a uniform ray more is refused); ``max_points``
     caps the exact conditioning set when ``n_max`` is None (rays past it are
     pruned and counted); rays are processed ``batch_size`` at a time
     (``None``: ``MARKOV_BATCH`` rays with the state-space sampler, whose
@@ -226,7 +230,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
                                   should_stop)
         else:
             _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
-                                 segment_length, result, sl, mem, band_clip)
+                                 segment_length, result, sl, mem, band_clip, max_samples)
     if keep_memory and not normals:
         result.normal[:] = 0.0
         result.inconsistent[:] = False
@@ -330,9 +334,9 @@ def _march_adaptive_batch(field, o, d, tmin, tmax, eta, streams, n_max, want_nor
 
 
 def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
-                         result, sl, memory, band_clip=True):
+                         result, sl, memory, band_clip=True, max_samples=None):
     recorder = _HitRecorder(field, o, d, lambda indices: rng.standard_normal((indices.size, 3)),
                             want_normals, result.memory, sl.start)
     out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
-                        on_hit=recorder, memory=memory, band_clip=band_clip)
+                        on_hit=recorder, memory=memory, band_clip=band_clip, max_samples=max_samples)
     _store_batch(result, sl, out, recorder)

@@ -43,8 +43,13 @@ def joint_factor(cov, nugget, variance):
 
 
 def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
-                  segment_length=None, on_hit=None, memory=None, nugget=1e-10, band_clip=True):
+                  segment_length=None, on_hit=None, memory=None, nugget=1e-10, band_clip=True,
+                  max_samples=None):
     """March one batch of rays on uniform grids. Returns a ``BatchResult``.
+
+    A ``segment_length`` that would cut a ray into more than ``max_samples``
+    GP samples (segments times ``n_steps``; None for no limit) is refused
+    with ``ArgumentError`` before any is drawn.
 
     ``on_hit(indices, slots, chol, w, n, t_hit)`` receives the conditioning
     state of the segment each hit was found in. With ``memory`` (a
@@ -84,6 +89,12 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
     span = t1[live] - t0[live]
     seg_len = span if segment_length is None else np.minimum(span, float(segment_length))
     n_segments = np.ceil(span / seg_len - 1e-12).astype(np.int64)
+    if max_samples is not None and n_segments.max() * n_steps > max_samples:
+        most = int(n_segments.max())
+        raise ArgumentError(
+            f"segment_length {segment_length!r} cuts a ray into {most} segments of {n_steps} "
+            f"points ({most * n_steps} GP samples, above max_samples = {int(max_samples)}): "
+            "lengthen the segments or use fewer points")
     offset = rng.uniform(size=live.size)
     a = kernel.direction_scale(directions[live])
     sqrt_a = np.sqrt(a)
