@@ -505,3 +505,19 @@ def test_every_built_in_scene_renders_its_object(name):
     assert description and camera.width == camera.height == 8
     alpha = render_passes(fields, camera, samples=1, passes=("Alpha",), seed=3, workers=1).passes["Alpha"]
     assert np.all((alpha >= 0.0) & (alpha <= 1.0)) and alpha.max() > 0.0
+
+
+def test_a_study_of_too_few_pixels_is_refused_before_rendering():
+    fields, camera = small_scene(size=3)
+    with pytest.raises(ValueError, match="at least 16 pixels for its standard errors, got 3 x 3"):
+        study.run_study(fields, camera, study.StudyOptions(**SMALL_OPTIONS))
+
+
+def test_a_published_segment_too_short_for_the_rays_is_refused_before_rendering():
+    fields, camera = small_scene()
+    options = study.StudyOptions(**dict(SMALL_OPTIONS, published_n_steps=(8,),
+                                        published_segment=1e-4))
+    rendered = []
+    with pytest.raises(ValueError, match="published_segment 0.0001 .* above 100000"):
+        study.run_study(fields, camera, options, progress=lambda f: rendered.append(f) or True)
+    assert rendered == []

@@ -87,7 +87,11 @@ def main(argv=None):
             print(f"[{time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
 
     title = f"{args.scene}: {SCENES[args.scene][0]}, {args.size} x {args.size}"
-    result = run_study(fields, camera, options, report=report, title=title)
+    try:
+        result = run_study(fields, camera, options, report=report, title=title)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     paths = write_outputs(result, args.out)
     print(summary_text(result))
     print(f"-> {paths['csv']}, {paths['ratios']}, {paths['summary']}"

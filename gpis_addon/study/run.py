@@ -74,6 +74,7 @@ import numpy as np
 
 from .. import validation
 from ..render import passes as render
+from ..marching.march import MAX_SAMPLES
 from ..render.camera import Camera
 from .statistics import (
     MIN_BATCHES,
@@ -492,10 +493,18 @@ def _chunks(sample_counts):
         previous = count
 
 
+# Pixels a study needs at least: its standard errors are taken over the pixels.
+MIN_PIXELS = 16
+
+
 def _checked_fields_and_camera(fields, camera):
     fields = render.checked_fields(fields)
     if not isinstance(camera, Camera):
         raise validation.ArgumentError(f"camera must be a gpis_addon Camera, got {type(camera).__name__}")
+    if camera.width * camera.height < MIN_PIXELS:
+        raise validation.ArgumentError(
+            f"the study needs at least {MIN_PIXELS} pixels for its standard errors, got "
+            f"{camera.width} x {camera.height}: raise the resolution")
     return fields
 
 
@@ -522,6 +531,7 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
     passes = study_passes(shading is not None)
     rendered = _rendered_passes(passes)
     settings = options.settings
+    _check_published_segments(settings, fields, camera)
     n_pixels = camera.width * camera.height
     crop = options.crop_size > 0
     total = n_pixels * (options.reference_batches * options.reference_batch_samples
@@ -575,6 +585,21 @@ def run_study(fields, camera, options=None, progress=None, report=None, title=""
             result.rows.append(_row(s, m, errors))
     result.ratios = _ratios(result.rows, passes, options)
     return _finished(result, start, cancelled=run.stopped)
+
+
+def _check_published_segments(settings, fields, camera):
+    """Refuse, before any render, a published baseline whose segments would cut
+    a ray from ``clip_start`` to ``clip_end`` into more than ``MAX_SAMPLES`` GP samples."""
+    lengthscale = min(f.kernel.min_lengthscale for f in fields)
+    for s in settings:
+        if s.method != "published":
+            continue
+        segments = math.ceil((camera.clip_end - camera.clip_start) / (s.segment * lengthscale))
+        if segments * int(s.value) > MAX_SAMPLES:
+            raise validation.ArgumentError(
+                f"published_segment {s.segment:g} (lengthscales) cuts a ray from the camera's clip "
+                f"start to its clip end into {segments} segments of {int(s.value)} points "
+                f"({segments * int(s.value)} GP samples, above {MAX_SAMPLES}): lengthen the segment")
 
 
 def _finished(result, start, cancelled):
