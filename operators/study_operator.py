@@ -22,6 +22,7 @@ property ``gpis_error_report``.
 """
 
 import os
+import re
 from dataclasses import dataclass
 
 import bpy
@@ -115,6 +116,24 @@ def read_study_shading(scene, view_layer, depsgraph, objects, mode):
     return None
 
 
+# The study options by the labels of the operator's settings: the core's
+# errors name the option (``etas[1] must lie strictly between 0 and 1``).
+OPTION_LABELS = {"sample_counts": "Sample Counts", "etas": "Eta Values", "n_steps": "N Values",
+                 "reference_batches": "Reference Batches",
+                 "reference_batch_samples": "Reference Batch Samples",
+                 "reference_eta": "Reference Eta", "crop_size": "Crop Size", "seed": "Seed",
+                 "longest_side": "Resolution"}
+_OPTION_NAME = re.compile(r"\b(" + "|".join(OPTION_LABELS) + r")\b(?:\[(\d+)\])?")
+
+
+def labelled(message):
+    """``message`` with each study option named by its label (``Eta Values (value 2)``)."""
+    def label(match):
+        which = "" if match.group(2) is None else f" (value {int(match.group(2)) + 1})"
+        return OPTION_LABELS[match.group(1)] + which
+    return _OPTION_NAME.sub(label, message)
+
+
 def read_study_job(context, props):
     """Read the scene and the operator's settings; SceneError before anything changes."""
     scene = context.scene
@@ -133,7 +152,7 @@ def read_study_job(context, props):
     except SceneError:
         raise
     except ArgumentError as exc:  # the core names the offending setting
-        raise SceneError(f"{OWNER}: {exc}") from None
+        raise SceneError(f"{OWNER}: {labelled(str(exc))}") from None
     output_dir = read_output_dir(props.output_dir)
     sdf_resolution = read_sdf_resolution(scene.gpis_render)
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
@@ -213,7 +232,7 @@ class GPIS_OT_error_report(JobOperator, bpy.types.Operator):
         default="//gpis_error_report", subtype="DIR_PATH", options=_BLEND_RELATIVE_PATH)
     resolution: IntProperty(
         name="Resolution", description="Pixels along the longer image side of the study",
-        default=64, min=1, soft_max=256)
+        default=64, min=4, soft_max=256)
     sample_counts: StringProperty(
         name="Sample Counts", description="Increasing samples per pixel of the rows",
         default="1,2,4,8,16")

@@ -243,7 +243,7 @@ def test_bad_count_and_field():
 
 
 def test_memory_refusal_gives_the_needed_size():
-    with pytest.raises(ValueError, match="^max_bytes") as info:
+    with pytest.raises(ValueError, match="^a 3003x3003x3003 grid .* more than the memory limit") as info:
         RealizationSampler(FIELD, resolution=3000)
     needed = float(re.search(r"needs ([0-9.]+) GiB", str(info.value)).group(1))
     sampler_limit = 4.0
@@ -251,7 +251,7 @@ def test_memory_refusal_gives_the_needed_size():
     n = 3000 + 3
     assert needed >= 32 * (2 * n - 1) ** 3 / 2**30 * 0.99
     small = RealizationSampler(FIELD, resolution=16)
-    with pytest.raises(ValueError, match="^max_bytes"):
+    with pytest.raises(ValueError, match="more than the memory limit"):
         RealizationSampler(FIELD, resolution=16, max_bytes=small.estimated_bytes / 100)
 
 

@@ -378,9 +378,9 @@ class RealizationSampler:
         needed = grid_bytes + _torus_bytes(minimal)
         if needed > max_bytes:
             raise validation.ArgumentError(
-                f"max_bytes: a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
+                f"a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
                 f"on its {minimal[0]}x{minimal[1]}x{minimal[2]} circulant torus needs "
-                f"{needed / 2**30:.2f} GiB, more than the limit of {max_bytes / 2**30:.2f} GiB; "
+                f"{needed / 2**30:.2f} GiB, more than the memory limit of {max_bytes / 2**30:.2f} GiB; "
                 f"lower the resolution or lengthen the lengthscale"
             )
         limit = int(np.cbrt((max_bytes - grid_bytes) / TORUS_BYTES_PER_NODE)) + 1

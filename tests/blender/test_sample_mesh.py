@@ -319,7 +319,7 @@ CASES = {
     "mean offset NaN": (_set("mean_offset", math.nan), {}, r"'Sphere': Mean Offset must be finite"),
     "zero resolution": (None, {"resolution": 0}, r"Resolution must be at least 2"),
     "zero count": (None, {"count": 0}, r"Count must be between 1 and"),
-    "huge resolution": (None, {"resolution": 20000}, r"'Sphere': max_bytes: .* needs [0-9.]+ GiB"),
+    "huge resolution": (None, {"resolution": 20000}, r"'Sphere': a [0-9x]+ grid .* needs [0-9.]+ GiB, more than the memory limit"),
     "relative folder, unsaved file": (None, {"keep_volume": True, "volume_directory": "//v"},
                                       r"not saved yet"),
     "no surface": (_shrink_to_nothing, {"resolution": 8}, r"has no surface on its grid"),

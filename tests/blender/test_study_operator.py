@@ -142,12 +142,12 @@ def _no_gpis_object(tmp_path):
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda p: dict(sample_counts="4,2"), "sample_counts must be strictly increasing"),
+    (lambda p: dict(sample_counts="4,2"), "Sample Counts must be strictly increasing"),
     (lambda p: dict(sample_counts="1,two"), "Sample Counts must be comma-separated numbers"),
-    (lambda p: dict(etas="0.1,2"), r"etas\[1\] must lie strictly between 0 and 1"),
-    (lambda p: dict(n_steps="1"), r"n_steps\[0\] must be an integer >= 2"),
-    (lambda p: dict(etas="", n_steps=""), "etas and n_steps are both empty"),
-    (lambda p: dict(reference_eta=0.0), "reference_eta must lie strictly between 0 and 1"),
+    (lambda p: dict(etas="0.1,2"), r"Eta Values \(value 2\) must lie strictly between 0 and 1"),
+    (lambda p: dict(n_steps="1"), r"N Values \(value 1\) must be an integer >= 2"),
+    (lambda p: dict(etas="", n_steps=""), "Eta Values and N Values are both empty"),
+    (lambda p: dict(reference_eta=0.0), "Reference Eta must lie strictly between 0 and 1"),
     (_unsaved_relative, "relative to the .blend file, which is not saved yet"),
     (_output_is_a_file, "is a file"),
     (_no_camera, "has no active camera"),
