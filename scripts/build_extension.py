@@ -133,6 +133,8 @@ def main(argv=None):
         found = download(requirements, platforms)
         for platform, files in found.items():
             print(f"{platform}: {', '.join(files) or 'already present'}")
+    elif not os.path.isdir(WHEELS_DIR):
+        sys.exit(f"error: {WHEELS_DIR} does not exist: run without --skip-download to fetch the wheels")
 
     problems, present = check_manifest(manifest, requirements)
     if problems:
