@@ -89,8 +89,9 @@ class RayArrays:
 
 
 def floor_at(floor, t):
-    """The step floor at positions ``t``: ``floor``, or ``FLOOR_ULPS`` ulps of ``t`` if larger."""
-    return np.maximum(floor, FLOOR_ULPS * np.spacing(np.abs(t)))
+    """The step floor at positions ``t``: ``floor``, or at least ``FLOOR_ULPS`` ulps of ``t``
+    (``eps |t|`` is between one and two ulps, and much cheaper than ``np.spacing``)."""
+    return np.maximum(floor, (FLOOR_ULPS * np.finfo(np.float64).eps) * np.abs(t))
 
 
 def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_iterations=512):
