@@ -149,6 +149,10 @@ def read_study_job(context, props):
             reference_method=props.reference_method.lower(), clock=props.clock.lower(),
             seed=int(props.seed))
         camera = study.resized_camera(read_camera(scene, depsgraph), int(props.resolution))
+        if camera.width * camera.height < study.MIN_PIXELS:
+            raise SceneError(f"{OWNER}: Resolution {props.resolution} gives {camera.width} x "
+                             f"{camera.height} pixels; the study needs at least {study.MIN_PIXELS} "
+                             "for its standard errors")
     except SceneError:
         raise
     except ArgumentError as exc:  # the core names the offending setting

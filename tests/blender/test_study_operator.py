@@ -148,6 +148,7 @@ def _no_gpis_object(tmp_path):
     (lambda p: dict(n_steps="1"), r"N Values \(value 1\) must be an integer >= 2"),
     (lambda p: dict(etas="", n_steps=""), "Eta Values and N Values are both empty"),
     (lambda p: dict(reference_eta=0.0), "Reference Eta must lie strictly between 0 and 1"),
+    (lambda p: dict(resolution=4), r"Resolution 4 gives 4 x \d pixels; the study needs at least 16"),
     (_unsaved_relative, "relative to the .blend file, which is not saved yet"),
     (_output_is_a_file, "is a file"),
     (_no_camera, "has no active camera"),
