@@ -53,8 +53,10 @@ def test_rays_a_million_lengthscales_long(method, lengthscale):
     field = GPIS(PlaneSDF([0, 0, 1], 0.0), Matern52(0.1 * lengthscale, lengthscale))
     o = np.array([[0, 0, 0.5 * t_max], [0, 0, 2.0 * lengthscale], [0, 0, 0.3 * lengthscale]])
     d = np.array([[0, 0, -1.0], [1.0, 0, 0], [1.0, 0, 1e-6]])
-    res = march(field, o, d, 0.0, t_max, method=method, seed=2, max_samples=2000,
-                segment_length=50 * lengthscale)
+    # The uniform ray along the plane needs 20000 segments of 32 points: a cap
+    # below that refuses the segment length (tests/test_arguments.py).
+    res = march(field, o, d, 0.0, t_max, method=method, seed=2,
+                max_samples=2000 if method == "adaptive" else 10**6, segment_length=50 * lengthscale)
     check(res, 3)
     assert res.hit[0] and abs(res.t[0] - 0.5 * t_max) < 5 * 0.1 * lengthscale + 1e-6 * t_max
     # The parallel ray two lengthscales above the plane never reaches the band.
