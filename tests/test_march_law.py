@@ -218,3 +218,52 @@ def test_published_uniform_marches_the_whole_ray_and_matches_dense_reference(mea
         assert res.total_samples > clipped.total_samples
     p = ks_pvalue(res.t, ref)
     assert p > ALPHA, f"KS p-value {p:.2e}"
+
+
+class _PlaneWithoutLocalSlope(PlaneSDF):
+    """The same plane, stepped with its global Lipschitz constant only."""
+
+    has_local_slope = False
+
+
+@pytest.mark.parametrize("kname", ["se", "matern52"])
+def test_local_slope_on_grazing_surface_like_rays_keeps_the_law(kname):
+    """A rough, surface-like prior on a plane seen at 1.4 degrees: the plane's
+    exact slope along the ray (0.024) replaces its Lipschitz constant (1) in the
+    local step. The first hits still match the dense reference, with at least
+    1.5 times fewer samples."""
+    kernel = KERNELS[kname](0.005, 0.05)
+    slope = np.sin(np.radians(1.4))
+    h0 = band(kernel) + 0.01
+    t1 = 2.0 * h0 / slope
+    d = np.array([np.cos(np.radians(1.4)), 0.0, -slope])
+    mu = lambda t: h0 - slope * t
+    ref = circulant_first_hits(kernel, mu, 0.0, t1, kernel.lengthscale[0] / 50.0, N_REF, seed=3)
+    o, dirs = np.tile([0.0, 0.0, h0], (N_RAYS, 1)), np.tile(d, (N_RAYS, 1))
+    runs = [march(GPIS(mean, kernel), o, dirs, 0.0, t1, seed=1, normals=False)
+            for mean in (PlaneSDF([0.0, 0.0, 1.0], 0.0), _PlaneWithoutLocalSlope([0.0, 0.0, 1.0], 0.0))]
+    local, global_ = runs
+    p = ks_pvalue(local.t, ref)
+    assert p > ALPHA, f"KS p-value {p:.2e}: hit probability {local.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
+    assert global_.total_samples > 1.5 * local.total_samples
+
+
+def test_local_slopes_bound_the_mean_along_the_ray():
+    """The plane's local slope is the exact rate of change of its mean along each
+    direction, everywhere; an affine mean scales it; other means keep Lambda_mu."""
+    from gpis_addon import AffineMean, BoxSDF
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(500, 3))
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    s = rng.uniform(0.0, 50.0, 500)
+    plane = PlaneSDF([1.0, -2.0, 0.5], 0.3)
+    for mean, scale in ((plane, 1.0), (AffineMean(plane, 2.5, 0.1), 2.5)):
+        slope, reach = mean.local_slope(x, d)
+        rate = np.abs(mean.value(x + s[:, None] * d) - mean.value(x)) / s
+        assert mean.has_local_slope and reach == np.inf
+        np.testing.assert_allclose(slope, rate, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(slope, scale * np.abs(d @ plane.normal), rtol=1e-12)
+    box = BoxSDF([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    slope, reach = box.local_slope(x, d)
+    assert not box.has_local_slope and reach == np.inf and np.all(slope == box.lipschitz)

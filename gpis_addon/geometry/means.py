@@ -4,6 +4,19 @@ Every mean gives its value, its gradient and its Lipschitz constant
 ``Lambda_mu = sup |mu(x) - mu(y)| / |x - y|``, which the step bounds of the
 seed's eq. (1) need. A true signed distance has ``Lambda_mu = 1``.
 
+``local_slope(x, d)`` bounds the mean's rate of change along directions
+``d`` near points ``x``: it returns ``(slope, reach)`` with
+``|d/ds mu(x + s d)| <= slope`` for ``0 <= s <= reach``. On a ray that runs
+nearly parallel to a surface this is much smaller than ``Lambda_mu``, and
+the adaptive marcher's local step may use it (method note section 4: the
+local bound of eq. (1) needs only a bound on how fast the mean falls over
+the step). The default is ``(Lambda_mu, inf)``; ``has_local_slope`` says
+whether a mean gives anything better: the plane's exact ``|d . n|`` does
+(a rough plane seen at a grazing angle takes 2.4 times fewer samples).
+Mesh grids keep the default: bounds over blocks of cells around the point
+(the range of each gradient component) would cut the example's samples by
+a tenth, at a look-up cost as large as the saving.
+
 ``band_box(width)`` returns an axis-aligned box ``(lo, hi)`` that contains
 every point with ``|mu(x)| <= width`` (or ``None`` when that set is
 unbounded): both marchers limit their rays to it. ``segment_range(o, d,
@@ -25,9 +38,14 @@ class Mean(Immutable):
     """
 
     lipschitz = 1.0
+    has_local_slope = False
 
     def value(self, x):
         raise NotImplementedError
+
+    def local_slope(self, x, directions):
+        """``(slope, reach)``: ``|d/ds mu(x + s d)| <= slope`` (P,) for ``0 <= s <= reach``."""
+        return np.full(np.shape(x)[0], float(self.lipschitz)), np.inf
 
     def gradient(self, x):
         raise NotImplementedError
@@ -86,11 +104,17 @@ class PlaneSDF(Mean):
         self.offset = validation.finite_scalar("offset", offset) / length
         self.lipschitz = 1.0
 
+    has_local_slope = True
+
     def value(self, x):
         return x @ self.normal - self.offset
 
     def gradient(self, x):
         return np.broadcast_to(self.normal, np.shape(x)).copy()
+
+    def local_slope(self, x, directions):
+        """Exact everywhere: ``|d . n|``."""
+        return np.abs(directions @ self.normal), np.inf
 
     def segment_range(self, origins, directions, t0, t1):
         """Exact: ``mu`` is affine along a ray."""
@@ -153,9 +177,14 @@ class AffineMean(Mean):
         self.scale = validation.setting_positive("scale", scale)
         self.offset = validation.setting_finite("offset", offset)
         self.lipschitz = self.scale * inner.lipschitz
+        self.has_local_slope = inner.has_local_slope
 
     def value(self, x):
         return self.scale * self.inner.value(x) + self.offset
+
+    def local_slope(self, x, directions):
+        slope, reach = self.inner.local_slope(x, directions)
+        return self.scale * slope, reach
 
     def gradient(self, x):
         return self.scale * self.inner.gradient(x)

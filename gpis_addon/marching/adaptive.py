@@ -10,7 +10,10 @@ Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.gp.bounds``):
    reaches ``t_max`` this way is culled: a miss with zero samples.
 2. **Sampled march.** Draw ``f(t_i)`` with the online sampler, conditioned on
    everything drawn on the ray, and step by ``max(D_long, D_local, floor)``
-   clipped to ``t_max``. The floor ``floor_fraction * min(l_d, Q_eta sigma /
+   clipped to ``t_max``. Where the mean bounds its own slope along the ray
+   (``Mean.local_slope``), ``D_local`` is also taken with that slope in
+   place of ``Lambda_mu``, within its reach (``local_step``): a ray nearly
+   parallel to a surface-like GPIS then steps several times further. The floor ``floor_fraction * min(l_d, Q_eta sigma /
    Lambda_mu)`` (``l_d`` the lengthscale along the ray) stops the march from
    stalling where ``f`` approaches zero without crossing. It is small against
    the lengthscale (the GP hardly turns within it) and against the band (the
@@ -92,6 +95,15 @@ def floor_at(floor, t):
     """The step floor at positions ``t``: ``floor``, or at least ``FLOOR_ULPS`` ulps of ``t``
     (``eps |t|`` is between one and two ulps, and much cheaper than ``np.spacing``)."""
     return np.maximum(floor, (FLOOR_ULPS * np.finfo(np.float64).eps) * np.abs(t))
+
+
+def local_step(f, slope, gp_rate, reach):
+    """The local step of eq. (1) with the mean's local slope: ``min(|f| / (slope +
+    C_eta sqrt(M)), reach)``, ``gp_rate = C_eta sqrt(M)``. The local bound needs
+    only ``mu(t + s) >= mu(t) - slope s`` on the step, which ``Mean.local_slope``
+    gives within ``reach``; on a ray nearly parallel to the surface ``slope`` is
+    far below ``Lambda_mu``."""
+    return np.minimum(np.abs(f) / (slope + gp_rate), reach)
 
 
 def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_iterations=512):
@@ -226,16 +238,21 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         sampler.observe(origins[idx], memory.subset(idx))
     o, d = origins[idx], directions[idx]
     t_cur = t_start[idx]
-    mu_cur = mean.value(o + t_cur[:, None] * d)
+    x_cur = o + t_cur[:, None] * d
+    mu_cur = mean.value(x_cur)
     f_cur = sampler.draw(t_cur, mu_cur, streams.normal(idx, 0, VALUES))
     # Per-ray constants of the step bound (``D_long = (|mu| - Q sigma) / Lambda``,
     # ``D_local = |f| / (Lambda + C_eta sqrt(M))``) are computed once here.
     rays = RayArrays(
         index=idx, o=o, d=d, t_max=t_max[idx], floor=floor[idx], tol=tol[idx], band=band[idx],
-        local_rate=lip + ceta * sqrt_m[idx],
+        local_rate=lip + ceta * sqrt_m[idx], gp_rate=ceta * sqrt_m[idx],
         t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
         count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
         alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
+    local = mean.has_local_slope
+    if local:
+        slope, reach = mean.local_slope(x_cur, d)
+        rays.slope_cur, rays.reach_cur = slope, np.broadcast_to(reach, slope.shape).copy()
     behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_cur)
     if np.any(behind):
         t_back = np.where(behind, t_before[idx], t_cur)
@@ -262,10 +279,13 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         signed_mu = np.where(w.f_cur >= 0.0, w.mu_cur, -w.mu_cur)
         step = np.maximum(np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate),
                           floor_at(w.floor, w.t_cur))
+        if local:
+            step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))
         t_march = np.minimum(w.t_cur + step, w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)
-        mu_next = mean.value(w.o + t_next[:, None] * w.d)
+        x_next = w.o + t_next[:, None] * w.d
+        mu_next = mean.value(x_next)
         f_next = sampler.draw(t_next, mu_next, streams.normal(w.index, w.count, VALUES), w.alive)
         w.count += w.alive
 
@@ -276,8 +296,12 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         bracket.update(w, crossed, probed, w.t_cur, w.f_cur, t_next, f_next)
         w.refining |= crossed
 
-        hit, capped, done = settle(w, marching & ~crossed, t_next, f_next, mu_next, converged,
-                                   max_samples)
+        advanced = marching & ~crossed
+        hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples)
+        if local:
+            slope, reach = mean.local_slope(x_next, w.d)
+            w.slope_cur = np.where(advanced, slope, w.slope_cur)
+            w.reach_cur = np.where(advanced, reach, w.reach_cur)
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)

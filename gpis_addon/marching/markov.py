@@ -26,8 +26,8 @@ import numpy as np
 
 from ..gp import bounds, markov
 from . import bracket
-from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floor_at, retire,
-                       settle, step_constants)
+from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floor_at,
+                       local_step, retire, settle, step_constants)
 from .memory import MAX_POINTS
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
 from ..validation import ArgumentError
@@ -145,7 +145,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
 
     o, d = origins[idx], directions[idx]
     t_cur = t_start[idx]
-    mu_cur = mean.value(o + t_cur[:, None] * d)
+    x_cur = o + t_cur[:, None] * d
+    mu_cur = mean.value(x_cur)
     s_cur, determined = _initial_state(model, sigma, rate[idx], None if start is None else start.subset(idx),
                                        t_cur, streams, idx)
     f_cur = mu_cur + sigma * s_cur[0]
@@ -153,6 +154,11 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                   band=band[idx], sqrt_m=sqrt_m[idx], t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
                   count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
                   alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
+    local = mean.has_local_slope
+    if local:
+        slope, reach = mean.local_slope(x_cur, d)
+        w.slope_cur, w.reach_cur = slope, np.broadcast_to(reach, slope.shape).copy()
+        w.gp_rate = ceta * w.sqrt_m
     # The states (p, R) have the rays on their last axis, so they are kept beside ``w``.
     s_lo, s_hi = s_cur.copy(), s_cur.copy()
     if keep_values:
@@ -189,10 +195,13 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
 
     while w.index.size:
         step = bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta)
+        if local:
+            step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))
         t_march = np.minimum(w.t_cur + np.maximum(step, floor_at(w.floor, w.t_cur)), w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)
-        mu_next = mean.value(w.o + t_next[:, None] * w.d)
+        x_next = w.o + t_next[:, None] * w.d
+        mu_next = mean.value(x_next)
         # Every row steps forward (rows that refine or are done only waste
         # arithmetic, which is cheaper than gathering the others; they step
         # by x = 1, off the short-step series); refining rows are then
@@ -226,6 +235,10 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         advanced = w.alive & ~w.refining
         s_cur = np.where(advanced, s_next, s_cur)
         hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples)
+        if local:
+            slope, reach = mean.local_slope(x_next, w.d)
+            w.slope_cur = np.where(advanced, slope, w.slope_cur)
+            w.reach_cur = np.where(advanced, reach, w.reach_cur)
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)
