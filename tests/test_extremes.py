@@ -148,3 +148,14 @@ def test_uniform_does_not_skip_a_surface_just_inside_the_band_box(segment_length
     assert resolved.sum() > 150
     assert np.all(res.hit[resolved])
     assert np.abs(res.t[resolved] - exact[resolved]).max() < spacing
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential, Matern52])
+def test_a_sharp_sphere_is_hit_in_front_where_the_band_box_meets_it(kernel):
+    """With sigma 1e-30 the band's box touches the sphere: rays along the axis
+    enter the box on the surface itself (t = 2 rounds to the entry), where half
+    the first values fall inside. They used to march on from there and hit the
+    back (t = 4); the start is now checked against the sign outside the box."""
+    o, d = np.tile([0.0, 0.0, -3.0], (50, 1)), np.tile([0.0, 0.0, 1.0], (50, 1))
+    res = march(GPIS(SphereSDF([0, 0, 0], 1.0), kernel(1e-30, 0.3)), o, d)
+    assert res.n_hits == 50 and np.all(np.abs(res.t - 2.0) < 1e-12)

@@ -111,23 +111,27 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
 
     ``band`` is ``Q_eta sigma`` per ray. Returns the new ``t``, where each
     ray's last step started (``t_before``: the old ``t`` for rays that did not
-    move) and the mask of rays that stay outside the band up to ``t_max``
-    (culled).
+    move), the mean there (``mu_before``, outside the band: it has the sign
+    ``f`` keeps over the step; 0 for rays that did not move) and the mask of
+    rays that stay outside the band up to ``t_max`` (culled).
     """
     t = t.copy()
     t_before = t.copy()
+    mu_before = np.zeros(t.shape)
     active = np.flatnonzero(t < t_max)
     culled = np.zeros(t.shape, dtype=bool)
     for _ in range(max_iterations):
         if active.size == 0:
             break
         x = origins[active] + t[active, None] * directions[active]
-        step = (np.abs(mean.value(x)) - band[active]) / lipschitz
+        mu = mean.value(x)
+        step = (np.abs(mu) - band[active]) / lipschitz
         moving = step >= floor_at(floor[active], t[active])
         if not np.any(moving):
             break
         stepped = active[moving]
         t_before[stepped] = t[stepped]
+        mu_before[stepped] = mu[moving]
         t[stepped] += step[moving]
         past = t[stepped] >= t_max[stepped]
         culled[stepped[past]] = True
@@ -135,7 +139,7 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
         keep[np.flatnonzero(moving)[past]] = False
         keep &= moving
         active = active[keep]
-    return t, t_before, culled
+    return t, t_before, mu_before, culled
 
 
 def step_constants(field, directions, eta, floor_fraction, refine_fraction):
@@ -155,25 +159,38 @@ def step_constants(field, directions, eta, floor_fraction, refine_fraction):
 def band_start(mean, origins, directions, t_min, t_max, band, floor, lip):
     """Where each ray's march starts: its interval clipped to the band's box, then
     pre-marched on the mean alone. Returns ``(t_min, t_max, t_start, t_before,
-    culled)``: ``t_before`` where the last pre-march step started (see
-    ``crossed_before_start``), ``culled`` for rays that cannot meet the band."""
+    mu_before, culled)``: ``t_before`` where the last pre-march step started
+    and ``mu_before`` the mean there (see ``crossed_before_start``), ``culled``
+    for rays that cannot meet the band. A ray clipped to the box but not
+    pre-marched has ``t_before`` its own ``t_min``: outside the box ``f``
+    keeps the mean's sign too, and with a vanishing sigma the box's entry may
+    round onto the mean's surface."""
+    t_ray = np.broadcast_to(np.asarray(t_min, dtype=np.float64), (origins.shape[0],))
     t_min, t_max, clipped = clip_to_band(mean, origins, directions, t_min, t_max, band)
-    t_start, t_before, culled = pre_march(mean, origins, directions, t_min, t_max, band, floor, lip)
-    return t_min, t_max, t_start, t_before, culled | clipped
+    t_start, t_before, mu_before, culled = pre_march(mean, origins, directions, t_min, t_max, band,
+                                                     floor, lip)
+    unmoved = np.flatnonzero(~(culled | clipped) & (t_before == t_start) & (t_min > t_ray))
+    if unmoved.size:
+        t_before[unmoved] = t_ray[unmoved]
+        mu_before[unmoved] = mean.value(origins[unmoved] + t_ray[unmoved, None] * directions[unmoved])
+    return t_min, t_max, t_start, t_before, mu_before, culled | clipped
 
 
-def crossed_before_start(t_before, t_start, f_start, mu_start):
-    """Rays whose first value already has the sign opposite to the mean's there.
+def crossed_before_start(t_before, t_start, f_start, mu_before):
+    """Rays whose first value already has the sign opposite to the mean's where
+    the last pre-march step began (``mu_before``).
 
-    The pre-march stepped to ``t_start`` because ``f`` keeps the mean's sign
-    on the way with probability >= 1 - eta (eq. (1)); when the first draw
-    ``f(t_start)`` has the other sign, the ray's first crossing lies behind
-    it. Those rays (with ``t_before < t_start``) draw ``f(t_before)`` too and,
+    The pre-march stepped to ``t_start`` because ``f`` keeps the sign of
+    ``mu_before`` on the way with probability >= 1 - eta (eq. (1)); when the
+    first draw ``f(t_start)`` has the other sign, the ray's first crossing
+    lies behind it. (The mean at ``t_start`` itself will not do: with a
+    vanishing sigma the step lands on the mean's surface, and rounding may
+    put it just inside.) Those rays (with ``t_before < t_start``) draw ``f(t_before)`` too and,
     when it has the mean's sign, refine the bracket ``[t_before, t_start]``
     like any other; without that step they would march on from the far
     side and miss the surface.
     """
-    return (t_before < t_start) & (np.signbit(f_start) != np.signbit(mu_start))
+    return (t_before < t_start) & (np.signbit(f_start) != np.signbit(mu_before))
 
 
 def settle(w, advanced, t_next, f_next, mu_next, converged, max_samples):
@@ -226,8 +243,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
     lip, a, sqrt_a, sigma, sqrt_m, ceta, band, floor, tol = step_constants(
         field, directions, eta, floor_fraction, refine_fraction)
 
-    t_min, t_max, t_start, t_before, out.culled = band_start(mean, origins, directions, t_min, t_max,
-                                                             band, floor, lip)
+    t_min, t_max, t_start, t_before, mu_before, out.culled = band_start(
+        mean, origins, directions, t_min, t_max, band, floor, lip)
     idx = np.flatnonzero(~out.culled)
     if idx.size == 0:
         return out
@@ -253,13 +270,13 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
     if local:
         slope, reach = mean.local_slope(x_cur, d)
         rays.slope_cur, rays.reach_cur = slope, np.broadcast_to(reach, slope.shape).copy()
-    behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_cur)
+    behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_before[idx])
     if np.any(behind):
         t_back = np.where(behind, t_before[idx], t_cur)
         mu_back = mean.value(o + t_back[:, None] * d)
         f_back = sampler.draw(t_back, mu_back, streams.normal(idx, 1, VALUES), behind)
         rays.count += behind
-        rays.refining = behind & (np.signbit(f_back) == np.signbit(mu_cur))
+        rays.refining = behind & (np.signbit(f_back) == np.signbit(mu_before[idx]))
         bracket.open_behind(rays, rays.refining, t_back, f_back)
     # Hit rays keep their rows (untouched) until the next compaction, so their
     # conditioning states are handed to ``on_hit`` together, just before it.

@@ -137,8 +137,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         field, directions, eta, floor_fraction, refine_fraction)
     rate = model.rate(a)
 
-    t_min, t_max, t_start, t_before, out.culled = band_start(mean, origins, directions, t_min, t_max,
-                                                             band, floor, lip)
+    t_min, t_max, t_start, t_before, mu_before, out.culled = band_start(
+        mean, origins, directions, t_min, t_max, band, floor, lip)
     idx = np.flatnonzero(~out.culled)
     if idx.size == 0:
         return out
@@ -165,7 +165,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         w.ring_t = np.zeros((idx.size, MAX_POINTS))
         w.ring_y = np.zeros((idx.size, MAX_POINTS))
         w.ring_t[:, 0], w.ring_y[:, 0] = t_cur, f_cur - mu_cur
-    behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_cur)
+    behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_before[idx])
     if start is not None:
         behind &= start.subset(idx).k == 0
     if np.any(behind):
@@ -185,7 +185,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         f_back = f_cur.copy()
         f_back[rows] = mu_back[rows] + sigma * s_back[0]
         w.count += behind
-        w.refining = behind & (np.signbit(f_back) == np.signbit(mu_cur))
+        w.refining = behind & (np.signbit(f_back) == np.signbit(mu_before[idx]))
         bracket.open_behind(w, w.refining, t_back, f_back)
         back_lo = w.refining[rows]
         s_lo[:, rows[back_lo]] = s_back[:, back_lo]
