@@ -100,9 +100,17 @@ def vector3(name, value):
     return a
 
 
+def _real_array(name, value):
+    """``value`` as a float64 array; complex, text and other non-real input is refused."""
+    raw = np.asarray(value)
+    if raw.dtype.kind not in "biuf":
+        raise ArgumentError(f"{name} must hold real numbers, got {raw.dtype} values")
+    return raw.astype(np.float64)
+
+
 def points3(name, value):
     """Return ``value`` as a finite float64 array of shape (P, 3)."""
-    a = np.asarray(value, dtype=np.float64)
+    a = _real_array(name, value)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ArgumentError(f"{name} must have shape (N, 3), got {a.shape}")
     if not np.all(np.isfinite(a)):
@@ -116,11 +124,19 @@ def unit_directions(name, value):
     Zero-length or non-finite directions are refused: a ray needs a direction.
     """
     d = points3(name, value)
-    length = np.linalg.norm(d, axis=1)
-    bad = ~(length > 1e-300)
+    bad = ~np.any(d != 0.0, axis=1)
     if np.any(bad):
         i = int(np.flatnonzero(bad)[0])
         raise ArgumentError(f"{name} has zero length at ray {i}")
+    with np.errstate(over="ignore", under="ignore"):
+        length = np.linalg.norm(d, axis=1)
+    # Huge components overflow the norm, tiny ones underflow it: those rows
+    # are scaled by their largest component first.
+    odd = np.flatnonzero(~((length > 1e-150) & (length < 1e150)))
+    if odd.size:
+        d = d.copy()
+        d[odd] /= np.abs(d[odd]).max(axis=1)[:, None]
+        length[odd] = np.linalg.norm(d[odd], axis=1)
     return d / length[:, None]
 
 

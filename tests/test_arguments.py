@@ -54,6 +54,15 @@ def test_mean_parameters(make, name):
     (dict(n_max=1), "n_max"), (dict(n_max=-3), "n_max"),
     (dict(t_min=np.zeros(3)), "t_min"),
     (dict(t_max=np.array([1.0, np.nan, 1.0, 1.0])), "t_max"),
+    (dict(n_max=10**6), "n_max"), (dict(n_max=0, max_points=10**6), "max_points"),
+    (dict(floor_fraction=0.0), "floor_fraction"), (dict(floor_fraction=np.nan), "floor_fraction"),
+    (dict(floor_fraction=-1.0), "floor_fraction"),
+    (dict(refine_fraction=0.0), "refine_fraction"), (dict(refine_fraction=np.nan), "refine_fraction"),
+    (dict(max_samples=0), "max_samples"), (dict(max_samples=-1), "max_samples"),
+    (dict(seed=-1), "seed"), (dict(seed=2**70), "seed"), (dict(seed="a"), "seed"), (dict(seed=1.5), "seed"),
+    (dict(segment_length=0.0, method="uniform"), "segment_length"),
+    (dict(segment_length=-1.0, method="uniform"), "segment_length"),
+    (dict(should_stop=True), "should_stop"),
 ])
 def test_march_options(kwargs, name):
     with pytest.raises(ArgumentError, match=name) as raised:
@@ -99,3 +108,28 @@ def test_a_segment_length_that_would_take_too_many_samples_is_refused(band_clip)
               band_clip=band_clip)
     assert march(field, o, d, 0.0, 6.0, method="uniform", n_steps=8, segment_length=1e-3,
                  band_clip=band_clip).n_rays == 1
+
+
+@pytest.mark.parametrize("origins", [O + 1j, np.full((4, 3), "a")])
+def test_non_real_origins_are_refused(origins):
+    with pytest.raises(ArgumentError, match="origins must hold real numbers"):
+        march(FIELD, origins, D)
+
+
+def test_huge_and_tiny_directions_are_normalised():
+    base = march(FIELD, O, D, seed=3)
+    for scale in (1e300, 1e-300):
+        res = march(FIELD, O, D * scale, seed=3)
+        assert np.array_equal(res.t, base.t) and res.n_hits == base.n_hits
+
+
+def test_a_kernel_without_derivatives_marches_a_mesh_mean_with_uniform():
+    """Its band is unbounded (no long-range bound), so nothing is clipped; the
+    mesh's band box used to refuse the infinite width."""
+    from gpis_addon import MeshSDF
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    t = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    field = GPIS(MeshSDF(v, t, resolution=24), Exponential(0.05, 0.3))
+    o = np.tile([0.2, 0.2, -3.0], (50, 1))
+    res = march(field, o, np.tile([0.0, 0.0, 1.0], (50, 1)), 0.0, 6.0, method="uniform", normals=False)
+    assert res.n_hits == 50 and np.all((res.t > 2.5) & (res.t < 3.3))

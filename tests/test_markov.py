@@ -499,3 +499,16 @@ def test_each_secondary_ray_gets_the_sampler_its_own_memory_allows():
         samplers = [march(matern, start[g], new_d[g], t_min[g], 2.0, seed=2,
                           memory=_padded_memory(source.take(g), 0, new_d[g], model)).sampler for g in groups]
         assert samplers == ["markov", on_object_0], model
+
+
+def test_the_state_space_march_asks_should_stop_before_every_step():
+    from gpis_addon.workers import Stopped
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), Matern52(0.05, 0.3))
+    o, d = np.tile([0.3, 0.0, -3.0], (200, 1)), np.tile([0.0, 0.0, 1.0], (200, 1))
+    asked = []
+    steps = march(field, o, d, should_stop=lambda: asked.append(1) and False)
+    assert steps.sampler == "markov" and len(asked) >= 5
+    asked.clear()
+    with pytest.raises(Stopped):
+        march(field, o, d, should_stop=lambda: len(asked) >= 3 or asked.append(1))
+    assert len(asked) == 3

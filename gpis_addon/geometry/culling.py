@@ -29,7 +29,9 @@ def ray_box_interval(origins, directions, lo, hi):
 def clip_to_band(mean, origins, directions, t_min, t_max, band):
     """``(t0, t1, culled)``: the part of each ray that can meet the band ``|mu| <= band``."""
     t0, t1 = t_min.copy(), t_max.copy()
-    box = mean.band_box(float(np.max(band)))
+    width = float(np.max(band))
+    # An infinite band (paths without a derivative: no long-range bound) clips nothing.
+    box = mean.band_box(width) if np.isfinite(width) else None
     if box is not None:
         enter, leave = ray_box_interval(origins, directions, box[0], box[1])
         t0 = np.maximum(t0, enter)

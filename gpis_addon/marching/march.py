@@ -140,11 +140,36 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
         n_max = None
     else:
         n_max = validation.positive_int("n_max", n_max, minimum=2)
+        if n_max > MAX_WINDOW:
+            raise validation.ArgumentError(f"n_max must be at most {MAX_WINDOW}, got {n_max}")
     if method == "adaptive" and not np.isfinite(field.kernel.curvature):
         raise validation.ArgumentError(
             f"kernel {field.kernel.name} has non-differentiable paths (M = infinity): "
             "the adaptive bounds do not apply; use method='uniform'")
     return o, d, tmin, tmax, eta, n_steps, n_max
+
+
+# The largest conditioning window and exact set: a window of C points keeps C x C
+# floats per ray (4096 rays of a batch at C = 1024 take 32 GiB).
+MAX_WINDOW = 1024
+
+
+def _check_options(seed, floor_fraction, refine_fraction, max_samples, max_points, segment_length,
+                   should_stop):
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) \
+            or not 0 <= seed < 2**64:
+        raise validation.ArgumentError(f"seed must be an integer from 0 to 2**64 - 1, got {seed!r}")
+    floor_fraction = validation.positive_scalar("floor_fraction", floor_fraction)
+    refine_fraction = validation.positive_scalar("refine_fraction", refine_fraction)
+    max_samples = validation.positive_int("max_samples", max_samples)
+    max_points = validation.positive_int("max_points", max_points, minimum=2)
+    if max_points > MAX_WINDOW:
+        raise validation.ArgumentError(f"max_points must be at most {MAX_WINDOW}, got {max_points}")
+    if segment_length is not None:
+        segment_length = validation.positive_scalar("segment_length", segment_length)
+    if should_stop is not None and not callable(should_stop):
+        raise validation.ArgumentError("should_stop must be a callable or None")
+    return int(seed), floor_fraction, refine_fraction, max_samples, max_points, segment_length
 
 
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
@@ -185,13 +210,15 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     the exact state-space sampler (module docstring; ``n_max`` and
     ``max_points`` do not apply to it: it needs no conditioning window);
     ``result.sampler`` says which sampler drew the values.
-    ``should_stop()`` (adaptive only) is asked before every step; True raises
+    ``should_stop()`` (adaptive, either sampler) is asked before every step; True raises
     ``gpis_addon.workers.Stopped``. ``band_clip=False`` (uniform only, with a
     ``segment_length``) is the published baseline: segments from ``t_min``
     along the whole ray, no culling to the band.
     """
     o, d, tmin, tmax, eta, n_steps, n_max = _check_arguments(
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
+    seed, floor_fraction, refine_fraction, max_samples, max_points, segment_length = _check_options(
+        seed, floor_fraction, refine_fraction, max_samples, max_points, segment_length, should_stop)
     start = time.perf_counter()
     result = MarchResult(o.shape[0], method)
     if memory is not None:
@@ -223,7 +250,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         if use_markov:
             _march_markov_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, streams, want_normals,
                                 floor_fraction, refine_fraction, max_samples, result, sl,
-                                None if start_state is None else start_state.subset(sl))
+                                None if start_state is None else start_state.subset(sl), should_stop)
         elif method == "adaptive":
             _march_adaptive_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], eta, streams, n_max, want_normals,
                                   floor_fraction, refine_fraction, max_samples, max_points, result, sl, mem,
@@ -312,13 +339,13 @@ def _stream_gradients(streams):
 
 
 def _march_markov_batch(field, o, d, tmin, tmax, eta, streams, want_normals, floor_fraction,
-                        refine_fraction, max_samples, result, sl, start):
+                        refine_fraction, max_samples, result, sl, start, should_stop=None):
     recorder = _MarkovHitRecorder(field, o, d, _stream_gradients(streams), want_normals, result.memory,
                                   sl.start)
     state = march_markov(field, o, d, tmin, tmax, eta, streams, floor_fraction=floor_fraction,
                          refine_fraction=refine_fraction, max_samples=max_samples,
                          on_hit=recorder if (want_normals or result.memory is not None) else None,
-                         start=start, keep_values=result.memory is not None)
+                         start=start, keep_values=result.memory is not None, should_stop=should_stop)
     _store_batch(result, sl, state, recorder)
 
 

@@ -29,6 +29,7 @@ from . import bracket
 from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floor_at,
                        local_step, retire, settle, step_constants)
 from .memory import MAX_POINTS
+from ..workers import Stopped
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
 from ..validation import ArgumentError
 
@@ -117,10 +118,12 @@ def _initial_state(model, sigma, lam, start, t_cur, streams, idx):
 
 def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_fraction=0.1,
                  refine_fraction=1e-3, max_samples=100000, on_hit=None, start=None,
-                 keep_values=False):
+                 keep_values=False, should_stop=None):
     """March one batch of Matern 3/2 or 5/2 rays with exact state-space draws. Returns a ``BatchResult``.
 
-    Arguments as ``march_adaptive``; ``start`` a ``StartState`` or None.
+    Arguments as ``march_adaptive`` (``should_stop()`` is asked before every
+    step; True raises ``gpis_addon.workers.Stopped``); ``start`` a
+    ``StartState`` or None.
     ``on_hit(indices, along, slots, n)`` receives, for rays that hit, the
     GP's along-ray derivative ``g'(t*)`` drawn at the hit given the ray and,
     with ``keep_values``, the last ``MAX_POINTS`` drawn values as slots
@@ -194,6 +197,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
             w.ring_y[:, 1] = np.where(behind, f_back - mu_back, 0.0)
 
     while w.index.size:
+        if should_stop is not None and should_stop():
+            raise Stopped("march stopped on request")
         step = bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta)
         if local:
             step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))

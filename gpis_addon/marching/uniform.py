@@ -91,6 +91,8 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
     n_segments = np.ceil(span / seg_len - 1e-12).astype(np.int64)
     if max_samples is not None and n_segments.max() * n_steps > max_samples:
         most = int(n_segments.max())
+        if segment_length is None:
+            raise ArgumentError(f"n_steps {n_steps} is above max_samples = {int(max_samples)}")
         raise ArgumentError(
             f"segment_length {segment_length!r} cuts a ray into {most} segments of {n_steps} "
             f"points ({most * n_steps} GP samples, above max_samples = {int(max_samples)}): "
