@@ -49,13 +49,19 @@ from gpis_addon.render.film import PASSES as PASS_NAMES
 from . import source_extension
 
 
-def int_at_least(minimum):
+def int_at_least(minimum, maximum=None):
     def parse(text):
         value = int(text)
         if value < minimum:
             raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be an integer <= {maximum}, got {value}")
         return value
     return parse
+
+# Blender's integer settings hold 32-bit values; its resolutions are at least 4 pixels.
+MAX_BLENDER_INT = 2**31 - 1
+MIN_RESOLUTION = 4
 
 
 def _open_unit(text):
@@ -79,8 +85,9 @@ def _resolution(text):
         width, height = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
-    if width < 1 or height < 1:
-        raise argparse.ArgumentTypeError(f"expected positive sizes, got {text!r}")
+    if width < MIN_RESOLUTION or height < MIN_RESOLUTION:
+        raise argparse.ArgumentTypeError(f"expected sizes of at least {MIN_RESOLUTION} pixels "
+                                         f"(Blender's smallest), got {text!r}")
     return width, height
 
 
@@ -127,11 +134,14 @@ def add_render_overrides(parser):
     parser.add_argument("--eta", type=_open_unit, help="adaptive step failure probability, in (0, 1)")
     parser.add_argument("--n-steps", type=int_at_least(2), help="uniform: points per segment")
     parser.add_argument("--n-max", type=int_at_least(0),
-                        help="cap of the conditioning set (0 = off)")
-    parser.add_argument("--seed", type=int_at_least(0), help="random seed")
+                        help="conditioning window: each value is conditioned on this many "
+                             "previous values of its ray (0 = the default window of 8)")
+    parser.add_argument("--seed", type=int_at_least(0, MAX_BLENDER_INT), help="random seed")
     parser.add_argument("--passes", type=_passes,
                         help=f"comma-separated passes among {', '.join(PASS_NAMES)}")
-    parser.add_argument("--resolution", type=_resolution, help="render size, WIDTHxHEIGHT")
+    parser.add_argument("--resolution", type=_resolution,
+                        help="render size, WIDTHxHEIGHT, before the scene's resolution percentage "
+                             "(see --percentage)")
     parser.add_argument("--percentage", type=int_at_least(1), help="resolution percentage")
     parser.add_argument("--sdf-resolution", type=int_at_least(24),
                         help="mesh signed distance grid resolution")
@@ -146,7 +156,10 @@ def apply_render_overrides(scene, args):
                          ("sdf_resolution", "sdf_resolution")):
         value = getattr(args, option)
         if value is not None:
-            setattr(settings, prop, value)
+            try:
+                setattr(settings, prop, value)
+            except (TypeError, ValueError) as exc:  # outside the setting's range
+                raise SystemExit(f"error: --{option.replace('_', '-')} {value}: {exc}") from None
     if args.method is not None:
         settings.method = args.method.upper()
     if args.passes is not None:
@@ -208,6 +221,8 @@ def render(args):
         print(f"error: {args.blend}: no such file", file=sys.stderr)
         return 1
     out = os.path.abspath(args.out)
+    if not out.lower().endswith(".exr"):  # as the render operator names its file
+        out += ".exr"
     frames = [args.frame] if args.frame is not None else args.frames
     client = dask_client(args.scheduler) if args.scheduler is not None else None
     bpy, user_resources = start_blender()

@@ -48,6 +48,20 @@ def test_cli_renders_the_same_file_in_one_or_three_processes(tiny_blend, tmp_pat
     assert 0 < images[0]["Alpha"].mean() < 1
 
 
+def test_cli_names_the_file_it_writes_when_the_name_is_not_exr(tiny_blend, tmp_path):
+    done = run_module("operators.cli", "render", tiny_blend, "--out", tmp_path / "frame.png",
+                      "--samples", 1, "--passes", "Alpha")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().endswith("frame.png.exr") and (tmp_path / "frame.png.exr").is_file()
+
+
+@pytest.mark.parametrize("option, value", [("--seed", 2**40), ("--resolution", "2x2")])
+def test_cli_refuses_settings_blender_cannot_hold(tiny_blend, tmp_path, option, value):
+    done = run_module("operators.cli", "render", tiny_blend, "--out", tmp_path / "f.exr", option, value)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert option in done.stderr, done.stderr
+
+
 def test_cli_reports_errors_with_exit_status_1(tiny_blend, tmp_path):
     blocker = tmp_path / "not_a_folder"
     blocker.write_text("")
