@@ -521,3 +521,11 @@ def test_a_published_segment_too_short_for_the_rays_is_refused_before_rendering(
     with pytest.raises(ValueError, match="published_segment 0.0001 .* above 100000"):
         study.run_study(fields, camera, options, progress=lambda f: rendered.append(f) or True)
     assert rendered == []
+
+
+@pytest.mark.parametrize("field_name", ["etas", "n_steps", "segment_lengths", "published_n_steps"])
+def test_a_setting_given_twice_is_refused(field_name):
+    value = {"etas": (0.1, 0.1), "n_steps": (8, 8), "segment_lengths": (5.0, 5.0),
+             "published_n_steps": (32, 32)}[field_name]
+    with pytest.raises(ValueError, match=f"{field_name} holds a value twice"):
+        study.StudyOptions(**dict(SMALL_OPTIONS, **{field_name: value}))

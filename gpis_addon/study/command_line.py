@@ -92,7 +92,11 @@ def main(argv=None):
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    paths = write_outputs(result, args.out)
+    try:
+        paths = write_outputs(result, args.out)
+    except OSError as exc:
+        print(f"error: cannot write the outputs to {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     print(summary_text(result))
     print(f"-> {paths['csv']}, {paths['ratios']}, {paths['summary']}"
           + (f", {paths['plot']}" if paths["plot"] else f" ({paths['note']})"))

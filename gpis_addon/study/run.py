@@ -126,14 +126,18 @@ class Setting:
         return f"{self.method} N={int(self.value)}{segment}"
 
 
-def _sequence(name, values, check):
+def _sequence(name, values, check, distinct=True):
     if isinstance(values, (str, bytes)):
         raise validation.ArgumentError(f"{name} must be a sequence, got the string {values!r}")
     try:
         items = list(values)
     except TypeError:
         raise validation.ArgumentError(f"{name} must be a sequence, got {values!r}") from None
-    return tuple(check(f"{name}[{k}]", v) for k, v in enumerate(items))
+    values = tuple(check(f"{name}[{k}]", v) for k, v in enumerate(items))
+    if distinct and len(set(values)) < len(values):
+        raise validation.ArgumentError(f"{name} holds a value twice, got {list(values)}: each is a "
+                                       "setting of the study")
+    return values
 
 
 @dataclass(frozen=True)
@@ -185,7 +189,7 @@ class StudyOptions:
         def put(name, value):
             object.__setattr__(self, name, value)
 
-        counts = _sequence("sample_counts", self.sample_counts, validation.positive_int)
+        counts = _sequence("sample_counts", self.sample_counts, validation.positive_int, distinct=False)
         if not counts:
             raise validation.ArgumentError("sample_counts must hold at least one sample count")
         if any(b <= a for a, b in zip(counts, counts[1:])):
