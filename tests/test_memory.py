@@ -68,3 +68,19 @@ def test_memory_needs_kept_state():
         secondary_memory(res, [0], np.array([[0, 0, 1.0]]), "renewal")
     with pytest.raises(ValueError, match="model"):
         secondary_memory(res, [0], np.array([[0, 0, 1.0]]), "total")
+
+
+def test_secondary_memory_refuses_bad_indices_and_directions():
+    from gpis_addon.marching.memory import secondary_memory
+    from gpis_addon.validation import ArgumentError
+    field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), SquaredExponential(0.02, 0.5))
+    o, d = np.tile([0.0, 0.0, 1.0], (4, 1)), np.tile([0.0, 0.0, -1.0], (4, 1))
+    res = march(field, o, d, 0.0, 3.0, keep_memory=True)
+    up = np.tile([0.0, 0.0, 1.0], (2, 1))
+    for indices, directions, message in [
+            (np.array([0, 7]), up, r"indices must lie in \[0, 4\)"),
+            (np.array([0.0, 1.0]), up, "indices must be a 1-D array of ray indices"),
+            (np.array([0, 1]), up[:1], "one row per index"),
+            (np.array([0, 1]), np.zeros((2, 3)), "new_directions has zero length")]:
+        with pytest.raises(ArgumentError, match=message):
+            secondary_memory(res, indices, directions)

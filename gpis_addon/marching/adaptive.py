@@ -201,7 +201,8 @@ def settle(w, advanced, t_next, f_next, mu_next, converged, max_samples):
     w.t_cur = np.where(advanced, t_next, w.t_cur)
     w.f_cur = np.where(advanced, f_next, w.f_cur)
     w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
-    hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= w.tol))
+    # A bracket narrower than a few ulps of t cannot be probed inside any more.
+    hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= floor_at(w.tol, w.hi_t)))
     missed = advanced & (w.t_cur >= w.t_max)
     capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
     return hit, capped, hit | missed | capped

@@ -20,7 +20,7 @@ the first sample has a sign.
 
 import numpy as np
 
-from ..validation import ArgumentError
+from ..validation import ArgumentError, unit_directions
 
 MEMORY_MODELS = ("none", "renewal", "renewal+", "global")
 MAX_POINTS = 32
@@ -110,10 +110,18 @@ def secondary_memory(result, indices, new_directions, model="renewal+"):
     if mem is None:
         raise ArgumentError("result has no memory: march it with keep_memory=True")
     indices = np.asarray(indices)
+    if indices.ndim != 1 or indices.dtype.kind not in "iu":
+        raise ArgumentError(f"indices must be a 1-D array of ray indices, got {indices.dtype} of "
+                            f"shape {indices.shape}")
+    if indices.size and not (indices.min() >= -result.n_rays and indices.max() < result.n_rays):
+        raise ArgumentError(f"indices must lie in [0, {result.n_rays}), got {indices.min()} to "
+                            f"{indices.max()}")
     if not np.all(result.hit[indices]):
         raise ArgumentError("indices must select rays that hit")
-    d = np.asarray(new_directions, dtype=np.float64)
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    d = unit_directions("new_directions", new_directions)
+    if d.shape[0] != indices.size:
+        raise ArgumentError(f"new_directions must have one row per index ({indices.size}), "
+                            f"got {d.shape[0]}")
     n = indices.size
     x = result.position[indices]
     points, values, deriv, dirs, count = [], [], [], [], np.zeros(n, dtype=np.int64)
