@@ -13,8 +13,9 @@ Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.gp.bounds``):
    clipped to ``t_max``. Where the mean bounds its own slope along the ray
    (``Mean.local_slope``), ``D_local`` is also taken with that slope in
    place of ``Lambda_mu``, within its reach (``local_step``): a ray nearly
-   parallel to a surface-like GPIS then steps several times further. The floor ``floor_fraction * min(l_d, Q_eta sigma /
-   Lambda_mu)`` (``l_d`` the lengthscale along the ray) stops the march from
+   parallel to a surface-like GPIS then steps several times further. The
+   floor ``floor_fraction * min(l_d, Q_eta sigma / Lambda_mu)`` (``l_d``
+   the lengthscale along the ray) stops the march from
    stalling where ``f`` approaches zero without crossing. It is small against
    the lengthscale (the GP hardly turns within it) and against the band (the
    mean moves by at most a tenth of the band within it, so a floor step
@@ -22,8 +23,8 @@ Per ray, with the bounds of eq. (1)-(2) (``gpis_addon.gp.bounds``):
    never below ``FLOOR_ULPS`` units in the last place of ``t``
    (``floor_at``): with sigma below about 1e-16 of the distances a smaller
    step would not move the ray at all, and the march would stall until
-   ``max_samples``. Inside a
-   floor step two crossings can be missed: the floor's error. With the
+   ``max_samples``. Inside a floor step two crossings can be missed: the
+   floor's error. With the
    default fraction 0.1, first-hit laws match a dense reference at spacing
    l/50 in every regime of ``tests/test_march_law.py``; 0.02 costs 25-35%
    more samples with no measurable change there.
@@ -185,10 +186,10 @@ def crossed_before_start(t_before, t_start, f_start, mu_before):
     first draw ``f(t_start)`` has the other sign, the ray's first crossing
     lies behind it. (The mean at ``t_start`` itself will not do: with a
     vanishing sigma the step lands on the mean's surface, and rounding may
-    put it just inside.) Those rays (with ``t_before < t_start``) draw ``f(t_before)`` too and,
-    when it has the mean's sign, refine the bracket ``[t_before, t_start]``
-    like any other; without that step they would march on from the far
-    side and miss the surface.
+    put it just inside.) Those rays (with ``t_before < t_start``) draw
+    ``f(t_before)`` too and, when it has the sign of ``mu_before``, refine
+    the bracket ``[t_before, t_start]`` like any other; without that step
+    they would march on from the far side and miss the surface.
     """
     return (t_before < t_start) & (np.signbit(f_start) != np.signbit(mu_before))
 
