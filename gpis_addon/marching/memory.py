@@ -113,7 +113,7 @@ def secondary_memory(result, indices, new_directions, model="renewal+"):
     if indices.ndim != 1 or indices.dtype.kind not in "iu":
         raise ArgumentError(f"indices must be a 1-D array of ray indices, got {indices.dtype} of "
                             f"shape {indices.shape}")
-    if indices.size and not (indices.min() >= -result.n_rays and indices.max() < result.n_rays):
+    if indices.size and not (indices.min() >= 0 and indices.max() < result.n_rays):
         raise ArgumentError(f"indices must lie in [0, {result.n_rays}), got {indices.min()} to "
                             f"{indices.max()}")
     if not np.all(result.hit[indices]):
