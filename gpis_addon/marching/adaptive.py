@@ -98,6 +98,15 @@ def floor_at(floor, t):
     return np.maximum(floor, (FLOOR_ULPS * np.finfo(np.float64).eps) * np.abs(t))
 
 
+def floors_over(values, t_min, t_max):
+    """``values`` (per ray) raised once to ``FLOOR_ULPS`` ulps of the largest ``|t|`` of each
+    ray's interval, and whether some interval is unbounded (then ``floor_at`` is
+    applied again at every step, at the ray's ``t``)."""
+    bounded = np.isfinite(t_max)
+    reach = np.maximum(np.abs(t_min), np.where(bounded, np.abs(t_max), 0.0))
+    return floor_at(values, reach), not bool(np.all(bounded))
+
+
 def local_step(f, slope, gp_rate, reach):
     """The local step of eq. (1) with the mean's local slope: ``min(|f| / (slope +
     C_eta sqrt(M)), reach)``, ``gp_rate = C_eta sqrt(M)``. The local bound needs
@@ -202,8 +211,9 @@ def settle(w, advanced, t_next, f_next, mu_next, converged, max_samples):
     w.t_cur = np.where(advanced, t_next, w.t_cur)
     w.f_cur = np.where(advanced, f_next, w.f_cur)
     w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
-    # A bracket narrower than a few ulps of t cannot be probed inside any more.
-    hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= floor_at(w.tol, w.hi_t)))
+    # ``tol`` is at least a few ulps of t (``floors_over``): a narrower bracket
+    # cannot be probed inside any more.
+    hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= w.tol))
     missed = advanced & (w.t_cur >= w.t_max)
     capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
     return hit, capped, hit | missed | capped
@@ -262,8 +272,10 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
     f_cur = sampler.draw(t_cur, mu_cur, streams.normal(idx, 0, VALUES))
     # Per-ray constants of the step bound (``D_long = (|mu| - Q sigma) / Lambda``,
     # ``D_local = |f| / (Lambda + C_eta sqrt(M))``) are computed once here.
+    ray_floor, unbounded = floors_over(floor[idx], t_min[idx], t_max[idx])
+    ray_tol, _ = floors_over(tol[idx], t_min[idx], t_max[idx])
     rays = RayArrays(
-        index=idx, o=o, d=d, t_max=t_max[idx], floor=floor[idx], tol=tol[idx], band=band[idx],
+        index=idx, o=o, d=d, t_max=t_max[idx], floor=ray_floor, tol=ray_tol, band=band[idx],
         local_rate=lip + ceta * sqrt_m[idx], gp_rate=ceta * sqrt_m[idx],
         t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
         count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
@@ -296,8 +308,10 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         w = rays
         # Eq. (1) for f(t_i) of either sign: the long-range step uses sign(f) mu.
         signed_mu = np.where(w.f_cur >= 0.0, w.mu_cur, -w.mu_cur)
+        if unbounded:
+            w.floor, w.tol = floor_at(w.floor, w.t_cur), floor_at(w.tol, w.hi_t)
         step = np.maximum(np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate),
-                          floor_at(w.floor, w.t_cur))
+                          w.floor)
         if local:
             step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))
         t_march = np.minimum(w.t_cur + step, w.t_max)

@@ -27,7 +27,7 @@ import numpy as np
 from ..gp import bounds, markov
 from . import bracket
 from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floor_at,
-                       local_step, retire, settle, step_constants)
+                       floors_over, local_step, retire, settle, step_constants)
 from .memory import MAX_POINTS
 from ..workers import Stopped
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
@@ -153,7 +153,9 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     s_cur, determined = _initial_state(model, sigma, rate[idx], None if start is None else start.subset(idx),
                                        t_cur, streams, idx)
     f_cur = mu_cur + sigma * s_cur[0]
-    w = RayArrays(index=idx, o=o, d=d, t_max=t_max[idx], lam=rate[idx], floor=floor[idx], tol=tol[idx],
+    ray_floor, unbounded = floors_over(floor[idx], t_min[idx], t_max[idx])
+    ray_tol, _ = floors_over(tol[idx], t_min[idx], t_max[idx])
+    w = RayArrays(index=idx, o=o, d=d, t_max=t_max[idx], lam=rate[idx], floor=ray_floor, tol=ray_tol,
                   band=band[idx], sqrt_m=sqrt_m[idx], t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
                   count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
                   alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
@@ -202,7 +204,9 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         step = bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta)
         if local:
             step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))
-        t_march = np.minimum(w.t_cur + np.maximum(step, floor_at(w.floor, w.t_cur)), w.t_max)
+        if unbounded:
+            w.floor, w.tol = floor_at(w.floor, w.t_cur), floor_at(w.tol, w.hi_t)
+        t_march = np.minimum(w.t_cur + np.maximum(step, w.floor), w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)
         x_next = w.o + t_next[:, None] * w.d
