@@ -33,6 +33,7 @@ from scipy import stats
 from .gp import bounds
 from .gp.reference import circulant_first_hits, dense_first_hits
 from .field import GPIS
+from .validation import int_at_least
 from .gp.kernels import Matern52, SquaredExponential
 from .marching.march import march
 from .geometry.means import PlaneSDF, SphereSDF
@@ -126,26 +127,17 @@ def warm_up():
         march(field, o, d, 0.0, 3.0, seed=1, method="uniform", n_steps=32)
 
 
-def _at_least(minimum):
-    def parse(text):
-        value = int(text)
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
-        return value
-    return parse
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rays", type=_at_least(1), default=65536)
-    parser.add_argument("--sweep-rays", type=_at_least(1), default=4096)
-    parser.add_argument("--reference", type=_at_least(2), default=20000)
-    parser.add_argument("--max-n", type=_at_least(64), default=512)
-    parser.add_argument("--memory-rays", type=_at_least(0), default=0,
+    parser.add_argument("--rays", type=int_at_least(1), default=65536)
+    parser.add_argument("--sweep-rays", type=int_at_least(1), default=4096)
+    parser.add_argument("--reference", type=int_at_least(2), default=20000)
+    parser.add_argument("--max-n", type=int_at_least(64), default=512)
+    parser.add_argument("--memory-rays", type=int_at_least(0), default=0,
                         help="also march this many rays with n_max = 16 and report peak memory")
     parser.add_argument("--markov", action=argparse.BooleanOptionalAction, default=True,
                         help="add the Matern 5/2 rows (exact state-space sampler), in CPU time")
-    parser.add_argument("--long-chord", type=_at_least(0), default=0, metavar="RAYS",
+    parser.add_argument("--long-chord", type=int_at_least(0), default=0, metavar="RAYS",
                         help="also run the long-chord case on this many rays")
     parser.add_argument("--only-long-chord", action="store_true", help="skip the canonical cases")
     args = parser.parse_args(argv)

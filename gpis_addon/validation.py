@@ -5,6 +5,7 @@ message starts with the argument's name, so a script or an operator can tell
 the user exactly what is wrong; any other exception is a bug, not a setting.
 """
 
+import argparse
 import re
 
 import numpy as np
@@ -79,6 +80,18 @@ def open_unit_interval(name, value):
     if not 0.0 < v < 1.0:
         raise ArgumentError(f"{name} must lie strictly between 0 and 1, got {value!r}")
     return v
+
+
+def int_at_least(minimum, maximum=None):
+    """An ``argparse`` type: an integer of at least ``minimum`` (and at most ``maximum``)."""
+    def parse(text):
+        value = int(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be an integer <= {maximum}, got {value}")
+        return value
+    return parse
 
 
 def positive_int(name, value, minimum=1):

@@ -44,20 +44,11 @@ import sys
 import time
 
 from gpis_addon import workers
+from gpis_addon.validation import int_at_least
 from gpis_addon.render.film import PASSES as PASS_NAMES
 
 from . import source_extension
 
-
-def int_at_least(minimum, maximum=None):
-    def parse(text):
-        value = int(text)
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
-        if maximum is not None and value > maximum:
-            raise argparse.ArgumentTypeError(f"must be an integer <= {maximum}, got {value}")
-        return value
-    return parse
 
 # Blender's integer settings hold 32-bit values; its resolutions are at least 4 pixels.
 MAX_BLENDER_INT = 2**31 - 1
