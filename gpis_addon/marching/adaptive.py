@@ -98,13 +98,27 @@ def floor_at(floor, t):
     return np.maximum(floor, (FLOOR_ULPS * np.finfo(np.float64).eps) * np.abs(t))
 
 
-def floors_over(values, t_min, t_max):
-    """``values`` (per ray) raised once to ``FLOOR_ULPS`` ulps of the largest ``|t|`` of each
-    ray's interval, and whether some interval is unbounded (then ``floor_at`` is
-    applied again at every step, at the ray's ``t``)."""
+def floors_over(floor, tol, t_min, t_max):
+    """The step floor and the refinement tolerance (per ray) raised once to
+    ``FLOOR_ULPS`` ulps of the largest ``|t|`` of each ray's interval, and
+    whether some interval is unbounded (then ``floor_at`` is applied again at
+    every step, at the ray's ``t``). Returns ``(floor, tol, unbounded)``."""
     bounded = np.isfinite(t_max)
     reach = np.maximum(np.abs(t_min), np.where(bounded, np.abs(t_max), 0.0))
-    return floor_at(values, reach), not bool(np.all(bounded))
+    return floor_at(floor, reach), floor_at(tol, reach), not bool(np.all(bounded))
+
+
+def track_slopes(mean, w, x, advanced=None):
+    """Keep the mean's local slope and its reach (``Mean.local_slope``) at the rays'
+    current points in ``w.slope_cur`` and ``w.reach_cur``: all rays at ``x``, or
+    with ``advanced`` only the rays that moved there."""
+    slope, reach = mean.local_slope(x, w.d)
+    reach = np.broadcast_to(reach, slope.shape)
+    if advanced is None:
+        w.slope_cur, w.reach_cur = slope, reach.copy()
+    else:
+        w.slope_cur = np.where(advanced, slope, w.slope_cur)
+        w.reach_cur = np.where(advanced, reach, w.reach_cur)
 
 
 def local_step(f, slope, gp_rate, reach):
@@ -272,18 +286,17 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
     f_cur = sampler.draw(t_cur, mu_cur, streams.normal(idx, 0, VALUES))
     # Per-ray constants of the step bound (``D_long = (|mu| - Q sigma) / Lambda``,
     # ``D_local = |f| / (Lambda + C_eta sqrt(M))``) are computed once here.
-    ray_floor, unbounded = floors_over(floor[idx], t_min[idx], t_max[idx])
-    ray_tol, _ = floors_over(tol[idx], t_min[idx], t_max[idx])
+    ray_floor, ray_tol, unbounded = floors_over(floor[idx], tol[idx], t_min[idx], t_max[idx])
     rays = RayArrays(
         index=idx, o=o, d=d, t_max=t_max[idx], floor=ray_floor, tol=ray_tol, band=band[idx],
-        local_rate=lip + ceta * sqrt_m[idx], gp_rate=ceta * sqrt_m[idx],
+        local_rate=lip + ceta * sqrt_m[idx],
         t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
         count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
         alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
     local = mean.has_local_slope
     if local:
-        slope, reach = mean.local_slope(x_cur, d)
-        rays.slope_cur, rays.reach_cur = slope, np.broadcast_to(reach, slope.shape).copy()
+        track_slopes(mean, rays, x_cur)
+        rays.gp_rate = ceta * sqrt_m[idx]
     behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_before[idx])
     if np.any(behind):
         t_back = np.where(behind, t_before[idx], t_cur)
@@ -332,9 +345,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         advanced = marching & ~crossed
         hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples)
         if local:
-            slope, reach = mean.local_slope(x_next, w.d)
-            w.slope_cur = np.where(advanced, slope, w.slope_cur)
-            w.reach_cur = np.where(advanced, reach, w.reach_cur)
+            track_slopes(mean, w, x_next, advanced)
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)

@@ -27,7 +27,7 @@ import numpy as np
 from ..gp import bounds, markov
 from . import bracket
 from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floor_at,
-                       floors_over, local_step, retire, settle, step_constants)
+                       floors_over, local_step, retire, settle, step_constants, track_slopes)
 from .memory import MAX_POINTS
 from ..workers import Stopped
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
@@ -153,16 +153,14 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     s_cur, determined = _initial_state(model, sigma, rate[idx], None if start is None else start.subset(idx),
                                        t_cur, streams, idx)
     f_cur = mu_cur + sigma * s_cur[0]
-    ray_floor, unbounded = floors_over(floor[idx], t_min[idx], t_max[idx])
-    ray_tol, _ = floors_over(tol[idx], t_min[idx], t_max[idx])
+    ray_floor, ray_tol, unbounded = floors_over(floor[idx], tol[idx], t_min[idx], t_max[idx])
     w = RayArrays(index=idx, o=o, d=d, t_max=t_max[idx], lam=rate[idx], floor=ray_floor, tol=ray_tol,
                   band=band[idx], sqrt_m=sqrt_m[idx], t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
                   count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
                   alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
     local = mean.has_local_slope
     if local:
-        slope, reach = mean.local_slope(x_cur, d)
-        w.slope_cur, w.reach_cur = slope, np.broadcast_to(reach, slope.shape).copy()
+        track_slopes(mean, w, x_cur)
         w.gp_rate = ceta * w.sqrt_m
     # The states (p, R) have the rays on their last axis, so they are kept beside ``w``.
     s_lo, s_hi = s_cur.copy(), s_cur.copy()
@@ -245,9 +243,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         s_cur = np.where(advanced, s_next, s_cur)
         hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples)
         if local:
-            slope, reach = mean.local_slope(x_next, w.d)
-            w.slope_cur = np.where(advanced, slope, w.slope_cur)
-            w.reach_cur = np.where(advanced, reach, w.reach_cur)
+            track_slopes(mean, w, x_next, advanced)
         if np.any(done):
             rows = np.flatnonzero(done)
             hit_rows = np.flatnonzero(hit)
