@@ -21,6 +21,10 @@ band. Adaptive at the default window and uniform at several N and segment
 lengths run on the same rays in the same process; rates are CPU time
 (``time.process_time``), the reference is exact (circulant embedding at
 spacing l/50).
+
+Run as a program, the benchmark first re-executes itself with one BLAS
+thread (``gpis_addon.blas``), so that its CPU times count the marching and
+not OpenBLAS's idle threads.
 """
 
 import argparse
@@ -30,6 +34,7 @@ import time
 import numpy as np
 from scipy import stats
 
+from .blas import one_blas_thread
 from .gp import bounds
 from .gp.reference import circulant_first_hits, dense_first_hits
 from .field import GPIS
@@ -318,4 +323,5 @@ def markov_rows(n_rays, sweep_rays, n_ref):
 
 
 if __name__ == "__main__":
+    one_blas_thread()
     main()

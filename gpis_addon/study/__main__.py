@@ -2,6 +2,8 @@
 
 import sys
 
+from ..blas import one_blas_thread
 from .command_line import main
 
+one_blas_thread()
 sys.exit(main())
