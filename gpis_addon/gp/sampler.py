@@ -196,9 +196,9 @@ class OnlineSampler:
 
     def state(self, rows, m):
         """Slots, factor, residuals and counts of ``rows``, rays first, leading ``m`` slots (copies)."""
-        slots = {name: np.moveaxis(values[:m, rows], 0, 1) for name, values in self.slots.items()}
-        chol = np.moveaxis(self.factor[:m, :m, rows], 2, 0)
-        return slots, chol, self.whitened[:m, rows].T, self.n[rows]
+        slots = {name: np.moveaxis(np.take(values[:m], rows, axis=1), 0, 1) for name, values in self.slots.items()}
+        chol = np.moveaxis(np.take(self.factor[:m, :m], rows, axis=2), 2, 0)
+        return slots, chol, np.take(self.whitened[:m], rows, axis=1).T, self.n[rows]
 
     def _resize(self, new_cap, rows=None):
         """Keep the rays ``rows`` (an index, default all) and make the capacity ``new_cap``.
@@ -210,14 +210,14 @@ class OnlineSampler:
         """
         m = int(self.n.max(initial=0))
         r = self.n_rays
-        pick = (lambda a: a[:m]) if rows is None else (lambda a: a[:m, rows])
+        pick = (lambda a: a[:m]) if rows is None else (lambda a: np.take(a[:m], rows, axis=1))
         for name, old in self.slots.items():
             new = np.zeros((new_cap, r) + old.shape[2:], dtype=old.dtype)
             new[:m] = pick(old)
             self.slots[name] = new
         factor = np.zeros((new_cap, new_cap, r))
         factor[np.arange(new_cap), np.arange(new_cap)] = 1.0
-        factor[:m, :m] = self.factor[:m, :m] if rows is None else self.factor[:m, :m, rows]
+        factor[:m, :m] = self.factor[:m, :m] if rows is None else np.take(self.factor[:m, :m], rows, axis=2)
         w = np.zeros((new_cap, r))
         w[:m] = pick(self.whitened)
         self.factor, self.whitened = factor, w
@@ -233,12 +233,13 @@ class OnlineSampler:
         rows = np.flatnonzero(mask) if np.asarray(mask).dtype == bool else np.asarray(mask)
         m = int(self.n.max(initial=0))
         k = rows.size
+        # ``np.take`` along the rays axis gathers about twice as fast as fancy indexing.
         for name, values in self.slots.items():
-            values[:m, :k] = values[:m, rows]
+            values[:m, :k] = np.take(values[:m], rows, axis=1)
             self.slots[name] = values[:, :k]
-        self.factor[:m, :m, :k] = self.factor[:m, :m, rows]
+        self.factor[:m, :m, :k] = np.take(self.factor[:m, :m], rows, axis=2)
         self.factor = self.factor[:, :, :k]
-        self.whitened[:m, :k] = self.whitened[:m, rows]
+        self.whitened[:m, :k] = np.take(self.whitened[:m], rows, axis=1)
         self.whitened = self.whitened[:, :k]
         self.n = self.n[rows]
         self.pruned = self.pruned[rows]
@@ -287,13 +288,24 @@ class OnlineSampler:
             return
         idx = self.n[rows]
         m = v.shape[0]
-        if m:
-            self.factor[idx, :m, rows] = v[:, rows].T
-        self.factor[idx, idx, rows] = s[rows]
-        self.whitened[idx, rows] = z[rows]
-        for name, values in fields.items():
-            values_rows = values[rows]
-            self.slots[name][idx, rows] = values_rows
+        if np.all(idx == idx[0]):
+            # Rays drawn together mostly hold the same count: then the new row
+            # is one contiguous block of every array, written under the mask.
+            i = int(idx[0])
+            if m:
+                np.copyto(self.factor[i, :m], v, where=add)
+            np.copyto(self.factor[i, i], s, where=add)
+            np.copyto(self.whitened[i], z, where=add)
+            for name, values in fields.items():
+                target = self.slots[name][i]
+                np.copyto(target, values, where=add if target.ndim == 1 else add[:, None])
+        else:
+            if m:
+                self.factor[idx, :m, rows] = v[:, rows].T
+            self.factor[idx, idx, rows] = s[rows]
+            self.whitened[idx, rows] = z[rows]
+            for name, values in fields.items():
+                self.slots[name][idx, rows] = values[rows]
         self.n[rows] += 1
         if self.slack == 1:
             over = rows[self.n[rows] > self.limit]
