@@ -264,7 +264,8 @@ class GPIS_OT_error_report(JobOperator, bpy.types.Operator):
     clock: EnumProperty(
         name="Clock", description="Time of the curves and the equal-time ratios",
         items=(("WALL", "Wall", "Elapsed time"),
-               ("CPU", "CPU", "CPU time of Blender's process (not inflated by other programs)")),
+               ("CPU", "CPU", "CPU time of the thread that renders (not inflated by other "
+                "programs, Blender's interface or idle BLAS threads)")),
         default="WALL")
     passes: EnumProperty(
         name="Passes", description="Passes whose error is measured",

@@ -9,9 +9,13 @@ standard errors.
 
 import csv
 import dataclasses
+import hashlib
 import importlib.util
 import math
+import os
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -529,3 +533,31 @@ def test_a_setting_given_twice_is_refused(field_name):
              "published_n_steps": (32, 32)}[field_name]
     with pytest.raises(ValueError, match=f"{field_name} holds a value twice"):
         study.StudyOptions(**dict(SMALL_OPTIONS, **{field_name: value}))
+
+
+def test_cpu_time_counts_the_rendering_thread_and_not_the_others():
+    # A thread hashing a large buffer keeps another core busy without the GIL;
+    # the process's CPU time would count it, the study's CPU clock must not.
+    fields, camera = small_scene(32)
+    stop = threading.Event()
+
+    def burn():
+        data = bytes(1 << 24)
+        while not stop.is_set():
+            hashlib.sha256(data)
+
+    burner = threading.Thread(target=burn)
+    burner.start()
+    try:
+        run = study._Run(fields, None, None, 8 * 32 * 32, {})
+        process_start = time.process_time()
+        result = run.render(camera, 8, ("Alpha", "Depth"), seed=1)
+        process_time = time.process_time() - process_start
+    finally:
+        stop.set()
+        burner.join()
+    wall = result.stats["wall_time"]
+    assert result.stats["cpu_time"] <= 1.1 * wall + 0.02
+    # The burner did run beside the render (on a machine with a second core).
+    if (os.cpu_count() or 1) > 1:
+        assert process_time > 1.5 * result.stats["cpu_time"]

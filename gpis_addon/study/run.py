@@ -57,8 +57,15 @@ among the curves that cover the budget, and the ratio reported is
 times lower adaptive's MSE is). It is computed on the raw and on the
 corrected MSE (corrected points <= 0 are left out of the curve). Default
 budgets: ``n_budgets`` log-spaced times across the span both methods cover.
-Rows record wall time and the CPU time of the process; the ratios are given
-on both clocks, ``clock`` chooses the one of the plot and the headline.
+Rows record wall time and CPU time; the ratios are given on both clocks,
+``clock`` chooses the one of the plot and the headline. CPU time is that of
+the thread that renders (``time.thread_time``): a render without an executor
+runs in it, and the process's other threads are either someone else's (a
+Blender session's interface) or OpenBLAS's helpers, which in these renders
+only spin after a BLAS call, waiting for the next one (on an idle core
+that doubled the process's CPU time of some renders without making them
+faster). With an executor the renders' pieces run elsewhere, and CPU time
+is that of this process.
 
 Outputs (``gpis_addon.study.outputs.write_outputs``): ``study.csv`` (one
 row per setting and sample count), ``ratios.csv``, ``summary.md`` and, when
@@ -158,8 +165,9 @@ class StudyOptions:
     ``n_budgets`` log-spaced defaults; ``reference_method`` "adaptive" (the
     conservative adaptive reference, checked on the crop by the dense
     uniform run) or "uniform" (the roles swapped); ``clock`` the time of the curves and
-    ratios: "wall" (elapsed) or "cpu" (CPU time of the study's process,
-    which other programs sharing the machine do not inflate).
+    ratios: "wall" (elapsed) or "cpu" (CPU time of the thread that renders,
+    see the module docstring, which other programs sharing the machine do
+    not inflate).
     """
 
     sample_counts: tuple = (1, 2, 4, 8, 16)
@@ -474,7 +482,8 @@ class _Run:
         if self.stopped:
             return None
         rays = float(samples * camera.width * camera.height)
-        cpu_start = time.process_time()
+        cpu_clock = time.process_time if "executor" in self.render_kwargs else time.thread_time
+        cpu_start = cpu_clock()
 
         def inner(fraction):
             if self.progress is not None and \
@@ -485,7 +494,7 @@ class _Run:
         result = render.render_passes(self.fields, camera, samples=samples, passes=passes,
                                       seed=seed, progress=inner, **self.render_kwargs,
                                       **kwargs)
-        result.stats["cpu_time"] = time.process_time() - cpu_start
+        result.stats["cpu_time"] = cpu_clock() - cpu_start
         self.rays_done += rays
         return None if result.cancelled else result
 
