@@ -1,6 +1,8 @@
-"""Worker processes must be gone within seconds of a map ending (polled, never timed)."""
+"""Worker processes must be gone within seconds of a map ending (polled, never timed),
+and stops requested while work runs."""
 
 import multiprocessing
+import threading
 import time
 
 GRACE_SECONDS = 5.0
@@ -16,3 +18,37 @@ def assert_no_worker_left(grace=GRACE_SECONDS):
     while multiprocessing.active_children() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not multiprocessing.active_children()
+
+
+class StopRequest:
+    """A stop requested ``after`` seconds into a ``with`` block.
+
+    ``keep_going`` answers a progress callback (False once the stop is
+    requested); ``delay`` is how long after the request the block ended.
+    """
+
+    def __init__(self, after=1.0):
+        self.requested = threading.Event()
+        self.requested_at = None
+        self.ended_at = None
+        self._timer = threading.Timer(after, self._request)
+
+    def _request(self):
+        self.requested_at = time.perf_counter()
+        self.requested.set()
+
+    def keep_going(self, fraction=None):
+        return not self.requested.is_set()
+
+    def __enter__(self):
+        self._timer.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.ended_at = time.perf_counter()
+        self._timer.cancel()
+        return False
+
+    @property
+    def delay(self):
+        return self.ended_at - self.requested_at

@@ -15,7 +15,7 @@ import pytest
 from gpis_addon.geometry.means import BoxSDF
 from gpis_addon.geometry.mesh_sdf import MeshSDF
 from meshes import notched_cube, open_hemisphere, torus, uv_sphere
-from tests.processes import assert_no_worker_left
+from tests.processes import StopRequest, assert_no_worker_left
 
 FLOAT_TOL = 1e-12
 
@@ -658,31 +658,14 @@ def test_build_reports_progress_up_to_one():
 def test_a_stopped_build_raises_soon_after_the_request(workers, sign):
     """A stop requested one second into a long build (also with worker
     processes, and in the winding rule's curtain term) ends it within seconds."""
-    import multiprocessing
-    import threading
-
     from gpis_addon.geometry.mesh_sdf import Stopped
 
     v, t = torus(1.0, 0.35, 316, 158, u_span=2 * np.pi if sign == "pseudonormal" else 1.9 * np.pi)
-    requested = threading.Event()
-    requested_at = []
-
-    def request():
-        requested_at.append(time.perf_counter())
-        requested.set()
-
-    timer = threading.Timer(1.0, request)
-    timer.start()
     with pytest.raises(Stopped):
-        try:
-            MeshSDF(v, t, resolution=128, band=3.0, workers=workers,
-                    progress=lambda fraction: not requested.is_set())
-        finally:
-            stopped_at = time.perf_counter()
-            timer.cancel()
-    stop_seconds = stopped_at - requested_at[0]
-    print(f"build stopped {stop_seconds:.2f} s after the request")
-    assert stop_seconds < 10.0
+        with StopRequest(1.0) as stop:
+            MeshSDF(v, t, resolution=128, band=3.0, workers=workers, progress=stop.keep_going)
+    print(f"build stopped {stop.delay:.2f} s after the request")
+    assert stop.delay < 10.0
     assert_no_worker_left()
 
 

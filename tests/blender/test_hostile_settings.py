@@ -7,11 +7,12 @@ Run through the operator in background mode, where an error report makes
 
 import importlib
 import pathlib
-import threading
 import time
 
 import bpy
 import pytest
+
+from tests.processes import StopRequest
 
 EXAMPLE = pathlib.Path(__file__).resolve().parents[2] / "examples" / "example.blend"
 BOUND_SECONDS = 60.0
@@ -51,21 +52,8 @@ def test_a_stop_during_the_sdf_build_ends_the_job_soon(example, extension):
     bpy.context.scene.gpis_render.sdf_resolution = 256
     example.gpis.sigma = 0.5
     job = render_job.read_job(bpy.context)
-    requested = threading.Event()
-    requested_at = []
-
-    def request():
-        requested_at.append(time.perf_counter())
-        requested.set()
-
-    timer = threading.Timer(1.0, request)
-    timer.start()
     with pytest.raises(scene_reading.SceneError, match="stopped while building the signed distance"):
-        try:
-            job.run(progress=lambda fraction: not requested.is_set())
-        finally:
-            stopped_at = time.perf_counter()
-            timer.cancel()
-    elapsed = stopped_at - requested_at[0]
-    print(f"SDF build stopped {elapsed:.2f} s after the request")
-    assert elapsed < 10.0
+        with StopRequest(1.0) as stop:
+            job.run(progress=stop.keep_going)
+    print(f"SDF build stopped {stop.delay:.2f} s after the request")
+    assert stop.delay < 10.0
