@@ -35,6 +35,10 @@ _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
 _STREAM_SHIFT = np.uint64(56)
+# The offsets (j + 1) * golden of a draw's words, wrapped once here: a product
+# of two numpy scalars that overflows warns, a product of arrays does not.
+with np.errstate(over="ignore"):
+    _WORD_OFFSETS = [np.uint64(j + 1) * _GOLDEN for j in range(8)]
 
 VALUES, BRIDGES, START, START_KNOWN, HIT_BRIDGE, GRADIENT, BACKWARD = range(7)
 
@@ -77,13 +81,16 @@ class RayStreams:
         width = 1 if p is None else int(p)
         pairs = (width + 1) // 2
         counter = np.asarray(counter, dtype=np.int64).astype(np.uint64)
-        with np.errstate(over="ignore"):
-            base = (np.uint64(stream) << _STREAM_SHIFT) + counter * np.uint64(2 * pairs)
-            base = base * _GOLDEN + keys
-            words = np.empty((2 * pairs,) + keys.shape, dtype=np.uint64)
-            for j in range(2 * pairs):
-                np.add(base, np.uint64(j + 1) * _GOLDEN, out=words[j])
-            _mix(words)
+        # uint64 arrays wrap without a warning, so no ``errstate`` is needed here.
+        base = np.empty(keys.shape, dtype=np.uint64)
+        np.multiply(counter, np.uint64(2 * pairs), out=base)
+        base += np.uint64(stream) << _STREAM_SHIFT
+        base *= _GOLDEN
+        base += keys
+        words = np.empty((2 * pairs,) + keys.shape, dtype=np.uint64)
+        for j in range(2 * pairs):
+            np.add(base, _WORD_OFFSETS[j], out=words[j])
+        _mix(words)
         words >>= _S11
         u = words.view(np.int64).astype(np.float64)
         u *= 2.0**-53
