@@ -104,14 +104,26 @@ def solve_lower(chol, b, m):
     """
     x = np.zeros(b.shape)
     vector = b.ndim == 3
-    for j in range(m):
-        if j == 0:
-            acc = b[0]
-        elif vector:
-            acc = b[j] - rays_einsum("ir,ikr->kr", chol[j, :j], x[:j])
-        else:
-            acc = b[j] - rays_einsum("ir,ir->r", chol[j, :j], x[:j])
-        x[j] = acc / chol[j, j]
+    if m == 0:
+        return x
+    if vector or b.shape[-1] == 1:
+        for j in range(m):
+            if j == 0:
+                acc = b[0]
+            elif vector:
+                acc = b[j] - rays_einsum("ir,ikr->kr", chol[j, :j], x[:j])
+            else:
+                acc = b[j] - rays_einsum("ir,ir->r", chol[j, :j], x[:j])
+            x[j] = acc / chol[j, j]
+        return x
+    # The same arithmetic into preallocated rows: on small batches the numpy
+    # calls' overhead, not their work, is the cost of a draw.
+    np.divide(b[0], chol[0, 0], out=x[0])
+    acc = np.empty(b.shape[1:])
+    for j in range(1, m):
+        np.einsum("ir,ir->r", chol[j, :j], x[:j], out=acc)
+        np.subtract(b[j], acc, out=acc)
+        np.divide(acc, chol[j, j], out=x[j])
     return x
 
 
