@@ -242,10 +242,19 @@ def retire(out, w, rows, capped, done):
     w.refining &= ~done
 
 
+# Finished rows a compaction waits for at least (unless every row is done).
+# A finished row costs about 0.3 us per step and a compaction (with the
+# normals of the hits it hands over) about 0.3 ms, so on small working sets
+# the numpy calls of a compaction cost more than the rows they remove.
+MIN_COMPACTION = 128
+
+
 def compaction_due(w):
-    """Whether a quarter of the working set ``w`` has finished: then it is compacted."""
+    """Whether the working set ``w`` is compacted now: when a quarter of it, and at
+    least ``MIN_COMPACTION`` rows, have finished, or all of it."""
     n_dead = w.index.size - np.count_nonzero(w.alive)
-    return n_dead > 0 and 4 * n_dead >= w.index.size
+    return n_dead > 0 and ((4 * n_dead >= w.index.size and n_dead >= MIN_COMPACTION)
+                           or n_dead == w.index.size)
 
 
 def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max=None,
