@@ -69,6 +69,8 @@ e_k`` (``e_k`` orthogonal to ``d``), its covariance with a value at
     Cov(u . grad g(x_k), g(x))   = sigma^2 (phi'(r)/r) (s u^T A d + u^T A e_k).
 """
 
+import functools
+
 import numpy as np
 
 from ..validation import ArgumentError
@@ -125,6 +127,16 @@ def solve_lower(chol, b, m):
         np.subtract(b[j], acc, out=acc)
         np.divide(acc, chol[j, j], out=x[j])
     return x
+
+
+@functools.lru_cache(maxsize=None)
+def _lower_pairs(n):
+    """Index pairs ``(i, j)``, ``i > j``, of an ``n x n`` matrix column after column,
+    and where each column starts among them: ``(rows, cols, starts)``."""
+    rows = np.concatenate([np.arange(j + 1, n) for j in range(n)])
+    cols = np.concatenate([np.full(n - 1 - j, j) for j in range(n)])
+    starts = np.concatenate([[0], np.cumsum(np.arange(n - 1, -1, -1))])
+    return rows, cols, starts
 
 
 def rays_last(chol):
@@ -364,7 +376,7 @@ class OnlineSampler:
             due = (self.drawn % self.slack == 0) & (self.n - self.limit >= np.maximum(self.observed, 1))
             if active is not None:
                 due &= active
-            if np.any(due):
+            if due.any():
                 self._keep_last(np.flatnonzero(due), self.limit)
         return f
 
@@ -451,14 +463,17 @@ than them.
         t = np.take_along_axis(self.slots["t"][:m, cols], pick, axis=0)
         y = np.take_along_axis(self.slots["y"][:m, cols], pick, axis=0)
         sqrt_a = self.sqrt_a[cols]
+        # K below the diagonal, k(t_i - t_j) for i > j, column after column,
+        # in one pass (column j holds rows j + 1 .. keep - 1).
+        below, right, start = _lower_pairs(keep)
+        k_low = self.variance * self.phi(np.abs(t[below] - t[right]) * sqrt_a)
         chol = np.zeros((keep, keep, r))
         for j in range(keep):
             lj = chol[j, :j]
             chol[j, j] = np.sqrt(np.maximum(self.variance * (1.0 + self.nugget) - rays_einsum("ir,ir->r", lj, lj),
                                             self.nugget * self.variance))
             if j + 1 < keep:
-                # Column j of K below the diagonal: k(t_i - t_j) for i > j.
-                k_col = self.variance * self.phi(np.abs(t[j + 1:] - t[j]) * sqrt_a)
+                k_col = k_low[start[j]:start[j + 1]]
                 chol[j + 1:, j] = (k_col - rays_einsum("air,ir->ar", chol[j + 1:, :j], lj)) / chol[j, j]
         # Past the kept points the factor is the identity and the residuals are zero.
         rest = np.zeros((m - keep, m, r))
