@@ -54,6 +54,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from .sampler import rays_einsum
+
 SERIES_BELOW = 0.1
 SERIES_TERMS = 16
 PIVOT_FLOOR = 1e-14
@@ -309,7 +311,8 @@ def matvec(m, v):
 
 
 def solve_lower(L, b):
-    """``L^{-1} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R)."""
+    """``L^{-1} b`` for lower-triangular ``(p, p, R)`` and ``b`` (p, R), or
+    (p, k, R) for ``k`` right-hand sides at once."""
     x = np.empty_like(b)
     for i in range(L.shape[0]):
         acc = b[i].copy()
@@ -391,7 +394,7 @@ def bridge_draw(model, s_a, s_b, x1, x2, z):
     l1, l2 = l12[:, :, :n], l12[:, :, n:]
     # With W1 = L1^{-1} and V = L2^{-1} A2: J = W1^T W1 + V^T V (lower triangle).
     w1 = lower_inverse(l1)
-    v = np.stack([solve_lower(l2, a2[:, j]) for j in range(p)], axis=1)
+    v = solve_lower(l2, a2)
     j = np.zeros((p, p, n))
     for r in range(p):
         for c in range(r + 1):
@@ -403,11 +406,6 @@ def bridge_draw(model, s_a, s_b, x1, x2, z):
             j[r, c] = acc
     m1 = matvec(a1, s_a)
     y = solve_lower(l2, s_b - matvec(a2, m1))
-    gain_in = np.empty_like(y)
-    for r in range(p):
-        acc = v[0, r] * y[0]
-        for k in range(1, p):
-            acc += v[k, r] * y[k]
-        gain_in[r] = acc
+    gain_in = rays_einsum("krn,kn->rn", v, y)
     lj, cj = cholesky(j)
     return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), c12[:n] | c12[n:] | cj
