@@ -1,5 +1,7 @@
 """Bad arguments raise ArgumentError (a ValueError) naming the argument."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -97,6 +99,27 @@ def test_exponential_kernel_is_refused_by_adaptive_and_accepted_by_uniform():
         march(field, O, D)
     res = march(field, O, D, method="uniform", t_max=6.0, normals=False)
     assert res.n_hits == 4
+
+
+def test_the_normal_pass_of_the_exponential_kernel_is_refused_naming_the_field():
+    from gpis_addon import Camera, render_passes
+    m = np.eye(4)
+    m[2, 3] = 4.0
+    camera = Camera(matrix_world=m, resolution_x=8, resolution_y=8, clip_start=0.1, clip_end=100.0)
+    fields = [FIELD, GPIS(SphereSDF([0, 0, 0], 1.0), Exponential(0.1, 0.3))]
+    with pytest.raises(ArgumentError, match=r"fields\[1\]: kernel exponential .* render Alpha and Depth"):
+        render_passes(fields, camera, samples=1, method="uniform", n_steps=8)
+    result = render_passes(fields, camera, samples=1, method="uniform", n_steps=8, passes=("Alpha", "Depth"))
+    assert set(result.passes) == {"Alpha", "Depth"}
+
+
+def test_normals_of_the_exponential_kernel_are_refused_before_marching_without_a_warning():
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), Exponential(0.1, 0.3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for kw in (dict(normals=True), dict(normals=False, keep_memory=True)):
+            with pytest.raises(ArgumentError, match="non-differentiable paths: they have no normals"):
+                march(field, O, D, method="uniform", t_max=6.0, **kw)
 
 
 @pytest.mark.parametrize("band_clip", [True, False])

@@ -219,6 +219,10 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         field, origins, directions, t_min, t_max, method, eta, n_steps, n_max)
     seed, floor_fraction, refine_fraction, max_samples, max_points, segment_length = _check_options(
         seed, floor_fraction, refine_fraction, max_samples, max_points, segment_length, should_stop)
+    if (normals or keep_memory) and not np.isfinite(field.kernel.curvature):
+        raise validation.ArgumentError(
+            f"kernel {field.kernel.name} has non-differentiable paths: they have no normals "
+            "(and no memory of a hit's gradient); use normals=False and keep_memory=False")
     start = time.perf_counter()
     result = MarchResult(o.shape[0], method)
     if memory is not None:
