@@ -17,10 +17,11 @@ import traceback
 import bpy
 import numpy as np
 
+from ..gpis_addon.folders import remove_created
 from ..gpis_addon.render.exr import write_multilayer_exr
 from ..gpis_addon.render.film import PASS_TABLE
 from .render_job import read_job
-from .scene_reading import SceneError, remove_created
+from .scene_reading import SceneError
 
 IMAGE_PREFIX = "GPIS "
 # Passes holding colour-like data; the others are data (Non-Color).

@@ -8,13 +8,12 @@ with a message naming the object or setting, before anything is created.
 """
 
 import os
-import tempfile
 from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
-from ..gpis_addon import validation
+from ..gpis_addon import folders, validation
 from ..gpis_addon.limits import MEMORY_LIMIT
 from ..gpis_addon.render.camera import Camera
 from ..gpis_addon.gp.kernels import Matern32, Matern52, RationalQuadratic, SquaredExponential
@@ -316,47 +315,20 @@ def absolute_path(owner, text, what):
 
 def require_no_file_in_the_way(owner, folder):
     """``folder`` exists or could be made: no file stands where one of its folders would."""
-    parent = folder
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"{owner}: '{parent}' is not a folder")
-        parent = os.path.dirname(parent)
+    try:
+        folders.require_no_file_in_the_way(folder)
+    except folders.FolderError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
 
 
 def prepare_folder(owner, folder):
-    """Create ``folder`` (with its missing parents) and write and delete a temporary
-    file in it, so that a render never starts for a file it cannot write.
-
-    Returns the folders created, outermost first (``remove_created`` removes
-    them again if the job then fails); nothing is left behind on error.
-    """
-    missing = []
-    parent = folder
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise SceneError(f"{owner}: '{parent}' is not a folder")
-        missing.append(parent)
-        parent = os.path.dirname(parent)
-    created = tuple(reversed(missing))
+    """Create ``folder`` and test it for writing (``gpis_addon.folders.prepare_folder``),
+    so that a render never starts for a file it cannot write; returns the folders
+    created, outermost first."""
     try:
-        os.makedirs(folder, exist_ok=True)
-        handle, probe = tempfile.mkstemp(prefix=".gpis-write-test-", dir=folder)
-        os.close(handle)
-        os.remove(probe)
-    except OSError as exc:
-        remove_created(created)
-        raise SceneError(f"{owner}: cannot write into '{folder}' "
-                         f"({exc.strerror or exc})") from None
-    return created
-
-
-def remove_created(folders):
-    """Remove the folders ``prepare_folder`` created, innermost first, if still empty."""
-    for folder in reversed(folders):
-        try:
-            os.rmdir(folder)
-        except OSError:
-            return
+        return folders.prepare_folder(folder)
+    except folders.FolderError as exc:
+        raise SceneError(f"{owner}: {exc}") from None
 
 
 def read_output_path(settings):

@@ -6,6 +6,7 @@ import sys
 import time
 
 from .. import validation
+from ..folders import FolderError, prepare_folder, remove_created
 from .outputs import summary_text, write_outputs
 from .run import CLOCKS, REFERENCE_METHODS, StudyOptions, run_study
 from .scenes import SCENES
@@ -88,8 +89,14 @@ def main(argv=None):
 
     title = f"{args.scene}: {SCENES[args.scene][0]}, {args.size} x {args.size}"
     try:
+        created = prepare_folder(args.out)
+    except FolderError as exc:
+        print(f"error: --out: {exc}", file=sys.stderr)
+        return 1
+    try:
         result = run_study(fields, camera, options, report=report, title=title)
     except ValueError as exc:
+        remove_created(created)
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
