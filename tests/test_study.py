@@ -557,7 +557,8 @@ def test_cpu_time_counts_the_rendering_thread_and_not_the_others():
         stop.set()
         burner.join()
     wall = result.stats["wall_time"]
-    assert result.stats["cpu_time"] <= 1.1 * wall + 0.02
+    # The elapsed clock may be slewed by up to 500 ppm (NTP); the CPU clock is not.
+    assert result.stats["cpu_time"] <= wall * (1 + 5e-4) + 1e-6
     # The burner did run beside the render (on a machine with a second core).
     if (os.cpu_count() or 1) > 1:
         assert process_time > 1.5 * result.stats["cpu_time"]

@@ -483,6 +483,9 @@ class _Run:
             return None
         rays = float(samples * camera.width * camera.height)
         cpu_clock = time.process_time if "executor" in self.render_kwargs else time.thread_time
+        # Both clocks over the same interval, CPU inside wall, so that a row's
+        # CPU time never exceeds its wall time.
+        wall_start = time.perf_counter()
         cpu_start = cpu_clock()
 
         def inner(fraction):
@@ -495,6 +498,7 @@ class _Run:
                                       seed=seed, progress=inner, **self.render_kwargs,
                                       **kwargs)
         result.stats["cpu_time"] = cpu_clock() - cpu_start
+        result.stats["wall_time"] = time.perf_counter() - wall_start
         self.rays_done += rays
         return None if result.cancelled else result
 

@@ -45,9 +45,10 @@ def test_error_report_writes_tables_stores_ratios_and_bakes_the_plot(extension, 
     assert {r["samples"] for r in rows} == {"1", "2", "4", "8", "16", "32"}
     # The study image is 8 x 6: the camera's 40 x 30 resized to 8 along its longer side.
     assert all(0 < int(r["depth_pixels"]) <= 48 for r in rows)
-    # CPU time is the rendering thread's: never more than the elapsed time (with
-    # the rounding of two clocks), whatever else Blender's process runs.
-    assert all(0 < float(r["cpu_time_s"]) <= 1.05 * float(r["wall_time_s"]) + 0.01 for r in rows)
+    # CPU time is the rendering thread's, over the same interval as the elapsed
+    # time: never more than it (up to the 500 ppm an NTP slew may take from the
+    # elapsed clock), whatever else Blender's process runs.
+    assert all(0 < float(r["cpu_time_s"]) <= float(r["wall_time_s"]) * (1 + 5e-4) + 1e-6 for r in rows)
 
     stored = bpy.context.scene[study_operator(extension).REPORT_PROPERTY].to_dict()
     assert stored["csv"] == str(out / "study.csv")
