@@ -109,8 +109,18 @@ def test_the_normal_pass_of_the_exponential_kernel_is_refused_naming_the_field()
     fields = [FIELD, GPIS(SphereSDF([0, 0, 0], 1.0), Exponential(0.1, 0.3))]
     with pytest.raises(ArgumentError, match=r"fields\[1\]: kernel exponential .* render Alpha and Depth"):
         render_passes(fields, camera, samples=1, method="uniform", n_steps=8)
-    result = render_passes(fields, camera, samples=1, method="uniform", n_steps=8, passes=("Alpha", "Depth"))
+    result = render_passes(fields, camera, samples=1, method="uniform", n_steps=8, passes=("Alpha", "Depth"),
+                           march_options=dict(segment_length=1.0))
     assert set(result.passes) == {"Alpha", "Depth"}
+
+
+def test_a_one_segment_grid_of_a_kernel_without_a_band_is_refused_when_it_cannot_resolve_it():
+    field = GPIS(SphereSDF([0, 0, 0], 1.0), Exponential(0.1, 0.3))
+    # 1000 units in 32 points: about 100 lengthscales between points.
+    with pytest.raises(ArgumentError, match=r"no band .* lengthscales between points.*segment_length"):
+        march(field, O, D, method="uniform", t_max=1000.0, normals=False)
+    res = march(field, O, D, method="uniform", t_max=1000.0, normals=False, segment_length=1.0)
+    assert res.n_hits == 4 and np.all(np.abs(res.t - 2.0) < 0.5)
 
 
 def test_normals_of_the_exponential_kernel_are_refused_before_marching_without_a_warning():

@@ -30,6 +30,10 @@ from ..gp.sampler import OnlineSampler
 from .adaptive import BatchResult
 from ..validation import ArgumentError
 
+# Lengthscales between the points of a one-segment grid beyond which a kernel
+# without a band is refused: the grid would step over most crossings.
+MAX_UNBANDED_SPACING = 1.0
+
 
 def joint_factor(cov, nugget, variance):
     """Lower factor ``F`` with ``F F^T = cov + nugget variance I`` (batched)."""
@@ -87,6 +91,15 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
     if live.size == 0:
         return out
     span = t1[live] - t0[live]
+    if segment_length is None and not np.all(np.isfinite(band[live])):
+        # No band: one segment spans the ray's whole interval (a camera's clip range).
+        spacing = float(np.max(span / n_steps * np.sqrt(kernel.direction_scale(directions[live]))))
+        if spacing > MAX_UNBANDED_SPACING:
+            raise ArgumentError(
+                f"kernel {kernel.name} has no band (its paths have no derivative bound), so one "
+                f"segment of {n_steps} points spans the whole ray: {spacing:.3g} lengthscales "
+                "between points, which steps over its crossings; give segment_length (a few "
+                "lengthscales) or a shorter t_max")
     seg_len = span if segment_length is None else np.minimum(span, float(segment_length))
     n_segments = np.ceil(span / seg_len - 1e-12).astype(np.int64)
     if max_samples is not None and n_segments.max() * n_steps > max_samples:
