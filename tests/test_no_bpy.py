@@ -1,8 +1,9 @@
-"""The core never imports bpy."""
+"""The core never imports bpy, and the extension zip holds only what Blender runs."""
 
 import pathlib
 import subprocess
 import sys
+import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -16,3 +17,18 @@ def test_core_imports_with_bpy_blocked():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_the_zip_leaves_out_every_top_level_entry_blender_does_not_run():
+    """Each tracked top-level entry is either part of the running extension or
+    excluded from the zip by the manifest (documents, tests, tools)."""
+    manifest = tomllib.loads((pathlib.Path(ROOT) / "blender_manifest.toml").read_text())
+    excluded = set(manifest["build"]["paths_exclude_pattern"])
+    tracked = subprocess.run(["git", "ls-tree", "--name-only", "HEAD"], cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout.split()
+    assert "gpis_addon" in tracked
+    shipped = {"__init__.py", "blender_manifest.toml", "gpis_addon", "operators", "README.md"}
+    for name in tracked:
+        if name in shipped:
+            continue
+        assert f"/{name}/" in excluded or f"/{name}" in excluded, f"{name} would be shipped in the zip"
