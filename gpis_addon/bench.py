@@ -133,11 +133,14 @@ def warm_up():
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rays", type=int_at_least(1), default=65536)
-    parser.add_argument("--sweep-rays", type=int_at_least(1), default=4096)
-    parser.add_argument("--reference", type=int_at_least(2), default=20000)
-    parser.add_argument("--max-n", type=int_at_least(64), default=512)
+    parser = argparse.ArgumentParser(prog="python -m gpis_addon.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--rays", type=int_at_least(1), default=65536, help="rays of each canonical case")
+    parser.add_argument("--sweep-rays", type=int_at_least(1), default=4096,
+                        help="rays of the uniform rows with N > 32 and of the equal-accuracy sweeps")
+    parser.add_argument("--reference", type=int_at_least(2), default=20000,
+                        help="draws of each exact reference")
+    parser.add_argument("--max-n", type=int_at_least(64), default=512,
+                        help="largest N of the uniform doubling sweep")
     parser.add_argument("--memory-rays", type=int_at_least(0), default=0,
                         help="also march this many rays with n_max = 16 and report peak memory")
     parser.add_argument("--markov", action=argparse.BooleanOptionalAction, default=True,
@@ -146,6 +149,8 @@ def main(argv=None):
                         help="also run the long-chord case on this many rays")
     parser.add_argument("--only-long-chord", action="store_true", help="skip the canonical cases")
     args = parser.parse_args(argv)
+    if args.only_long_chord and not args.long_chord:
+        parser.error("--only-long-chord needs --long-chord RAYS")
     warm_up()
     if args.long_chord:
         l = LONG_CHORD["lengthscale"]

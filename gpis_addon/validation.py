@@ -84,14 +84,15 @@ def open_unit_interval(name, value):
 
 def int_at_least(minimum, maximum=None):
     """An ``argparse`` type: an integer of at least ``minimum`` (and at most ``maximum``)."""
-    def parse(text):
+    def integer(text):
+        # argparse names the type by this function's name ("invalid integer value: 'abc'").
         value = int(text)
         if value < minimum:
             raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
         if maximum is not None and value > maximum:
             raise argparse.ArgumentTypeError(f"must be an integer <= {maximum}, got {value}")
         return value
-    return parse
+    return integer
 
 
 def positive_int(name, value, minimum=1):

@@ -166,3 +166,21 @@ def test_a_kernel_without_derivatives_marches_a_mesh_mean_with_uniform():
     o = np.tile([0.2, 0.2, -3.0], (50, 1))
     res = march(field, o, np.tile([0.0, 0.0, 1.0], (50, 1)), 0.0, 6.0, method="uniform", normals=False)
     assert res.n_hits == 50 and np.all((res.t > 2.5) & (res.t < 3.3))
+
+
+def test_command_line_integers_are_named_as_integers(capsys):
+    import argparse
+    from gpis_addon.validation import int_at_least
+    parser = argparse.ArgumentParser(prog="p")
+    parser.add_argument("--rays", type=int_at_least(1))
+    for text, message in (("abc", "invalid integer value: 'abc'"), ("0", "must be an integer >= 1, got 0")):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--rays", text])
+        assert message in capsys.readouterr().err
+
+
+def test_the_benchmark_refuses_only_long_chord_without_its_rays(capsys):
+    from gpis_addon import bench
+    with pytest.raises(SystemExit):
+        bench.main(["--only-long-chord"])
+    assert "--only-long-chord needs --long-chord RAYS" in capsys.readouterr().err

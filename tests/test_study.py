@@ -440,8 +440,6 @@ def test_command_line_runs_a_built_in_scene(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| uniform | uniform N=8 |" in out
     assert (tmp_path / "study.csv").exists()
-    assert study_command_line.main(["--samples", "2,1", "--out", str(tmp_path)]) == 2
-    assert "sample_counts must be strictly increasing" in capsys.readouterr().err
 
 
 def test_a_shaded_study_measures_the_combined_pass():
@@ -562,3 +560,15 @@ def test_cpu_time_counts_the_rendering_thread_and_not_the_others():
     # The burner did run beside the render (on a machine with a second core).
     if (os.cpu_count() or 1) > 1:
         assert process_time > 1.5 * result.stats["cpu_time"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--samples", "2,1"], "error: --samples must be strictly increasing"),
+    (["--etas", "0.1,2"], "error: --etas (value 2) must lie strictly between 0 and 1"),
+    (["--crop", "-1"], "error: --crop must be an integer >= 0"),
+    (["--size", "2"], "raise --size"),
+])
+def test_the_command_line_names_a_refused_value_by_its_option(args, message, tmp_path, capsys):
+    assert study_command_line.main(args + ["--out", str(tmp_path / "out")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

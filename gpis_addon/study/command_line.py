@@ -2,6 +2,7 @@
 
 import argparse
 import os
+import re
 import sys
 import time
 
@@ -65,6 +66,28 @@ def build_parser():
     return p
 
 
+# The command line's option for each ``StudyOptions`` field (and the scene size),
+# so that a refused value is named as the user typed it.
+OPTION_OF_FIELD = {
+    "sample_counts": "--samples", "etas": "--etas", "n_steps": "--n-steps",
+    "segment_lengths": "--segment-lengths", "published_n_steps": "--published",
+    "published_segment": "--published-segment", "reference_batches": "--reference-batches",
+    "reference_batch_samples": "--reference-batch-samples", "reference_eta": "--reference-eta",
+    "reference_floor_fraction": "--reference-floor", "reference_method": "--reference-method",
+    "dense_n_steps": "--dense-n-steps", "dense_spacing": "--dense-spacing", "crop_size": "--crop",
+    "budgets": "--budgets", "clock": "--clock", "seed": "--seed", "size": "--size",
+}
+
+
+def _in_option_names(message):
+    """``message`` with a leading ``StudyOptions`` field name given as its option."""
+    match = re.match(r"(\w+)(\[\d+\])?", message)
+    if match and match.group(1) in OPTION_OF_FIELD:
+        index = f" (value {int(match.group(2)[1:-1]) + 1})" if match.group(2) else ""
+        message = OPTION_OF_FIELD[match.group(1)] + index + message[match.end():]
+    return message.replace("raise the resolution", "raise --size")
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
@@ -80,7 +103,7 @@ def main(argv=None):
             crop_size=args.crop, budgets=args.budgets, clock=args.clock, seed=args.seed)
         fields, camera = SCENES[args.scene][1](validation.positive_int("size", args.size))
     except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_in_option_names(str(exc))}", file=sys.stderr)
         return 2
 
     def report(text):
@@ -97,7 +120,7 @@ def main(argv=None):
         result = run_study(fields, camera, options, report=report, title=title)
     except ValueError as exc:
         remove_created(created)
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_in_option_names(str(exc))}", file=sys.stderr)
         return 2
     try:
         paths = write_outputs(result, args.out)
