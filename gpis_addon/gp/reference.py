@@ -61,7 +61,7 @@ def _first_hits(t, f):
     return np.where(change.any(axis=0), t[k] + fa / (fa - fb) * (t[k + 1] - t[k]), np.inf)
 
 
-def circulant_first_hits(kernel, mean_along, t_min, t_max, spacing, n_draws, seed, a=None, batch=200):
+def circulant_first_hits(kernel, mean_along, t_min, t_max, spacing, n_draws, seed, a=None, batch=20):
     """As ``dense_first_hits``, drawn by circulant embedding (see module docstring)."""
     if a is None:
         a = 1.0 / kernel.lengthscale[0] ** 2
