@@ -30,6 +30,11 @@ from .uniform import march_uniform
 METHODS = ("adaptive", "uniform")
 BATCH = 8192
 MARKOV_BATCH = 32768
+# Bytes of one (rays, N + 1, N + 1) covariance array of the uniform marcher.
+# Above glibc's largest mmap threshold (32 MiB) every such temporary is a
+# fresh mapping whose pages the kernel zeroes: with 128 MiB, uniform N = 32 on
+# 65,536 rays took 6.1 s (4.4 s of it system time), with 4 MiB 1.2 s.
+UNIFORM_BATCH_BYTES = 2**22
 # GP samples of one ray at most, by default (``march(max_samples=...)``).
 MAX_SAMPLES = 100000
 
@@ -240,7 +245,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         batch_size = MARKOV_BATCH if use_markov else BATCH
     batch_size = validation.positive_int("batch_size", batch_size)
     if method == "uniform":
-        batch_size = min(batch_size, max(16, 2**27 // (8 * (n_steps + 1) ** 2)))
+        batch_size = min(batch_size, max(16, UNIFORM_BATCH_BYTES // (8 * (n_steps + 1) ** 2)))
     if method == "adaptive":
         keys = _checked_keys(keys, o.shape[0]) if keys is not None else ray_keys(seed, o.shape[0])
     for b, lo in enumerate(range(0, o.shape[0], batch_size)):
