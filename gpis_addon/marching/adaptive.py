@@ -121,6 +121,30 @@ def track_slopes(mean, w, x, advanced=None):
         w.reach_cur = np.where(advanced, reach, w.reach_cur)
 
 
+def start_slopes(mean, w, x, gp_rate):
+    """Whether ``mean`` bounds its own slope (``Mean.has_local_slope``); if so its
+    slopes at the first points ``x`` are kept in ``w`` (``track_slopes``), with
+    ``w.gp_rate = gp_rate`` (``C_eta sqrt(M)``) for ``local_step``."""
+    if not mean.has_local_slope:
+        return False
+    track_slopes(mean, w, x)
+    w.gp_rate = gp_rate
+    return True
+
+
+def march_step(w, step, local, unbounded):
+    """The step of every ray of the working set ``w`` from its bound ``step`` of
+    eq. (1)-(2): at least the local step with the mean's own slope (``local``,
+    ``local_step``) and at least the floor. Where some interval is ``unbounded``
+    the floor and the refinement tolerance are first raised to ``FLOOR_ULPS``
+    ulps of each ray's current ``t`` (``floors_over``)."""
+    if unbounded:
+        w.floor, w.tol = floor_at(w.floor, w.t_cur), floor_at(w.tol, w.hi_t)
+    if local:
+        step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))
+    return np.maximum(step, w.floor)
+
+
 def local_step(f, slope, gp_rate, reach):
     """The local step of eq. (1) with the mean's local slope: ``min(|f| / (slope +
     C_eta sqrt(M)), reach)``, ``gp_rate = C_eta sqrt(M)``. The local bound needs
@@ -302,10 +326,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
         count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
         alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
-    local = mean.has_local_slope
-    if local:
-        track_slopes(mean, rays, x_cur)
-        rays.gp_rate = ceta * sqrt_m[idx]
+    local = start_slopes(mean, rays, x_cur, ceta * sqrt_m[idx])
     behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_before[idx])
     if np.any(behind):
         t_back = np.where(behind, t_before[idx], t_cur)
@@ -330,13 +351,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         w = rays
         # Eq. (1) for f(t_i) of either sign: the long-range step uses sign(f) mu.
         signed_mu = np.where(w.f_cur >= 0.0, w.mu_cur, -w.mu_cur)
-        if unbounded:
-            w.floor, w.tol = floor_at(w.floor, w.t_cur), floor_at(w.tol, w.hi_t)
-        step = np.maximum(np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate),
-                          w.floor)
-        if local:
-            step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))
-        t_march = np.minimum(w.t_cur + step, w.t_max)
+        step = np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate)
+        t_march = np.minimum(w.t_cur + march_step(w, step, local, unbounded), w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)
         x_next = w.o + t_next[:, None] * w.d

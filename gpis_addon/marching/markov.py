@@ -26,8 +26,8 @@ import numpy as np
 
 from ..gp import bounds, markov
 from . import bracket
-from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floor_at,
-                       floors_over, local_step, retire, settle, step_constants, track_slopes)
+from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, crossed_before_start, floors_over,
+                       march_step, retire, settle, start_slopes, step_constants, track_slopes)
 from .memory import MAX_POINTS
 from ..workers import Stopped
 from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
@@ -158,10 +158,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                   band=band[idx], sqrt_m=sqrt_m[idx], t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
                   count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
                   alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
-    local = mean.has_local_slope
-    if local:
-        track_slopes(mean, w, x_cur)
-        w.gp_rate = ceta * w.sqrt_m
+    local = start_slopes(mean, w, x_cur, ceta * w.sqrt_m)
     # The states (p, R) have the rays on their last axis, so they are kept beside ``w``.
     s_lo, s_hi = s_cur.copy(), s_cur.copy()
     if keep_values:
@@ -200,11 +197,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         if should_stop is not None and should_stop():
             raise Stopped("march stopped on request")
         step = bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta)
-        if local:
-            step = np.maximum(step, local_step(w.f_cur, w.slope_cur, w.gp_rate, w.reach_cur))
-        if unbounded:
-            w.floor, w.tol = floor_at(w.floor, w.t_cur), floor_at(w.tol, w.hi_t)
-        t_march = np.minimum(w.t_cur + np.maximum(step, w.floor), w.t_max)
+        t_march = np.minimum(w.t_cur + march_step(w, step, local, unbounded), w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)
         x_next = w.o + t_next[:, None] * w.d
