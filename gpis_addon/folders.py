@@ -13,13 +13,22 @@ class FolderError(ValueError):
     """A folder that cannot hold the outputs (the message names it)."""
 
 
-def require_no_file_in_the_way(folder):
-    """``folder`` exists or could be made: no file stands where one of its folders would."""
+def _missing_folders(folder):
+    """The folders of ``folder``'s path that do not exist yet, innermost first;
+    ``FolderError`` when a file stands where one of them would."""
+    missing = []
     parent = folder
     while not os.path.isdir(parent):
         if os.path.exists(parent):
             raise FolderError(f"'{parent}' is not a folder")
+        missing.append(parent)
         parent = os.path.dirname(parent)
+    return missing
+
+
+def require_no_file_in_the_way(folder):
+    """``folder`` exists or could be made: no file stands where one of its folders would."""
+    _missing_folders(folder)
 
 
 def prepare_folder(folder):
@@ -29,13 +38,7 @@ def prepare_folder(folder):
     Returns the folders created, outermost first (``remove_created`` removes
     them again if the work then fails); nothing is left behind on error.
     """
-    missing = []
-    parent = folder
-    while not os.path.isdir(parent):
-        if os.path.exists(parent):
-            raise FolderError(f"'{parent}' is not a folder")
-        missing.append(parent)
-        parent = os.path.dirname(parent)
+    missing = _missing_folders(folder)
     created = tuple(reversed(missing))
     try:
         os.makedirs(folder, exist_ok=True)
