@@ -85,17 +85,22 @@ def window_slack(n_max):
     return max(int(n_max) // 2, 1)
 
 
-def rays_einsum(spec, *operands):
-    """``np.einsum(spec, *operands)`` over operands whose last axis is the rays.
+def rays_einsum(spec, *operands, out=None):
+    """``np.einsum(spec, *operands)`` over operands whose last axis is the rays
+    (into ``out`` when given).
 
     With a single ray the summed slot axis becomes contiguous, and numpy then
     adds in another order (unrolled partial sums) than for several rays; the
     one ray is therefore computed as two, so that a ray's values do not depend
     on how many rays share its batch."""
     if operands[0].shape[-1] != 1:
-        return np.einsum(spec, *operands)
+        return np.einsum(spec, *operands, out=out)
     doubled = [np.concatenate([op, op], axis=-1) for op in operands]
-    return np.einsum(spec, *doubled)[..., :1]
+    result = np.einsum(spec, *doubled)[..., :1]
+    if out is None:
+        return result
+    out[...] = result
+    return out
 
 
 def solve_lower(chol, b, m):
@@ -103,27 +108,17 @@ def solve_lower(chol, b, m):
 
     ``chol`` (C, C, R) lower triangular, ``b`` (C', R) or (C', k, R) with
     ``C' >= m``; the result has ``b``'s shape and is zero past row ``m``.
+    The rows are computed into preallocated arrays: on small batches the numpy
+    calls' overhead, not their work, is the cost of a draw.
     """
     x = np.zeros(b.shape)
-    vector = b.ndim == 3
     if m == 0:
         return x
-    if vector or b.shape[-1] == 1:
-        for j in range(m):
-            if j == 0:
-                acc = b[0]
-            elif vector:
-                acc = b[j] - rays_einsum("ir,ikr->kr", chol[j, :j], x[:j])
-            else:
-                acc = b[j] - rays_einsum("ir,ir->r", chol[j, :j], x[:j])
-            x[j] = acc / chol[j, j]
-        return x
-    # The same arithmetic into preallocated rows: on small batches the numpy
-    # calls' overhead, not their work, is the cost of a draw.
+    spec = "ir,ikr->kr" if b.ndim == 3 else "ir,ir->r"
     np.divide(b[0], chol[0, 0], out=x[0])
     acc = np.empty(b.shape[1:])
     for j in range(1, m):
-        np.einsum("ir,ir->r", chol[j, :j], x[:j], out=acc)
+        rays_einsum(spec, chol[j, :j], x[:j], out=acc)
         np.subtract(b[j], acc, out=acc)
         np.divide(acc, chol[j, j], out=x[j])
     return x
