@@ -534,6 +534,8 @@ def _shut_down(executor, finished):
         executor.shutdown(wait=True)
         return
     processes = set((executor._processes or {}).values())
+    manager = getattr(executor, "_executor_manager_thread", None)
+    results = getattr(executor, "_result_queue", None)
     executor.shutdown(wait=False, cancel_futures=True)
     # A worker the pool started while it was being shut down is ended too.
     processes |= set((executor._processes or {}).values())
@@ -545,4 +547,13 @@ def _shut_down(executor, finished):
         if process.is_alive():
             process.kill()
             process.join()
+    # A worker terminated while it sent a result leaves part of a message in the
+    # result pipe: the pool's manager thread then waits for the rest forever,
+    # and so does the interpreter's exit (Blender's quit), which joins it. With
+    # every worker gone, closing this process's copy of the pipe's writing end
+    # gives that read an end of file.
+    if results is not None:
+        results._writer.close()
+    if manager is not None:
+        manager.join(_TERMINATE_GRACE)
     executor.shutdown(wait=True)

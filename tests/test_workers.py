@@ -6,6 +6,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -262,3 +263,28 @@ def test_a_reporting_call_raises_what_its_function_raises():
 
     with pytest.raises(ValueError, match="bad grid"):
         workers.reporting_call(broken, lambda fraction: True, 0.1)
+
+
+def large_result_after_a_moment(piece):
+    time.sleep(0.2)
+    return bytes(150_000_000)
+
+
+def test_a_stop_while_a_worker_sends_its_result_leaves_no_pool_thread_behind():
+    """Stopped while large results are on their way, the terminated workers leave
+    part of a message in the result pipe; the pool's manager thread must still
+    end, or the interpreter's exit (Blender's quit) waits for it forever."""
+    import concurrent.futures.process as futures_process
+
+    def manager_threads():
+        return [t for t in threading.enumerate()
+                if isinstance(t, futures_process._ExecutorManagerThread) and t.is_alive()]
+
+    for delay in (0.22, 0.26, 0.30, 0.34, 0.38):
+        started = time.perf_counter()
+        with pytest.raises(workers.Stopped):
+            for _ in ordered_map(large_result_after_a_moment, range(4), 2,
+                                 should_stop=lambda: time.perf_counter() - started > delay):
+                pass
+        assert manager_threads() == [], f"a pool thread is left after a stop at {delay} s"
+        assert_no_worker_left()
