@@ -20,10 +20,13 @@ def ray_box_interval(origins, directions, lo, hi):
     tn = np.minimum(t1, t2)
     tf = np.maximum(t1, t2)
     parallel = directions == 0.0
-    inside = (origins >= lo) & (origins <= hi)
-    tn = np.where(parallel, np.where(inside, -np.inf, np.inf), tn)
-    tf = np.where(parallel, np.where(inside, np.inf, -np.inf), tf)
-    return tn.max(axis=1), tf.min(axis=1)
+    if parallel.any():
+        inside = (origins >= lo) & (origins <= hi)
+        tn = np.where(parallel, np.where(inside, -np.inf, np.inf), tn)
+        tf = np.where(parallel, np.where(inside, np.inf, -np.inf), tf)
+    # Over the three axes one by one: numpy reduces a short last axis slowly.
+    return (np.maximum(np.maximum(tn[:, 0], tn[:, 1]), tn[:, 2]),
+            np.minimum(np.minimum(tf[:, 0], tf[:, 1]), tf[:, 2]))
 
 
 def clip_to_band(mean, origins, directions, t_min, t_max, band):

@@ -86,9 +86,8 @@ class SphereSDF(Mean):
         """Exact: the distance to the centre is convex along the segment."""
         rel = origins - self.center
         t_closest = np.clip(-np.einsum("ri,ri->r", rel, directions), t0, t1)
-        near = np.linalg.norm(rel + t_closest[:, None] * directions, axis=1)
-        ends = [np.linalg.norm(rel + t[:, None] * directions, axis=1) for t in (t0, t1)]
-        return near - self.radius, np.maximum(*ends) - self.radius
+        near, end0, end1 = (self.value(origins + t[:, None] * directions) for t in (t_closest, t0, t1))
+        return near, np.maximum(end0, end1)
 
 
 class PlaneSDF(Mean):

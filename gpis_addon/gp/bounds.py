@@ -55,6 +55,9 @@ def q_eta(eta, alpha, iterations=100):
     if np.any(~np.isfinite(alpha)) or np.any(alpha < 0):
         raise validation.ArgumentError("alpha must be finite and non-negative")
     if alpha.ndim and alpha.size > 1:
+        if np.all(alpha == alpha.flat[0]):
+            # An isotropic kernel gives every ray the same value.
+            return np.full(alpha.shape, q_eta(eta, alpha.flat[0], iterations))
         unique, inverse = np.unique(alpha, return_inverse=True)
         if unique.size < alpha.size:
             return q_eta(eta, unique, iterations)[inverse].reshape(alpha.shape)

@@ -197,7 +197,7 @@ def step_constants(field, directions, eta, floor_fraction, refine_fraction):
     lip = float(mean.lipschitz)
     a = kernel.direction_scale(directions)
     sqrt_a = np.sqrt(a)
-    sqrt_m = np.sqrt(kernel.derivative_bound(directions))
+    sqrt_m = np.sqrt(kernel.derivative_bound_of(a))
     band = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip) * kernel.sigma
     floor = floor_fraction * np.minimum(1.0 / sqrt_a, band / lip)
     return (lip, a, sqrt_a, kernel.sigma, sqrt_m, bounds.c_eta(eta), band, floor,
