@@ -166,27 +166,36 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
     t = t.copy()
     t_before = t.copy()
     mu_before = np.zeros(t.shape)
-    active = np.flatnonzero(t < t_max)
     culled = np.zeros(t.shape, dtype=bool)
+    # The marching rays' own arrays; a ray that stops is written back at once
+    # and stays (not alive) until a quarter of them have stopped.
+    index = np.flatnonzero(t < t_max)
+    o, d, t_a, t_end, band_a, floor_a = (a[index] for a in (origins, directions, t, t_max, band, floor))
+    t_b, mu_b = t_a.copy(), np.zeros(index.size)
+    alive = np.ones(index.size, dtype=bool)
     for _ in range(max_iterations):
-        if active.size == 0:
+        if not alive.any():
             break
-        x = origins[active] + t[active, None] * directions[active]
-        mu = mean.value(x)
-        step = (np.abs(mu) - band[active]) / lipschitz
-        moving = step >= floor_at(floor[active], t[active])
-        if not np.any(moving):
-            break
-        stepped = active[moving]
-        t_before[stepped] = t[stepped]
-        mu_before[stepped] = mu[moving]
-        t[stepped] += step[moving]
-        past = t[stepped] >= t_max[stepped]
-        culled[stepped[past]] = True
-        keep = np.ones(active.size, dtype=bool)
-        keep[np.flatnonzero(moving)[past]] = False
-        keep &= moving
-        active = active[keep]
+        mu = mean.value(o + t_a[:, None] * d)
+        step = (np.abs(mu) - band_a) / lipschitz
+        moving = alive & (step >= floor_at(floor_a, t_a))
+        t_b = np.where(moving, t_a, t_b)
+        mu_b = np.where(moving, mu, mu_b)
+        t_a = np.where(moving, t_a + step, t_a)
+        past = moving & (t_a >= t_end)
+        stopped = np.flatnonzero(alive & ~(moving & ~past))
+        if stopped.size:
+            rows = index[stopped]
+            t[rows], t_before[rows], mu_before[rows] = t_a[stopped], t_b[stopped], mu_b[stopped]
+            culled[rows] = past[stopped]
+            alive[stopped] = False
+        if 4 * (alive.size - np.count_nonzero(alive)) >= alive.size:
+            keep = np.flatnonzero(alive)
+            index, o, d, t_a, t_end, band_a, floor_a, t_b, mu_b = (
+                a[keep] for a in (index, o, d, t_a, t_end, band_a, floor_a, t_b, mu_b))
+            alive = alive[keep]
+    rows = index[alive]
+    t[rows], t_before[rows], mu_before[rows] = t_a[alive], t_b[alive], mu_b[alive]
     return t, t_before, mu_before, culled
 
 
