@@ -22,6 +22,9 @@ lengths run on the same rays in the same process; rates are CPU time
 (``time.process_time``), the reference is exact (circulant embedding at
 spacing l/50).
 
+Every march that takes less than ``REPEAT_BELOW`` seconds is timed three
+times and the median kept.
+
 Run as a program, the benchmark first re-executes itself with one BLAS
 thread (``gpis_addon.blas``), so that its CPU times count the marching and
 not OpenBLAS's idle threads.
@@ -75,9 +78,8 @@ def long_chord(n_rays, n_reference, settings):
     d = np.tile([np.sqrt(1.0 - c["slope"] ** 2), 0.0, -c["slope"]], (n_rays, 1))
     rows = []
     for name, kw in [("adaptive eta=1e-3", dict(method="adaptive", eta=1e-3))] + settings:
-        start = time.process_time()
-        res = march(field, o, d, 0.0, c["t_max"], seed=7, normals=False, **kw)
-        cpu = time.process_time() - start
+        res, cpu = timed(time.process_time,
+                         lambda: march(field, o, d, 0.0, c["t_max"], seed=7, normals=False, **kw))
         stat, p = ks(res.t, ref)
         rows.append((name, res.total_samples / n_rays, res.total_samples / cpu, cpu, stat, p))
     return rows
@@ -96,11 +98,29 @@ def ks(t, ref):
     return r.statistic, r.pvalue
 
 
+# A march that takes less than this many seconds is timed three times and its
+# median kept: the machine's speed drifts by tens of percent over a second.
+REPEAT_BELOW = 5.0
+
+
+def timed(clock, call):
+    """``(result, seconds)`` of ``call()`` on ``clock``: the median of three runs
+    when one takes less than ``REPEAT_BELOW`` seconds (the calls are
+    deterministic: the same seed gives the same result)."""
+    start = clock()
+    result = call()
+    times = [clock() - start]
+    if times[0] < REPEAT_BELOW:
+        for _ in range(2):
+            start = clock()
+            call()
+            times.append(clock() - start)
+    return result, float(np.median(times))
+
+
 def run(field, n_rays, ref, **kw):
     o, d = rays(n_rays)
-    start = time.perf_counter()
-    res = march(field, o, d, 0.0, 3.0, seed=7, **kw)
-    wall = time.perf_counter() - start
+    res, wall = timed(time.perf_counter, lambda: march(field, o, d, 0.0, 3.0, seed=7, **kw))
     stat, p = ks(res.t, ref)
     samples = res.total_samples
     return {
@@ -218,9 +238,7 @@ def main(argv=None):
 
 def _cpu_run(field, o, d, t0, t1, ref, **kw):
     """One march timed in CPU seconds (``time.process_time``), with its KS test."""
-    start = time.process_time()
-    res = march(field, o, d, t0, t1, seed=7, **kw)
-    cpu = time.process_time() - start
+    res, cpu = timed(time.process_time, lambda: march(field, o, d, t0, t1, seed=7, **kw))
     stat, p = ks(res.t, ref)
     return {"rays": o.shape[0], "spr": res.total_samples / o.shape[0], "cpu": cpu,
             "sps": res.total_samples / cpu, "ks": stat, "p": p, "sampler": res.sampler}
