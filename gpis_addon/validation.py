@@ -10,6 +10,8 @@ import re
 
 import numpy as np
 
+from .vectors import norms
+
 
 class ArgumentError(ValueError):
     """A bad argument or setting; ``argument`` is its name (the message's first word)."""
@@ -138,14 +140,13 @@ def unit_directions(name, value):
     Zero-length or non-finite directions are refused: a ray needs a direction.
     """
     d = points3(name, value)
-    x, y, z = d[:, 0], d[:, 1], d[:, 2]
     # Component by component: numpy reduces a short last axis slowly.
-    bad = ~((x != 0.0) | (y != 0.0) | (z != 0.0))
+    bad = ~((d[:, 0] != 0.0) | (d[:, 1] != 0.0) | (d[:, 2] != 0.0))
     if np.any(bad):
         i = int(np.flatnonzero(bad)[0])
         raise ArgumentError(f"{name} has zero length at ray {i}")
     with np.errstate(over="ignore", under="ignore"):
-        length = np.sqrt(x * x + y * y + z * z)
+        length = norms(d)
     # Huge components overflow the norm, tiny ones underflow it: those rows
     # are scaled by their largest component first.
     odd = np.flatnonzero(~((length > 1e-150) & (length < 1e150)))

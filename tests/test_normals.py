@@ -6,6 +6,7 @@ import pytest
 from gpis_addon import GPIS, Matern32, Matern52, SphereSDF, SquaredExponential, march
 from gpis_addon.marching.normals import conditional_gradient_sample
 from gpis_addon.gp.sampler import OnlineSampler
+from gpis_addon.vectors import norms
 
 
 def test_tiny_sigma_gives_the_mean_normal():
@@ -90,3 +91,26 @@ def test_inconsistent_normals_are_fixed_and_counted():
     # After the fix every normal agrees with the side the ray crossed from.
     along = np.einsum("ri,ri->r", res.normal[hit], d[hit])
     assert np.all(along[res.inconsistent[hit]] != 0.0)
+
+
+def test_a_batch_where_every_ray_hits_gives_the_same_hits_as_one_with_misses():
+    field = GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), SquaredExponential(0.1, 0.3))
+    n = 500
+    o = np.tile([0.3, 0.0, -3.0], (n, 1))
+    d = np.tile([0.0, 0.0, 1.0], (n, 1))
+    every = march(field, o, d, 0.0, 6.0, seed=3)
+    assert np.all(every.hit)
+    # The same rays followed by rays that pass far from the sphere.
+    some = march(field, np.vstack([o, o + [5.0, 0.0, 0.0]]), np.vstack([d, d]), 0.0, 6.0, seed=3)
+    assert not np.any(some.hit[n:])
+    for name in ("t", "position", "normal", "inconsistent"):
+        assert np.array_equal(getattr(every, name), getattr(some, name)[:n]), name
+        assert not np.any(getattr(some, name)[n:] if name != "t" else np.isfinite(some.t[n:])), name
+    assert np.allclose(norms(every.normal), 1.0)
+
+
+def test_norms_are_the_values_of_numpy_s_norm():
+    rng = np.random.default_rng(8)
+    v = rng.normal(size=(1000, 3)) * np.exp(rng.uniform(-30, 30, (1000, 1)))
+    assert np.array_equal(norms(v), np.linalg.norm(v, axis=1))
+    assert np.array_equal(norms(v.reshape(10, 100, 3)), np.linalg.norm(v.reshape(10, 100, 3), axis=-1))

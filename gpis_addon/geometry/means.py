@@ -28,6 +28,7 @@ import numpy as np
 
 from .. import validation
 from ..immutable import Immutable
+from ..vectors import norms
 
 
 class Mean(Immutable):
@@ -72,7 +73,7 @@ class SphereSDF(Mean):
 
     def gradient(self, x):
         d = x - self.center
-        n = np.linalg.norm(d, axis=-1, keepdims=True)
+        n = norms(d)[..., None]
         out = np.zeros_like(d)
         np.divide(d, n, out=out, where=n > 0)
         out[(n[..., 0] == 0)] = (1.0, 0.0, 0.0)

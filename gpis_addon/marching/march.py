@@ -294,25 +294,23 @@ class _HitRecorder:
             self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)
 
     def finish(self, state_t, slope, result, sl):
-        o, d = self.o, self.d
         hit = np.isfinite(state_t)
         result.t[sl] = state_t
-        pos = np.zeros_like(o)
-        pos[hit] = o[hit] + state_t[hit, None] * d[hit]
-        result.position[sl] = pos
-        if not (self.want_normals and np.any(hit)):
+        # When every ray hits (a close-up of a surface), slices instead of gathers.
+        every = bool(hit.all())
+        pick = (lambda a: a) if every else (lambda a: a[hit])
+        o, d = pick(self.o), pick(self.d)
+        pos = o + pick(state_t)[:, None] * d
+        result.position[sl][hit] = pos
+        if not (self.want_normals and pos.shape[0]):
             return
-        grad_mu = self.field.mean.gradient(pos[hit])
-        nrm, bad, grad = consistent_normals(grad_mu, self.gp_gradient[hit], d[hit], slope[hit])
-        normal = np.zeros_like(o)
-        normal[hit] = nrm
-        result.normal[sl] = normal
-        inconsistent = np.zeros(o.shape[0], dtype=bool)
-        inconsistent[hit] = bad
-        result.inconsistent[sl] = inconsistent
+        grad_mu = self.field.mean.gradient(pos)
+        nrm, bad, grad = consistent_normals(grad_mu, pick(self.gp_gradient), d, pick(slope))
+        result.normal[sl][hit] = nrm
+        result.inconsistent[sl][hit] = bad
         if self.memory_out is not None:
             rows = self.offset + np.flatnonzero(hit)
-            self.memory_out.hit_residual[rows] = -self.field.mean.value(pos[hit])
+            self.memory_out.hit_residual[rows] = -self.field.mean.value(pos)
             self.memory_out.gp_gradient[rows] = grad - grad_mu
 
 

@@ -26,6 +26,7 @@ the ray is counted.
 import numpy as np
 
 from ..gp.sampler import rays_last, solve_lower
+from ..vectors import norms
 
 
 def slot_cross_covariance(kernel, directions, t_hit, slots, n):
@@ -133,7 +134,7 @@ def consistent_normals(mean_gradient, gp_gradient, directions, slope):
     if np.any(inconsistent):
         fix = grad[inconsistent] + (slope[inconsistent] - along[inconsistent])[:, None] * directions[inconsistent]
         grad[inconsistent] = fix
-    length = np.linalg.norm(grad, axis=1, keepdims=True)
+    length = norms(grad)[:, None]
     degenerate = ~(length[:, 0] > 0.0)
     length[degenerate] = 1.0
     normals = grad / length
