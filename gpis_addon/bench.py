@@ -26,7 +26,7 @@ Every march that takes less than ``REPEAT_BELOW`` seconds is timed three
 times and the median kept.
 
 Run as a program, the benchmark first re-executes itself with one BLAS
-thread (``gpis_addon.blas``), so that its CPU times count the marching and
+thread (``gpis_addon.measurement``), so that its CPU times count the marching and
 not OpenBLAS's idle threads.
 """
 
@@ -37,7 +37,7 @@ import time
 import numpy as np
 from scipy import stats
 
-from .blas import one_blas_thread
+from .measurement import one_blas_thread
 from .gp import bounds
 from .gp.reference import circulant_first_hits, dense_first_hits
 from .field import GPIS

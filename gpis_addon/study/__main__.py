@@ -2,7 +2,7 @@
 
 import sys
 
-from ..blas import one_blas_thread
+from ..measurement import one_blas_thread
 from .command_line import main
 
 one_blas_thread()

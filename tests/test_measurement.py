@@ -5,11 +5,11 @@ import pathlib
 import subprocess
 import sys
 
-from gpis_addon.blas import THREAD_VARIABLES, blas_pinned
+from gpis_addon.measurement import THREAD_VARIABLES, blas_pinned
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-SHOW = ("from gpis_addon.blas import one_blas_thread; import os, sys; print('started', flush=True); "
+SHOW = ("from gpis_addon.measurement import one_blas_thread; import os, sys; print('started', flush=True); "
         "one_blas_thread(); print(' '.join(os.environ.get(v, '-') for v in {names!r}), sys.argv[1:])")
 
 
