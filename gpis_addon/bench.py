@@ -26,8 +26,9 @@ Every march that takes less than ``REPEAT_BELOW`` seconds is timed three
 times and the median kept.
 
 Run as a program, the benchmark first re-executes itself with one BLAS
-thread (``gpis_addon.measurement``), so that its CPU times count the marching and
-not OpenBLAS's idle threads.
+thread and glibc's allocator keeping freed memory
+(``gpis_addon.measurement``), so that its times count the marching, not
+OpenBLAS's idle threads or the kernel's zeroing of pages.
 """
 
 import argparse
@@ -37,7 +38,7 @@ import time
 import numpy as np
 from scipy import stats
 
-from .measurement import one_blas_thread
+from .measurement import measuring_process
 from .gp import bounds
 from .gp.reference import circulant_first_hits, dense_first_hits
 from .field import GPIS
@@ -346,5 +347,5 @@ def markov_rows(n_rays, sweep_rays, n_ref):
 
 
 if __name__ == "__main__":
-    one_blas_thread()
+    measuring_process()
     main()

@@ -2,8 +2,8 @@
 
 import sys
 
-from ..measurement import one_blas_thread
+from ..measurement import measuring_process
 from .command_line import main
 
-one_blas_thread()
+measuring_process()
 sys.exit(main())
