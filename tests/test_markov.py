@@ -512,3 +512,21 @@ def test_the_state_space_march_asks_should_stop_before_every_step():
     with pytest.raises(Stopped):
         march(field, o, d, should_stop=lambda: len(asked) >= 3 or asked.append(1))
     assert len(asked) == 3
+
+
+def test_stepping_only_the_marching_rows_gives_the_same_rays(monkeypatch):
+    from gpis_addon.marching import markov as marching_markov
+
+    field = GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), Matern52(0.1, 0.2))
+    rng = np.random.default_rng(9)
+    o = np.tile([0.4, 0.0, -3.0], (600, 1)) + rng.normal(0.0, 0.5, (600, 3))
+    d = np.tile([0.0, 0.0, 1.0], (600, 1))
+    results = []
+    # 0: only the marching rows step, always; a huge value: every row steps, always.
+    for few in (0, 10**9):
+        monkeypatch.setattr(marching_markov, "FEW_MARCHING", few)
+        results.append(march(field, o, d, 0.0, 6.0, seed=4))
+    assert results[0].sampler == "markov"
+    for name in ("t", "normal", "n_samples", "determined"):
+        assert np.array_equal(getattr(results[0], name), getattr(results[1], name)), name
+    assert np.any(results[0].hit) and not np.all(results[0].hit)

@@ -34,6 +34,8 @@ from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
 from ..validation import ArgumentError
 
 ON_RAY_TOLERANCE = 1e-9
+# Below one marching row in FEW_MARCHING, only the marching rows step forward.
+FEW_MARCHING = 2
 
 
 class StartState:
@@ -202,15 +204,25 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         t_next = np.where(w.refining, probe, t_march)
         x_next = w.o + t_next[:, None] * w.d
         mu_next = mean.value(x_next)
-        # Every row steps forward (rows that refine or are done only waste
-        # arithmetic, which is cheaper than gathering the others; they step
-        # by x = 1, off the short-step series); refining rows are then
-        # redrawn as bridges.
+        # While most rows march, every row steps forward (rows that refine or
+        # are done only waste arithmetic, which is cheaper than gathering the
+        # others; they step by x = 1, off the short-step series); once most
+        # refine, only the marching rows are gathered and stepped. Refining
+        # rows are then redrawn as bridges.
         br = np.flatnonzero(w.refining)
         marching = w.alive & ~w.refining
-        x_step = np.where(marching, w.lam * (t_next - w.t_cur), 1.0)
-        s_next, c = markov.forward_draw(model, s_cur, x_step, streams.normal(w.index, w.count, VALUES, p))
-        determined += int(np.count_nonzero(c & marching))
+        stepping = np.flatnonzero(marching)
+        if FEW_MARCHING * stepping.size >= w.index.size:
+            x_step = np.where(marching, w.lam * (t_next - w.t_cur), 1.0)
+            s_next, c = markov.forward_draw(model, s_cur, x_step, streams.normal(w.index, w.count, VALUES, p))
+            determined += int(np.count_nonzero(c & marching))
+        else:
+            s_next = s_cur.copy()
+            if stepping.size:
+                s_next[:, stepping], c = markov.forward_draw(
+                    model, s_cur[:, stepping], w.lam[stepping] * (t_next[stepping] - w.t_cur[stepping]),
+                    streams.normal(w.index[stepping], w.count[stepping], VALUES, p))
+                determined += int(np.count_nonzero(c))
         if br.size:
             s_next[:, br], c = markov.bridge_draw(
                 model, s_lo[:, br], s_hi[:, br], w.lam[br] * (t_next[br] - w.lo_t[br]),
