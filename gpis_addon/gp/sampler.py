@@ -260,13 +260,8 @@ class OnlineSampler:
         self.factor = self.factor[:, :, :k]
         self.whitened[:m, :k] = np.take(self.whitened[:m], rows, axis=1)
         self.whitened = self.whitened[:, :k]
-        self.n = self.n[rows]
-        self.pruned = self.pruned[rows]
-        self.drawn = self.drawn[rows]
-        self.observed = self.observed[rows]
-        self.sqrt_a = self.sqrt_a[rows]
-        self.a = self.a[rows]
-        self.directions = self.directions[rows]
+        for name in ("n", "pruned", "drawn", "observed", "sqrt_a", "a", "directions"):
+            setattr(self, name, np.take(getattr(self, name), rows, axis=0))
 
     def covariance_to(self, t_new, m=None):
         """Covariances of the values at ``t_new`` with the first ``m`` slots (default all),

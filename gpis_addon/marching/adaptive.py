@@ -88,8 +88,11 @@ class RayArrays:
         self.__dict__.update(arrays)
 
     def take(self, keep):
+        # An index and ``np.take``: a boolean mask gathers each array 6 times
+        # slower, fancy indexing of an (R, 3) array too.
+        rows = np.flatnonzero(keep) if np.asarray(keep).dtype == bool else keep
         for name, values in vars(self).items():
-            setattr(self, name, values[keep])
+            setattr(self, name, np.take(values, rows, axis=0))
 
 
 def floor_at(floor, t):
@@ -192,7 +195,7 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
         if 4 * (alive.size - np.count_nonzero(alive)) >= alive.size:
             keep = np.flatnonzero(alive)
             index, o, d, t_a, t_end, band_a, floor_a, t_b, mu_b = (
-                a[keep] for a in (index, o, d, t_a, t_end, band_a, floor_a, t_b, mu_b))
+                np.take(a, keep, axis=0) for a in (index, o, d, t_a, t_end, band_a, floor_a, t_b, mu_b))
             alive = alive[keep]
     rows = index[alive]
     t[rows], t_before[rows], mu_before[rows] = t_a[alive], t_b[alive], mu_b[alive]
@@ -317,11 +320,10 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
     if idx.size == 0:
         return out
 
-    sampler = OnlineSampler(kernel, directions[idx], n_max=n_max, max_points=max_points,
-                            memory=memory is not None)
+    o, d = np.take(origins, idx, axis=0), np.take(directions, idx, axis=0)
+    sampler = OnlineSampler(kernel, d, n_max=n_max, max_points=max_points, memory=memory is not None)
     if memory is not None:
-        sampler.observe(origins[idx], memory.subset(idx))
-    o, d = origins[idx], directions[idx]
+        sampler.observe(o, memory.subset(idx))
     t_cur = t_start[idx]
     x_cur = o + t_cur[:, None] * d
     mu_cur = mean.value(x_cur)

@@ -288,7 +288,7 @@ class _HitRecorder:
     def __call__(self, indices, slots, chol, w, n, t_hit):
         if self.want_normals:
             self.gp_gradient[indices] = conditional_gradient_sample(
-                self.field.kernel, self.d[indices], t_hit, slots, chol, w, n,
+                self.field.kernel, np.take(self.d, indices, axis=0), t_hit, slots, chol, w, n,
                 self.gradient_normals(indices))
         if self.memory_out is not None:
             self.memory_out.store(self.offset + indices, self.o[indices], self.d[indices], slots, n)
@@ -297,21 +297,21 @@ class _HitRecorder:
         hit = np.isfinite(state_t)
         result.t[sl] = state_t
         # When every ray hits (a close-up of a surface), slices instead of gathers.
-        every = bool(hit.all())
-        pick = (lambda a: a) if every else (lambda a: a[hit])
+        rows = np.flatnonzero(hit)
+        every = rows.size == hit.size
+        pick = (lambda a: a) if every else (lambda a: np.take(a, rows, axis=0))
         o, d = pick(self.o), pick(self.d)
         pos = o + pick(state_t)[:, None] * d
-        result.position[sl][hit] = pos
+        result.position[sl][rows] = pos
         if not (self.want_normals and pos.shape[0]):
             return
         grad_mu = self.field.mean.gradient(pos)
         nrm, bad, grad = consistent_normals(grad_mu, pick(self.gp_gradient), d, pick(slope))
-        result.normal[sl][hit] = nrm
-        result.inconsistent[sl][hit] = bad
+        result.normal[sl][rows] = nrm
+        result.inconsistent[sl][rows] = bad
         if self.memory_out is not None:
-            rows = self.offset + np.flatnonzero(hit)
-            self.memory_out.hit_residual[rows] = -self.field.mean.value(pos)
-            self.memory_out.gp_gradient[rows] = grad - grad_mu
+            self.memory_out.hit_residual[self.offset + rows] = -self.field.mean.value(pos)
+            self.memory_out.gp_gradient[self.offset + rows] = grad - grad_mu
 
 
 class _MarkovHitRecorder(_HitRecorder):
@@ -324,7 +324,7 @@ class _MarkovHitRecorder(_HitRecorder):
 
     def __call__(self, indices, along, slots, n):
         if self.want_normals:
-            b, a, transverse, _ = split_prior_gradient(self.field.kernel, self.d[indices],
+            b, a, transverse, _ = split_prior_gradient(self.field.kernel, np.take(self.d, indices, axis=0),
                                                        self.gradient_normals(indices))
             self.gp_gradient[indices] = b * (along / a)[:, None] + transverse
         if self.memory_out is not None:

@@ -270,8 +270,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
             retire(out, w, rows, capped, done)
         if not compaction_due(w):
             continue
-        keep = w.alive
-        s_cur, s_lo, s_hi = s_cur[:, keep], s_lo[:, keep], s_hi[:, keep]
+        keep = np.flatnonzero(w.alive)
+        s_cur, s_lo, s_hi = (np.take(s, keep, axis=1) for s in (s_cur, s_lo, s_hi))
         w.take(keep)
     out.determined = determined
     return out
