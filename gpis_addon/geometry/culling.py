@@ -42,7 +42,8 @@ def clip_to_band(mean, origins, directions, t_min, t_max, band):
     culled = ~(t0 < t1)
     live = np.flatnonzero(~culled)
     if live.size:
-        rng = mean.segment_range(origins[live], directions[live], t0[live], t1[live])
+        rng = mean.segment_range(np.take(origins, live, axis=0), np.take(directions, live, axis=0),
+                                 t0[live], t1[live])
         if rng is not None:
             lo, hi = rng
             culled[live[(lo > band[live]) | (hi < -band[live])]] = True
