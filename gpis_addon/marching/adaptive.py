@@ -173,7 +173,8 @@ def pre_march(mean, origins, directions, t, t_max, band, floor, lipschitz, max_i
     # The marching rays' own arrays; a ray that stops is written back at once
     # and stays (not alive) until a quarter of them have stopped.
     index = np.flatnonzero(t < t_max)
-    o, d, t_a, t_end, band_a, floor_a = (a[index] for a in (origins, directions, t, t_max, band, floor))
+    o, d, t_a, t_end, band_a, floor_a = (np.take(a, index, axis=0)
+                                         for a in (origins, directions, t, t_max, band, floor))
     t_b, mu_b = t_a.copy(), np.zeros(index.size)
     alive = np.ones(index.size, dtype=bool)
     for _ in range(max_iterations):
