@@ -101,7 +101,7 @@ def test_exponential_kernel_is_refused_by_adaptive_and_accepted_by_uniform():
     assert res.n_hits == 4
 
 
-def test_the_normal_pass_of_the_exponential_kernel_is_refused_naming_the_field():
+def test_the_exponential_kernel_s_field_is_named_when_adaptive_or_its_normals_are_refused():
     from gpis_addon import Camera, render_passes
     m = np.eye(4)
     m[2, 3] = 4.0
@@ -109,6 +109,9 @@ def test_the_normal_pass_of_the_exponential_kernel_is_refused_naming_the_field()
     fields = [FIELD, GPIS(SphereSDF([0, 0, 0], 1.0), Exponential(0.1, 0.3))]
     with pytest.raises(ArgumentError, match=r"fields\[1\]: kernel exponential .* render Alpha and Depth"):
         render_passes(fields, camera, samples=1, method="uniform", n_steps=8)
+    for passes in (("Alpha", "Depth"), ("Alpha", "Normal")):
+        with pytest.raises(ArgumentError, match=r"fields\[1\]: kernel exponential .* use method='uniform'"):
+            render_passes(fields, camera, samples=1, method="adaptive", passes=passes)
     result = render_passes(fields, camera, samples=1, method="uniform", n_steps=8, passes=("Alpha", "Depth"),
                            march_options=dict(segment_length=1.0))
     assert set(result.passes) == {"Alpha", "Depth"}

@@ -488,12 +488,17 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
             "lower the resolution percentage or raise memory_limit")
     holdouts = _checked_holdouts(holdouts, len(fields))
     shading = _checked_shading(shading, names, fields)
-    if "Normal" in names or shading is not None:
-        for k, field in enumerate(fields):
-            if not np.isfinite(field.kernel.curvature):
-                raise validation.ArgumentError(
-                    f"fields[{k}]: kernel {field.kernel.name} has non-differentiable paths, so no "
-                    "normals: the Normal pass and shading are not available; render Alpha and Depth")
+    for k, field in enumerate(fields):
+        if np.isfinite(field.kernel.curvature):
+            continue
+        if method == "adaptive":
+            raise validation.ArgumentError(
+                f"fields[{k}]: kernel {field.kernel.name} has non-differentiable paths (M = infinity): "
+                "the adaptive bounds do not apply; use method='uniform'")
+        if "Normal" in names or shading is not None:
+            raise validation.ArgumentError(
+                f"fields[{k}]: kernel {field.kernel.name} has non-differentiable paths, so no "
+                "normals: the Normal pass and shading are not available; render Alpha and Depth")
     if shading is not None and holdouts:
         shading = replace(shading, materials=[
             Material((0.0, 0.0, 0.0)) if k in holdouts else m
