@@ -405,7 +405,8 @@ def test_invalid_fields_and_camera_are_refused():
 
 def test_too_large_images_are_refused_before_any_work():
     cam = Camera(resolution_x=40000, resolution_y=30000)
-    with pytest.raises(ValueError, match="GiB"):
+    # The message says what a Blender user can change.
+    with pytest.raises(ValueError, match="GiB.*resolution percentage, render fewer passes or use fewer processes"):
         render_passes([sphere_field((0, 0, 0), 1.0)], cam, samples=1)
     small = camera_at(width=8, height=6)
     need = estimated_memory(small, ALL_PASSES)

@@ -485,7 +485,8 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise validation.ArgumentError(
             f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
             f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
-            "lower the resolution percentage or raise memory_limit")
+            "lower the resolution percentage, render fewer passes or use fewer processes "
+            "(from Python, memory_limit may also be raised)")
     holdouts = _checked_holdouts(holdouts, len(fields))
     shading = _checked_shading(shading, names, fields)
     for k, field in enumerate(fields):
