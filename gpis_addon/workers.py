@@ -383,7 +383,11 @@ def _dask_map(task, pieces, client, should_stop=None):
         while pending:
             try:
                 result = pending[0].result(timeout=_DASK_POLL_SECONDS)
-            except (FutureTimeout, TimeoutError):
+            except (FutureTimeout, TimeoutError, UnboundLocalError):
+                # distributed's ``result(timeout=...)`` can also fail with an
+                # UnboundLocalError of its own when the worker computing the
+                # piece dies as it waits (dask/distributed#8514); the piece is
+                # then still pending, and is waited for again as after a timeout.
                 _check_stop(should_stop)
                 if client.nthreads():
                     without_workers = None

@@ -288,3 +288,46 @@ def test_a_stop_while_a_worker_sends_its_result_leaves_no_pool_thread_behind():
                 pass
         assert manager_threads() == [], f"a pool thread is left after a stop at {delay} s"
         assert_no_worker_left()
+
+
+class _FlakyFuture:
+    """A Dask future whose first waits fail as distributed's do when the worker
+    computing it dies (dask/distributed#8514), then gives its value."""
+
+    def __init__(self, value, failures):
+        self.value, self.failures = value, failures
+
+    def result(self, timeout=None):
+        if self.failures:
+            self.failures -= 1
+            raise UnboundLocalError("cannot access local variable 'result' where it is not associated with a value")
+        return self.value
+
+    def done(self):
+        return not self.failures
+
+
+class _FlakyClient:
+    """The part of a ``distributed.Client`` that ``_dask_map`` uses; every piece's
+    future fails its first two waits."""
+
+    class scheduler:
+        address = "tcp://fake"
+
+    def __init__(self):
+        self.cancelled = []
+
+    def submit(self, fn, *args, pure=True):
+        args = [a.value if isinstance(a, _FlakyFuture) else a for a in args]
+        return _FlakyFuture(fn(*args), 0 if fn is workers._identity else 2)
+
+    def nthreads(self):
+        return {"worker": 2}
+
+    def cancel(self, futures):
+        self.cancelled.extend(futures)
+
+
+def test_a_dask_wait_that_fails_as_its_worker_dies_is_waited_for_again():
+    client = _FlakyClient()
+    assert list(workers._dask_map(abs, [-3, 1, -2, 5], client)) == [3, 1, 2, 5]
