@@ -147,11 +147,19 @@ def _check_arguments(field, origins, directions, t_min, t_max, method, eta, n_st
         n_max = validation.positive_int("n_max", n_max, minimum=2)
         if n_max > MAX_WINDOW:
             raise validation.ArgumentError(f"n_max must be at most {MAX_WINDOW}, got {n_max}")
-    if method == "adaptive" and not np.isfinite(field.kernel.curvature):
-        raise validation.ArgumentError(
-            f"kernel {field.kernel.name} has non-differentiable paths (M = infinity): "
-            "the adaptive bounds do not apply; use method='uniform'")
+    if method == "adaptive":
+        check_adaptive_kernel(field.kernel)
     return o, d, tmin, tmax, eta, n_steps, n_max
+
+
+def check_adaptive_kernel(kernel, owner=""):
+    """ArgumentError when ``kernel``'s paths have no derivative (``M`` infinite),
+    so that the adaptive bounds of eq. (1)-(2) do not apply; ``owner`` (e.g.
+    ``"fields[1]: "``) starts the message."""
+    if not np.isfinite(kernel.curvature):
+        raise validation.ArgumentError(
+            f"{owner}kernel {kernel.name} has non-differentiable paths (M = infinity): "
+            "the adaptive bounds do not apply; use method='uniform'")
 
 
 # The largest conditioning window and exact set: a window of C points keeps C x C

@@ -69,6 +69,7 @@ from .materials import Material
 from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blocks
 from ..gp.sampler import window_slack
 from ..marching.adaptive import DEFAULT_N_MAX
+from ..marching.march import check_adaptive_kernel
 from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
@@ -493,9 +494,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         if np.isfinite(field.kernel.curvature):
             continue
         if method == "adaptive":
-            raise validation.ArgumentError(
-                f"fields[{k}]: kernel {field.kernel.name} has non-differentiable paths (M = infinity): "
-                "the adaptive bounds do not apply; use method='uniform'")
+            check_adaptive_kernel(field.kernel, f"fields[{k}]: ")
         if "Normal" in names or shading is not None:
             raise validation.ArgumentError(
                 f"fields[{k}]: kernel {field.kernel.name} has non-differentiable paths, so no "
