@@ -332,13 +332,14 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
     # Per-ray constants of the step bound (``D_long = (|mu| - Q sigma) / Lambda``,
     # ``D_local = |f| / (Lambda + C_eta sqrt(M))``) are computed once here.
     ray_floor, ray_tol, unbounded = floors_over(floor[idx], tol[idx], t_min[idx], t_max[idx])
+    gp_rate = ceta * sqrt_m[idx]
     rays = RayArrays(
         index=idx, o=o, d=d, t_max=t_max[idx], floor=ray_floor, tol=ray_tol, band=band[idx],
-        local_rate=lip + ceta * sqrt_m[idx],
+        local_rate=lip + gp_rate,
         t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
         count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
         alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
-    local = start_slopes(mean, rays, x_cur, ceta * sqrt_m[idx])
+    local = start_slopes(mean, rays, x_cur, gp_rate)
     behind = crossed_before_start(t_before[idx], t_cur, f_cur, mu_before[idx])
     if np.any(behind):
         t_back = np.where(behind, t_before[idx], t_cur)

@@ -91,9 +91,11 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
     if live.size == 0:
         return out
     span = t1[live] - t0[live]
+    a = kernel.direction_scale(directions[live])
+    sqrt_a = np.sqrt(a)
     if segment_length is None and not np.all(np.isfinite(band[live])):
         # No band: one segment spans the ray's whole interval (a camera's clip range).
-        spacing = float(np.max(span / n_steps * np.sqrt(kernel.direction_scale(directions[live]))))
+        spacing = float(np.max(span / n_steps * sqrt_a))
         if spacing > MAX_UNBANDED_SPACING:
             raise ArgumentError(
                 f"kernel {kernel.name} has no band (its paths have no derivative bound), so one "
@@ -111,8 +113,6 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
             f"points ({most * n_steps} GP samples, above max_samples = {int(max_samples)}): "
             "lengthen the segments or use fewer points")
     offset = rng.uniform(size=live.size)
-    a = kernel.direction_scale(directions[live])
-    sqrt_a = np.sqrt(a)
 
     prev_t = np.zeros(live.size)
     prev_res = np.zeros(live.size)
