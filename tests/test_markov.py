@@ -220,6 +220,43 @@ def test_bridge_draws_have_the_exact_conditional_moments(order):
         assert_standard_normal(whiten(s, mean, cov), f"bridge ({x1}, {x2})")
 
 
+@pytest.mark.parametrize("name", ["matern32", "matern52"])
+def test_the_step_table_rounds_steps_down_to_its_grid(name):
+    table = markov.TABLES[name]
+    rng = np.random.default_rng(3)
+    x = np.concatenate([np.exp(rng.uniform(np.log(1e-8), np.log(1e4), 20_000)), table.x,
+                        np.nextafter(table.x, 0.0), [0.0, markov.TABLE_LOW, 2 * markov.TABLE_HIGH]])
+    k = markov.StepTable.below(table, x)
+    on = k >= 0
+    assert np.all(table.x[k[on]] <= x[on])
+    above = np.append(table.x, np.inf)[k[on] + 1]
+    assert np.all(x[on] < above)
+    assert np.all(k[x < markov.TABLE_LOW] == -1) and k[-1] == -1
+    assert np.all(on[(x >= markov.TABLE_LOW) & (x <= table.x[-1])])
+    assert np.array_equal(markov.StepTable.below(table, table.x), np.arange(table.x.size))
+
+
+@pytest.mark.parametrize("name", ["matern32", "matern52"])
+def test_table_draws_equal_the_direct_draws_bit_for_bit(name):
+    model, table = markov.MODELS[name], markov.TABLES[name]
+    p = model.order
+    rng = np.random.default_rng(4)
+    n = 600
+    k = rng.integers(0, table.x.size, n)
+    k[::5] = -1
+    x = np.where(k >= 0, table.x[np.maximum(k, 0)], rng.uniform(1e-9, 50.0, n))
+    s, s_b, z = (rng.standard_normal((p, n)) for _ in range(3))
+    direct = markov.forward_draw(model, s, x, z)
+    tabled = markov.table_draw(model, table, s, k, x, z)
+    assert np.array_equal(direct[0], tabled[0]) and np.array_equal(direct[1], tabled[1])
+    x2 = rng.uniform(1e-9, 5.0, n)
+    direct = markov.bridge_draw(model, s, s_b, x, x2, z)
+    for rows in (slice(None), k >= 0):
+        tabled = markov.table_bridge_draw(model, table, s[:, rows], s_b[:, rows], k[rows], x[rows], x2[rows],
+                                          z[:, rows])
+        assert np.array_equal(direct[0][:, rows], tabled[0]) and np.array_equal(direct[1][rows], tabled[1])
+
+
 @pytest.mark.parametrize("order,k", [(2, 1), (3, 1), (3, 2)])
 def test_start_states_are_conditioned_on_the_known_components(order, k):
     model = markov.MODELS[{2: "matern32", 3: "matern52"}[order]]

@@ -46,6 +46,16 @@ information form (no subtraction of covariances):
 formed from the factors ``Q1 = L1 L1^T``, ``Q2 = L2 L2^T`` as
 ``J = W^T W + V^T V`` with ``W = L1^{-1}``, ``V = L2^{-1} A2``.
 
+**Step table.** A march step may be shortened at will (a shorter step only
+lowers the chance of stepping over a crossing), so the marcher rounds its
+steps down to the geometric grid ``x_k = TABLE_LOW 2^(k / PER_OCTAVE)``, on
+which ``A(x_k)`` and the Cholesky factor of ``Q(x_k)`` are computed once
+(``StepTable``). A step then costs two gathers instead of the polynomials
+and a factorization per ray, and the draws stay exact; steps are at most
+``1 - 2^(-1 / PER_OCTAVE)`` (2.1%) shorter, so a march takes about 1% more
+forward steps. Steps off the grid (the last one to ``t_max``) are computed
+as before.
+
 Arrays put the state components first and the rays last: states are
 ``(p, R)``, matrices ``(p, p, R)``.
 """
@@ -60,6 +70,7 @@ SERIES_BELOW = 0.1
 SERIES_TERMS = 16
 PIVOT_FLOOR = 1e-14
 BRIDGE_MIN_STEP = 1e-8
+TABLE_LOW, TABLE_HIGH, PER_OCTAVE = 1e-6, 1e3, 32
 
 
 def _poly_derivative(c):
@@ -226,6 +237,53 @@ def _coefficients(polys):
     return out
 
 
+class StepTable:
+    """``A(x_k)`` and ``chol Q(x_k)`` of ``model`` on the grid
+    ``x_k = TABLE_LOW 2^(k / PER_OCTAVE)``, ``x_k <= TABLE_HIGH``
+    (module docstring)."""
+
+    def __init__(self, model):
+        p = model.order
+        count = int(np.floor(np.log2(TABLE_HIGH / TABLE_LOW) * PER_OCTAVE)) + 1
+        self.x = TABLE_LOW * np.exp2(np.arange(count) / PER_OCTAVE)
+        transition, noise = model.step(self.x)
+        factor, self.clamped = cholesky(noise)
+        self.transition = transition.reshape(p * p, count)
+        self.factor = factor.reshape(p * p, count)
+        self.inverse_factor = lower_inverse(factor).reshape(p * p, count)
+        self._scale = PER_OCTAVE / np.log(2.0)
+        self._after = np.append(self.x[1:], TABLE_HIGH)
+
+    def below(self, x):
+        """Per step ``x`` (R,) the index of the largest grid point ``<= x``, or
+        -1 where ``x`` lies outside ``[TABLE_LOW, TABLE_HIGH)``."""
+        x = np.asarray(x, dtype=np.float64)
+        with np.errstate(divide="ignore"):
+            k = np.floor(np.log(x * (1.0 / TABLE_LOW)) * self._scale)
+        off = ~((k >= -1) & (k <= self.x.size))
+        k[off] = 0
+        k = k.astype(np.intp)
+        np.clip(k, 0, self.x.size - 1, out=k)
+        # The logarithm's rounding may put x one grid step off either way.
+        k -= np.take(self.x, k) > x
+        k += np.take(self._after, k) <= x
+        k[off | (k < 0) | (k >= self.x.size)] = -1
+        return k
+
+    def factors(self, k):
+        """``(A, L, clamped)`` at grid indices ``k >= 0``: ``(p, p, R)`` twice and (R,)."""
+        return self._gather(self.factor, k)
+
+    def inverse_factors(self, k):
+        """``(A, L^{-1}, clamped)`` at grid indices ``k >= 0``."""
+        return self._gather(self.inverse_factor, k)
+
+    def _gather(self, factor, k):
+        p = int(round(np.sqrt(self.transition.shape[0])))
+        return (np.take(self.transition, k, axis=1).reshape(p, p, -1),
+                np.take(factor, k, axis=1).reshape(p, p, -1), np.take(self.clamped, k))
+
+
 MODELS = {"matern32": MaternStateSpace(2), "matern52": MaternStateSpace(3)}
 
 
@@ -377,6 +435,20 @@ def forward_draw(model, s, x, z):
     return out, clamped
 
 
+def table_draw(model, table, s, k, x, z):
+    """``forward_draw`` of steps given by grid indices ``k`` of ``table``,
+    and by ``x`` where ``k`` is -1."""
+    A, L, clamped = table.factors(np.maximum(k, 0))
+    off = np.flatnonzero(k < 0)
+    if off.size:
+        a_off, q_off = model.step(x[off])
+        A[:, :, off] = a_off
+        L[:, :, off], clamped[off] = cholesky(q_off)
+    out = matvec(A, s)
+    out += lower_matvec(L, z)
+    return out, clamped
+
+
 def bridge_draw(model, s_a, s_b, x1, x2, z):
     """``s(t) | s(a), s(b)`` with ``x1 = lambda (t - a)``, ``x2 = lambda (b - t)`` (R,).
 
@@ -387,13 +459,40 @@ def bridge_draw(model, s_a, s_b, x1, x2, z):
     """
     x1 = np.maximum(x1, BRIDGE_MIN_STEP)
     x2 = np.maximum(x2, BRIDGE_MIN_STEP)
-    n, p = x1.shape[0], model.order
+    n = x1.shape[0]
     a, q = model.step(np.concatenate([x1, x2]))
-    a1, a2 = a[:, :, :n], a[:, :, n:]
     l12, c12 = cholesky(q)
-    l1, l2 = l12[:, :, :n], l12[:, :, n:]
-    # With W1 = L1^{-1} and V = L2^{-1} A2: J = W1^T W1 + V^T V (lower triangle).
-    w1 = lower_inverse(l1)
+    state, cj = _bridge(a[:, :, :n], lower_inverse(l12[:, :, :n]), a[:, :, n:], l12[:, :, n:], s_a, s_b, z)
+    return state, c12[:n] | c12[n:] | cj
+
+
+def table_bridge_draw(model, table, s_a, s_b, k1, x1, x2, z):
+    """``bridge_draw`` whose first steps are given by grid indices ``k1`` of
+    ``table`` (``x1`` where ``k1`` is -1)."""
+    a1, w1, c1 = table.inverse_factors(np.maximum(k1, 0))
+    off = np.flatnonzero(k1 < 0)
+    x2 = np.maximum(x2, BRIDGE_MIN_STEP)
+    if off.size:
+        n_off = off.size
+        a, q = model.step(np.concatenate([np.maximum(x1[off], BRIDGE_MIN_STEP), x2]))
+        a2 = a[:, :, n_off:]
+        l12, c12 = cholesky(q)
+        a1[:, :, off] = a[:, :, :n_off]
+        w1[:, :, off] = lower_inverse(l12[:, :, :n_off])
+        c1[off] = c12[:n_off]
+        l2, c2 = l12[:, :, n_off:], c12[n_off:]
+    else:
+        a2, q2 = model.step(x2)
+        l2, c2 = cholesky(q2)
+    state, cj = _bridge(a1, w1, a2, l2, s_a, s_b, z)
+    return state, c1 | c2 | cj
+
+
+def _bridge(a1, w1, a2, l2, s_a, s_b, z):
+    """The bridge draw of the module docstring from ``A1``, ``W1 = L1^{-1}``,
+    ``A2`` and ``L2``; returns ``(state, clamped)`` of the factor of ``J``."""
+    p, n = a1.shape[0], a1.shape[2]
+    # With V = L2^{-1} A2: J = W1^T W1 + V^T V (lower triangle).
     v = solve_lower(l2, a2)
     j = np.zeros((p, p, n))
     for r in range(p):
@@ -408,4 +507,7 @@ def bridge_draw(model, s_a, s_b, x1, x2, z):
     y = solve_lower(l2, s_b - matvec(a2, m1))
     gain_in = rays_einsum("krn,kn->rn", v, y)
     lj, cj = cholesky(j)
-    return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), c12[:n] | c12[n:] | cj
+    return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), cj
+
+
+TABLES = {name: StepTable(model) for name, model in MODELS.items()}

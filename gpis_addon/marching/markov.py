@@ -135,6 +135,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     model = markov.model_for(kernel)
     if model is None:
         raise ArgumentError(f"kernel {kernel.name} has no state-space form; use march_adaptive")
+    table = markov.TABLES[kernel.name]
     p = model.order
     n = origins.shape[0]
     out = BatchResult(n)
@@ -161,6 +162,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                   count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
                   alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
     local = start_slopes(mean, w, x_cur, ceta * w.sqrt_m)
+    hits = []
     # The states (p, R) have the rays on their last axis, so they are kept beside ``w``.
     s_lo, s_hi = s_cur.copy(), s_cur.copy()
     if keep_values:
@@ -198,9 +200,21 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     while w.index.size:
         if should_stop is not None and should_stop():
             raise Stopped("march stopped on request")
-        step = bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta)
-        t_march = np.minimum(w.t_cur + march_step(w, step, local, unbounded), w.t_max)
+        step = march_step(w, bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta),
+                          local, unbounded)
+        # Steps rounded down to the table's grid; the last one, to t_max, is not.
+        t_march = w.t_cur + step
+        grid = table.below(w.lam * step)
+        grid[t_march >= w.t_max] = -1
+        on_grid = grid >= 0
+        t_march = np.minimum(np.where(on_grid, w.t_cur + np.take(table.x, grid) / w.lam, t_march), w.t_max)
         probe, width = bracket.probe_points(w)
+        br = np.flatnonzero(w.refining)
+        if br.size:
+            # Probes rounded down to a grid step from the bracket's low end.
+            lam_br, lo_br = w.lam[br], w.lo_t[br]
+            grid_br = table.below(lam_br * (probe[br] - lo_br))
+            probe[br] = np.where(grid_br >= 0, lo_br + np.take(table.x, grid_br) / lam_br, probe[br])
         t_next = np.where(w.refining, probe, t_march)
         x_next = w.o + t_next[:, None] * w.d
         mu_next = mean.value(x_next)
@@ -209,24 +223,25 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         # others; they step by x = 1, off the short-step series); once most
         # refine, only the marching rows are gathered and stepped. Refining
         # rows are then redrawn as bridges.
-        br = np.flatnonzero(w.refining)
         marching = w.alive & ~w.refining
         stepping = np.flatnonzero(marching)
         if FEW_MARCHING * stepping.size >= w.index.size:
-            x_step = np.where(marching, w.lam * (t_next - w.t_cur), 1.0)
-            s_next, c = markov.forward_draw(model, s_cur, x_step, streams.normal(w.index, w.count, VALUES, p))
+            x_step = w.lam * (t_next - w.t_cur)
+            s_next, c = markov.table_draw(model, table, s_cur, np.where(marching, grid, 0), x_step,
+                                          streams.normal(w.index, w.count, VALUES, p))
             determined += int(np.count_nonzero(c & marching))
         else:
             s_next = s_cur.copy()
             if stepping.size:
-                s_next[:, stepping], c = markov.forward_draw(
-                    model, s_cur[:, stepping], w.lam[stepping] * (t_next[stepping] - w.t_cur[stepping]),
+                s_next[:, stepping], c = markov.table_draw(
+                    model, table, s_cur[:, stepping], grid[stepping],
+                    w.lam[stepping] * (t_next[stepping] - w.t_cur[stepping]),
                     streams.normal(w.index[stepping], w.count[stepping], VALUES, p))
                 determined += int(np.count_nonzero(c))
         if br.size:
-            s_next[:, br], c = markov.bridge_draw(
-                model, s_lo[:, br], s_hi[:, br], w.lam[br] * (t_next[br] - w.lo_t[br]),
-                w.lam[br] * (w.hi_t[br] - t_next[br]), streams.normal(w.index[br], w.count[br], BRIDGES, p))
+            s_next[:, br], c = markov.table_bridge_draw(
+                model, table, s_lo[:, br], s_hi[:, br], grid_br, lam_br * (t_next[br] - lo_br),
+                lam_br * (w.hi_t[br] - t_next[br]), streams.normal(w.index[br], w.count[br], BRIDGES, p))
             determined += int(np.count_nonzero(c))
         f_next = mu_next + sigma * s_next[0]
         if keep_values:
@@ -258,20 +273,34 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                 if on_hit is not None:
                     lh = w.lam[hit_rows]
                     span = w.hi_t[hit_rows] - w.lo_t[hit_rows]
-                    s_hit, c = markov.bridge_draw(
-                        model, s_lo[:, hit_rows], s_hi[:, hit_rows], lh * frac * span,
-                        lh * (1.0 - frac) * span, streams.normal(g, 0, HIT_BRIDGE, p))
-                    determined += int(np.count_nonzero(c))
-                    slots, kept = None, None
+                    hit = {"index": g, "lo": s_lo[:, hit_rows], "hi": s_hi[:, hit_rows], "lam": lh,
+                           "x1": lh * frac * span, "x2": lh * (1.0 - frac) * span}
                     if keep_values:
-                        slots = {"t": w.ring_t[hit_rows], "y": w.ring_y[hit_rows]}
-                        kept = np.minimum(w.count[hit_rows], MAX_POINTS)
-                    on_hit(g, sigma * lh * s_hit[1], slots, kept)
+                        hit.update(t=w.ring_t[hit_rows], y=w.ring_y[hit_rows],
+                                   kept=np.minimum(w.count[hit_rows], MAX_POINTS))
+                    hits.append(hit)
             retire(out, w, rows, capped, done)
         if not compaction_due(w):
             continue
         keep = np.flatnonzero(w.alive)
         s_cur, s_lo, s_hi = (np.take(s, keep, axis=1) for s in (s_cur, s_lo, s_hi))
         w.take(keep)
+    if hits:
+        determined += _draw_hit_slopes(model, sigma, streams, hits, keep_values, on_hit)
     out.determined = determined
     return out
+
+
+def _draw_hit_slopes(model, sigma, streams, hits, keep_values, on_hit):
+    """The along-ray derivative ``g'(t*)`` of every hit of the batch, drawn as
+    bridges in one call (elementwise, so a ray's draw does not depend on the
+    others), handed to ``on_hit``; returns the count of clamped pivots."""
+    hit = {key: np.concatenate([h[key] for h in hits], axis=-1 if key in ("lo", "hi") else 0)
+           for key in hits[0]}
+    s_hit, clamped = markov.bridge_draw(model, hit["lo"], hit["hi"], hit["x1"], hit["x2"],
+                                        streams.normal(hit["index"], 0, HIT_BRIDGE, model.order))
+    slots, kept = None, None
+    if keep_values:
+        slots, kept = {"t": hit["t"], "y": hit["y"]}, hit["kept"]
+    on_hit(hit["index"], sigma * hit["lam"] * s_hit[1], slots, kept)
+    return int(np.count_nonzero(clamped))
