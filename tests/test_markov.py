@@ -135,7 +135,8 @@ STEPS = [0.0, 1e-7, 1e-4, 0.02, 0.0999, 0.1, 0.3, 1.0, 4.0, 40.0, 350.0]
 @pytest.mark.parametrize("order", [2, 3])
 def test_transition_and_noise_match_the_exact_conditional(order):
     """``A = K(x) P^-1`` and ``Q = P - K P^-1 K^T`` entrywise to 1e-9 relative precision,
-    from zero-length steps to steps of 150 lengthscales."""
+    from zero-length steps to steps of 150 lengthscales, each step alone and
+    beside the others."""
     model = markov.MODELS[{2: "matern32", 3: "matern52"}[order]]
     x = np.array(STEPS)
     A, Q = model.transition(x), model.noise(x)
@@ -148,8 +149,10 @@ def test_transition_and_noise_match_the_exact_conditional(order):
         _, q_ref = conditional(cov, list(range(p)), list(range(p, 2 * p)), np.zeros(p))
         assert np.allclose(A[:, :, k], a_ref, rtol=1e-12, atol=1e-15), (xk, A[:, :, k], a_ref)
         scale = np.sqrt(np.outer(np.diag(q_ref), np.diag(q_ref)))
-        err = np.abs(Q[:, :, k] - q_ref)
-        assert np.all(err <= 1e-9 * scale + 1e-300), (xk, Q[:, :, k], q_ref)
+        # Alone, a short step's series is summed to fewer terms.
+        for q in (Q[:, :, k], model.noise(np.array([xk]))[:, :, 0]):
+            err = np.abs(q - q_ref)
+            assert np.all(err <= 1e-9 * scale + 1e-300), (xk, q, q_ref)
 
 
 @pytest.mark.parametrize("kernel", [Matern32(0.7, 0.3), Matern52(0.4, [0.2, 0.5, 0.9], rotation=ROT)])
