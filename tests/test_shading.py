@@ -230,8 +230,8 @@ def test_runs_that_see_different_objects_are_shaded_together_as_alone(kernel):
     px, py = (v.reshape(-1) for v in camera.pixel_samples(1, 3))
     columns = np.tile(np.arange(camera.width), camera.height)
     sides = [columns < camera.width // 3, columns >= 2 * camera.width // 3]
-    pieces = [(px[side], py[side], 0, k * SHADING_TILES) for k, side in enumerate(sides)]
-    for (x, y, _, _), other in zip(pieces, (right, left)):
+    pieces = [(px[side], py[side], 0, k * SHADING_TILES, None) for k, side in enumerate(sides)]
+    for (x, y, _, _, _), other in zip(pieces, (right, left)):
         o, d, _, _ = camera.rays(x, y)
         assert np.all(np.isinf(ray_sphere(o, d, other.mean.center, other.mean.radius + 0.2)))
     march_args = dict(method="adaptive", eta=1e-3, n_steps=32, n_max=None, normals=True)

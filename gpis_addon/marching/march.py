@@ -29,6 +29,8 @@ from .uniform import march_uniform
 
 METHODS = ("adaptive", "uniform")
 BATCH = 8192
+# The step floor as a fraction of the smaller of a lengthscale and the band's width.
+DEFAULT_FLOOR_FRACTION = 0.1
 MARKOV_BATCH = 32768
 # Bytes of one (rays, N + 1, N + 1) covariance array of the uniform marcher.
 # Above glibc's largest mmap threshold (32 MiB) every such temporary is a
@@ -186,7 +188,7 @@ def _check_options(seed, floor_fraction, refine_fraction, max_samples, max_point
 
 
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
-          n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=0.1,
+          n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=DEFAULT_FLOOR_FRACTION,
           refine_fraction=1e-3, max_samples=MAX_SAMPLES, max_points=96, segment_length=None,
           batch_size=None, memory=None, keep_memory=False, markov=True, should_stop=None,
           band_clip=True, keys=None):

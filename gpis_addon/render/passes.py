@@ -66,10 +66,11 @@ from .film import (BACKGROUND_DEPTH, PASS_CHANNELS, PASSES, SHADED_PASSES, Film,
                    checked_passes, ray_sums, summed_values_per_pixel)
 from .integrator import Shading, shade_rays
 from .materials import Material
+from .pixel_cones import pixel_starts
 from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blocks
 from ..gp.sampler import window_slack
 from ..marching.adaptive import DEFAULT_N_MAX
-from ..marching.march import check_adaptive_kernel
+from ..marching.march import DEFAULT_FLOOR_FRACTION, check_adaptive_kernel
 from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
@@ -287,11 +288,12 @@ class _TileSums:
 
 
 def _render_tiles(scene, camera, names, seed, march_args, shading, holdouts, pieces):
-    """March the runs of tiles ``pieces`` (a list of ``(px, py, sample, tile)``:
-    jittered pixel positions of consecutive tiles from ``tile`` on, of one
-    sample) against the ``scene``, shade them when ``shading`` is given, and
-    return one ``_TileSums`` per piece; a ray whose nearest hit is on a field
-    of ``holdouts`` counts as a miss.
+    """March the runs of tiles ``pieces`` (a list of ``(px, py, sample, tile,
+    starts)``: jittered pixel positions of consecutive tiles from ``tile`` on,
+    of one sample, and None or per field the ``pixel_starts`` of their
+    pixels, which raise the rays' ``t_min``) against the ``scene``, shade
+    them when ``shading`` is given, and return one ``_TileSums`` per piece; a
+    ray whose nearest hit is on a field of ``holdouts`` counts as a miss.
 
     The rays of all pieces are marched together, and with a shading their
     secondary rays are traced together, stage by stage: each tile keeps its
@@ -299,24 +301,27 @@ def _render_tiles(scene, camera, names, seed, march_args, shading, holdouts, pie
     streams (``integrator.shade_rays``), so the result is that of rendering
     the pieces one by one, and the marcher's per-step cost is shared by
     more rays."""
-    rays = [camera.rays(px, py) for px, py, _, _ in pieces]
+    rays = [camera.rays(px, py) for px, py, _, _, _ in pieces]
     origins, directions, t_min, t_max = (np.concatenate(parts) for parts in zip(*rays))
     sizes = [r[0].shape[0] for r in rays]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     bounds, tile_of = [], []
-    for (_, _, sample, tile), lo, size in zip(pieces, offsets, sizes):
+    for (_, _, sample, tile, _), lo, size in zip(pieces, offsets, sizes):
         for j, c in enumerate(range(0, size, RAYS_PER_TILE)):
             bounds.append((lo + c, lo + min(c + RAYS_PER_TILE, size)))
             tile_of.append((sample, tile + j))
+    ray_starts = None
+    if all(piece[4] is not None for piece in pieces):
+        ray_starts = [np.concatenate([piece[4][k] for piece in pieces]) for k in range(len(scene.fields))]
     hits, gp_samples, march_time = scene.intersect(
-        origins, directions, t_min, t_max, bounds=bounds,
+        origins, directions, t_min, t_max, bounds=bounds, starts=ray_starts,
         seed_of=lambda k, i: _tile_seed(seed, tile_of[i][0], k, tile_of[i][1]),
         keep_memory=shading is not None and shading.needs_memory, **march_args)
     radiance, shading_counts = None, [{} for _ in pieces]
     if shading is not None:
         start = time.perf_counter()
         secondary_args = {k: v for k, v in march_args.items() if k != "normals"}
-        runs = [((seed, sample, tile), size) for (_, _, sample, tile), size in zip(pieces, sizes)]
+        runs = [((seed, sample, tile), size) for (_, _, sample, tile, _), size in zip(pieces, sizes)]
         radiance, secondary, shading_counts = shade_rays(
             scene.fields, shading, origins, directions, hits, runs, secondary_args)
         march_time += time.perf_counter() - start
@@ -358,10 +363,13 @@ def _piece_sums(camera, names, holdouts, directions, hits, gp_samples, radiance,
     return _TileSums(hit.astype(np.float64), ray_sums(names, values), counts, march_time)
 
 
-def _pieces(camera, seed, batches, tiles, tile_size):
+def _pieces(camera, seed, batches, tiles, tile_size, starts_of=None):
     """The ``_render_tiles`` pieces of ``batches`` (lists of (sample, tile) units, in
-    order): the jitter of each sample is drawn once, when its first unit comes."""
+    order): the jitter of each sample is drawn once, when its first unit comes,
+    and the starts of a tile's pixels (``starts_of(pixels)``, when given) when
+    the tile first comes, as the workers march the pieces before it."""
     jitter_sample = None
+    starts = {}
     for batch in batches:
         pieces = []
         for s, t in batch:
@@ -369,8 +377,14 @@ def _pieces(camera, seed, batches, tiles, tile_size):
                 px, py = camera.pixel_samples(1, seed, first_sample=s)
                 jitter_sample, px, py = s, px.reshape(-1), py.reshape(-1)
             tile = tiles[t]
-            pieces.append((px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE))
+            if starts_of is not None and t not in starts:
+                starts[t] = starts_of(np.arange(tile.start, tile.stop))
+            pieces.append((px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE, starts.get(t)))
         yield pieces
+
+
+def _pixel_starts(camera, fields, eta, floor_fraction, pixels):
+    return [pixel_starts(camera, field, eta, floor_fraction, pixels) for field in fields]
 
 
 def _block_counts(blocks, count_keys):
@@ -528,9 +542,13 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                             _rays_per_batch(max_rays_per_batch, shading is not None, workers)))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
+    starts_of = None
+    if method == "adaptive":
+        floor_fraction = march_args.get("floor_fraction", DEFAULT_FLOOR_FRACTION)
+        starts_of = functools.partial(_pixel_starts, camera, fields, eta, floor_fraction)
     task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
                              holdouts)
-    results = workers_module.ordered_map(task, _pieces(camera, seed, batches, tiles, tile_size),
+    results = workers_module.ordered_map(task, _pieces(camera, seed, batches, tiles, tile_size, starts_of),
                                          workers, should_stop=should_stop, executor=executor)
     try:
         per_unit = (tile_sums for batch_sums in results for tile_sums in batch_sums)

@@ -147,7 +147,7 @@ class Scene:
     def __len__(self):
         return len(self.fields)
 
-    def intersect(self, origins, directions, t_min, t_max, seed_of, bounds, **march_args):
+    def intersect(self, origins, directions, t_min, t_max, seed_of, bounds, starts=None, **march_args):
         """March the rays against every object and take the nearest hits.
 
         ``bounds`` splits the rays into ranges ``(lo, hi)``; range ``i`` of
@@ -156,7 +156,9 @@ class Scene:
         marcher takes every range in one call, each ray with its own stream
         key (``march(keys=...)``), in batches of ``adaptive_batch`` rays: the
         per-step cost of a batch is then shared by more rays. The uniform
-        marcher marches range by range. ``march_args`` go to every
+        marcher marches range by range. ``starts`` (None, or one (R,) array
+        per object) raises each ray's ``t_min`` for that object
+        (``gpis_addon.render.pixel_cones``). ``march_args`` go to every
         ``march``. Returns ``(hits, samples, march_time)``: the ``Hits``, the
         GP samples drawn per ray over all objects, and the seconds spent
         marching.
@@ -167,15 +169,16 @@ class Scene:
         start = time.perf_counter()
         adaptive = march_args.get("method", "adaptive") == "adaptive"
         for k, f in enumerate(self.fields):
+            t_min_k = t_min if starts is None else np.maximum(t_min, starts[k])
             if adaptive:
                 keys = np.concatenate([ray_keys(seed_of(k, i), hi - lo)
                                        for i, (lo, hi) in enumerate(bounds)])
                 args = dict(march_args)
                 args.setdefault("batch_size", adaptive_batch(march_args.get("n_max"),
                                                              march_args.get("max_points", 96)))
-                r = march(f, origins, directions, t_min=t_min, t_max=t_max, keys=keys, **args)
+                r = march(f, origins, directions, t_min=t_min_k, t_max=t_max, keys=keys, **args)
             else:
-                parts = [march(f, origins[lo:hi], directions[lo:hi], t_min=t_min[lo:hi],
+                parts = [march(f, origins[lo:hi], directions[lo:hi], t_min=t_min_k[lo:hi],
                                t_max=t_max[lo:hi], seed=seed_of(k, i), **march_args)
                          for i, (lo, hi) in enumerate(bounds)]
                 r = parts[0] if len(parts) == 1 else joined_results(parts)
