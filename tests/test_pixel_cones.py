@@ -114,3 +114,21 @@ def test_a_march_from_the_pixel_start_has_the_exact_first_hit_law():
     a = field.kernel.direction_scale(d[k])
     ref = dense_first_hits(field.kernel, mean_along, t_min[k], 8.0, 0.01, N_REF, seed=9, a=a)
     assert ks_pvalue(res.t, ref) > ALPHA
+
+
+def test_renders_with_and_without_pixel_starts_have_the_same_coverage(monkeypatch):
+    """Alpha summed over a fuzzy sphere's image: ``n`` camera rays, each a hit or
+    not, so the two totals differ by less than ``5 sqrt(2 n / 4)`` rays."""
+    from gpis_addon.render import passes
+    camera = _camera("PERSP", width=40, height=28)
+    field = GPIS(SphereSDF([0.0, 0.0, 0.0], 0.8), SquaredExponential(0.15, 0.1))
+    samples = 16
+    n = samples * camera.width * camera.height
+    walked = passes.render_passes([field], camera, samples=samples, passes=("Alpha",), seed=4)
+    monkeypatch.setattr(passes, "PIXEL_STARTS_FROM", samples + 1)
+    alone = passes.render_passes([field], camera, samples=samples, passes=("Alpha",), seed=4)
+    hits = [samples * r.passes["Alpha"][..., 0].sum() for r in (walked, alone)]
+    assert 0.05 * n < hits[1] < 0.95 * n
+    assert abs(hits[0] - hits[1]) < 5.0 * np.sqrt(2 * n / 4)
+    # The walk was used: the realizations differ.
+    assert not np.array_equal(walked.passes["Alpha"], alone.passes["Alpha"])

@@ -90,6 +90,10 @@ SHADED_RAYS_IN_FLIGHT = 2**19
 MAX_RUNS_PER_BATCH = 8
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
+# Camera samples from which a render walks each pixel once (``pixel_cones``): a
+# pixel's walk costs about what 2.3 samples of its rays save (the example at
+# 256 x 256: 0.16 s against 0.07 s per sample).
+PIXEL_STARTS_FROM = 4
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
                  "segment_length", "batch_size", "band_clip")
 # Counters of every render (a shading adds its own).
@@ -543,7 +547,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     starts_of = None
-    if method == "adaptive":
+    if method == "adaptive" and n_range >= PIXEL_STARTS_FROM:
         floor_fraction = march_args.get("floor_fraction", DEFAULT_FLOOR_FRACTION)
         starts_of = functools.partial(_pixel_starts, camera, fields, eta, floor_fraction)
     task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
