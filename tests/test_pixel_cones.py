@@ -125,10 +125,32 @@ def test_renders_with_and_without_pixel_starts_have_the_same_coverage(monkeypatc
     samples = 16
     n = samples * camera.width * camera.height
     walked = passes.render_passes([field], camera, samples=samples, passes=("Alpha",), seed=4)
-    monkeypatch.setattr(passes, "PIXEL_STARTS_FROM", samples + 1)
+    monkeypatch.setattr(passes, "PIXEL_STARTS_FROM", samples)
     alone = passes.render_passes([field], camera, samples=samples, passes=("Alpha",), seed=4)
     hits = [samples * r.passes["Alpha"][..., 0].sum() for r in (walked, alone)]
     assert 0.05 * n < hits[1] < 0.95 * n
     assert abs(hits[0] - hits[1]) < 5.0 * np.sqrt(2 * n / 4)
     # The walk was used: the realizations differ.
     assert not np.array_equal(walked.passes["Alpha"], alone.passes["Alpha"])
+
+
+def test_only_samples_from_pixel_starts_from_on_start_at_the_walk(monkeypatch):
+    """A sample's rays do not depend on how many samples are asked for, and each
+    pixel is walked once, only when a sample from ``PIXEL_STARTS_FROM`` on is asked for."""
+    from gpis_addon.render import passes
+    camera = _camera("PERSP", width=20, height=14)
+    field = GPIS(SphereSDF([0.0, 0.0, 0.0], 0.8), SquaredExponential(0.15, 0.1))
+    first = passes.PIXEL_STARTS_FROM
+    short = passes.render_passes([field], camera, samples=first + 1, passes=("Alpha", "Depth"), seed=4)
+    seen = {}
+    passes.render_passes([field], camera, samples=first + 2, passes=("Alpha", "Depth"), seed=4,
+                         on_sample=lambda k, counts, get: seen.setdefault(k, get()))
+    for name in ("Alpha", "Depth"):
+        np.testing.assert_array_equal(seen[first + 1][name], short.passes[name])
+    walked = []
+    walk = passes.pixel_starts
+    monkeypatch.setattr(passes, "pixel_starts", lambda *args: walked.append(args[-1].size) or walk(*args))
+    passes.render_passes([field], camera, samples=first, passes=("Alpha",), seed=4)
+    assert not walked
+    passes.render_passes([field], camera, samples=first + 1, passes=("Alpha",), seed=4)
+    assert sum(walked) == camera.width * camera.height

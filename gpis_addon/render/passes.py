@@ -88,12 +88,15 @@ MAX_RAYS_PER_BATCH = 65536
 # and the most runs of one piece (see shaded_rays_per_batch).
 SHADED_RAYS_IN_FLIGHT = 2**19
 MAX_RUNS_PER_BATCH = 8
+# The camera sample (index) from which the rays of a pixel start where the
+# pixel's one walk says (``pixel_cones``): a walk costs about what 2.3 samples
+# of its rays save (the example at 256 x 256: 0.16 s against 0.07 s per
+# sample), and the first samples, which a progressive render shows first, are
+# not delayed by it. A sample's rays depend on its index alone, not on the
+# samples or sample range asked for.
+PIXEL_STARTS_FROM = 2
 # Options of ``march`` a caller may pass through ``render_passes(march_options=...)``;
 # the others are set by the render itself.
-# Camera samples from which a render walks each pixel once (``pixel_cones``): a
-# pixel's walk costs about what 2.3 samples of its rays save (the example at
-# 256 x 256: 0.16 s against 0.07 s per sample).
-PIXEL_STARTS_FROM = 4
 MARCH_OPTIONS = ("floor_fraction", "refine_fraction", "max_samples", "max_points",
                  "segment_length", "batch_size", "band_clip")
 # Counters of every render (a shading adds its own).
@@ -315,8 +318,10 @@ def _render_tiles(scene, camera, names, seed, march_args, shading, holdouts, pie
             bounds.append((lo + c, lo + min(c + RAYS_PER_TILE, size)))
             tile_of.append((sample, tile + j))
     ray_starts = None
-    if all(piece[4] is not None for piece in pieces):
-        ray_starts = [np.concatenate([piece[4][k] for piece in pieces]) for k in range(len(scene.fields))]
+    if any(piece[4] is not None for piece in pieces):
+        ray_starts = [np.concatenate([np.full(size, -np.inf) if piece[4] is None else piece[4][k]
+                                      for piece, size in zip(pieces, sizes)])
+                      for k in range(len(scene.fields))]
     hits, gp_samples, march_time = scene.intersect(
         origins, directions, t_min, t_max, bounds=bounds, starts=ray_starts,
         seed_of=lambda k, i: _tile_seed(seed, tile_of[i][0], k, tile_of[i][1]),
@@ -370,8 +375,9 @@ def _piece_sums(camera, names, holdouts, directions, hits, gp_samples, radiance,
 def _pieces(camera, seed, batches, tiles, tile_size, starts_of=None):
     """The ``_render_tiles`` pieces of ``batches`` (lists of (sample, tile) units, in
     order): the jitter of each sample is drawn once, when its first unit comes,
-    and the starts of a tile's pixels (``starts_of(pixels)``, when given) when
-    the tile first comes, as the workers march the pieces before it."""
+    and the starts of a tile's pixels (``starts_of(pixels)``, when given) for
+    the samples from ``PIXEL_STARTS_FROM`` on, when the first of them comes, as
+    the workers march the pieces before it."""
     jitter_sample = None
     starts = {}
     for batch in batches:
@@ -381,9 +387,11 @@ def _pieces(camera, seed, batches, tiles, tile_size, starts_of=None):
                 px, py = camera.pixel_samples(1, seed, first_sample=s)
                 jitter_sample, px, py = s, px.reshape(-1), py.reshape(-1)
             tile = tiles[t]
-            if starts_of is not None and t not in starts:
+            walked = starts_of is not None and s >= PIXEL_STARTS_FROM
+            if walked and t not in starts:
                 starts[t] = starts_of(np.arange(tile.start, tile.stop))
-            pieces.append((px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE, starts.get(t)))
+            pieces.append((px[tile], py[tile], s, t * tile_size // RAYS_PER_TILE,
+                           starts[t] if walked else None))
         yield pieces
 
 
@@ -547,7 +555,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
     starts_of = None
-    if method == "adaptive" and n_range >= PIXEL_STARTS_FROM:
+    if method == "adaptive":
         floor_fraction = march_args.get("floor_fraction", DEFAULT_FLOOR_FRACTION)
         starts_of = functools.partial(_pixel_starts, camera, fields, eta, floor_fraction)
     task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
