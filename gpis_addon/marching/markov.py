@@ -3,7 +3,10 @@
 The march is that of ``gpis_addon.marching.adaptive``: the same band
 clipping and mean pre-march, the same step ``max(D_long, D_local, floor)``
 from the bounds of eq. (1)-(2), the same Illinois refinement and the same
-stopping rules. Only the draws differ. Along the ray the GP part is
+stopping rules, except that march steps and refinement probes (measured from
+the bracket's low end) are rounded down to the grid of exact precomputed
+steps of ``gpis_addon.gp.markov.StepTable``: shorter steps only make a miss
+less likely. Only the draws differ. Along the ray the GP part is
 Gauss-Markov in the state ``(g, g')`` (3/2) or ``(g, g', g'')`` (5/2)
 (``gpis_addon.gp.markov``), so
 
@@ -14,7 +17,8 @@ Gauss-Markov in the state ``(g, g')`` (3/2) or ``(g, g', g'')`` (5/2)
   between the two bracketing states, which by the Markov property is its law
   given every value drawn on the ray;
 - at the hit ``t*`` a last bridge gives the along-ray derivative ``g'(t*)``
-  for the normal (``gpis_addon.marching.march``).
+  for the normal (``gpis_addon.marching.march``); these are drawn for all
+  hits of the batch at once, at its end.
 
 A ray may start from a known state: ``StartState`` holds the value (renewal
 memory) and the along-ray slope (renewal+) observed at a point of the ray
@@ -220,7 +224,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         mu_next = mean.value(x_next)
         # While most rows march, every row steps forward (rows that refine or
         # are done only waste arithmetic, which is cheaper than gathering the
-        # others; they step by x = 1, off the short-step series); once most
+        # others; they take the table's first step); once most
         # refine, only the marching rows are gathered and stepped. Refining
         # rows are then redrawn as bridges.
         marching = w.alive & ~w.refining
