@@ -160,7 +160,6 @@ class MaternStateSpace:
         self._a_coef = _coefficients(a_poly).reshape(p * p, -1)
         self._pi_low = _coefficients(pi_poly)[self._rows, self._cols]
         self._q_low = _coefficients(q_series)[self._rows, self._cols]
-        self._series_terms = _series_terms([q_series[i][j] for i, j in zip(self._rows, self._cols)])
         self._p_low = self.stationary[self._rows, self._cols]
         self.stationary_chol = np.linalg.cholesky(self.stationary)
         # Start states given the first k components: s_U = G_k s_K + C_k z_U.
@@ -200,24 +199,17 @@ class MaternStateSpace:
         if not small.any():
             low = self._regular_noise(x, e)
         elif small.all():
-            low = self._series_noise(x)
+            low = horner(self._q_low, x)
         else:
             big = np.flatnonzero(~small)
             small = np.flatnonzero(small)
             low = np.empty((self._q_low.shape[0], x.shape[0]))
             low[:, big] = self._regular_noise(x[big], e[big])
-            low[:, small] = self._series_noise(x[small])
+            low[:, small] = horner(self._q_low, x[small])
         rows = [[] for _ in range(p)]
         for k, i in enumerate(self._rows):
             rows[i].append(low[k])
         return A.reshape(p, p, -1), rows
-
-    def _series_noise(self, x):
-        """The lower triangle of ``Q`` from its series, for ``x < SERIES_BELOW``,
-        with as many terms as the largest ``x`` needs (``_series_terms``)."""
-        largest = x.max() if x.size else 0.0
-        terms = next((k for bound, k in self._series_terms if largest <= bound), SERIES_TERMS + 1)
-        return horner(self._q_low[:, :terms], x)
 
     def _regular_noise(self, x, e):
         """The lower triangle of ``Q = P - e^{-2x} Pi(x)`` (no cancellation for ``x >= SERIES_BELOW``)."""
@@ -225,28 +217,6 @@ class MaternStateSpace:
         low *= e * e
         np.subtract(self._p_low[:, None], low, out=low)
         return low
-
-
-def _series_terms(series):
-    """``(bound, terms)`` pairs, ``bound`` = ``SERIES_BELOW`` / 10^k: the terms of
-    every series (exact coefficient lists ``c``) that ``x <= bound`` needs, i.e.
-    the least ``K`` with ``sum_{k >= K} |c_k| bound^(k - k0) <= 2^-60 |c_k0|``
-    for each series' leading order ``k0``. A Taylor tail of ``e^{-2x}`` times
-    polynomials decreases with ``x``, so this bounds the relative truncation
-    error of every ``x <= bound``."""
-    out = []
-    for k in range(8, -1, -1):
-        bound = Fraction(SERIES_BELOW).limit_denominator(10) / 10**k
-        need = 1
-        for c in series:
-            k0 = next(i for i, v in enumerate(c) if v != 0)
-            terms = len(c)
-            while terms > k0 + 1 and (sum(abs(v) * bound ** (i - k0) for i, v in enumerate(c) if i >= terms - 1)
-                                      <= Fraction(1, 2**60) * abs(c[k0])):
-                terms -= 1
-            need = max(need, terms)
-        out.append((float(bound), need))
-    return out
 
 
 def _factorial(n):
