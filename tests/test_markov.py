@@ -224,6 +224,21 @@ def test_bridge_draws_have_the_exact_conditional_moments(order):
 
 
 @pytest.mark.parametrize("name", ["matern32", "matern52"])
+def test_a_steps_matrices_do_not_depend_on_the_other_steps_of_the_call(name):
+    """Bit for bit, so that a ray's draws do not depend on the rays beside it."""
+    model = markov.MODELS[name]
+    x = np.concatenate([np.exp(np.random.default_rng(8).uniform(np.log(1e-7), np.log(0.2), 400)),
+                        [0.009813354454675237, 0.0999, 0.1, 3.0]])
+    together_a, together_q = model.step(x)
+    for k in range(x.size):
+        alone_a, alone_q = model.step(x[k:k + 1])
+        assert np.array_equal(alone_a[:, :, 0], together_a[:, :, k])
+        for row_alone, row_together in zip(alone_q, together_q):
+            for alone, together in zip(row_alone, row_together):
+                assert alone[0] == together[k], (x[k], alone[0], together[k])
+
+
+@pytest.mark.parametrize("name", ["matern32", "matern52"])
 def test_the_step_table_rounds_steps_down_to_its_grid(name):
     table = markov.TABLES[name]
     rng = np.random.default_rng(3)
