@@ -31,7 +31,9 @@ def _camera(kind, width=24, height=16):
 
 FIELDS = {
     "sphere": GPIS(SphereSDF([0.0, 0.0, 0.0], 0.8), SquaredExponential(0.05, 0.2)),
-    "anisotropic": GPIS(SphereSDF([0.3, 0.1, 0.0], 0.6), SquaredExponential(0.1, [0.1, 0.3, 0.5])),
+    # The shortest lengthscale along the view: the rays have the kernel's
+    # largest direction scale, so a band taken at a smaller one is too thin.
+    "anisotropic": GPIS(SphereSDF([0.3, 0.1, 0.0], 0.6), SquaredExponential(0.1, [0.5, 0.3, 0.1])),
 }
 
 
@@ -70,6 +72,36 @@ def test_no_ray_of_a_pixel_skips_its_band(kind, name):
     assert seen.sum() > 20
     near = -b - np.sqrt(np.maximum(b * b - (np.einsum("ij,ij->i", rel, rel) - field.mean.radius ** 2), 0.0))
     assert np.median(starts[seen] / near[seen]) > 0.7
+
+
+@pytest.mark.parametrize("name", sorted(FIELDS))
+def test_the_pixel_band_is_at_least_every_rays_band(name):
+    field = FIELDS[name]
+    rng = np.random.default_rng(6)
+    d = rng.normal(size=(5000, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    # The kernel's own axes, the shortest lengthscale's among them.
+    d = np.concatenate([d, np.eye(3), -np.eye(3)])
+    band = step_constants(field, d, ETA, 0.1, 1e-3)[6]
+    assert np.all(band <= pixel_cones.pixel_band(field, ETA))
+    assert band.max() > pixel_cones.pixel_band(field, ETA) * (1.0 - 1e-6)
+
+
+def test_rays_that_start_before_clip_start_keep_their_start():
+    """A sheared camera matrix (columns normalised, not orthogonal) starts some rays
+    before ``clip_start``; a small sphere there must not be skipped."""
+    axis = np.array([0.7, 0.0, 1.0]) / np.linalg.norm([0.7, 0.0, 1.0])
+    m = np.eye(4)
+    m[:3, 2] = axis
+    camera = Camera(matrix_world=m, resolution_x=32, resolution_y=32, lens=20.0, clip_start=1.0, clip_end=50.0)
+    pixels = np.arange(camera.width * camera.height)
+    o, d, t_min, _ = camera.rays(pixels % camera.width + 0.5, pixels // camera.width + 0.5)
+    k = int(np.argmin(t_min))
+    assert t_min[k] < 0.9 < camera.clip_start
+    field = GPIS(SphereSDF(o[k] + 0.9 * d[k], 0.04), SquaredExponential(0.002, 0.05))
+    starts = pixel_cones.pixel_starts(camera, field, ETA, 0.1, pixels)
+    assert starts[k] <= t_min[k]
+    assert _violations(camera, field, starts, np.random.default_rng(3)) == 0
 
 
 def test_without_the_pixel_reach_rays_skip_their_band(monkeypatch):

@@ -27,12 +27,14 @@ own pre-march step does on its own ray. ``band`` is ``Q_eta sigma`` at the
 kernel's largest direction scale (``Q_eta`` grows with it), so it is at least
 each ray's own band.
 
-The pixel's walk starts at the camera's ``clip_start`` (no ray of the pixel
-starts before it), or where the centre ray enters the band's box
+The pixel's walk starts at ``first_t(camera)``, a lower bound of every
+camera ray's ``t_min`` (``clip_start`` times the smallest singular value of
+the camera's rotation, at most 1: a sheared camera matrix starts some rays
+before ``clip_start``), or where the centre ray enters the band's box
 (``Mean.band_box``, outside which ``|mu| > band``) grown by the pixel's
 reach, and stops where a step falls below the floor or the grown box ends.
 Pixels whose grown box lies behind the camera or beyond the clip range are
-left to their rays' own box clipping. A ray then
+left to their rays' own box clipping (their start is ``-inf``). A ray then
 starts at the beginning of the pixel's last step, not at its end: its own
 pre-march takes that step again, so it knows where its last step began and
 the mean there (``crossed_before_start``), as it would have from the
@@ -67,26 +69,44 @@ def pixel_reach(camera, pixels):
     return o_c, d_c, r_o * scale, r_d * scale, t_end
 
 
+def first_t(camera):
+    """A lower bound of every camera ray's ``t_min``: ``t_min = clip_start |M d|``
+    with ``d = (x, y, -1)`` (perspective) or ``(0, 0, -1)`` (orthographic), so
+    ``|M d| >= sigma_min(M) |d| >= sigma_min(M)``."""
+    smallest = float(np.linalg.svd(camera.matrix_world[:3, :3], compute_uv=False).min())
+    return float(camera.clip_start) * min(1.0, smallest) * (1.0 - MARGIN)
+
+
+def pixel_band(field, eta):
+    """``Q_eta sigma`` at the kernel's largest direction scale ``a = max d^T A d``
+    (the largest eigenvalue of ``A``), with ``MARGIN``: at least every ray's own band."""
+    kernel = field.kernel
+    a = float(np.linalg.eigvalsh(kernel.precision).max())
+    alpha = bounds.C1 * np.sqrt(kernel.derivative_bound_of(a)) / float(field.mean.lipschitz)
+    return float(bounds.q_eta(eta, alpha)) * kernel.sigma * (1.0 + MARGIN)
+
+
 def pixel_starts(camera, field, eta, floor_fraction, pixels, max_iterations=512):
     """Per pixel of ``pixels`` (indices into the C-order H x W image) the ``t``
     from which each of its camera rays may start its adaptive march against
     ``field`` (module docstring): the start of the pixel's last pre-march
-    step, or ``clip_start`` where it took none."""
+    step, where the walk began if it took none, or ``-inf`` (every ray keeps
+    its own ``t_min``) for a pixel that is not walked."""
     kernel, mean = field.kernel, field.mean
     lip = float(mean.lipschitz)
     a = float(np.linalg.eigvalsh(kernel.precision).max())
-    sqrt_m = np.sqrt(kernel.derivative_bound_of(a))
-    band = float(bounds.q_eta(eta, bounds.C1 * sqrt_m / lip)) * kernel.sigma * (1.0 + MARGIN)
+    band = pixel_band(field, eta)
     floor = floor_fraction * min(1.0 / np.sqrt(a), band / lip)
     o_c, d_c, r_o, r_d, t_end = pixel_reach(camera, pixels)
     n = o_c.shape[0]
-    start = np.full(n, float(camera.clip_start))
+    start = np.full(n, -np.inf)
     box = mean.band_box(band) if np.isfinite(band) else None
     if box is None:
         return start
+    t0 = first_t(camera)
     enter, leave = _box_interval(box, o_c, d_c, r_o, r_d)
-    index = np.flatnonzero((enter < np.minimum(leave, t_end)) & (leave > start))
-    t = np.maximum(start[index], enter[index])
+    index = np.flatnonzero((enter < np.minimum(leave, t_end)) & (leave > t0))
+    t = np.maximum(t0, enter[index])
     start[index] = t
     t_end = np.minimum(t_end, leave)
     for _ in range(max_iterations):
