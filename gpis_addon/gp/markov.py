@@ -243,7 +243,7 @@ class StepTable:
     (module docstring)."""
 
     def __init__(self, model):
-        p = model.order
+        p = self.order = model.order
         count = int(np.floor(np.log2(TABLE_HIGH / TABLE_LOW) * PER_OCTAVE)) + 1
         self.x = TABLE_LOW * np.exp2(np.arange(count) / PER_OCTAVE)
         transition, noise = model.step(self.x)
@@ -279,7 +279,7 @@ class StepTable:
         return self._gather(self.inverse_factor, k)
 
     def _gather(self, factor, k):
-        p = int(round(np.sqrt(self.transition.shape[0])))
+        p = self.order
         return (np.take(self.transition, k, axis=1).reshape(p, p, -1),
                 np.take(factor, k, axis=1).reshape(p, p, -1), np.take(self.clamped, k))
 

@@ -45,6 +45,7 @@ import numpy as np
 
 from ..geometry.culling import ray_box_interval
 from ..gp import bounds
+from ..vectors import norms
 
 # Relative margin on the pixel's reach and band, for their rounding.
 MARGIN = 1e-9
@@ -62,8 +63,8 @@ def pixel_reach(camera, pixels):
     for dx in (0.0, 1.0):
         for dy in (0.0, 1.0):
             o, d, _, t_max = camera.rays(cols + dx, rows + dy)
-            np.maximum(r_o, np.linalg.norm(o - o_c, axis=1), out=r_o)
-            np.maximum(r_d, np.linalg.norm(d - d_c, axis=1), out=r_d)
+            np.maximum(r_o, norms(o - o_c), out=r_o)
+            np.maximum(r_d, norms(d - d_c), out=r_d)
             np.maximum(t_end, t_max, out=t_end)
     scale = 1.0 + MARGIN
     return o_c, d_c, r_o * scale, r_d * scale, t_end
@@ -77,11 +78,16 @@ def first_t(camera):
     return float(camera.clip_start) * min(1.0, smallest) * (1.0 - MARGIN)
 
 
+def _largest_direction_scale(kernel):
+    """``max d^T A d`` over unit directions: the largest eigenvalue of ``A``."""
+    return float(np.linalg.eigvalsh(kernel.precision).max())
+
+
 def pixel_band(field, eta):
-    """``Q_eta sigma`` at the kernel's largest direction scale ``a = max d^T A d``
-    (the largest eigenvalue of ``A``), with ``MARGIN``: at least every ray's own band."""
+    """``Q_eta sigma`` at the kernel's largest direction scale
+    (``_largest_direction_scale``), with ``MARGIN``: at least every ray's own band."""
     kernel = field.kernel
-    a = float(np.linalg.eigvalsh(kernel.precision).max())
+    a = _largest_direction_scale(kernel)
     alpha = bounds.C1 * np.sqrt(kernel.derivative_bound_of(a)) / float(field.mean.lipschitz)
     return float(bounds.q_eta(eta, alpha)) * kernel.sigma * (1.0 + MARGIN)
 
@@ -94,7 +100,7 @@ def pixel_starts(camera, field, eta, floor_fraction, pixels, max_iterations=512)
     its own ``t_min``) for a pixel that is not walked."""
     kernel, mean = field.kernel, field.mean
     lip = float(mean.lipschitz)
-    a = float(np.linalg.eigvalsh(kernel.precision).max())
+    a = _largest_direction_scale(kernel)
     band = pixel_band(field, eta)
     floor = floor_fraction * min(1.0 / np.sqrt(a), band / lip)
     o_c, d_c, r_o, r_d, t_end = pixel_reach(camera, pixels)
@@ -130,6 +136,6 @@ def _box_interval(box, o_c, d_c, r_o, r_d):
     is in the box, where ``|mu| > band``."""
     lo, hi = (np.asarray(b, dtype=np.float64) for b in box)
     corners = np.array([[(lo, hi)[(k >> i) & 1][i] for i in range(3)] for k in range(8)])
-    far = np.max(np.linalg.norm(corners[None, :, :] - o_c[:, None, :], axis=2), axis=1) + r_o
+    far = np.max(norms(corners[None, :, :] - o_c[:, None, :]), axis=1) + r_o
     rho = ((r_o + far * r_d) * (1.0 + MARGIN))[:, None]
     return ray_box_interval(o_c, d_c, lo - rho, hi + rho)
