@@ -29,7 +29,6 @@ the runs of ``gpis_addon.render.passes.shaded_rays_per_batch``) and one piece's 
 
 import argparse
 import contextlib
-import functools
 import os
 import pickle
 import shutil
@@ -104,14 +103,11 @@ def _transfer_row(method, render, fields, job, result, march_seconds):
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
     batches = list(render._batches((0, job.options.samples), tiles, render._rays_per_batch(
         None, shading is not None, job.options.workers)))
-    starts_of = None
-    if job.options.method == "adaptive":
-        starts_of = functools.partial(render._pixel_starts, job.camera, fields, job.options.eta,
-                                      render.DEFAULT_FLOOR_FRACTION)
-    piece = next(render._pieces(job.camera, job.options.seed, batches[:1], tiles, tile_size, starts_of))
     march_args = dict(method=job.options.method, eta=job.options.eta,
                       n_steps=job.options.n_steps, n_max=job.options.n_max,
                       normals="Normal" in names or shading is not None)
+    piece = next(render._pieces(job.camera, job.options.seed, batches[:1], tiles, tile_size,
+                                render._starts_of(job.camera, fields, march_args)))
     one = render._render_tiles(render.Scene(fields), job.camera, names, job.options.seed,
                                march_args, shading, frozenset(), piece)
     pieces = len(batches)

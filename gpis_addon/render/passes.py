@@ -399,6 +399,15 @@ def _pixel_starts(camera, fields, eta, floor_fraction, pixels):
     return [pixel_starts(camera, field, eta, floor_fraction, pixels) for field in fields]
 
 
+def _starts_of(camera, fields, march_args):
+    """``_pieces``'s ``starts_of`` for a render with ``march_args``: the pixel
+    starts of every field for an adaptive render, None for a uniform one."""
+    if march_args.get("method", "adaptive") != "adaptive":
+        return None
+    return functools.partial(_pixel_starts, camera, fields, march_args["eta"],
+                             march_args.get("floor_fraction", DEFAULT_FLOOR_FRACTION))
+
+
 def _block_counts(blocks, count_keys):
     """The counters summed over the films of ``blocks``."""
     counts = dict.fromkeys(count_keys, 0)
@@ -554,13 +563,10 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                             _rays_per_batch(max_rays_per_batch, shading is not None, workers)))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
-    starts_of = None
-    if method == "adaptive":
-        floor_fraction = march_args.get("floor_fraction", DEFAULT_FLOOR_FRACTION)
-        starts_of = functools.partial(_pixel_starts, camera, fields, eta, floor_fraction)
     task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
                              holdouts)
-    results = workers_module.ordered_map(task, _pieces(camera, seed, batches, tiles, tile_size, starts_of),
+    pieces = _pieces(camera, seed, batches, tiles, tile_size, _starts_of(camera, fields, march_args))
+    results = workers_module.ordered_map(task, pieces,
                                          workers, should_stop=should_stop, executor=executor)
     try:
         per_unit = (tile_sums for batch_sums in results for tile_sums in batch_sums)
