@@ -134,6 +134,14 @@ def _lower_pairs(n):
     return rows, cols, starts
 
 
+@functools.lru_cache(maxsize=None)
+def _identity_rows(first, n):
+    """Rows ``first .. n - 1`` of the ``n x n`` identity (read only)."""
+    rows = np.eye(n)[first:]
+    rows.flags.writeable = False
+    return rows
+
+
 def rays_last(chol):
     """A rays-first factor ``(R, C, C)`` as the contiguous rays-last ``(C, C, R)`` of ``solve_lower``."""
     return np.ascontiguousarray(np.moveaxis(chol, 0, 2))
@@ -456,24 +464,27 @@ than them.
         # K below the diagonal, k(t_i - t_j) for i > j, column after column,
         # in one pass (column j holds rows j + 1 .. keep - 1).
         below, right, start = _lower_pairs(keep)
-        k_low = self.variance * self.phi(np.abs(t[below] - t[right]) * sqrt_a)
+        k_low = t[below]
+        k_low -= t[right]
+        np.abs(k_low, out=k_low)
+        k_low *= sqrt_a
+        k_low = self.phi(k_low)
+        k_low *= self.variance
         chol = np.zeros((keep, keep, r))
-        for j in range(keep):
+        # The first column has no earlier columns to subtract.
+        chol[0, 0] = np.sqrt(self.variance * (1.0 + self.nugget))
+        chol[1:, 0] = k_low[:start[1]] / chol[0, 0]
+        for j in range(1, keep):
             lj = chol[j, :j]
             chol[j, j] = np.sqrt(np.maximum(self.variance * (1.0 + self.nugget) - rays_einsum("ir,ir->r", lj, lj),
                                             self.nugget * self.variance))
             if j + 1 < keep:
                 k_col = k_low[start[j]:start[j + 1]]
                 chol[j + 1:, j] = (k_col - rays_einsum("air,ir->ar", chol[j + 1:, :j], lj)) / chol[j, j]
-        # Past the kept points the factor is the identity and the residuals are zero.
-        rest = np.zeros((m - keep, m, r))
-        rest[np.arange(m - keep), np.arange(keep, m)] = 1.0
-        w = np.zeros((m, r))
-        w[:keep] = solve_lower(chol, y, keep)
-        new = {}
-        for name, values in (("t", t), ("y", y)):
-            new[name] = np.zeros((m, r))
-            new[name][:keep] = values
+        w = solve_lower(chol, y, keep)
+        # Past the kept points the factor is the identity and the residuals and slots are zero.
+        rest = _identity_rows(keep, m)[..., None]
+        new = (("whitened", w), ("t", t), ("y", y))
         # The kept points are values on the ray: their memory fields are zero.
         memory_fields = MEMORY_FIELDS if self.memory else ()
         if whole:
@@ -481,18 +492,20 @@ than them.
             cut[rows] = True
             np.copyto(self.factor[:keep, :keep], chol, where=cut)
             np.copyto(self.factor[keep:m, :m], rest, where=cut)
-            np.copyto(self.whitened[:m], w, where=cut)
-            for name in new:
-                np.copyto(self.slots[name][:m], new[name], where=cut)
+            for name, values in new:
+                target = self.whitened if name == "whitened" else self.slots[name]
+                np.copyto(target[:keep], values, where=cut)
+                np.copyto(target[keep:m], 0.0, where=cut)
             for name in memory_fields:
                 values = self.slots[name][:m]
                 np.copyto(values, np.zeros((), values.dtype), where=cut if values.ndim == 2 else cut[:, None])
         else:
             self.factor[:keep, :keep, rows] = chol
             self.factor[keep:m, :m, rows] = rest
-            self.whitened[:m, rows] = w
-            for name in new:
-                self.slots[name][:m, rows] = new[name]
+            for name, values in new:
+                target = self.whitened if name == "whitened" else self.slots[name]
+                target[:keep, rows] = values
+                target[keep:m, rows] = 0.0
             for name in memory_fields:
                 self.slots[name][:m, rows] = 0
         self.n[rows] = keep
