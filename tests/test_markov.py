@@ -585,3 +585,50 @@ def test_stepping_only_the_marching_rows_gives_the_same_rays(monkeypatch):
     for name in ("t", "normal", "n_samples", "determined"):
         assert np.array_equal(getattr(results[0], name), getattr(results[1], name)), name
     assert np.any(results[0].hit) and not np.all(results[0].hit)
+
+
+def _grid_mismatch(table, k, x):
+    """Largest relative gap between the grid steps ``table.x[k]`` that a draw used
+    and the distances ``x`` between the positions it was drawn at (rows ``k >= 1``)."""
+    on = k >= 1
+    return float(np.max(np.abs(table.x[k[on]] - x[on]) / table.x[k[on]], initial=0.0))
+
+
+@pytest.mark.parametrize("kernel", [Matern32(0.1, 0.2), Matern52(0.1, 0.2)], ids=["matern32", "matern52"])
+def test_table_steps_are_drawn_at_the_positions_the_march_records(kernel, monkeypatch):
+    """A forward step or a refinement probe is placed at a grid step of the
+    table (rounded down) and drawn with that step's matrices. Both must be the
+    same grid point: one grid step apart (2^(1/32), 2.2%) the values would be
+    drawn for a place they are not recorded at, which the law tests are too
+    coarse to see. Every call of the march's table draws is recorded, and the
+    grid step it uses is compared with the distance between the positions it
+    draws at; the same comparison one grid step off is the negative control."""
+    table = markov.TABLES[kernel.name]
+    forward, bridges = [], []
+    table_draw, table_bridge_draw = markov.table_draw, markov.table_bridge_draw
+
+    def record_forward(model, tab, s, k, x, z):
+        forward.append((k.copy(), x.copy()))
+        return table_draw(model, tab, s, k, x, z)
+
+    def record_bridge(model, tab, s_a, s_b, k1, x1, x2, z):
+        bridges.append((k1.copy(), x1.copy()))
+        return table_bridge_draw(model, tab, s_a, s_b, k1, x1, x2, z)
+
+    monkeypatch.setattr(markov, "table_draw", record_forward)
+    monkeypatch.setattr(markov, "table_bridge_draw", record_bridge)
+    field = GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), kernel)
+    rng = np.random.default_rng(11)
+    n = 2000
+    o = np.tile([0.0, 0.0, -3.0], (n, 1)) + np.column_stack([rng.uniform(-1.1, 1.1, (n, 2)), np.zeros(n)])
+    d = np.tile([0.0, 0.0, 1.0], (n, 1))
+    res = march(field, o, d, 0.0, 6.0, seed=2)
+    assert res.sampler == "markov" and np.any(res.hit)
+    for calls, what in ((forward, "forward steps"), (bridges, "refinement probes")):
+        k = np.concatenate([c[0] for c in calls])
+        x = np.concatenate([c[1] for c in calls])
+        # A march that stepped only on the first grid point would test nothing.
+        assert np.count_nonzero(k >= 1) > 1000, what
+        assert _grid_mismatch(table, k, x) < 1e-4, what
+        off_by_one = np.where(k >= 1, np.minimum(k + 1, table.x.size - 1), k)
+        assert _grid_mismatch(table, off_by_one, x) > 0.01, what
