@@ -3,13 +3,17 @@
 Run from the repository root with the virtual environment's Python::
 
     .venv/bin/python -m operators.bench [--blend examples/example.blend] [--size 512]
-        [--samples 16] [--methods adaptive,uniform] [--combined [--bounces 4]]
+        [--samples 16] [--methods adaptive,uniform] [--repeat 1] [--combined [--bounces 4]]
         [--processes N] [--scheduler tcp://host:8786 | --local-cluster N]
 
 The scene is rendered at ``size x size`` pixels (100 %) with the Alpha,
-Depth and Normal passes, once per method, through the same code the render
+Depth and Normal passes, once per method and run, through the same code the render
 operator runs (``render_job.read_job``, ``RenderJob.build_fields``,
-``render_passes``), and one table row is printed per method. With
+``render_passes``), and one table row is printed per method and run.
+``--repeat N`` runs the methods in turn N times (adaptive, uniform,
+adaptive, ...) and adds the median times per method and, run by run, each
+method's ratio to the first: a shared machine's speed can drift by a third within
+minutes, and a ratio of two runs made minutes apart can be off by as much. With
 ``--combined`` the passes are Alpha, Combined and CombinedError under the
 scene's lights with up to ``--bounces`` bounces, and a second table gives,
 per method and bounce, the rays marched and their GP samples per ray, and
@@ -142,7 +146,8 @@ def _run(bpy, args, client):
               "total s", "GP samples/ray", "hit rays")
     rows = []
     transfers = []
-    for method in args.methods:
+    times = {method: [] for method in args.methods}
+    for method in [m for _ in range(args.repeat) for m in args.methods]:
         settings.method = method.upper()
         start = time.perf_counter()
         job = render_job.read_job(bpy.context)
@@ -164,6 +169,7 @@ def _run(bpy, args, client):
             shaded[method] = (stats, job.shading)
         setting = (f"eta={job.options.eta:g}" if method == "adaptive"
                    else f"N={job.options.n_steps}")
+        times[method].append((march_done - sdf_done, march_done - start))
         rows.append((method, setting, stats["workers"], f"{read_done - start:.2f}",
                      f"{sdf_done - read_done:.2f}", f"{march_done - sdf_done:.1f}",
                      f"{march_cpu:.1f}",
@@ -173,6 +179,8 @@ def _run(bpy, args, client):
     print(f"{args.blend}: {args.size} x {args.size}, {args.samples} samples per pixel, "
           f"passes {', '.join(passes)}, SDF resolution {settings.sdf_resolution}")
     _print_table(header, rows)
+    if args.repeat > 1:
+        _print_medians(times)
     if shaded:
         _print_shading(shaded)
     if show_pieces:
@@ -180,6 +188,31 @@ def _run(bpy, args, client):
         _print_table(("method", "pieces", "wall s/piece", "task MiB", "piece KiB",
                       "result KiB"), transfers)
     return 0
+
+
+def _median(values):
+    values = sorted(values)
+    k = len(values) // 2
+    return values[k] if len(values) % 2 else 0.5 * (values[k - 1] + values[k])
+
+
+def _print_medians(times):
+    """Median march and total times per method, and each method's ratio to the
+    first one run by run (the runs took turns, so a drift of the machine's
+    speed moves both sides of a ratio alike)."""
+    methods = list(times)
+    runs = len(times[methods[0]])
+    print(f"\nmedians of {runs} runs, the methods in turn")
+    _print_table(("method", "march s", "total s"),
+                 [(m, f"{_median([r[0] for r in times[m]]):.1f}", f"{_median([r[1] for r in times[m]]):.1f}")
+                  for m in methods])
+    first = methods[0]
+    for other in methods[1:]:
+        parts = []
+        for i, what in enumerate(("march", "total")):
+            ratios = [b[i] / a[i] for a, b in zip(times[first], times[other])]
+            parts.append(f"{what} {_median(ratios):.2f} ({min(ratios):.2f} to {max(ratios):.2f})")
+        print(f"{other} / {first}, run by run: median " + ", ".join(parts))
 
 
 def _print_table(header, rows):
@@ -231,6 +264,9 @@ def main(argv=None):
     parser.add_argument("--samples", type=cli.int_at_least(1), default=16, help="samples per pixel")
     parser.add_argument("--methods", type=_methods, default=["adaptive", "uniform"],
                         help="comma-separated methods to time")
+    parser.add_argument("--repeat", type=cli.int_at_least(1), default=1,
+                        help="runs of every method, in turn; with more than one, the medians and "
+                             "the ratios run by run are printed too")
     parser.add_argument("--combined", action="store_true",
                         help="time the Combined pass under the scene's lights")
     parser.add_argument("--bounces", type=cli.int_at_least(0), default=4,

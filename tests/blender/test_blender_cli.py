@@ -81,3 +81,16 @@ def test_bench_prints_one_row_per_method(tiny_blend):
                              "SDF resolution 32")
     rows = [[cell.strip() for cell in line.split("|")[1:-1]] for line in lines[3:]]
     assert [(row[0], row[2]) for row in rows] == [("adaptive", "1"), ("uniform", "1")]
+
+
+def test_bench_repeats_the_methods_in_turn_and_prints_medians(tiny_blend):
+    done = run_module("operators.bench", "--blend", tiny_blend, "--size", 8, "--samples", 1,
+                      "--processes", 1, "--repeat", 3)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    rows = [[cell.strip() for cell in line.split("|")[1:-1]] for line in lines[3:9]]
+    assert [row[0] for row in rows] == ["adaptive", "uniform"] * 3
+    medians = lines.index("medians of 3 runs, the methods in turn")
+    assert [line.split("|")[1].strip() for line in lines[medians + 3:medians + 5]] == ["adaptive", "uniform"]
+    assert re.fullmatch(r"uniform / adaptive, run by run: median march \d+\.\d\d \(\d+\.\d\d to \d+\.\d\d\), "
+                        r"total \d+\.\d\d \(\d+\.\d\d to \d+\.\d\d\)", lines[-1]), lines[-1]
