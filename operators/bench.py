@@ -10,6 +10,8 @@ The scene is rendered at ``size x size`` pixels (100 %) with the Alpha,
 Depth and Normal passes, once per method and run, through the same code the render
 operator runs (``render_job.read_job``, ``RenderJob.build_fields``,
 ``render_passes``), and one table row is printed per method and run.
+Every run builds its signed distance grids, as the first render of a scene
+does (later renders reuse them, ``gpis_addon.geometry.sdf_cache``).
 ``--repeat N`` runs the methods in turn N times (adaptive, uniform,
 adaptive, ...) and adds the median times per method and, run by run, each
 method's ratio to the first: a shared machine's speed can drift by a third within
@@ -149,6 +151,7 @@ def _run(bpy, args, client):
     times = {method: [] for method in args.methods}
     for method in [m for _ in range(args.repeat) for m in args.methods]:
         settings.method = method.upper()
+        render_job.SDF_GRIDS.clear()  # every run builds its grids, as a first render does
         start = time.perf_counter()
         job = render_job.read_job(bpy.context)
         read_done = time.perf_counter()

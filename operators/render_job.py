@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
-from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION, MeshSDF
+from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
+from ..gpis_addon.geometry.sdf_cache import SDFCache
 from ..gpis_addon.render.cost import check_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
 from ..gpis_addon.workers import (SchedulerError, Stopped, connect_scheduler, dask_installed,
@@ -45,6 +46,9 @@ BAND_SIGMAS = 6.0
 MAX_RENDER_SECONDS = 3600.0
 # Seconds a job waits for its Dask scheduler to answer before it fails.
 SCHEDULER_TIMEOUT = 10.0
+# The signed distance grids of the latest renders, reused while their meshes
+# and settings do not change (``gpis_addon.geometry.sdf_cache``).
+SDF_GRIDS = SDFCache()
 
 
 def read_scheduler(settings):
@@ -191,9 +195,9 @@ class RenderJob(StatusText):
         for k, obj in enumerate(self.objects):
             self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
             try:
-                sdf = MeshSDF(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                              band=sdf_band(obj), workers=self.workers, progress=progress,
-                              executor=self.executor)
+                sdf = SDF_GRIDS.get(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
+                                    band=sdf_band(obj), workers=self.workers, progress=progress,
+                                    executor=self.executor)
             except ArgumentError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
             except Stopped:

@@ -39,13 +39,12 @@ from bpy.props import BoolProperty, IntProperty, StringProperty
 
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
-from ..gpis_addon.geometry.mesh_sdf import MeshSDF
 from ..gpis_addon.realization.grid import RealizationSampler
 from ..gpis_addon.validation import ArgumentError
 from ..gpis_addon.workers import Stopped
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
-from .render_job import BAND_SIGMAS, StatusText, read_sdf_resolution
+from .render_job import BAND_SIGMAS, SDF_GRIDS, StatusText, read_sdf_resolution
 from .render_operator import JobOperator
 from .scene_reading import SceneError
 
@@ -190,8 +189,8 @@ class BakeJob(StatusText):
         source = self.source
         self.set_status(f"signed distance of '{source.name}'")
         try:
-            sdf = MeshSDF(source.vertices, source.triangles, resolution=self.sdf_resolution,
-                          band=realization_band(source), workers=self.workers, progress=progress)
+            sdf = SDF_GRIDS.get(source.vertices, source.triangles, resolution=self.sdf_resolution,
+                                band=realization_band(source), workers=self.workers, progress=progress)
             gpis = GPIS(AffineMean(sdf, source.mean_scale, source.mean_offset), source.kernel)
             sampler = RealizationSampler(gpis, resolution=self.resolution,
                                          max_bytes=scene_reading.MEMORY_LIMIT_BYTES - self.sdf_bytes)

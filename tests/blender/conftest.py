@@ -43,8 +43,10 @@ def extension():
 
 @pytest.fixture
 def empty_file(extension):
-    """An empty main file with the extension enabled."""
+    """An empty main file with the extension enabled, and no signed distance
+    grid kept from an earlier test."""
     bpy.ops.wm.read_homefile(use_empty=True)
+    sys.modules[f"{extension}.operators.render_job"].SDF_GRIDS.clear()
     return bpy.context
 
 

@@ -192,6 +192,8 @@ def test_spawned_worker_processes_bake_the_same_images(extension, two_objects, m
     monkeypatch.setattr(core(extension, "workers"), "default_start_method",
                         lambda: spawned.append(1) or "spawn")
     scene.render.threads = 2
+    # The grids are built again, by the spawned workers, not taken from the first render.
+    importlib.import_module(f"{extension}.operators.render_job").SDF_GRIDS.clear()
     bpy.ops.gpis.render_passes()
     # Each SDF grid starts workers for its band (and again beyond it when the
     # band is wider than the exact one), and the render starts its own.
