@@ -14,6 +14,8 @@ world position of its voxels and its Volume object keeps the identity
 transform; the new mesh object gets the source object's ``matrix_world``
 and the modifier expresses the vertices in that object's local space, so
 the baked surface sits where the GPIS is and moves with the same transform.
+A mirroring transform (negative determinant) gets its faces' winding
+reversed, so that Blender shows their normals outwards, as for the source.
 
 From the UI the numerical work runs in a worker thread while a modal timer
 shows progress. Esc stops within about a second in every phase: while the
@@ -347,6 +349,11 @@ def bake_objects(job, baked):
             if len(mesh.polygons) == 0:
                 raise SceneError(f"GPIS object '{source.name}': realization {grid.index + 1} has no "
                                  "surface on its grid (f does not change sign)")
+            if source.matrix_world.to_3x3().determinant() < 0.0:
+                # The faces come wound outwards in world space; in the local space
+                # of a mirroring matrix that winding faces inwards, and Blender
+                # shows and renders the faces of such an object flipped.
+                mesh.flip_normals()
             mesh.shade_smooth()
             obj = bpy.data.objects.new(label, mesh)
             created.append(obj)

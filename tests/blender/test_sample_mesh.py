@@ -115,6 +115,37 @@ def test_transformed_source_bakes_in_its_own_frame(empty_file):
     _check_on_source_surface(baked, torus)
 
 
+def _outward_fraction(obj):
+    """Fraction of the faces whose normal, as Blender shows and renders it in
+    world space (the local normal through the inverse transpose of the object's
+    matrix), points away from the mesh's centre."""
+    mesh = obj.data
+    normals = np.empty(3 * len(mesh.polygons))
+    mesh.polygons.foreach_get("normal", normals)
+    centers = np.empty(3 * len(mesh.polygons))
+    mesh.polygons.foreach_get("center", centers)
+    m = np.array(obj.matrix_world)[:3, :3]
+    world_normals = normals.reshape(-1, 3) @ np.linalg.inv(m)
+    world_centers = centers.reshape(-1, 3) @ m.T
+    away = np.einsum("ij,ij->i", world_normals, world_centers - world_centers.mean(axis=0))
+    return float(np.mean(away > 0))
+
+
+@pytest.mark.parametrize("mirror", [1.0, -1.0], ids=["unmirrored", "mirrored"])
+def test_a_mirrored_source_bakes_with_outward_normals(empty_file, mirror):
+    sphere = blender_scenes.add_gpis_uv_sphere(sigma=1e-6, lengthscale=0.4, segments=48, rings=24)
+    sphere.scale = (1.2 * mirror, 0.9, 1.0)
+    bpy.context.view_layer.update()
+    assert _outward_fraction(sphere) == 1.0
+    blender_scenes.set_render(sdf_resolution=64)
+    bpy.ops.gpis.sample_mesh(resolution=24, seed=0)
+    (baked,) = _baked("Sphere")
+    # A mirror is stored as a rotation by pi and a negative scale: float32 rounding of sin(pi).
+    assert np.allclose(np.array(baked.matrix_world), np.array(sphere.matrix_world), atol=1e-6)
+    _check_clean_and_closed(baked)
+    assert _outward_fraction(baked) == 1.0
+
+
 def test_random_realizations_are_closed_distinct_and_reproducible(empty_file):
     blender_scenes.add_gpis_uv_sphere(sigma=0.05, lengthscale=0.3)
     blender_scenes.set_render(sdf_resolution=48)
