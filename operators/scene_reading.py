@@ -297,11 +297,14 @@ def check_memory(camera, passes, sdf_resolution, n_objects, workers=1, samples=1
     needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(passes)
     needed += n_objects * (sdf_resolution + 1) ** 3 * BYTES_PER_SDF_NODE
     if needed > MEMORY_LIMIT_BYTES:
+        processes = f" on {workers} processes" if workers > 1 else ""
+        settings = ("the resolution, its percentage, the SDF resolution or the Processes "
+                    "(Performance > Threads)" if workers > 1 else
+                    "the resolution, its percentage or the SDF resolution")
         raise SceneError(
             f"The render needs about {needed / 2**30:.1f} GiB for {camera.width} x {camera.height} "
-            f"pixels and SDF resolution {sdf_resolution} (limit "
-            f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB): lower the resolution, its percentage or the "
-            "SDF resolution")
+            f"pixels and SDF resolution {sdf_resolution}{processes} (limit "
+            f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB): lower {settings}")
 
 
 def absolute_path(owner, text, what):

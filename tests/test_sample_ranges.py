@@ -258,13 +258,34 @@ def test_sample_range_is_checked(bad):
 def test_memory_estimate_counts_the_blocks_kept():
     from gpis_addon.render.film import summed_values_per_pixel
     from gpis_addon.render.passes import estimated_memory
-    per_film = 48 * 8 * summed_values_per_pixel(PLAIN)
-    one = estimated_memory(camera(), PLAIN, samples=1)
+    # One sample of 256 x 256 pixels fills a piece, so only the blocks differ.
+    image = camera(256, 256)
+    per_film = 256 * 256 * 8 * summed_values_per_pixel(PLAIN)
+    one = estimated_memory(image, PLAIN, samples=1)
     assert parts.max_blocks(0, 1) == 1 and parts.max_blocks(0, 256) == 8
-    assert estimated_memory(camera(), PLAIN, samples=256) - one == 7 * per_film
+    assert estimated_memory(image, PLAIN, samples=256) - one == 7 * per_film
     assert parts.max_blocks(1, 255) > 8
-    assert estimated_memory(camera(), PLAIN, samples=(1, 255)) - one == \
+    assert estimated_memory(image, PLAIN, samples=(1, 255)) - one == \
         (parts.max_blocks(1, 255) - 1) * per_film
+
+
+@pytest.mark.parametrize("names", [PLAIN, SHADED], ids=["plain", "shaded"])
+def test_memory_estimate_counts_only_the_pieces_a_render_has(names):
+    """A piece holds at most the render's rays, and no more pieces are in flight
+    than the render has (sample, tile) units: a small image on many processes
+    needs what it needs on one, while a large one needs a piece per process
+    (shaded pieces shrink as processes are added, ``shaded_rays_per_batch``)."""
+    from gpis_addon.render.passes import RAYS_PER_TILE, estimated_memory
+    small, large = camera(32, 32), camera(1024, 1024)
+    assert estimated_memory(small, names, workers=64) == estimated_memory(small, names, workers=1)
+    one_piece = estimated_memory(large, names, workers=2) - estimated_memory(large, names, workers=1)
+    if names == PLAIN:
+        assert one_piece > 0
+        assert estimated_memory(large, names, workers=8) - estimated_memory(large, names, workers=1) == 7 * one_piece
+    # Two samples of one tile: two units, so two processes hold a piece each, not three.
+    tile = camera(RAYS_PER_TILE // 64, 64) if names == PLAIN else camera(32, 32)
+    two = estimated_memory(tile, names, workers=2, samples=2)
+    assert estimated_memory(tile, names, workers=3, samples=2) == two > estimated_memory(tile, names, workers=1, samples=2)
 
 
 def test_scene_fingerprint_survives_pickling_and_tells_scenes_apart():

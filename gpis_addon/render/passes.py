@@ -249,9 +249,10 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     default). Per pixel: the float64 sums of the passes (the sample being
     rendered, at most ``parts.max_blocks(start, stop)`` blocks of finished
     samples and their fold), their float32
-    output and the float64 jitter of one sample; per piece of work and
-    worker process (a batch of ``max_rays_per_batch`` camera rays, the most
-    it holds): the rays and one march result per
+    output and the float64 jitter of one sample; per piece of work in
+    flight (one per worker process, or per (sample, tile) unit of the render
+    when it has fewer; a piece is a batch of at most ``max_rays_per_batch``
+    camera rays, and of at most the render's rays): the rays and one march result per
     object, and with a shaded pass the path state and the kept memories of
     its runs of tiles, and the adaptive marcher's working set of
     ``scene.ADAPTIVE_BATCH`` rays (its factors and their refactoring: about
@@ -268,13 +269,17 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     films = 2 + max_blocks(start, stop)
     per_pixel = (films * 8 * summed_values_per_pixel(names)
                  + 4 * sum(PASS_CHANNELS[n] for n in names) + 2 * 8)
-    piece_rays = _rays_per_batch(max_rays_per_batch, shaded, workers)
+    n_pixels = camera.width * camera.height
+    # A piece holds at most the render's own rays, and no more pieces are in
+    # flight than the render has (sample, tile) units.
+    piece_rays = min(_rays_per_batch(max_rays_per_batch, shaded, workers), (stop - start) * n_pixels)
+    units = (stop - start) * -(-n_pixels // (RAYS_PER_TILE * (SHADING_TILES if shaded else 1)))
     per_piece = 8 * _VALUES_PER_TILE_RAY * piece_rays * (1 + n_objects)
     window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
-    per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * ADAPTIVE_BATCH
+    per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(ADAPTIVE_BATCH, piece_rays)
     if shaded:
         per_piece += 8 * _VALUES_PER_SHADED_RAY * piece_rays * n_objects
-    return camera.width * camera.height * per_pixel + per_piece * workers
+    return n_pixels * per_pixel + per_piece * min(workers, units)
 
 
 def _tile_seed(seed, sample, obj, tile):

@@ -46,3 +46,24 @@ def test_a_scene_without_gpis_objects_is_reported(empty_file):
     with pytest.raises(RuntimeError, match="no renderable object with GPIS"):
         bpy.ops.gpis.estimate_cost()
     assert "gpis_cost_estimate" not in bpy.context.scene
+
+
+def test_a_small_image_on_many_processes_is_not_refused_for_memory(sphere_scene):
+    """Each process holds one piece of the render, and a piece at most the
+    render's rays: 8 x 8 pixels need the same memory on 64 processes as on one."""
+    render = bpy.context.scene.render
+    render.threads_mode, render.threads = "FIXED", 64
+    render.resolution_x = render.resolution_y = 32
+    render.resolution_percentage = 25
+    bpy.ops.gpis.estimate_cost()
+    assert "GP samples" in bpy.context.scene["gpis_cost_estimate"]
+
+
+def test_a_refusal_for_memory_names_the_processes_when_there_are_several(sphere_scene):
+    render = bpy.context.scene.render
+    render.resolution_x = render.resolution_y = 1024
+    render.threads_mode, render.threads = "FIXED", 64
+    with pytest.raises(RuntimeError, match=r"on 64 processes .*Processes \(Performance > Threads\)"):
+        bpy.ops.gpis.estimate_cost()
+    render.threads = 1
+    bpy.ops.gpis.estimate_cost()
