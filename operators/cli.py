@@ -369,8 +369,12 @@ def merge(args):
         print(f"error: {exc}", file=sys.stderr)
         return 1
     out = os.path.abspath(args.out)
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    write_multilayer_exr(out, passes, attributes=attributes)
+    try:
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        write_multilayer_exr(out, passes, attributes=attributes)
+    except (OSError, RuntimeError) as exc:  # RuntimeError: OpenEXR could not write it
+        print(f"error: {args.out}: cannot be written ({exc})", file=sys.stderr)
+        return 1
     height, width = next(iter(passes.values())).shape[:2]
     print(f"{len(args.parts)} parts: {width}x{height}, {attributes['gpis/samples']} samples per "
           f"pixel, {time.perf_counter() - start:.1f} s -> {os.path.relpath(out)}")

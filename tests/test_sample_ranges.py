@@ -249,6 +249,18 @@ def test_merge_refuses_files_that_are_not_parts(tmp_path, full):
         parts.merge_parts([])
 
 
+def test_merge_refuses_files_that_are_not_openexr_or_are_cut_short(part_files, tmp_path):
+    junk = tmp_path / "junk.exr"
+    junk.write_text("junk\n")
+    cut = tmp_path / "cut.exr"
+    data = part_files["b"].read_bytes()
+    for size in (300, len(data) // 2):
+        cut.write_bytes(data[:size])
+        for path in (junk, cut):
+            with pytest.raises(parts.PartError, match=f"{path}: not an OpenEXR file, or a damaged one"):
+                parts.merge_parts([part_files["a"], path])
+
+
 @pytest.mark.parametrize("bad", [(0, 0), (-1, 4), (3, 2), (0, 33), (0.5, 4), (1, 2, 3), 7])
 def test_sample_range_is_checked(bad):
     with pytest.raises(ValueError, match="sample_range"):

@@ -308,10 +308,32 @@ def _parse_blocks(text, path):
     return blocks
 
 
+def _unless_unreadable(path, read, *args):
+    """``read(*args)``; PartError naming ``path`` when OpenEXR cannot read it."""
+    try:
+        return read(*args)
+    except RuntimeError as exc:  # what OpenEXR raises for a file it cannot read
+        raise PartError(f"{path}: not an OpenEXR file, or a damaged one ({exc})") from None
+
+
+def _block_words(path):
+    """The 32-bit words of every block's sums in a part file, by (layer, sum) and word."""
+    words = {}
+    OpenEXR = exr._openexr()
+    with OpenEXR.File(str(path), separate_channels=True) as exr_file:
+        for p in exr_file.parts:
+            for full_name, channel in p.channels.items():
+                layer, _, rest = full_name.partition(".")
+                if layer.startswith(BLOCK_LAYER):
+                    name, _, word = rest.rpartition(".")
+                    words.setdefault((layer, name), {})[word] = np.array(channel.pixels)
+    return words
+
+
 def read_part(path):
     """``(attributes, PartSums)`` of a part file written by ``write_part``;
     the films' counters are empty (they are not stored)."""
-    attributes = exr.read_exr_attributes(path)
+    attributes = _unless_unreadable(path, exr.read_exr_attributes, path)
     missing = [k for k in PART_KEYS if k not in attributes]
     if missing:
         raise PartError(f"{path}: not a GPIS render part (no {missing[0]} in its header; "
@@ -323,15 +345,7 @@ def read_part(path):
     names = [n for n in attributes["gpis/passes"].split(",") if n]
     width, height = (int(v) for v in attributes["gpis/size"].split("x"))
     n_pixels = width * height
-    words = {}
-    OpenEXR = exr._openexr()
-    with OpenEXR.File(str(path), separate_channels=True) as exr_file:
-        for p in exr_file.parts:
-            for full_name, channel in p.channels.items():
-                layer, _, rest = full_name.partition(".")
-                if layer.startswith(BLOCK_LAYER):
-                    name, _, word = rest.rpartition(".")
-                    words.setdefault((layer, name), {})[word] = np.array(channel.pixels)
+    words = _unless_unreadable(path, _block_words, path)
     part_blocks = []
     for lo, size in blocks:
         layer = f"{BLOCK_LAYER}{lo}+{size}"

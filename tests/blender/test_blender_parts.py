@@ -47,6 +47,14 @@ def test_parts_rendered_and_merged_on_the_command_line_equal_one_run(tiny_blend,
     done = cli("merge", paths[1], "--out", tmp_path / "half.exr")
     assert done.returncode == 1
     assert done.stderr.strip() == "error: samples 0 to 1 of the 5 are in no part"
+    junk = tmp_path / "junk.exr"
+    junk.write_text("junk\n")
+    done = cli("merge", paths[0], junk, "--out", tmp_path / "junk_merged.exr")
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert done.stderr.startswith(f"error: {junk}: not an OpenEXR file, or a damaged one"), done.stderr
+    done = cli("merge", *paths, "--out", paths[0] / "merged.exr")  # a file where a folder would be
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert done.stderr.startswith(f"error: {paths[0] / 'merged.exr'}: cannot be written"), done.stderr
     done = cli("render", tiny_blend, "--out", tmp_path / "bad.exr", "--sample-range", "4:9",
                *common)
     assert done.returncode == 1 and "sample_range" in done.stderr, done.stderr
