@@ -46,7 +46,7 @@ from ..gpis_addon.validation import ArgumentError
 from . import engine_viewport
 from .engine_job import (BUILTIN_PASSES, ENGINE_ID, empty_passes, engine_passes, read_engine_job,
                          result_pixels)
-from .render_job import BuildStopped
+from .render_job import BuildStopped, result_warnings
 from .scene_reading import SceneError
 
 # Share of the progress bar taken by the signed distance grids.
@@ -111,6 +111,8 @@ class FrameRender:
         if result.samples_done == 0 or result.samples_done != self.samples_done:
             self.write(result.passes)
         self.samples_done = result.samples_done
+        for warning in result_warnings(result):
+            self.engine.report({"WARNING"}, warning)
         self._show_stats("Stopped" if result.cancelled else "Done")
         return result
 

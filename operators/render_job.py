@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
+from ..gpis_addon.marching.march import MAX_SAMPLES
 from ..gpis_addon.geometry.sdf_cache import SDFCache
 from ..gpis_addon.render.cost import check_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
@@ -85,6 +86,19 @@ def sdf_band(obj):
     ``b +- a B`` is at least ``BAND_SIGMAS sigma`` from zero on both sides.
     """
     return (BAND_SIGMAS * obj.kernel.sigma + abs(obj.mean_offset)) / obj.mean_scale
+
+
+def result_warnings(result):
+    """Warnings about a finished render's result (``render_passes``' stats):
+    rays that reached the marcher's cap of GP samples per ray, which end as
+    misses, so that the surface is missing where they look."""
+    truncated = result.stats.get("truncated", 0)
+    if not truncated:
+        return []
+    return [f"{truncated} camera ray marches (of {result.stats['rays']} rays, one march per object) "
+            f"stopped at the cap of {MAX_SAMPLES} GP samples per ray before finding the surface "
+            "and count as misses (a lengthscale tiny against the object's size): raise the "
+            "lengthscale"]
 
 
 class BuildStopped(SceneError):

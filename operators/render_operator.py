@@ -20,7 +20,7 @@ import numpy as np
 from ..gpis_addon.folders import remove_created
 from ..gpis_addon.render.exr import write_multilayer_exr
 from ..gpis_addon.render.film import PASS_TABLE
-from .render_job import read_job
+from .render_job import read_job, result_warnings
 from .scene_reading import SceneError
 
 IMAGE_PREFIX = "GPIS "
@@ -107,7 +107,7 @@ def store_result(job, result, elapsed):
     done = f"{result.samples_done}/{job.options.samples} samples"
     where = f" -> {job.output_path}" if job.output_path else ""
     stopped = " (stopped early)" if result.cancelled else ""
-    warnings = "".join(f"; {warning}" for warning in job.warnings)
+    warnings = "".join(f"; {warning}" for warning in job.warnings + result_warnings(result))
     level = "WARNING" if result.cancelled or warnings else "INFO"
     return level, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}{warnings}"
 
