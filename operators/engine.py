@@ -46,7 +46,7 @@ from ..gpis_addon.validation import ArgumentError
 from . import engine_viewport
 from .engine_job import (BUILTIN_PASSES, ENGINE_ID, empty_passes, engine_passes, read_engine_job,
                          result_pixels)
-from .render_job import BuildStopped, result_warnings
+from .render_job import MAX_RENDER_SECONDS, BuildStopped, result_warnings
 from .scene_reading import SceneError
 
 # Share of the progress bar taken by the signed distance grids.
@@ -97,6 +97,13 @@ class FrameRender:
                 return self._stopped_before_marching()
         if not self._sdf_progress(len(job.objects)):
             return self._stopped_before_marching()
+        # F12 renders however long a frame takes (a final frame may take hours),
+        # but says so when the estimate is above the operator's limit.
+        cost = job.check_cost(fields, max_seconds=None)
+        if cost.seconds > MAX_RENDER_SECONDS:
+            self.engine.report({"WARNING"}, f"GPIS: this frame needs {cost.describe()} (the estimate "
+                                            "errs on the long side); Esc stops it and keeps the "
+                                            "samples finished")
         self.march_start = time.perf_counter()
         try:
             kwargs = job.render_kwargs()

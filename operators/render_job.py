@@ -17,7 +17,7 @@ from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
 from ..gpis_addon.marching.march import MAX_SAMPLES
 from ..gpis_addon.geometry.sdf_cache import SDFCache
-from ..gpis_addon.render.cost import check_render_cost
+from ..gpis_addon.render.cost import check_render_cost, estimate_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
 from ..gpis_addon.workers import (SchedulerError, Stopped, connect_scheduler, dask_installed,
                                   executor_slots)
@@ -220,19 +220,25 @@ class RenderJob(StatusText):
             fields.append(GPIS(AffineMean(sdf, obj.mean_scale, obj.mean_offset), obj.kernel))
         return fields
 
-    def check_cost(self, fields):
+    def check_cost(self, fields, max_seconds=MAX_RENDER_SECONDS):
         """The render's estimated cost (``gpis_addon.render.cost``); SceneError
-        naming the setting to change when it is above ``MAX_RENDER_SECONDS``."""
+        naming the setting to change when it is above ``max_seconds`` (None:
+        no limit)."""
         options = self.options
         try:
             workers = (options.workers if self.executor is None
                        else executor_slots(self.executor))
-            return check_render_cost(fields, self.camera, options.samples, MAX_RENDER_SECONDS,
-                                     method=options.method, eta=options.eta,
-                                     n_steps=options.n_steps, workers=workers)
+            arguments = dict(method=options.method, eta=options.eta, n_steps=options.n_steps,
+                             workers=workers)
+            if max_seconds is None:
+                return estimate_render_cost(fields, self.camera, options.samples, **arguments)
+            return check_render_cost(fields, self.camera, options.samples, max_seconds, **arguments)
         except ArgumentError as exc:
+            text = str(exc)
+            if text.startswith("n_steps:"):  # a render setting, not an object's
+                raise SceneError(f"GPIS render settings: N{text[len('n_steps'):]}") from None
             names = ", ".join(f"'{obj.name}'" for obj in self.objects)
-            raise SceneError(f"GPIS object {names}: {exc}") from None
+            raise SceneError(f"GPIS object {names}: {text}") from None
 
     def run(self, progress=None, **render_options):
         """Build the fields, check the cost and render; ``progress(fraction) -> False``

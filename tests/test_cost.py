@@ -55,6 +55,25 @@ def test_a_huge_sigma_is_refused_naming_sigma():
         check_render_cost([sphere(1e3, 0.3)], camera(512, 512), 16)
 
 
+def test_the_uniform_cost_per_sample_grows_as_n_squared_past_the_constant():
+    """Up to about N = 580 a uniform sample costs SECONDS_PER_SAMPLE; beyond,
+    its segment's Cholesky factor makes it grow as N^2 (the constant measured
+    at N = 1024 and 2048), so doubling N there costs 8 times the seconds."""
+    from gpis_addon.render.cost import SECONDS_PER_SAMPLE, UNIFORM_SECONDS_PER_SAMPLE_PER_N2
+
+    def uniform(n):
+        return estimate_render_cost([sphere(0.05, 0.3)], camera(), 1, method="uniform", n_steps=n)
+
+    assert uniform(64).seconds == pytest.approx(2 * uniform(32).seconds, rel=1e-12)
+    assert uniform(32).limiting == "lengthscale" and uniform(4096).limiting == "n_steps"
+    assert uniform(4096).seconds == pytest.approx(8 * uniform(2048).seconds, rel=1e-12)
+    per_sample = uniform(2048).seconds / uniform(2048).gp_samples
+    assert per_sample == pytest.approx(UNIFORM_SECONDS_PER_SAMPLE_PER_N2 * 2048 ** 2, rel=1e-12)
+    assert per_sample > 10 * SECONDS_PER_SAMPLE
+    with pytest.raises(ValueError, match="^n_steps: .*lower N"):
+        check_render_cost([sphere(0.05, 0.3)], camera(512, 512), 16, method="uniform", n_steps=4096)
+
+
 def test_an_ordinary_render_passes_the_check():
     cost = check_render_cost([sphere(0.05, 0.3)], camera(512, 512), 16)
     assert 0 < cost.seconds < 3600 and "GP samples" in cost.describe()

@@ -20,7 +20,9 @@ falls at the rate ``Lambda_mu`` the integral is about
 ``(1 + C_eta sqrt(M) / Lambda_mu) (1 + ln Q_eta)``: it grows like
 ``sigma / l_d``, which is what makes a tiny lengthscale or a large sigma
 expensive. The uniform method draws ``n_steps`` samples per segment of
-every ray that reaches the band box.
+every ray that reaches the band box, each costing at least
+``UNIFORM_SECONDS_PER_SAMPLE_PER_N2 n_steps^2`` (its segment's Cholesky
+factor).
 
 The integral is evaluated on a subset of the camera's rays (pixel centres
 of a grid of at most ``probe^2`` pixels) with the mean sampled at 256 points
@@ -43,6 +45,11 @@ from .camera import Camera
 
 # CPU seconds per GP sample (upper end of the measured range, module docstring).
 SECONDS_PER_SAMPLE = 2e-5
+# The uniform method's seconds per sample grow as n_steps^2 (a Cholesky factor
+# of n_steps^3 / 3 flops per segment): this times n_steps^2, where it exceeds
+# SECONDS_PER_SAMPLE (from n_steps = 580 on). Measured, one process: 54 us per
+# sample at n_steps = 1024 and 205 us at 2048 (4.9e-11 to 5.2e-11 n^2).
+UNIFORM_SECONDS_PER_SAMPLE_PER_N2 = 6e-11
 # Renders estimated above this many seconds are refused by check_render_cost.
 DEFAULT_MAX_SECONDS = 3600.0
 _POINTS_PER_RAY = 256
@@ -56,7 +63,9 @@ class RenderCost:
     probed rays that reach its band box, and the fraction of rays that do);
     ``limiting`` names the setting that makes the steps short: ``"lengthscale"``
     when the local step is set by the kernel's lengthscale rather than by
-    sigma, ``"sigma"`` when a wide band (large sigma) makes the rays long.
+    sigma, ``"sigma"`` when a wide band (large sigma) makes the rays long,
+    ``"n_steps"`` when the uniform method's points per segment make each
+    sample expensive.
     """
 
     gp_samples: float
@@ -162,6 +171,9 @@ def estimate_render_cost(fields, camera, samples, method="adaptive", eta=1e-3, n
         fractions.append(fraction)
         total += fraction * float(counts.mean()) * n_rays
     limiting = "sigma" if wide else "lengthscale"
+    if method == "uniform" and UNIFORM_SECONDS_PER_SAMPLE_PER_N2 * n_steps ** 2 > seconds_per_sample:
+        seconds_per_sample = UNIFORM_SECONDS_PER_SAMPLE_PER_N2 * n_steps ** 2
+        limiting = "n_steps"
     return RenderCost(gp_samples=total, seconds=total * seconds_per_sample / workers,
                       samples_per_ray=tuple(per_ray), band_fraction=tuple(fractions),
                       limiting=limiting)
@@ -173,7 +185,10 @@ def check_render_cost(fields, camera, samples, max_seconds=DEFAULT_MAX_SECONDS, 
     max_seconds = validation.positive_scalar("max_seconds", max_seconds)
     cost = estimate_render_cost(fields, camera, samples, **kwargs)
     if cost.seconds > max_seconds:
-        if cost.limiting == "lengthscale":
+        if cost.limiting == "n_steps":
+            advice = ("lower N, the uniform method's points per segment (a sample's cost grows "
+                      "as N^2)")
+        elif cost.limiting == "lengthscale":
             advice = "raise the lengthscale (the steps are a fraction of it) or lower sigma"
         else:
             advice = "lower sigma (the band where the surface can be is wide) or raise the lengthscale"

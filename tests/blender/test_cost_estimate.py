@@ -1,6 +1,8 @@
 """Render properties > GPIS > Estimate Cost: the estimate for the current settings,
 drawn in the panel, with no file written and nothing else in the scene changed."""
 
+import sys
+
 import bpy
 import pytest
 
@@ -67,3 +69,26 @@ def test_a_refusal_for_memory_names_the_processes_when_there_are_several(sphere_
         bpy.ops.gpis.estimate_cost()
     render.threads = 1
     bpy.ops.gpis.estimate_cost()
+
+
+def test_a_huge_n_of_the_uniform_method_is_refused_naming_n(sphere_scene):
+    settings = bpy.context.scene.gpis_render
+    settings.method, settings.n_steps = "UNIFORM", 100_000
+    with pytest.raises(RuntimeError, match=r"GPIS render settings: N: the render needs .* lower N"):
+        bpy.ops.gpis.render_passes()
+
+
+def test_f12_renders_a_frame_estimated_above_an_hour_and_warns(sphere_scene, extension, capfd, monkeypatch):
+    """F12 does not refuse a long frame (Render GPIS Passes does), but says how long it may take."""
+    scene = bpy.context.scene
+    scene.render.engine = "GPIS"
+    render_job = sys.modules[f"{extension}.operators.render_job"]
+    engine = sys.modules[f"{extension}.operators.engine"]
+    monkeypatch.setattr(engine, "MAX_RENDER_SECONDS", 1e-6)
+    capfd.readouterr()
+    bpy.ops.render.render()
+    out = capfd.readouterr().out
+    assert "Warning: GPIS: this frame needs about" in out and "Esc stops it" in out
+    monkeypatch.setattr(engine, "MAX_RENDER_SECONDS", render_job.MAX_RENDER_SECONDS)
+    bpy.ops.render.render()
+    assert "this frame needs" not in capfd.readouterr().out
