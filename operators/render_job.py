@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
-from ..gpis_addon.marching.march import MAX_SAMPLES
 from ..gpis_addon.geometry.sdf_cache import SDFCache
+from ..gpis_addon.marching.march import MAX_SAMPLES
 from ..gpis_addon.render.cost import check_render_cost, estimate_render_cost
 from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
 from ..gpis_addon.workers import (SchedulerError, Stopped, connect_scheduler, dask_installed,
