@@ -40,6 +40,7 @@ import contextlib
 import importlib
 import os
 import shutil
+import struct
 import sys
 import time
 
@@ -59,6 +60,11 @@ def _open_unit(text):
     value = float(text)
     if not 0.0 < value < 1.0:
         raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1, got {text}")
+    # Blender keeps the setting as a 32-bit float: 1e-300 would become 0.
+    stored = struct.unpack("f", struct.pack("f", value))[0]
+    if not 0.0 < stored < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1 as a 32-bit float "
+                                         f"(Blender's settings), got {text} (stored as {stored:g})")
     return value
 
 

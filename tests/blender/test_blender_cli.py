@@ -55,7 +55,8 @@ def test_cli_names_the_file_it_writes_when_the_name_is_not_exr(tiny_blend, tmp_p
     assert done.stdout.strip().endswith("frame.png.exr") and (tmp_path / "frame.png.exr").is_file()
 
 
-@pytest.mark.parametrize("option, value", [("--seed", 2**40), ("--resolution", "2x2")])
+@pytest.mark.parametrize("option, value", [("--seed", 2**40), ("--resolution", "2x2"), ("--eta", "1e-300"),
+                                           ("--eta", "0.99999999")])
 def test_cli_refuses_settings_blender_cannot_hold(tiny_blend, tmp_path, option, value):
     done = run_module("operators.cli", "render", tiny_blend, "--out", tmp_path / "f.exr", option, value)
     assert done.returncode == 2 and "Traceback" not in done.stderr
