@@ -152,11 +152,17 @@ def apply_render_overrides(scene, args):
                          ("n_max", "n_max"), ("seed", "seed"),
                          ("sdf_resolution", "sdf_resolution")):
         value = getattr(args, option)
-        if value is not None:
-            try:
-                setattr(settings, prop, value)
-            except (TypeError, ValueError) as exc:  # outside the setting's range
-                raise SystemExit(f"error: --{option.replace('_', '-')} {value}: {exc}") from None
+        if value is None:
+            continue
+        flag = f"--{option.replace('_', '-')}"
+        try:
+            setattr(settings, prop, value)
+        except (TypeError, ValueError):  # beyond what the setting's type holds
+            raise SystemExit(f"error: {flag} {value}: more than Blender's setting can hold") from None
+        if isinstance(value, int) and getattr(settings, prop) != value:  # clamped to the setting's range
+            rna = settings.bl_rna.properties[prop]
+            raise SystemExit(f"error: {flag} {value}: outside the setting's range "
+                             f"{rna.hard_min} to {rna.hard_max}")
     if args.method is not None:
         settings.method = args.method.upper()
     if args.passes is not None:

@@ -63,6 +63,16 @@ def test_cli_refuses_settings_blender_cannot_hold(tiny_blend, tmp_path, option, 
     assert option in done.stderr, done.stderr
 
 
+@pytest.mark.parametrize("option, value, message", [
+    ("--samples", 10**11, "more than Blender's setting can hold"),
+    ("--sdf-resolution", 2000, "outside the setting's range 24 to 1024"),
+])
+def test_cli_refuses_values_the_setting_would_clamp_or_cannot_hold(tiny_blend, tmp_path, option, value, message):
+    done = run_module("operators.cli", "render", tiny_blend, "--out", tmp_path / "f.exr", option, value)
+    assert done.returncode == 1 and not (tmp_path / "f.exr").exists()
+    assert done.stderr.strip() == f"error: {option} {value}: {message}"
+
+
 def test_cli_reports_errors_with_exit_status_1(tiny_blend, tmp_path):
     blocker = tmp_path / "not_a_folder"
     blocker.write_text("")
