@@ -38,6 +38,7 @@ import contextlib
 import os
 import pickle
 import shutil
+import statistics
 import sys
 import time
 
@@ -193,12 +194,6 @@ def _run(bpy, args, client):
     return 0
 
 
-def _median(values):
-    values = sorted(values)
-    k = len(values) // 2
-    return values[k] if len(values) % 2 else 0.5 * (values[k - 1] + values[k])
-
-
 def _print_medians(times):
     """Median march and total times per method, and each method's ratio to the
     first one run by run (the runs took turns, so a drift of the machine's
@@ -207,14 +202,14 @@ def _print_medians(times):
     runs = len(times[methods[0]])
     print(f"\nmedians of {runs} runs, the methods in turn")
     _print_table(("method", "march s", "total s"),
-                 [(m, f"{_median([r[0] for r in times[m]]):.1f}", f"{_median([r[1] for r in times[m]]):.1f}")
+                 [(m, *(f"{statistics.median(r[i] for r in times[m]):.1f}" for i in (0, 1)))
                   for m in methods])
     first = methods[0]
     for other in methods[1:]:
         parts = []
         for i, what in enumerate(("march", "total")):
             ratios = [b[i] / a[i] for a, b in zip(times[first], times[other])]
-            parts.append(f"{what} {_median(ratios):.2f} ({min(ratios):.2f} to {max(ratios):.2f})")
+            parts.append(f"{what} {statistics.median(ratios):.2f} ({min(ratios):.2f} to {max(ratios):.2f})")
         print(f"{other} / {first}, run by run: median " + ", ".join(parts))
 
 
