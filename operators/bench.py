@@ -105,7 +105,7 @@ def _transfer_row(method, render, fields, job, result, march_seconds):
     names = list(job.options.passes)
     task = (fields, job.camera, job.shading)
     shading = job.shading
-    tile_size = render.RAYS_PER_TILE * (render.SHADING_TILES if shading is not None else 1)
+    tile_size = render._tile_size(shading is not None)
     n_pixels = job.camera.width * job.camera.height
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
     batches = list(render._batches((0, job.options.samples), tiles, render._rays_per_batch(

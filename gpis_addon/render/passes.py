@@ -222,12 +222,17 @@ def shaded_rays_per_batch(workers):
     return run * min(max(runs, 1), MAX_RUNS_PER_BATCH)
 
 
+def _tile_size(shaded):
+    """Pixels of one tile of a render: a run of ``SHADING_TILES`` tiles when ``shaded``."""
+    return RAYS_PER_TILE * (SHADING_TILES if shaded else 1)
+
+
 def progressive_rays_per_batch(camera, shaded, workers=1):
     """``max_rays_per_batch`` for a render shown sample by sample (F12): the
     default batch, but at most one camera sample of ``camera``'s image in
     whole tiles (whole runs of tiles when ``shaded``), so that a sample is
     finished, and can be shown, when its own rays are."""
-    unit = RAYS_PER_TILE * (SHADING_TILES if shaded else 1)
+    unit = _tile_size(shaded)
     one_sample = -(-camera.width * camera.height // unit) * unit
     return min(_rays_per_batch(None, shaded, workers), one_sample)
 
@@ -273,7 +278,7 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     # A piece holds at most the render's own rays, and no more pieces are in
     # flight than the render has (sample, tile) units.
     piece_rays = min(_rays_per_batch(max_rays_per_batch, shaded, workers), (stop - start) * n_pixels)
-    units = (stop - start) * -(-n_pixels // (RAYS_PER_TILE * (SHADING_TILES if shaded else 1)))
+    units = (stop - start) * -(-n_pixels // _tile_size(shaded))
     per_piece = 8 * _VALUES_PER_TILE_RAY * piece_rays * (1 + n_objects)
     window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
     per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(ADAPTIVE_BATCH, piece_rays)
@@ -552,7 +557,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
 
     H, W = camera.height, camera.width
     n_pixels = H * W
-    tile_size = RAYS_PER_TILE * (SHADING_TILES if shading is not None else 1)
+    tile_size = _tile_size(shading is not None)
     tiles = [slice(lo, min(lo + tile_size, n_pixels)) for lo in range(0, n_pixels, tile_size)]
     count_keys = COUNT_KEYS + tuple(extra_counts)
     # the scene as given, before the render builds anything on first use
