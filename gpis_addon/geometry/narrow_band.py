@@ -489,13 +489,19 @@ class NarrowBandGrid:
         upper = np.asarray(self.shape) - 1
         ijk = np.stack(np.unravel_index(nodes, self.shape))
         points = np.column_stack([self._axes[k][ijk[k]] for k in range(3)])
-        best = self._pair_sqdist(points, triangle.flat[nodes])
+        candidates = [triangle.flat[nodes]]
         for axis in range(3):
             for shift in (1, -1):
                 near = ijk.copy()
                 near[axis] = np.clip(near[axis] - shift, 0, upper[axis])
-                candidate = triangle.flat[np.ravel_multi_index(tuple(near), self.shape)]
-                np.minimum(best, self._pair_sqdist(points, candidate), out=best)
+                candidates.append(triangle.flat[np.ravel_multi_index(tuple(near), self.shape)])
+        # Each distinct candidate of a node once: neighbours mostly share a triangle.
+        candidates = np.sort(np.stack(candidates), axis=0)
+        distinct = np.ones(candidates.shape, dtype=bool)
+        distinct[1:] = candidates[1:] != candidates[:-1]
+        which, node = np.nonzero(distinct)
+        best = np.full(len(nodes), np.inf)
+        np.minimum.at(best, node, self._pair_sqdist(points[node], candidates[which, node]))
         return np.sqrt(best)
 
     def _grid_lipschitz(self, progress=None):
