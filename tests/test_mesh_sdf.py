@@ -356,6 +356,40 @@ def test_worker_processes_give_the_same_far_distances(monkeypatch):
     assert_no_worker_left()
 
 
+def _slivers_over_a_sphere():
+    """A sphere with a fan of slivers beside it: some flat to the distance
+    kernel (``sin^2 A`` about 4e-12), some just above its threshold."""
+    v, t = uv_sphere(1.0, 24, 12)
+    fan = [[1.3, 0.0, 0.0], [1.9, 0.0, 0.1], [1.6, 1e-6, 0.05], [1.6, 3e-5, 0.05],
+           [1.3, 0.4, 0.0], [1.9, 0.4 + 2e-6, 0.0]]
+    n = len(v)
+    extra = [[n, n + 1, n + 2], [n, n + 1, n + 3], [n + 4, n + 5, n + 1], [n, n + 4, n + 5]]
+    return np.concatenate([v, fan]), np.concatenate([t, extra])
+
+
+@pytest.mark.parametrize("mesh", ["torus", "notch", "hemisphere", "shifted", "slivers"])
+def test_the_scatter_drops_only_pairs_that_cannot_hold_a_minimum(monkeypatch, mesh):
+    """The scatter skips pairs bounded away from their node's minimum; the
+    band's squared distances and nearest triangles are those of every pair,
+    bit for bit."""
+    from gpis_addon.geometry.narrow_band import NarrowBandGrid
+
+    v, t = {
+        "torus": lambda: torus(1.0, 0.35, 40, 20),
+        "notch": lambda: notched_cube(2.0, subdivisions=2),
+        "hemisphere": lambda: open_hemisphere(1.0, 24, 8),
+        "shifted": lambda: (torus(1.0, 0.35, 32, 16)[0] + (1e4, -3e3, 500.0), torus(1.0, 0.35, 32, 16)[1]),
+        "slivers": _slivers_over_a_sphere,
+    }[mesh]()
+    sdf = MeshSDF(v, t, resolution=40)
+    pruned_best, pruned_nearest = sdf._band_distances(workers=1)
+    monkeypatch.setattr(NarrowBandGrid, "_contenders",
+                        staticmethod(lambda tri, x, node, *rest: (tri, x, node)))
+    best, nearest = sdf._band_distances(workers=1)
+    assert np.isfinite(best).sum() > 1000
+    assert np.array_equal(pruned_best, best) and np.array_equal(pruned_nearest, nearest)
+
+
 # --------------------------------------------------------------------------
 # The grid mean
 

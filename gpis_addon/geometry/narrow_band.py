@@ -11,7 +11,9 @@ Exact distances at the nodes within ``E = min(B, 6 h)`` of the mesh come
 from a scatter over triangles: triangle ``t`` visits only the nodes of a prism
 over it that provably contains every point whose nearest mesh point lies on
 ``t`` (``_normal_cone_angles``, ``_band_distances``), found column by column;
-on smooth meshes each node is visited by O(1) triangles. Because ``E`` is at
+on smooth meshes each node is visited by O(1) triangles, and the pairs
+bounded away from their node's minimum skip the distance kernel
+(``_contenders``). Because ``E`` is at
 most 6 grid spacings, the prisms never grow with ``B``: the scatter's work per
 triangle is bounded by ``(size / h + 12)^2 x 13`` nodes whatever the band.
 Band nodes hold exactly ``clamp(exact_value(node), -B, B)``.
@@ -254,7 +256,8 @@ class NarrowBandGrid:
         p = self._corners
         n = self._normals
         centre = p.mean(axis=1)
-        reach = (np.linalg.norm(p - centre[:, None], axis=2).max(1) + B) ** 2
+        radius = np.linalg.norm(p - centre[:, None], axis=2).max(1)
+        reach = (radius + B) ** 2
         # Slack for rounding in the plane tests (relative to the coordinates).
         slack = 1e-9 * B + 64 * np.finfo(float).eps * (np.abs(self.box).max() + B)
         delta = B * np.sin(self._normal_cone_angles()) + slack
@@ -278,7 +281,8 @@ class NarrowBandGrid:
         setup = SimpleNamespace(shape=shape, h=h, lo=lo, hi=hi, span=span, columns=columns,
                                 ends=ends, box_lo=box_lo, box_hi=box_hi, n=n, plane=plane,
                                 out=out, offset=offset, band=B + slack, centre=centre,
-                                reach=reach)
+                                reach=reach, radius=radius, max_radius=radius.max(),
+                                slack=slack)
         scatter = functools.partial(self._scatter_part, setup)
         # Triangles in contiguous parts of equal work, at least one per worker
         # (or executor slot); a node's nearest triangle is the last one
@@ -332,9 +336,11 @@ class NarrowBandGrid:
             tri, i, j = tri[col], i[col], j[col]
             x = np.column_stack([self._axes[0][i], self._axes[1][j], self._axes[2][k]])
             c = centre[tri]
-            keep = ((x[:, 0] - c[:, 0]) ** 2 + (x[:, 1] - c[:, 1]) ** 2 + (x[:, 2] - c[:, 2]) ** 2) <= reach[tri]
-            tri, x = tri[keep], x[keep]
+            to_centre = (x[:, 0] - c[:, 0]) ** 2 + (x[:, 1] - c[:, 1]) ** 2 + (x[:, 2] - c[:, 2]) ** 2
+            keep = to_centre <= reach[tri]
+            tri, x, to_centre = tri[keep], x[keep], np.sqrt(to_centre[keep])
             node = ((i[keep] * shape[1]) + j[keep]) * shape[2] + k[keep]
+            tri, x, node = self._contenders(tri, x, node, to_centre, best, setup)
             d2 = self._pair_sqdist(x, tri)
             np.minimum.at(best, node, d2)
             won = d2 <= best[node]
@@ -342,6 +348,32 @@ class NarrowBandGrid:
             first = last
         reached = np.flatnonzero(best < np.inf)
         return reached, best[reached], nearest[reached]
+
+    @staticmethod
+    def _contenders(tri, x, node, to_centre, best, setup):
+        """The pairs ``(tri, x, node)`` that may hold their node's minimum.
+
+        A node is within ``U`` of the mesh, ``U`` the least of its distances
+        to the centroids of its pairs' triangles and of its minimum so far
+        (``best``, squared). Pair ``(t, x)`` is at least ``L = max(|x - c_t|
+        - r_t, |n_t . x - plane_t|)`` from ``t`` (``r_t`` its radius about its
+        centroid ``c_t``), so a pair with ``L > U`` is farther than another and
+        is dropped: the minima and their triangles are those of all pairs.
+        The margin of the test, ``1e-4 (U + max r)`` beyond the plane tests'
+        rounding slack, exceeds the error of a computed distance (at most
+        about ``1e-5`` of the triangle's size, for slivers: see
+        ``triangle_distance``), so no pair within rounding of the minimum is
+        dropped.
+        """
+        nodes, local = np.unique(node, return_inverse=True)
+        upper = np.sqrt(best[nodes])
+        np.minimum.at(upper, local, to_centre)
+        n = setup.n[tri]
+        off_plane = np.abs(n[:, 0] * x[:, 0] + n[:, 1] * x[:, 1] + n[:, 2] * x[:, 2] - setup.plane[tri])
+        lower = np.maximum(to_centre - setup.radius[tri], off_plane)
+        margin = 1e-4 * (upper + setup.max_radius) + setup.slack
+        near = lower <= (upper + margin)[local]
+        return tri[near], x[near], node[near]
 
     @staticmethod
     def _prism_column(tri, x, y, z_lo, z_hi, n, plane, out, offset, B):
