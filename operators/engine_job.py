@@ -16,13 +16,14 @@ from .scene_lighting import read_shading
 from .scene_reading import (
     GPISObject,
     _check_mesh,
-    _renderable,
+    _frame_object,
     _world_mesh,
     check_memory,
     read_camera,
     read_gpis_objects,
     read_render_options,
     read_workers,
+    renderable_objects,
 )
 
 ENGINE_ID = "GPIS"
@@ -139,10 +140,11 @@ def read_holdouts(view_layer, depsgraph):
     """The renderable meshes without GPIS in the view layer's Holdout collections,
     as ``GPISObject`` holdouts: their own surface (``HOLDOUT_SIGMA``), black."""
     seen, holdouts = set(), []
+    renderable = renderable_objects(view_layer, depsgraph)
     for collection in _holdout_collections(view_layer.layer_collection):
         for obj in collection.all_objects:
-            if (obj.name in seen or obj.type != "MESH" or obj.gpis.enabled
-                    or not _renderable(obj, view_layer)):
+            if (obj.name in seen or obj.type != "MESH" or not renderable(obj)
+                    or _frame_object(obj, depsgraph).gpis.enabled):
                 continue
             seen.add(obj.name)
             vertices, triangles, boundary_edges = _world_mesh(obj, depsgraph)

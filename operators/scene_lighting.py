@@ -31,7 +31,7 @@ from ..gpis_addon.render.integrator import Shading
 from ..gpis_addon.render.lights import AreaLight, PointLight, SpotLight, SunLight
 from ..gpis_addon.validation import ArgumentError
 from .properties import MEMORY_MODELS
-from .scene_reading import SceneError, _renderable
+from .scene_reading import SceneError, renderable_objects
 
 WORLD_SHADERS = ("BACKGROUND", "EMISSION")
 
@@ -81,8 +81,9 @@ def _read_light(obj, light, matrix):
 def read_lights(scene, view_layer, depsgraph):
     """The scene's renderable lights as ``gpis_addon.render.lights`` lights (portals skipped)."""
     lights = []
+    renderable = renderable_objects(view_layer, depsgraph)
     for obj in scene.objects:
-        if obj.type != "LIGHT" or not _renderable(obj, view_layer):
+        if obj.type != "LIGHT" or not renderable(obj):
             continue
         evaluated = obj.evaluated_get(depsgraph)
         light = evaluated.data

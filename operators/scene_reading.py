@@ -234,18 +234,47 @@ def read_material(obj, settings):
         raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
 
 
-def _renderable(obj, view_layer):
-    return not obj.hide_render and view_layer.objects.get(obj.name) == obj
+def _frame_object(obj, depsgraph):
+    """``obj`` as it is in the frame of ``depsgraph``: a render's evaluated
+    copy holds the frame's animated values (Render visibility, the GPIS
+    settings), which are not flushed back to the originals; a viewport's
+    frame is the scene's, which the originals hold."""
+    return obj.evaluated_get(depsgraph) if depsgraph.mode == "RENDER" else obj
+
+
+def renderable_objects(view_layer, depsgraph):
+    """A test ``renderable(obj)``: whether ``obj`` renders in ``view_layer`` at the
+    frame of ``depsgraph``, as Blender decides it: its own Render visibility
+    is on in the frame, it is in the view layer, and one of its collections
+    is neither excluded nor under (or itself) a collection whose Render
+    visibility is off."""
+    shown = set()
+    pending = [view_layer.layer_collection]
+    while pending:
+        layer = pending.pop()
+        if layer.exclude or layer.collection.hide_render:
+            continue
+        shown.add(layer.collection.as_pointer())
+        pending.extend(layer.children)
+
+    def renderable(obj):
+        return (not _frame_object(obj, depsgraph).hide_render
+                and view_layer.objects.get(obj.name) == obj
+                and any(c.as_pointer() in shown for c in obj.users_collection))
+    return renderable
 
 
 def read_gpis_objects(scene, view_layer, depsgraph):
-    """Every renderable object with GPIS enabled, as :class:`GPISObject`."""
+    """Every renderable object with GPIS enabled (in the frame of ``depsgraph``),
+    as :class:`GPISObject`."""
     objects = []
+    renderable = renderable_objects(view_layer, depsgraph)
     for obj in scene.objects:
-        if not obj.gpis.enabled or not _renderable(obj, view_layer):
+        if not renderable(obj):
             continue
-        if depsgraph.mode == "RENDER":  # not flushed back to the originals: read its frame
-            obj = obj.evaluated_get(depsgraph)
+        obj = _frame_object(obj, depsgraph)
+        if not obj.gpis.enabled:
+            continue
         if obj.type != "MESH":
             raise SceneError(f"GPIS object '{obj.name}' is not a mesh "
                              f"(it is a {obj.type.lower()} object)")

@@ -100,3 +100,32 @@ def test_cli_frame_range_needs_a_frame_number_in_the_output(tmp_path):
     done = run_module("operators.cli", "render", tmp_path / "x.blend", "--out",
                       tmp_path / "f.exr", "--frames", "3:2")
     assert done.returncode == 2 and "the last frame comes before the first" in done.stderr
+
+
+def test_render_animation_follows_keyframed_visibility(animated, tmp_path):
+    """An object whose Render visibility is keyframed, and one whose GPIS
+    checkbox is, render in frame 1 and not in frame 2, though the scene stood
+    at frame 3 (both off) when Render Animation started."""
+    scene, _ = animated
+    shown = {}
+    for name, x, prop in (("Flicker", -1.5, "hide_render"), ("Toggled", 1.5, "gpis.enabled")):
+        obj = blender_scenes.add_gpis_uv_sphere(name=name, radius=0.4, location=(x, -2.0, 0.0),
+                                                sigma=0.02, lengthscale=0.3)
+        for frame, on in ((1, True), (2, False)):
+            if prop == "hide_render":
+                obj.hide_render = not on
+            else:
+                obj.gpis.enabled = on
+            obj.keyframe_insert(prop, frame=frame)
+        shown[name] = obj
+    scene.frame_set(FRAMES[-1])
+    assert shown["Flicker"].hide_render and not shown["Toggled"].gpis.enabled
+    scene.frame_end = 2
+    scene.render.filepath = str(tmp_path / "anim" / "frame_###")
+    bpy.ops.render.render(animation=True)
+    first, second = (read_exr(tmp_path / "anim" / f"frame_00{f}.exr")["Combined"][..., 3]
+                     for f in (1, 2))
+    # Flicker is on the image's left edge, Toggled on its right (16 columns)
+    for alpha, on in ((first, True), (second, False)):
+        for columns in (slice(0, 2), slice(14, 16)):
+            assert (alpha[:, columns].sum() > 1.0) == on, (on, columns, alpha[:, columns].sum())

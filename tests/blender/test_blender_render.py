@@ -274,6 +274,42 @@ def test_no_output_path_writes_no_file(two_objects, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_objects_in_collections_that_do_not_render_are_skipped(extension, two_objects):
+    """Blender leaves out an object whose collections are all excluded from the
+    view layer or have Render visibility off (themselves or a parent); an
+    object also linked to a shown collection renders."""
+    (sphere, torus), _ = two_objects
+    reading = importlib.import_module(extension + ".operators.scene_reading")
+    scene = bpy.context.scene
+
+    def names():
+        return [o.name for o in reading.read_gpis_objects(scene, bpy.context.view_layer,
+                                                          bpy.context.evaluated_depsgraph_get())]
+
+    outer = bpy.data.collections.new("Outer")
+    inner = bpy.data.collections.new("Inner")
+    scene.collection.children.link(outer)
+    outer.children.link(inner)
+    inner.objects.link(torus)
+    scene.collection.objects.unlink(torus)
+    assert names() == ["Sphere", "Torus"]
+    outer.hide_render = True
+    assert names() == ["Sphere"]
+    outer.hide_render = False
+    inner.hide_render = True
+    assert names() == ["Sphere"]
+    inner.hide_render = False
+    layer = bpy.context.view_layer.layer_collection.children["Outer"]
+    layer.exclude = True
+    assert names() == ["Sphere"]
+    layer.exclude = False
+    inner.hide_render = True
+    shown = bpy.data.collections.new("Shown")
+    scene.collection.children.link(shown)
+    shown.objects.link(torus)
+    assert names() == ["Sphere", "Torus"]
+
+
 def test_modifiers_are_applied_and_hidden_objects_skipped(extension, two_objects):
     (sphere, torus), output = two_objects
     reading = importlib.import_module(extension + ".operators.scene_reading")

@@ -228,6 +228,12 @@ def test_lights_are_read_as_cycles_renders_them(extension, empty_file):
     portal.data.cycles.is_portal = True
     hidden = add_light("POINT", energy=100.0)
     hidden.hide_render = True
+    in_hidden_collection = add_light("SUN", energy=100.0)
+    off = bpy.data.collections.new("Render Off")
+    bpy.context.scene.collection.children.link(off)
+    off.objects.link(in_hidden_collection)
+    bpy.context.scene.collection.objects.unlink(in_hidden_collection)
+    off.hide_render = True
     bpy.context.view_layer.update()
     read = lighting.read_lights(bpy.context.scene, bpy.context.view_layer,
                                 bpy.context.evaluated_depsgraph_get())
