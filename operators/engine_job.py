@@ -178,7 +178,7 @@ def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
     holdouts = read_holdouts(view_layer, depsgraph)
     objects += holdouts
     check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
-                 options.samples)
+                 options.samples, options.n_steps if options.method == "uniform" else None)
     shading = None
     if settings.pass_combined or settings.pass_combined_error:
         shading = read_shading(scene, view_layer, depsgraph, objects)

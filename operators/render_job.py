@@ -274,7 +274,7 @@ def read_job(context, output=True):
     output_path = read_output_path(settings) if output else None
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
     check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
-                 options.samples)
+                 options.samples, options.n_steps if options.method == "uniform" else None)
     shading = None
     if any(name in SHADED_PASSES for name in options.passes):
         shading = read_shading(scene, context.view_layer, depsgraph, objects)

@@ -320,20 +320,24 @@ def read_render_options(settings, workers=1):
                          seed=int(settings.seed), workers=workers)
 
 
-def check_memory(camera, passes, sdf_resolution, n_objects, workers=1, samples=1):
-    """Refuse renders whose buffers, images and SDF grids exceed MEMORY_LIMIT_BYTES."""
-    needed = estimated_memory(camera, passes, n_objects, workers, samples)
+def check_memory(camera, passes, sdf_resolution, n_objects, workers=1, samples=1, n_steps=None):
+    """Refuse renders whose buffers, images and SDF grids exceed MEMORY_LIMIT_BYTES
+    (``n_steps``: the uniform method's N, whose covariances count too)."""
+    needed = estimated_memory(camera, passes, n_objects, workers, samples, n_steps=n_steps)
     needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(passes)
     needed += n_objects * (sdf_resolution + 1) ** 3 * BYTES_PER_SDF_NODE
     if needed > MEMORY_LIMIT_BYTES:
         processes = f" on {workers} processes" if workers > 1 else ""
-        settings = ("the resolution, its percentage, the SDF resolution or the Processes "
-                    "(Performance > Threads)" if workers > 1 else
-                    "the resolution, its percentage or the SDF resolution")
+        uniform = "" if n_steps is None else f", uniform N = {n_steps}"
+        settings = ["the resolution", "its percentage", "the SDF resolution"]
+        if n_steps is not None:
+            settings.append("N")
+        if workers > 1:
+            settings.append("the Processes (Performance > Threads)")
         raise SceneError(
             f"The render needs about {needed / 2**30:.1f} GiB for {camera.width} x {camera.height} "
-            f"pixels and SDF resolution {sdf_resolution}{processes} (limit "
-            f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB): lower {settings}")
+            f"pixels and SDF resolution {sdf_resolution}{uniform}{processes} (limit "
+            f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB): lower {', '.join(settings[:-1])} or {settings[-1]}")
 
 
 def absolute_path(owner, text, what):

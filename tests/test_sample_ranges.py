@@ -281,6 +281,36 @@ def test_memory_estimate_counts_the_blocks_kept():
         (parts.max_blocks(1, 255) - 1) * per_film
 
 
+def test_memory_estimate_counts_the_uniform_covariances():
+    """With the uniform method the estimate adds one batch of ``(N + 1, N + 1)``
+    covariances per piece, which bounds what a uniform march allocates (traced
+    peak, within 25%); a render with an absurd N is refused before it starts,
+    naming N."""
+    import tracemalloc
+
+    from gpis_addon.marching.march import march, uniform_batch_bytes
+    from gpis_addon.render.passes import estimated_memory
+    image = camera(256, 256)
+    for n_steps in (32, 400):
+        extra = (estimated_memory(image, PLAIN, workers=2, samples=4, n_steps=n_steps)
+                 - estimated_memory(image, PLAIN, workers=2, samples=4))
+        assert extra == 2 * uniform_batch_bytes(n_steps)
+    field = sphere()[0]
+    rays = 64
+    origins = np.column_stack([np.linspace(-0.5, 0.5, rays), np.full(rays, -3.0), np.zeros(rays)])
+    directions = np.tile([0.0, 1.0, 0.0], (rays, 1))
+    for n_steps in (200, 400):
+        tracemalloc.start()
+        try:
+            march(field, origins, directions, 0.0, 6.0, seed=1, method="uniform", n_steps=n_steps)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak <= uniform_batch_bytes(n_steps, rays) <= 1.25 * peak
+    with pytest.raises(ValueError, match="with uniform N = 100000 needs about .* lower the resolution percentage, N,"):
+        render_passes(sphere(), camera(), samples=1, method="uniform", n_steps=100000)
+
+
 @pytest.mark.parametrize("names", [PLAIN, SHADED], ids=["plain", "shaded"])
 def test_memory_estimate_counts_only_the_pieces_a_render_has(names):
     """A piece holds at most the render's rays, and no more pieces are in flight

@@ -37,6 +37,10 @@ MARKOV_BATCH = 32768
 # fresh mapping whose pages the kernel zeroes: with 128 MiB, uniform N = 32 on
 # 65,536 rays took 6.1 s (4.4 s of it system time), with 4 MiB 1.2 s.
 UNIFORM_BATCH_BYTES = 2**22
+# (rays, N + 1, N + 1) float64 arrays of a uniform batch counted for its
+# memory: four alive at once (the lags, the covariances, their jittered copy
+# and its factor), and one for the smaller temporaries.
+UNIFORM_BATCH_ARRAYS = 5
 # GP samples of one ray at most, by default (``march(max_samples=...)``).
 MAX_SAMPLES = 100000
 
@@ -187,6 +191,18 @@ def _check_options(seed, floor_fraction, refine_fraction, max_samples, max_point
     return int(seed), floor_fraction, refine_fraction, max_samples, max_points, segment_length
 
 
+def uniform_batch_rays(n_steps):
+    """Rays of a batch of the uniform marcher with ``N = n_steps``: those whose
+    ``(N + 1, N + 1)`` covariances fill ``UNIFORM_BATCH_BYTES``, at least 16."""
+    return max(16, UNIFORM_BATCH_BYTES // (8 * (n_steps + 1) ** 2))
+
+
+def uniform_batch_bytes(n_steps, rays=BATCH):
+    """Peak bytes of the covariance arrays of one uniform batch of at most ``rays``
+    rays (``UNIFORM_BATCH_ARRAYS`` of them): ``5 x 16 x 8 (N + 1)^2`` for large N."""
+    return UNIFORM_BATCH_ARRAYS * min(rays, uniform_batch_rays(n_steps)) * 8 * (n_steps + 1) ** 2
+
+
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,
           n_steps=32, n_max=None, seed=0, normals=True, floor_fraction=DEFAULT_FLOOR_FRACTION,
           refine_fraction=1e-3, max_samples=MAX_SAMPLES, max_points=96, segment_length=None,
@@ -255,7 +271,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
         batch_size = MARKOV_BATCH if use_markov else BATCH
     batch_size = validation.positive_int("batch_size", batch_size)
     if method == "uniform":
-        batch_size = min(batch_size, max(16, UNIFORM_BATCH_BYTES // (8 * (n_steps + 1) ** 2)))
+        batch_size = min(batch_size, uniform_batch_rays(n_steps))
     if method == "adaptive":
         keys = _checked_keys(keys, o.shape[0]) if keys is not None else ray_keys(seed, o.shape[0])
     for b, lo in enumerate(range(0, o.shape[0], batch_size)):

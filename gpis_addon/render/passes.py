@@ -70,7 +70,7 @@ from .pixel_cones import pixel_starts
 from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blocks
 from ..gp.sampler import window_slack
 from ..marching.adaptive import DEFAULT_N_MAX
-from ..marching.march import DEFAULT_FLOOR_FRACTION, check_adaptive_kernel
+from ..marching.march import DEFAULT_FLOOR_FRACTION, check_adaptive_kernel, uniform_batch_bytes
 from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
@@ -246,7 +246,8 @@ def _rays_per_batch(max_rays_per_batch, shaded, workers):
     return max(rays, RAYS_PER_TILE * SHADING_TILES) if shaded else rays
 
 
-def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays_per_batch=None):
+def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays_per_batch=None,
+                     n_steps=None):
     """Bytes the render keeps in memory for ``camera``'s image (an estimate).
 
     ``samples`` is the number of samples rendered, or their range ``(start,
@@ -262,7 +263,9 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     its runs of tiles, and the adaptive marcher's working set of
     ``scene.ADAPTIVE_BATCH`` rays (its factors and their refactoring: about
     three ``(C, C)`` float64 blocks per ray at the default window's
-    capacity ``C``).
+    capacity ``C``), or with the uniform method's ``n_steps = N`` its batch
+    of ``(N + 1, N + 1)`` covariances (``march.uniform_batch_bytes``: 4 MiB
+    each up to N = 180, then 16 rays' worth, 10 GiB at N = 4096).
     """
     names = checked_passes(passes)
     workers = validation.positive_int("workers", workers)
@@ -284,6 +287,8 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(ADAPTIVE_BATCH, piece_rays)
     if shaded:
         per_piece += 8 * _VALUES_PER_SHADED_RAY * piece_rays * n_objects
+    if n_steps is not None:
+        per_piece += uniform_batch_bytes(validation.positive_int("n_steps", n_steps), piece_rays)
     return n_pixels * per_pixel + per_piece * min(workers, units)
 
 
@@ -525,14 +530,16 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
         raise validation.ArgumentError("on_piece must be a callable or None")
     limit = validation.positive_scalar("memory_limit", memory_limit)
     workers = workers_module.effective_workers(workers)
+    uniform = method == "uniform"
     needed = estimated_memory(camera, names, len(fields), workers, sample_range,
-                              max_rays_per_batch)
+                              max_rays_per_batch, n_steps=n_steps if uniform else None)
     if needed > limit:
         raise validation.ArgumentError(
-            f"camera: a {camera.width} x {camera.height} render of {', '.join(names)} needs "
+            f"camera: a {camera.width} x {camera.height} render of {', '.join(names)}"
+            f"{f' with uniform N = {n_steps}' if uniform else ''} needs "
             f"about {needed / 2**30:.1f} GiB, more than memory_limit = {limit / 2**30:.1f} GiB; "
-            "lower the resolution percentage, render fewer passes or use fewer processes "
-            "(from Python, memory_limit may also be raised)")
+            f"lower the resolution percentage{', N' if uniform else ''}, render fewer passes or "
+            "use fewer processes (from Python, memory_limit may also be raised)")
     holdouts = _checked_holdouts(holdouts, len(fields))
     shading = _checked_shading(shading, names, fields)
     for k, field in enumerate(fields):

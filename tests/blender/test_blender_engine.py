@@ -349,7 +349,7 @@ def test_the_memory_check_counts_the_blocks_of_every_sample(extension, scene, mo
     real = scene_reading.estimated_memory
     calls = []
     monkeypatch.setattr(scene_reading, "estimated_memory",
-                        lambda *args: calls.append(args) or real(*args))
+                        lambda *args, **options: calls.append(args) or real(*args, **options))
     scene.gpis_render.samples = 64
     job = engine_job.read_engine_job(bpy.context.evaluated_depsgraph_get())
     render_job.read_job(bpy.context, output=False)
@@ -365,4 +365,15 @@ def test_the_memory_check_counts_the_blocks_of_every_sample(extension, scene, mo
     monkeypatch.setattr(scene_reading, "MEMORY_LIMIT_BYTES", others + (one + every) // 2)
     scene_reading.check_memory(camera, passes, job.sdf_resolution, n_objects, workers, 1)
     with pytest.raises(RuntimeError, match="The render needs about"):
+        bpy.ops.render.render(write_still=True)
+
+
+def test_f12_refuses_a_uniform_n_whose_covariances_do_not_fit(scene):
+    """F12 only warns about a long frame, but the uniform method's covariance
+    batches grow as N^2: a frame with N = 100000 is refused before it starts,
+    naming N, instead of failing in the march."""
+    scene.gpis_render.method = "UNIFORM"
+    scene.gpis_render.n_steps = 100000
+    with pytest.raises(RuntimeError, match=r"uniform N = 100000 .*lower the resolution, its percentage, "
+                                           r"the SDF resolution.* or .*N"):
         bpy.ops.render.render(write_still=True)
