@@ -43,6 +43,17 @@ def _light_color(light):
     return color
 
 
+# Blender stores angles as float32: the top of a 180 degree slider is
+# float32(pi), a little above pi.
+_FLOAT32_PI = float(np.float32(math.pi))
+
+
+def _angle_up_to_pi(value):
+    """An angle property in radians, with float32(pi) (the slider's 180 degrees) read as pi."""
+    value = float(value)
+    return math.pi if math.pi < value <= _FLOAT32_PI else value
+
+
 def _read_light(obj, light, matrix):
     owner = f"Light '{obj.name}'"
     if light.use_nodes:
@@ -54,7 +65,7 @@ def _read_light(obj, light, matrix):
     color = _light_color(light)
     position = matrix[:3, 3]
     if light.type == "SUN":
-        return SunLight(matrix[:3, 2], power, color, angle=float(light.angle))
+        return SunLight(matrix[:3, 2], power, color, angle=_angle_up_to_pi(light.angle))
     if light.type == "AREA":
         if light.spread < math.pi - 1e-6:
             raise SceneError(f"{owner}: an area light's Spread below 180 degrees is not "
@@ -73,7 +84,7 @@ def _read_light(obj, light, matrix):
         return PointLight(position, power, color, radius=radius, soft_falloff=soft)
     if light.type == "SPOT":
         return SpotLight(position, -matrix[:3, 2], power, color, radius=radius,
-                         spot_size=float(light.spot_size), spot_blend=float(light.spot_blend),
+                         spot_size=_angle_up_to_pi(light.spot_size), spot_blend=float(light.spot_blend),
                          soft_falloff=soft)
     raise SceneError(f"{owner}: unknown light type {light.type!r}")
 

@@ -342,3 +342,15 @@ def test_operator_writes_the_combined_pass_and_its_image(extension, empty_file, 
         job.build_fields(), job.camera, shading=job.shading, **job.options.as_kwargs())
     np.testing.assert_array_equal(core_result.passes["Combined"], combined)
     assert combined[..., :3].max() > 0.05 and np.all(np.isfinite(combined))
+
+
+def test_angles_at_the_top_of_their_sliders_are_read_as_pi(extension, empty_file):
+    """Blender keeps a sun's Angle and a spot's Size as float32: 180 degrees is
+    float32(pi), just above pi, and is read as pi."""
+    lighting = ops(extension, "scene_lighting")
+    sun = add_light("SUN", angle=math.pi)
+    spot = add_light("SPOT", spot_size=math.pi)
+    assert sun.data.angle > math.pi and spot.data.spot_size > math.pi
+    read = lighting.read_lights(bpy.context.scene, bpy.context.view_layer,
+                                bpy.context.evaluated_depsgraph_get())
+    assert [x.angle if type(x).__name__ == "SunLight" else x.spot_size for x in read] == [math.pi, math.pi]
