@@ -20,7 +20,7 @@ import numpy as np
 from ..gpis_addon.folders import remove_created
 from ..gpis_addon.render.exr import write_multilayer_exr
 from ..gpis_addon.render.film import PASS_TABLE
-from .render_job import read_job, result_warnings
+from .render_job import BuildStopped, read_job, result_warnings
 from .scene_reading import SceneError
 
 IMAGE_PREFIX = "GPIS "
@@ -138,6 +138,19 @@ class Worker:
             self.error = exc
 
 
+def failure_report(label, error):
+    """``({level}, message)`` for a job of the operator ``label`` that ended with
+    ``error``: a stop during a grid build is the user's request (a warning), a
+    ``SceneError`` a setting to change, anything else a bug, with its traceback
+    printed to the console."""
+    if isinstance(error, BuildStopped):
+        return {"WARNING"}, f"{error}: nothing was rendered"
+    if isinstance(error, SceneError):
+        return {"ERROR"}, str(error)
+    traceback.print_exception(error)
+    return {"ERROR"}, f"{label} failed: {error!r} (traceback in the console)"
+
+
 class JobOperator:
     """What every GPIS job operator shares: validation first, then a worker thread
     under a modal timer in the UI, or ``execute`` in background mode.
@@ -153,12 +166,7 @@ class JobOperator:
 
     def _failed(self, job, error):
         remove_created(getattr(job, "created_folders", ()))
-        if isinstance(error, SceneError):
-            self.report({"ERROR"}, str(error))
-        else:
-            # Not a setting the user can change: a bug, with its traceback in the console.
-            traceback.print_exception(error)
-            self.report({"ERROR"}, f"{self.bl_label} failed: {error!r} (traceback in the console)")
+        self.report(*failure_report(self.bl_label, error))
         return {"CANCELLED"}
 
     def _on_cancel(self, job):

@@ -77,3 +77,24 @@ def test_worker_reports_scene_errors_from_the_thread(extension, empty_file, tmp_
     assert isinstance(worker.error, reading.SceneError)
     assert str(worker.error).startswith("GPIS object 'Sphere': ")
     assert worker.result is None
+
+
+def test_esc_during_the_grid_build_is_reported_as_a_warning(extension, empty_file, tmp_path):
+    """A stop while the signed distance grid is built ends the job with
+    ``BuildStopped``, which the operator reports as the warning of a stop the
+    user asked for, not as an error; other errors stay errors."""
+    operator = importlib.import_module(extension + ".operators.render_operator")
+    render_job = importlib.import_module(extension + ".operators.render_job")
+    reading = importlib.import_module(extension + ".operators.scene_reading")
+    job = _job(extension, tmp_path)
+    render_job.SDF_GRIDS.clear()
+    worker = operator.Worker(job)
+    worker.cancel_requested = True
+    worker.thread.start()
+    worker.thread.join(timeout=600)
+    assert isinstance(worker.error, render_job.BuildStopped) and worker.result is None
+    level, message = operator.failure_report("Render GPIS Passes", worker.error)
+    assert level == {"WARNING"}
+    assert message == "GPIS render stopped while building the signed distance of 'Sphere': nothing was rendered"
+    assert not (tmp_path / "frame.exr").exists()
+    assert operator.failure_report("Render GPIS Passes", reading.SceneError("bad"))[0] == {"ERROR"}
