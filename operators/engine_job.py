@@ -19,6 +19,7 @@ from .scene_reading import (
     _frame_object,
     _world_mesh,
     check_memory,
+    ignored_effects,
     read_camera,
     read_gpis_objects,
     read_render_options,
@@ -168,8 +169,10 @@ def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
     scene = depsgraph.scene_eval
     view_layer = depsgraph.view_layer
     settings = scene.gpis_render
+    ignored = ()
     if camera is None:
         camera = read_camera(scene, depsgraph)
+        ignored = tuple(ignored_effects(scene, depsgraph))
     options = read_render_options(settings, read_workers(scene) if workers is None else workers)
     options = replace(options, passes=core_passes(settings, view_layer),
                       seed=frame_seed(options.seed, scene.frame_current))
@@ -185,4 +188,5 @@ def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
     scheduler, ignored_scheduler = read_scheduler(settings) if cluster else (None, "")
     return EngineJob(camera, objects, options, sdf_resolution, None, shading,
                      scheduler=scheduler, ignored_scheduler=ignored_scheduler,
+                     ignored=ignored,
                      holdouts=frozenset(range(len(objects) - len(holdouts), len(objects))))

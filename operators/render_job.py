@@ -27,6 +27,7 @@ from .scene_reading import (
     SceneError,
     absolute_path,
     check_memory,
+    ignored_effects,
     prepare_folder,
     read_camera,
     read_gpis_objects,
@@ -154,6 +155,7 @@ class RenderJob(StatusText):
     executor: object = None
     scheduler: object = None        # Dask scheduler address or file (read_scheduler), or None
     ignored_scheduler: str = ""     # the Scheduler set without distributed installed
+    ignored: tuple = ()             # warnings for scene effects not rendered (ignored_effects)
     status: str = "waiting"
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -164,8 +166,10 @@ class RenderJob(StatusText):
 
     @property
     def warnings(self):
-        """The user's warnings about the scene (open meshes), reported when the job starts."""
+        """The user's warnings about the scene (open meshes, effects not rendered),
+        reported when the job starts."""
         warnings = [obj.warning for obj in self.objects if obj.warning is not None]
+        warnings += self.ignored
         if self.ignored_scheduler:
             warnings.append(f"Scheduler '{self.ignored_scheduler}' ignored: the distributed "
                             "package is not installed; rendered with the worker processes")
@@ -284,4 +288,5 @@ def read_job(context, output=True):
         created = prepare_folder("GPIS render settings", os.path.dirname(output_path))
     return RenderJob(camera, objects, options, sdf_resolution, output_path, shading,
                      created_folders=created, scheduler=scheduler,
-                     ignored_scheduler=ignored_scheduler)
+                     ignored_scheduler=ignored_scheduler,
+                     ignored=tuple(ignored_effects(scene, depsgraph)))

@@ -137,6 +137,19 @@ def read_camera(scene, depsgraph):
         raise SceneError(f"Camera '{scene.camera.name}': {exc}") from None
 
 
+def ignored_effects(scene, depsgraph):
+    """Warnings for the scene's camera effects that GPIS does not render: the
+    camera's depth of field and the scene's motion blur."""
+    warnings = []
+    if scene.camera is not None and scene.camera.type == "CAMERA":
+        if scene.camera.evaluated_get(depsgraph).data.dof.use_dof:
+            warnings.append(f"Camera '{scene.camera.name}': Depth of Field is ignored; GPIS "
+                            "renders through a pinhole, everything in focus")
+    if scene.render.use_motion_blur:
+        warnings.append("Motion Blur is ignored; GPIS renders each frame at one instant")
+    return warnings
+
+
 def _world_mesh(obj, depsgraph):
     """World-space vertices (V, 3), triangles (T, 3) and the number of boundary
     edges (``boundary_edge_count``) of the evaluated mesh.

@@ -327,3 +327,23 @@ def test_modifiers_are_applied_and_hidden_objects_skipped(extension, two_objects
     radii = np.linalg.norm(objects[0].vertices - centre, axis=1)
     assert radii.max() <= 0.8 + 1e-6
     assert radii.min() < 0.79  # Catmull-Clark pulls the face centres inwards
+
+
+def test_depth_of_field_and_motion_blur_are_reported_as_ignored(extension, two_objects):
+    """GPIS renders through a pinhole at one instant: a camera's Depth of Field
+    and the scene's Motion Blur are named in warnings, by the operator and F12."""
+    render_job = importlib.import_module(extension + ".operators.render_job")
+    engine_job = importlib.import_module(extension + ".operators.engine_job")
+    scene = bpy.context.scene
+
+    def warnings():
+        return (render_job.read_job(bpy.context, output=False).warnings,
+                engine_job.read_engine_job(bpy.context.evaluated_depsgraph_get()).warnings)
+
+    assert warnings() == ([], [])
+    scene.camera.data.dof.use_dof = True
+    scene.render.use_motion_blur = True
+    for found in warnings():
+        assert found == [f"Camera '{scene.camera.name}': Depth of Field is ignored; GPIS renders "
+                         "through a pinhole, everything in focus",
+                         "Motion Blur is ignored; GPIS renders each frame at one instant"]
