@@ -12,7 +12,8 @@ correctly by depth:
   its collection ``<scene> GPIS Holdouts``, marked Holdout in its view
   layer, so that they hide the GPIS objects behind them (``engine_job.read_holdouts``);
 - in the scene itself, the GPIS objects' meshes are made invisible to
-  camera, shadow and bounce rays, so that only their GPIS rendering shows;
+  camera, shadow and bounce rays, so that only their GPIS rendering shows
+  (a mesh whose GPIS is turned off gets them back at the next setup);
 - both view layers get the Z pass, and the scene's compositor shows, per
   pixel, the GPIS image over the scene's render where the GPIS hit is the
   nearer, and the scene's render elsewhere (:func:`composite_tree`).
@@ -30,8 +31,12 @@ from .engine_job import ENGINE_ID
 
 COMPANION_SUFFIX = " GPIS"
 HOLDOUTS_SUFFIX = " Holdouts"
-# Custom property of a companion scene: the name of the scene it follows.
+# Custom property of a companion scene: the name of the scene it follows; of
+# a compositor node group, the scene it composites.
 COMPANION_OF = "gpis_companion_of"
+COMPOSITE_OF = "gpis_composite_of"
+# Custom property of a GPIS object's mesh: the ray visibilities the setup turned off.
+HIDDEN_BY_SETUP = "gpis_hidden_rays"
 TREE_NAME = "GPIS Composite"
 # Ray visibilities a GPIS object's mesh loses in the scene (Cycles' Object > Visibility > Ray).
 HIDDEN_RAYS = ("visible_camera", "visible_diffuse", "visible_glossy", "visible_transmission",
@@ -64,8 +69,12 @@ def companion_scene(scene):
         setattr(companion, attr, getattr(scene, attr))
     _copy_properties(scene.gpis_render, companion.gpis_render)
     companion.world = scene.world
+    shown = set(gpis_objects(scene) + [o for o in scene.objects if o.type == "LIGHT"])
+    for obj in list(companion.collection.objects):
+        if obj.type == "MESH" and obj not in shown:  # no longer GPIS, or gone from the scene
+            companion.collection.objects.unlink(obj)
     linked = set(companion.collection.objects)
-    for obj in gpis_objects(scene) + [o for o in scene.objects if o.type == "LIGHT"]:
+    for obj in shown:
         if obj not in linked:
             companion.collection.objects.link(obj)
     if scene.camera is not None and scene.camera not in linked:
@@ -78,18 +87,40 @@ def companion_scene(scene):
         holdouts = bpy.data.collections.new(name + HOLDOUTS_SUFFIX)
     if holdouts.name not in companion.collection.children:
         companion.collection.children.link(holdouts)
+    meshes = {obj for obj in scene.objects if obj.type == "MESH" and not obj.gpis.enabled}
+    for obj in list(holdouts.objects):
+        if obj not in meshes:  # GPIS now, or gone from the scene
+            holdouts.objects.unlink(obj)
     held = set(holdouts.objects)
-    for obj in scene.objects:
-        if obj.type == "MESH" and not obj.gpis.enabled and obj not in held:
-            holdouts.objects.link(obj)
+    for obj in meshes - held:
+        holdouts.objects.link(obj)
     view_layer.layer_collection.children[holdouts.name].holdout = True
     return companion
+
+
+def hide_meshes(scene):
+    """Turn the GPIS objects' meshes invisible to the scene's rays (``HIDDEN_RAYS``),
+    noting on each which visibilities were on; a mesh whose GPIS is now off
+    gets them back."""
+    for obj in scene.objects:
+        if obj.type != "MESH":
+            continue
+        if obj.gpis.enabled:
+            if HIDDEN_BY_SETUP not in obj:
+                obj[HIDDEN_BY_SETUP] = [attr for attr in HIDDEN_RAYS if getattr(obj, attr)]
+            for attr in HIDDEN_RAYS:
+                setattr(obj, attr, False)
+        elif HIDDEN_BY_SETUP in obj:
+            for attr in obj[HIDDEN_BY_SETUP]:
+                setattr(obj, attr, True)
+            del obj[HIDDEN_BY_SETUP]
 
 
 def composite_tree(scene, companion):
     """The scene's compositor: where the GPIS hit is nearer than the scene's own
     render, the GPIS image over it (premultiplied, ``gpis + own (1 - alpha)``), else
-    the scene's render.
+    the scene's render. A tree that an earlier setup made for the scene is
+    rebuilt in place; any other (the user's) stays in the file, unused.
 
     Render Layers (scene) and Render Layers (companion) -> Alpha Over (the GPIS
     image over the scene's) and Z Combine (choosing, by the two Depth passes,
@@ -97,7 +128,13 @@ def composite_tree(scene, companion):
     Z Combine's own *Use Alpha* is not used: it weighs the nearer image by its
     alpha once more, which darkens premultiplied edges.
     """
-    tree = bpy.data.node_groups.new(TREE_NAME, "CompositorNodeTree")
+    tree = scene.compositing_node_group
+    if tree is not None and tree.get(COMPOSITE_OF) == scene.name:  # made by an earlier setup
+        tree.nodes.clear()
+        tree.interface.clear()
+    else:
+        tree = bpy.data.node_groups.new(TREE_NAME, "CompositorNodeTree")
+        tree[COMPOSITE_OF] = scene.name
     tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
     nodes, links = tree.nodes, tree.links
     own = nodes.new("CompositorNodeRLayers")
@@ -170,13 +207,15 @@ class GPIS_OT_composite_setup(bpy.types.Operator):
             self.report({"ERROR"}, f"Scene '{scene.name}' has no active camera")
             return {"CANCELLED"}
         companion = companion_scene(scene)
-        for obj in objects:
-            for attr in HIDDEN_RAYS:
-                setattr(obj, attr, False)
+        hide_meshes(scene)
         context.view_layer.use_pass_z = True
-        composite_tree(scene, companion)
+        previous = scene.compositing_node_group
+        tree = composite_tree(scene, companion)
+        replaced = ""
+        if previous is not None and previous != tree:
+            replaced = f"; the compositor's node group '{previous.name}' is kept in the file, unused"
         self.report({"INFO"}, f"GPIS: {len(objects)} object(s) rendered in scene "
-                              f"'{companion.name}', composited by depth")
+                              f"'{companion.name}', composited by depth{replaced}")
         return {"FINISHED"}
 
 

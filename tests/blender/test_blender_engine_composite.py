@@ -144,3 +144,33 @@ def test_render_animation_composites_each_frame_of_the_companion(scene, tmp_path
     columns = np.arange(SIZE[0])
     centroids = [np.sum(a.sum(axis=0) * columns) / a.sum() for a in composites]
     assert centroids[0] < centroids[1] - 2
+
+
+def test_a_second_setup_follows_the_changes_of_the_scene(scene):
+    """Run again after GPIS is turned off on one object and on on another, the
+    setup gives the first back the ray visibilities it had (the user's own
+    choices included), moves each to its place (GPIS object or holdout), and
+    rebuilds its own compositor tree instead of adding another; a node group
+    of the user's stays in the file."""
+    sphere, front = bpy.data.objects["Sphere"], bpy.data.objects["Front"]
+    sphere.visible_shadow = False  # the user's own choice, kept
+    users_tree = bpy.data.node_groups.new("Mine", "CompositorNodeTree")
+    scene.compositing_node_group = users_tree
+    bpy.ops.gpis.composite_setup()
+    companion = bpy.data.scenes[scene.name + " GPIS"]
+    holdouts = bpy.data.collections[companion.name + " Holdouts"]
+    tree = scene.compositing_node_group
+    assert tree != users_tree and "Mine" in bpy.data.node_groups
+    assert not sphere.visible_camera and not sphere.visible_shadow
+
+    sphere.gpis.enabled = False
+    front.gpis.enabled = True
+    bpy.ops.gpis.composite_setup()
+    assert sphere.visible_camera and sphere.visible_diffuse and not sphere.visible_shadow
+    assert not front.visible_camera and not front.visible_shadow
+    assert set(holdouts.objects) == {sphere, bpy.data.objects["Back"]}
+    assert front in set(companion.collection.objects) and sphere not in set(companion.collection.objects)
+    assert scene.compositing_node_group == tree
+    assert sorted(g.name for g in bpy.data.node_groups if g.bl_idname == "CompositorNodeTree") == \
+        ["GPIS Composite", "Mine"]
+    assert [s.name for s in tree.interface.items_tree] == ["Image"]
