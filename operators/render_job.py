@@ -168,7 +168,7 @@ class RenderJob(StatusText):
     def warnings(self):
         """The user's warnings about the scene (open meshes, effects not rendered),
         reported when the job starts."""
-        warnings = [obj.warning for obj in self.objects if obj.warning is not None]
+        warnings = [text for obj in self.objects for text in obj.warnings]
         warnings += self.ignored
         if self.ignored_scheduler:
             warnings.append(f"Scheduler '{self.ignored_scheduler}' ignored: the distributed "

@@ -101,11 +101,12 @@ def read_active_gpis_object(context):
     kernel = scene_reading.read_kernel(obj, settings)
     mean_scale = scene_reading._positive(owner, "Mean Scale", settings.mean_scale)
     mean_offset = scene_reading._finite(owner, "Mean Offset", settings.mean_offset)
-    vertices, triangles, boundary_edges = scene_reading._world_mesh(
-        obj, context.evaluated_depsgraph_get())
+    depsgraph = context.evaluated_depsgraph_get()
+    vertices, triangles, boundary_edges = scene_reading._world_mesh(obj, depsgraph)
     scene_reading._check_mesh(obj.name, vertices, triangles)
     return scene_reading.GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset,
-                                    boundary_edges=boundary_edges)
+                                    boundary_edges=boundary_edges,
+                                    unapplied=scene_reading.unapplied_modifiers(obj, depsgraph))
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,7 @@ class BakeJob(StatusText):
     @property
     def warnings(self):
         """The user's warnings about the source mesh, reported when the bake starts."""
-        return [self.source.warning] if self.source.warning is not None else []
+        return self.source.warnings
 
     @property
     def keep_volume(self):

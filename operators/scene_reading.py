@@ -61,11 +61,27 @@ class GPISObject:
     mean_offset: float
     material: object = None  # a gpis_addon.render.materials.Material (the Combined pass)
     boundary_edges: int = 0  # edges of the evaluated mesh used by exactly one face
+    unapplied: tuple = ()    # its modifiers the depsgraph did not evaluate (unapplied_modifiers)
 
     @property
-    def warning(self):
-        """The user's warning about this object's mesh, or None."""
-        return open_mesh_warning(self.name, self.boundary_edges)
+    def warnings(self):
+        """The user's warnings about this object's mesh (a list, maybe empty)."""
+        found = [open_mesh_warning(self.name, self.boundary_edges)]
+        if self.unapplied:
+            found.append(f"GPIS object '{self.name}' is disabled in viewports, so Blender does "
+                         f"not evaluate it there: its modifiers ({', '.join(self.unapplied)}) "
+                         "are not applied here (F12 applies them); enable it in viewports "
+                         "(the Outliner's screen icon) to use them")
+        return [text for text in found if text is not None]
+
+
+def unapplied_modifiers(obj, depsgraph):
+    """Names of ``obj``'s viewport modifiers that ``depsgraph`` left unevaluated: a
+    viewport depsgraph does not evaluate an object disabled in viewports, whose
+    ``evaluated_get`` is then the original, without its modifiers."""
+    if obj.evaluated_get(depsgraph).is_evaluated:
+        return ()
+    return tuple(m.name for m in obj.modifiers if m.show_viewport)
 
 
 def open_mesh_warning(name, boundary_edges):
@@ -299,7 +315,8 @@ def read_gpis_objects(scene, view_layer, depsgraph):
         vertices, triangles, boundary_edges = _world_mesh(obj, depsgraph)
         _check_mesh(obj.name, vertices, triangles)
         objects.append(GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset,
-                                  read_material(obj, settings), boundary_edges))
+                                  read_material(obj, settings), boundary_edges,
+                                  unapplied_modifiers(obj, depsgraph)))
     if not objects:
         raise SceneError(f"Scene '{scene.name}' has no renderable object with GPIS enabled "
                          "(Object properties > GPIS)")

@@ -347,3 +347,27 @@ def test_depth_of_field_and_motion_blur_are_reported_as_ignored(extension, two_o
         assert found == [f"Camera '{scene.camera.name}': Depth of Field is ignored; GPIS renders "
                          "through a pinhole, everything in focus",
                          "Motion Blur is ignored; GPIS renders each frame at one instant"]
+
+
+def test_an_object_disabled_in_viewports_warns_that_its_modifiers_are_not_applied(extension,
+                                                                               two_objects):
+    """A viewport depsgraph does not evaluate an object disabled in viewports:
+    the operator reads its mesh without modifiers, and says so, naming them;
+    F12's render depsgraph applies them."""
+    (sphere, _), _ = two_objects
+    render_job = importlib.import_module(extension + ".operators.render_job")
+    sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
+    sphere.modifiers.new("Twice", "ARRAY")
+    bpy.context.view_layer.update()
+    job = render_job.read_job(bpy.context, output=False)
+    applied = len(job.objects[0].triangles)
+    assert job.warnings == []
+    sphere.hide_viewport = True
+    job = render_job.read_job(bpy.context, output=False)
+    assert len(job.objects[0].triangles) == applied // 2
+    expected = ("GPIS object 'Sphere' is disabled in viewports, so Blender does not evaluate it "
+                "there: its modifiers (Twice) are not applied here (F12 applies them); enable it "
+                "in viewports (the Outliner's screen icon) to use them")
+    assert job.warnings == [expected]
+    bpy.context.view_layer.objects.active = sphere
+    assert sample_mesh.read_active_gpis_object(bpy.context).warnings == [expected]
