@@ -63,6 +63,22 @@ def bake_image(pass_name, array):
     return image
 
 
+def drop_stale_images(rendered):
+    """Remove the ``GPIS <pass>`` images of passes other than ``rendered``, left by
+    an earlier render; one that something uses (a material, a node) is kept.
+    Returns the names of those kept."""
+    kept = []
+    for spec in PASS_TABLE:
+        image = bpy.data.images.get(image_name(spec.name))
+        if spec.name in rendered or image is None:
+            continue
+        if image.users > 0:
+            kept.append(image.name)
+        else:
+            bpy.data.images.remove(image)
+    return kept
+
+
 def exr_attributes(job, result):
     options = job.options
     attributes = {
@@ -103,11 +119,16 @@ def store_result(job, result, elapsed):
             raise OutputError(f"Could not write '{job.output_path}': {exc}") from None
     for pass_name in job.options.passes:
         bake_image(pass_name, result.passes[pass_name])
+    stale = drop_stale_images(job.options.passes)
     size = f"{job.camera.width} x {job.camera.height}"
     done = f"{result.samples_done}/{job.options.samples} samples"
     where = f" -> {job.output_path}" if job.output_path else ""
     stopped = " (stopped early)" if result.cancelled else ""
-    warnings = "".join(f"; {warning}" for warning in job.warnings + result_warnings(result))
+    notes = job.warnings + result_warnings(result)
+    if stale:
+        notes.append(f"{', '.join(stale)} still hold{'s' if len(stale) == 1 else ''} an earlier "
+                     "render (in use, so not removed)")
+    warnings = "".join(f"; {warning}" for warning in notes)
     level = "WARNING" if result.cancelled or warnings else "INFO"
     return level, f"GPIS: {size}, {done}{stopped} in {elapsed:.1f} s{where}{warnings}"
 

@@ -371,3 +371,31 @@ def test_an_object_disabled_in_viewports_warns_that_its_modifiers_are_not_applie
     assert job.warnings == [expected]
     bpy.context.view_layer.objects.active = sphere
     assert sample_mesh.read_active_gpis_object(bpy.context).warnings == [expected]
+
+
+def test_images_of_passes_not_rendered_again_are_removed_unless_in_use(extension, two_objects):
+    """A render replaces the images of its passes and removes those an earlier
+    render left for other passes, which would show it; an image a material
+    uses is kept, and the report says it holds an earlier render."""
+    render_job = importlib.import_module(extension + ".operators.render_job")
+    operator = importlib.import_module(extension + ".operators.render_operator")
+    settings = bpy.context.scene.gpis_render
+    settings.output_path = ""
+
+    def render(passes):
+        for name in PASSES:
+            setattr(settings, "pass_" + name.lower(), name in passes)
+        job = render_job.read_job(bpy.context)
+        return operator.store_result(job, job.run(), elapsed=1.0)
+
+    render(("Alpha", "Depth", "Normal"))
+    assert {"GPIS Alpha", "GPIS Depth", "GPIS Normal"} <= set(bpy.data.images.keys())
+    level, message = render(("Alpha", "Depth"))
+    assert "GPIS Normal" not in bpy.data.images and "earlier render" not in message
+    material = bpy.data.materials.new("Uses Depth")
+    node = material.node_tree.nodes.new("ShaderNodeTexImage")
+    node.image = bpy.data.images["GPIS Depth"]
+    level, message = render(("Alpha",))
+    assert "GPIS Depth" in bpy.data.images
+    assert level == "WARNING" and message.endswith("; GPIS Depth still holds an earlier render "
+                                                   "(in use, so not removed)")
