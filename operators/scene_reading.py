@@ -354,6 +354,13 @@ def check_memory(camera, passes, sdf_resolution, n_objects, workers=1, samples=1
     """Refuse renders whose buffers, images and SDF grids exceed MEMORY_LIMIT_BYTES
     (``n_steps``: the uniform method's N, whose covariances count too)."""
     needed = estimated_memory(camera, passes, n_objects, workers, samples, n_steps=n_steps)
+    if n_steps is not None:
+        covariances = needed - estimated_memory(camera, passes, n_objects, workers, samples)
+        if covariances > MEMORY_LIMIT_BYTES:
+            raise SceneError(
+                f"GPIS render settings: N: the uniform method's covariances need about "
+                f"{covariances / 2**30:.1f} GiB at N = {n_steps} (limit "
+                f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB): lower N")
     needed += camera.width * camera.height * BYTES_PER_IMAGE_PIXEL * len(passes)
     needed += n_objects * (sdf_resolution + 1) ** 3 * BYTES_PER_SDF_NODE
     if needed > MEMORY_LIMIT_BYTES:

@@ -368,12 +368,23 @@ def test_the_memory_check_counts_the_blocks_of_every_sample(extension, scene, mo
         bpy.ops.render.render(write_still=True)
 
 
-def test_f12_refuses_a_uniform_n_whose_covariances_do_not_fit(scene):
+def test_f12_refuses_a_uniform_n_whose_covariances_do_not_fit(extension, scene, monkeypatch):
     """F12 only warns about a long frame, but the uniform method's covariance
     batches grow as N^2: a frame with N = 100000 is refused before it starts,
     naming N, instead of failing in the march."""
     scene.gpis_render.method = "UNIFORM"
     scene.gpis_render.n_steps = 100000
-    with pytest.raises(RuntimeError, match=r"uniform N = 100000 .*lower the resolution, its percentage, "
-                                           r"the SDF resolution.* or .*N"):
+    with pytest.raises(RuntimeError, match=r"GPIS render settings: N: the uniform method's covariances "
+                                           r"need about .* GiB at N = 100000 \(limit 4 GiB\): lower N"):
         bpy.ops.render.render(write_still=True)
+    # Where N is not the cause alone, the refusal lists every setting, N among them.
+    reading = module(extension, "operators.scene_reading")
+    scene.gpis_render.n_steps = 32
+    job = module(extension, "operators.render_job").read_job(bpy.context, output=False)
+    args = (job.camera, job.options.passes, len(job.objects), 2, job.options.samples)
+    uniform = reading.estimated_memory(*args, n_steps=32) - reading.estimated_memory(*args)
+    monkeypatch.setattr(reading, "MEMORY_LIMIT_BYTES", uniform + 1)
+    with pytest.raises(reading.SceneError, match=r"uniform N = 32 on 2 processes .*lower the resolution, "
+                                                 r"its percentage, the SDF resolution, N or the Processes"):
+        reading.check_memory(job.camera, job.options.passes, job.sdf_resolution, len(job.objects),
+                             2, job.options.samples, 32)

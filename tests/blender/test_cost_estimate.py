@@ -74,7 +74,7 @@ def test_a_refusal_for_memory_names_the_processes_when_there_are_several(sphere_
 def test_a_huge_n_of_the_uniform_method_is_refused_naming_n(sphere_scene):
     settings = bpy.context.scene.gpis_render
     settings.method, settings.n_steps = "UNIFORM", 100_000
-    with pytest.raises(RuntimeError, match=r"GPIS render settings: N: the render needs .* lower N"):
+    with pytest.raises(RuntimeError, match=r"GPIS render settings: N: .* lower N"):
         bpy.ops.gpis.render_passes()
 
 
