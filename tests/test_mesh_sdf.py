@@ -367,7 +367,15 @@ def _slivers_over_a_sphere():
     return np.concatenate([v, fan]), np.concatenate([t, extra])
 
 
-@pytest.mark.parametrize("mesh", ["torus", "notch", "hemisphere", "shifted", "slivers"])
+# A needle kept by mesh clean-up (sin A about 3e-14): its computed normal is
+# off by about 1e-2 rad, so its far vertices sit 4.5e-4 of its length off its
+# computed plane.
+NEEDLE = np.array([[0.14279623797655483, -1.2375755685905072, -0.43744443041798986],
+                   [0.4338306891733128, -0.3829529264260759, -0.867466624864379],
+                   [0.2883134635749659, -0.8102642475083004, -0.6524555276411802]])
+
+
+@pytest.mark.parametrize("mesh", ["torus", "notch", "hemisphere", "shifted", "slivers", "needle"])
 def test_the_scatter_drops_only_pairs_that_cannot_hold_a_minimum(monkeypatch, mesh):
     """The scatter skips pairs bounded away from their node's minimum; the
     band's squared distances and nearest triangles are those of every pair,
@@ -380,13 +388,14 @@ def test_the_scatter_drops_only_pairs_that_cannot_hold_a_minimum(monkeypatch, me
         "hemisphere": lambda: open_hemisphere(1.0, 24, 8),
         "shifted": lambda: (torus(1.0, 0.35, 32, 16)[0] + (1e4, -3e3, 500.0), torus(1.0, 0.35, 32, 16)[1]),
         "slivers": _slivers_over_a_sphere,
+        "needle": lambda: (NEEDLE, np.array([[0, 1, 2]])),
     }[mesh]()
     sdf = MeshSDF(v, t, resolution=40)
     pruned_best, pruned_nearest = sdf._band_distances(workers=1)
     monkeypatch.setattr(NarrowBandGrid, "_contenders",
                         staticmethod(lambda tri, x, node, *rest: (tri, x, node)))
     best, nearest = sdf._band_distances(workers=1)
-    assert np.isfinite(best).sum() > 1000
+    assert np.isfinite(best).sum() > (100 if mesh == "needle" else 1000)
     assert np.array_equal(pruned_best, best) and np.array_equal(pruned_nearest, nearest)
 
 

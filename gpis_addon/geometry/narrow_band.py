@@ -277,12 +277,15 @@ class NarrowBandGrid:
         columns = span[:, 0] * span[:, 1] * (span[:, 2] > 0)
         offset = (out * p).sum(2) + delta[:, None]
         plane = (n * p[:, 0]).sum(1)
+        # The vertices' heights along the computed normal: for a sliver they
+        # spread, as its computed normal is off by about eps / sin A.
+        heights = (n[:, None, :] * p).sum(2)
         ends = np.cumsum(columns)
         setup = SimpleNamespace(shape=shape, h=h, lo=lo, hi=hi, span=span, columns=columns,
                                 ends=ends, box_lo=box_lo, box_hi=box_hi, n=n, plane=plane,
                                 out=out, offset=offset, band=B + slack, centre=centre,
                                 reach=reach, radius=radius, max_radius=radius.max(),
-                                slack=slack)
+                                slack=slack, height_lo=heights.min(1), height_hi=heights.max(1))
         scatter = functools.partial(self._scatter_part, setup)
         # Triangles in contiguous parts of equal work, at least one per worker
         # (or executor slot); a node's nearest triangle is the last one
@@ -356,9 +359,13 @@ class NarrowBandGrid:
         A node is within ``U`` of the mesh, ``U`` the least of its distances
         to the centroids of its pairs' triangles and of its minimum so far
         (``best``, squared). Pair ``(t, x)`` is at least ``L = max(|x - c_t|
-        - r_t, |n_t . x - plane_t|)`` from ``t`` (``r_t`` its radius about its
-        centroid ``c_t``), so a pair with ``L > U`` is farther than another and
-        is dropped: the minima and their triangles are those of all pairs.
+        - r_t, dist(n_t . x, [h_lo, h_hi]))`` from ``t`` (``r_t`` its radius
+        about its centroid ``c_t``; ``h_lo``, ``h_hi`` the least and largest
+        of ``n_t . p_k`` over its vertices, so ``n_t . q`` lies between them
+        for every point ``q`` of the triangle, and ``|x - q| >= |n_t . (x -
+        q)|`` for the unit vector ``n_t`` however inaccurate it is as the
+        normal of a sliver), so a pair with ``L > U`` is farther than another
+        and is dropped: the minima and their triangles are those of all pairs.
         The margin of the test, ``1e-4 (U + max r)`` beyond the plane tests'
         rounding slack, exceeds the error of a computed distance (at most
         about ``1e-5`` of the triangle's size, for slivers: see
@@ -369,7 +376,8 @@ class NarrowBandGrid:
         upper = np.sqrt(best[nodes])
         np.minimum.at(upper, local, to_centre)
         n = setup.n[tri]
-        off_plane = np.abs(n[:, 0] * x[:, 0] + n[:, 1] * x[:, 1] + n[:, 2] * x[:, 2] - setup.plane[tri])
+        height = n[:, 0] * x[:, 0] + n[:, 1] * x[:, 1] + n[:, 2] * x[:, 2]
+        off_plane = np.maximum(height - setup.height_hi[tri], setup.height_lo[tri] - height)
         lower = np.maximum(to_centre - setup.radius[tri], off_plane)
         margin = 1e-4 * (upper + setup.max_radius) + setup.slack
         near = lower <= (upper + margin)[local]
