@@ -274,22 +274,20 @@ def _frame_object(obj, depsgraph):
 def renderable_objects(view_layer, depsgraph):
     """A test ``renderable(obj)``: whether ``obj`` renders in ``view_layer`` at the
     frame of ``depsgraph``, as Blender decides it: its own Render visibility
-    is on in the frame, it is in the view layer, and one of its collections
-    is neither excluded nor under (or itself) a collection whose Render
+    is on in the frame, and one of its collections is neither excluded from
+    the view layer nor under (or itself) a collection whose Render
     visibility is off."""
-    shown = set()
+    shown = set()  # the objects of those collections, found once (O(links), not per object)
     pending = [view_layer.layer_collection]
     while pending:
         layer = pending.pop()
         if layer.exclude or layer.collection.hide_render:
             continue
-        shown.add(layer.collection.as_pointer())
+        shown.update(obj.as_pointer() for obj in layer.collection.objects)
         pending.extend(layer.children)
 
     def renderable(obj):
-        return (not _frame_object(obj, depsgraph).hide_render
-                and view_layer.objects.get(obj.name) == obj
-                and any(c.as_pointer() in shown for c in obj.users_collection))
+        return obj.as_pointer() in shown and not _frame_object(obj, depsgraph).hide_render
     return renderable
 
 
