@@ -281,32 +281,56 @@ def test_memory_estimate_counts_the_blocks_kept():
         (parts.max_blocks(1, 255) - 1) * per_film
 
 
-def test_memory_estimate_counts_the_uniform_covariances():
-    """With the uniform method the estimate adds one batch of ``(N + 1, N + 1)``
-    covariances per piece, which bounds what a uniform march allocates (traced
-    peak, within 25%); a render with an absurd N is refused before it starts,
-    naming N."""
+def _traced_peak(*args, **kwargs):
+    """Peak bytes numpy allocates during ``march(*args, **kwargs)`` (tracemalloc)."""
     import tracemalloc
 
+    from gpis_addon.marching.march import march
+    tracemalloc.start()
+    try:
+        march(*args, **kwargs)
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_memory_estimate_counts_the_uniform_covariances():
+    """With the uniform method the estimate counts, instead of the adaptive
+    working set, one batch of ``(N + 1, N + 1)`` covariances per piece, which
+    bounds what a uniform march allocates (traced peak, within 25%); with a
+    shaded pass, the online sampler's blocks of secondary rays whose memory
+    holds up to ``MAX_OBSERVATIONS`` values, which bound their traced peak
+    too. A render with an absurd N is refused before it starts, naming N."""
     from gpis_addon.marching.march import march, uniform_batch_bytes
+    from gpis_addon.marching.memory import MAX_OBSERVATIONS, secondary_memory
     from gpis_addon.render.passes import estimated_memory
     image = camera(256, 256)
-    for n_steps in (32, 400):
-        extra = (estimated_memory(image, PLAIN, workers=2, samples=4, n_steps=n_steps)
-                 - estimated_memory(image, PLAIN, workers=2, samples=4))
-        assert extra == 2 * uniform_batch_bytes(n_steps)
+    for names, observations in ((PLAIN, 0), (SHADED, MAX_OBSERVATIONS)):
+        def grown(n_steps):
+            return estimated_memory(image, names, workers=2, samples=4, n_steps=n_steps)
+        assert grown(400) - grown(32) == 2 * (uniform_batch_bytes(400, observations=observations)
+                                              - uniform_batch_bytes(32, observations=observations))
     field = sphere()[0]
-    rays = 64
-    origins = np.column_stack([np.linspace(-0.5, 0.5, rays), np.full(rays, -3.0), np.zeros(rays)])
+    rng = np.random.default_rng(0)
+    rays = 2048
+    origins = np.column_stack([rng.uniform(-0.6, 0.6, rays), np.full(rays, -3.0),
+                               rng.uniform(-0.6, 0.6, rays)])
     directions = np.tile([0.0, 1.0, 0.0], (rays, 1))
     for n_steps in (200, 400):
-        tracemalloc.start()
-        try:
-            march(field, origins, directions, 0.0, 6.0, seed=1, method="uniform", n_steps=n_steps)
-            peak = tracemalloc.get_traced_memory()[1]
-        finally:
-            tracemalloc.stop()
-        assert peak <= uniform_batch_bytes(n_steps, rays) <= 1.25 * peak
+        peak = _traced_peak(field, origins[:64], directions[:64], 0.0, 6.0, seed=1, method="uniform",
+                            n_steps=n_steps)
+        assert peak <= uniform_batch_bytes(n_steps, 64) <= 1.25 * peak
+    for n_steps in (8, 16, 32):
+        first = march(field, origins, directions, 0.0, 6.0, seed=1, method="uniform", n_steps=n_steps,
+                      keep_memory=True)
+        hit = np.flatnonzero(np.isfinite(first.t))
+        turned = first.normal[hit] + 0.3 * rng.normal(size=(hit.size, 3))
+        turned /= np.linalg.norm(turned, axis=1, keepdims=True)
+        memory = secondary_memory(first, hit, turned, "global")
+        assert memory.size == MAX_OBSERVATIONS
+        peak = _traced_peak(field, first.position[hit], turned, 1e-4, 6.0, seed=2, method="uniform",
+                            n_steps=n_steps, memory=memory)
+        assert peak <= uniform_batch_bytes(n_steps, hit.size, MAX_OBSERVATIONS) <= 4 * peak
     with pytest.raises(ValueError, match="with uniform N = 100000 needs about .* lower the resolution percentage, N,"):
         render_passes(sphere(), camera(), samples=1, method="uniform", n_steps=100000)
 

@@ -41,6 +41,10 @@ UNIFORM_BATCH_BYTES = 2**22
 # memory: four alive at once (the lags, the covariances, their jittered copy
 # and its factor), and one for the smaller temporaries.
 UNIFORM_BATCH_ARRAYS = 5
+# (C, C, rays) arrays of a uniform batch whose rays carry memory (their first
+# segment is drawn by the online sampler, C = N + observations + 1): its
+# factor and the temporaries of its draws (traced peaks of 1 to 2.3 factors).
+UNIFORM_MEMORY_ARRAYS = 3
 # GP samples of one ray at most, by default (``march(max_samples=...)``).
 MAX_SAMPLES = 100000
 
@@ -197,10 +201,16 @@ def uniform_batch_rays(n_steps):
     return max(16, UNIFORM_BATCH_BYTES // (8 * (n_steps + 1) ** 2))
 
 
-def uniform_batch_bytes(n_steps, rays=BATCH):
+def uniform_batch_bytes(n_steps, rays=BATCH, observations=0):
     """Peak bytes of the covariance arrays of one uniform batch of at most ``rays``
-    rays (``UNIFORM_BATCH_ARRAYS`` of them): ``5 x 16 x 8 (N + 1)^2`` for large N."""
-    return UNIFORM_BATCH_ARRAYS * min(rays, uniform_batch_rays(n_steps)) * 8 * (n_steps + 1) ** 2
+    rays (``UNIFORM_BATCH_ARRAYS`` of them): ``5 x 16 x 8 (N + 1)^2`` for large N;
+    with ``observations`` in the rays' memory, at least ``UNIFORM_MEMORY_ARRAYS``
+    of the online sampler's ``(C, C)`` blocks per ray, ``C = N + observations + 1``."""
+    rays = min(rays, uniform_batch_rays(n_steps))
+    grid = UNIFORM_BATCH_ARRAYS * rays * 8 * (n_steps + 1) ** 2
+    if not observations:
+        return grid
+    return max(grid, UNIFORM_MEMORY_ARRAYS * rays * 8 * (n_steps + observations + 1) ** 2)
 
 
 def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive", eta=1e-3,

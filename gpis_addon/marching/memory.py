@@ -24,6 +24,9 @@ from ..validation import ArgumentError, unit_directions
 
 MEMORY_MODELS = ("none", "renewal", "renewal+", "global")
 MAX_POINTS = 32
+# Observations a secondary ray's memory holds at most: the ``global`` model's
+# stored values and the hit's value and slope.
+MAX_OBSERVATIONS = MAX_POINTS + 2
 START_OFFSET = 1e-3
 
 

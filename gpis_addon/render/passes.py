@@ -71,6 +71,7 @@ from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blo
 from ..gp.sampler import window_slack
 from ..marching.adaptive import DEFAULT_N_MAX
 from ..marching.march import DEFAULT_FLOOR_FRACTION, check_adaptive_kernel, uniform_batch_bytes
+from ..marching.memory import MAX_OBSERVATIONS
 from .scene import ADAPTIVE_BATCH, Scene, checked_fields
 
 __all__ = ["BACKGROUND_DEPTH", "PASSES", "PASS_CHANNELS", "SHADED_PASSES", "RenderResult",
@@ -263,9 +264,12 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     its runs of tiles, and the adaptive marcher's working set of
     ``scene.ADAPTIVE_BATCH`` rays (its factors and their refactoring: about
     three ``(C, C)`` float64 blocks per ray at the default window's
-    capacity ``C``), or with the uniform method's ``n_steps = N`` its batch
-    of ``(N + 1, N + 1)`` covariances (``march.uniform_batch_bytes``: 4 MiB
-    each up to N = 180, then 16 rays' worth, 10 GiB at N = 4096).
+    capacity ``C``), or instead with the uniform method's ``n_steps = N``
+    its batch of ``(N + 1, N + 1)`` covariances (``march.uniform_batch_bytes``:
+    4 MiB each up to N = 180, then 16 rays' worth, 10 GiB at N = 4096; with a
+    shaded pass, for secondary rays whose memory holds up to
+    ``MAX_OBSERVATIONS`` values, the online sampler's blocks of their first
+    segment if larger).
     """
     names = checked_passes(passes)
     workers = validation.positive_int("workers", workers)
@@ -283,12 +287,14 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     piece_rays = min(_rays_per_batch(max_rays_per_batch, shaded, workers), (stop - start) * n_pixels)
     units = (stop - start) * -(-n_pixels // _tile_size(shaded))
     per_piece = 8 * _VALUES_PER_TILE_RAY * piece_rays * (1 + n_objects)
-    window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
-    per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(ADAPTIVE_BATCH, piece_rays)
+    if n_steps is None:
+        window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
+        per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(ADAPTIVE_BATCH, piece_rays)
+    else:
+        per_piece += uniform_batch_bytes(validation.positive_int("n_steps", n_steps), piece_rays,
+                                         MAX_OBSERVATIONS if shaded else 0)
     if shaded:
         per_piece += 8 * _VALUES_PER_SHADED_RAY * piece_rays * n_objects
-    if n_steps is not None:
-        per_piece += uniform_batch_bytes(validation.positive_int("n_steps", n_steps), piece_rays)
     return n_pixels * per_pixel + per_piece * min(workers, units)
 
 
