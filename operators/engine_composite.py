@@ -28,6 +28,7 @@ objects cast no shadow on the meshes.
 import bpy
 
 from .engine_job import ENGINE_ID
+from .scene_reading import renderable_objects
 
 COMPANION_SUFFIX = " GPIS"
 HOLDOUTS_SUFFIX = " Holdouts"
@@ -53,12 +54,14 @@ def _copy_properties(source, target):
             setattr(target, prop.identifier, getattr(source, prop.identifier))
 
 
-def gpis_objects(scene):
-    return [obj for obj in scene.objects if obj.type == "MESH" and obj.gpis.enabled]
+def gpis_objects(scene, renderable=lambda obj: True):
+    return [obj for obj in scene.objects if obj.type == "MESH" and obj.gpis.enabled and renderable(obj)]
 
 
-def companion_scene(scene):
-    """The companion scene of ``scene``, made (or refreshed) with its GPIS objects."""
+def companion_scene(scene, renderable=lambda obj: True):
+    """The companion scene of ``scene``, made (or refreshed) with its GPIS objects
+    and lights and its other meshes as holdouts, of those that ``renderable``
+    (``scene_reading.renderable_objects``) says the scene renders."""
     name = scene.name + COMPANION_SUFFIX
     companion = bpy.data.scenes.get(name) or bpy.data.scenes.new(name)
     companion[COMPANION_OF] = scene.name
@@ -69,7 +72,8 @@ def companion_scene(scene):
         setattr(companion, attr, getattr(scene, attr))
     _copy_properties(scene.gpis_render, companion.gpis_render)
     companion.world = scene.world
-    shown = set(gpis_objects(scene) + [o for o in scene.objects if o.type == "LIGHT"])
+    shown = set(gpis_objects(scene, renderable)
+                + [o for o in scene.objects if o.type == "LIGHT" and renderable(o)])
     for obj in list(companion.collection.objects):
         if obj.type == "MESH" and obj not in shown:  # no longer GPIS, or gone from the scene
             companion.collection.objects.unlink(obj)
@@ -87,7 +91,8 @@ def companion_scene(scene):
         holdouts = bpy.data.collections.new(name + HOLDOUTS_SUFFIX)
     if holdouts.name not in companion.collection.children:
         companion.collection.children.link(holdouts)
-    meshes = {obj for obj in scene.objects if obj.type == "MESH" and not obj.gpis.enabled}
+    meshes = {obj for obj in scene.objects
+              if obj.type == "MESH" and not obj.gpis.enabled and renderable(obj)}
     for obj in list(holdouts.objects):
         if obj not in meshes:  # GPIS now, or gone from the scene
             holdouts.objects.unlink(obj)
@@ -98,10 +103,13 @@ def companion_scene(scene):
     return companion
 
 
-def hide_meshes(scene):
+def hide_meshes(scene, companion_objects=()):
     """Turn the GPIS objects' meshes invisible to the scene's rays (``HIDDEN_RAYS``),
     noting on each which visibilities were on; a mesh whose GPIS is now off
-    gets them back."""
+    gets them back. A mesh that the previous release's setup hid carries no
+    note: one that is still in the companion scene as a GPIS object
+    (``companion_objects``, read before the refresh) with every ray hidden
+    gets them all back."""
     for obj in scene.objects:
         if obj.type != "MESH":
             continue
@@ -114,13 +122,17 @@ def hide_meshes(scene):
             for attr in obj[HIDDEN_BY_SETUP]:
                 setattr(obj, attr, True)
             del obj[HIDDEN_BY_SETUP]
+        elif obj in companion_objects and not any(getattr(obj, attr) for attr in HIDDEN_RAYS):
+            for attr in HIDDEN_RAYS:
+                setattr(obj, attr, True)
 
 
 def composite_tree(scene, companion):
     """The scene's compositor: where the GPIS hit is nearer than the scene's own
     render, the GPIS image over it (premultiplied, ``gpis + own (1 - alpha)``), else
     the scene's render. A tree that an earlier setup made for the scene is
-    rebuilt in place; any other (the user's) stays in the file, unused.
+    rebuilt in place; any other (the user's) stays in the file, unused, with
+    a fake user so that saving keeps it.
 
     Render Layers (scene) and Render Layers (companion) -> Alpha Over (the GPIS
     image over the scene's) and Z Combine (choosing, by the two Depth passes,
@@ -129,12 +141,16 @@ def composite_tree(scene, companion):
     alpha once more, which darkens premultiplied edges.
     """
     tree = scene.compositing_node_group
-    if tree is not None and tree.get(COMPOSITE_OF) == scene.name:  # made by an earlier setup
+    if tree is not None and (tree.get(COMPOSITE_OF) == scene.name
+                             or (COMPOSITE_OF not in tree and tree.name.startswith(TREE_NAME))):
+        # made by an earlier setup (by the previous release, unmarked, under its name)
         tree.nodes.clear()
         tree.interface.clear()
     else:
+        if tree is not None:
+            tree.use_fake_user = True  # no longer used by the scene: kept when the file is saved
         tree = bpy.data.node_groups.new(TREE_NAME, "CompositorNodeTree")
-        tree[COMPOSITE_OF] = scene.name
+    tree[COMPOSITE_OF] = scene.name
     tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
     nodes, links = tree.nodes, tree.links
     own = nodes.new("CompositorNodeRLayers")
@@ -199,21 +215,25 @@ class GPIS_OT_composite_setup(bpy.types.Operator):
 
     def execute(self, context):
         scene = context.scene
-        objects = gpis_objects(scene)
+        renderable = renderable_objects(context.view_layer, context.evaluated_depsgraph_get())
+        objects = gpis_objects(scene, renderable)
         if not objects:
-            self.report({"ERROR"}, f"Scene '{scene.name}' has no mesh with GPIS enabled")
+            self.report({"ERROR"}, f"Scene '{scene.name}' has no renderable mesh with GPIS enabled")
             return {"CANCELLED"}
         if scene.camera is None:
             self.report({"ERROR"}, f"Scene '{scene.name}' has no active camera")
             return {"CANCELLED"}
-        companion = companion_scene(scene)
-        hide_meshes(scene)
+        existing = bpy.data.scenes.get(scene.name + COMPANION_SUFFIX)
+        linked = set(existing.collection.objects) if existing is not None else set()
+        companion = companion_scene(scene, renderable)
+        hide_meshes(scene, linked)
         context.view_layer.use_pass_z = True
         previous = scene.compositing_node_group
         tree = composite_tree(scene, companion)
         replaced = ""
         if previous is not None and previous != tree:
-            replaced = f"; the compositor's node group '{previous.name}' is kept in the file, unused"
+            replaced = (f"; the compositor's node group '{previous.name}' is kept in the file, "
+                        "unused (with a fake user)")
         self.report({"INFO"}, f"GPIS: {len(objects)} object(s) rendered in scene "
                               f"'{companion.name}', composited by depth{replaced}")
         return {"FINISHED"}

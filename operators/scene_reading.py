@@ -68,10 +68,11 @@ class GPISObject:
         """The user's warnings about this object's mesh (a list, maybe empty)."""
         found = [open_mesh_warning(self.name, self.boundary_edges)]
         if self.unapplied:
-            found.append(f"GPIS object '{self.name}' is disabled in viewports, so Blender does "
-                         f"not evaluate it there: its modifiers ({', '.join(self.unapplied)}) "
-                         "are not applied here (F12 applies them); enable it in viewports "
-                         "(the Outliner's screen icon) to use them")
+            found.append(f"GPIS object '{self.name}' is disabled in viewports (itself or its "
+                         "collection), so Blender does not evaluate it there: its modifiers "
+                         f"({', '.join(self.unapplied)}) are not applied here (F12 applies its "
+                         "render modifiers); enable it in viewports (the Outliner's screen "
+                         "icon, on the object or its collection) to use them")
         return [text for text in found if text is not None]
 
 

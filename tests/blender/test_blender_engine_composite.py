@@ -108,7 +108,7 @@ def test_the_composite_is_the_depth_combination_of_cycles_and_gpis(scene, tmp_pa
 
 def test_the_setup_needs_gpis_objects_and_another_engine(scene):
     bpy.data.objects["Sphere"].gpis.enabled = False
-    with pytest.raises(RuntimeError, match="no mesh with GPIS enabled"):
+    with pytest.raises(RuntimeError, match="no renderable mesh with GPIS enabled"):
         bpy.ops.gpis.composite_setup()
     scene.render.engine = "GPIS"
     assert not bpy.ops.gpis.composite_setup.poll()
@@ -160,7 +160,7 @@ def test_a_second_setup_follows_the_changes_of_the_scene(scene):
     companion = bpy.data.scenes[scene.name + " GPIS"]
     holdouts = bpy.data.collections[companion.name + " Holdouts"]
     tree = scene.compositing_node_group
-    assert tree != users_tree and "Mine" in bpy.data.node_groups
+    assert tree != users_tree and "Mine" in bpy.data.node_groups and users_tree.use_fake_user
     assert not sphere.visible_camera and not sphere.visible_shadow
 
     sphere.gpis.enabled = False
@@ -174,3 +174,41 @@ def test_a_second_setup_follows_the_changes_of_the_scene(scene):
     assert sorted(g.name for g in bpy.data.node_groups if g.bl_idname == "CompositorNodeTree") == \
         ["GPIS Composite", "Mine"]
     assert [s.name for s in tree.interface.items_tree] == ["Image"]
+
+
+def test_a_setup_made_by_the_previous_release_is_taken_over(scene):
+    """The previous release's setup left no notes: its node group (by its name)
+    is rebuilt in place, and a mesh it hid that is no longer GPIS gets every
+    ray back."""
+    sphere = bpy.data.objects["Sphere"]
+    bpy.ops.gpis.composite_setup()
+    tree = scene.compositing_node_group
+    del tree["gpis_composite_of"]
+    del sphere["gpis_hidden_rays"]
+    sphere.gpis.enabled = False
+    bpy.data.objects["Front"].gpis.enabled = True
+    bpy.ops.gpis.composite_setup()
+    assert scene.compositing_node_group == tree
+    assert all(getattr(sphere, attr) for attr in ("visible_camera", "visible_diffuse", "visible_glossy",
+                                                  "visible_transmission", "visible_volume_scatter",
+                                                  "visible_shadow"))
+
+
+def test_objects_the_scene_does_not_render_stay_out_of_the_composite(scene):
+    """A GPIS object or a mesh in a collection with Render visibility off is
+    neither a GPIS object nor a holdout of the companion scene."""
+    off = bpy.data.collections.new("Off")
+    scene.collection.children.link(off)
+    off.hide_render = True
+    back = bpy.data.objects["Back"]
+    off.objects.link(back)
+    scene.collection.objects.unlink(back)
+    bpy.ops.gpis.composite_setup()
+    companion = bpy.data.scenes[scene.name + " GPIS"]
+    holdouts = bpy.data.collections[companion.name + " Holdouts"]
+    assert set(holdouts.objects) == {bpy.data.objects["Front"]}
+    sphere = bpy.data.objects["Sphere"]
+    off.objects.link(sphere)
+    scene.collection.objects.unlink(sphere)
+    with pytest.raises(RuntimeError, match="no renderable mesh with GPIS enabled"):
+        bpy.ops.gpis.composite_setup()

@@ -365,9 +365,10 @@ def test_an_object_disabled_in_viewports_warns_that_its_modifiers_are_not_applie
     sphere.hide_viewport = True
     job = render_job.read_job(bpy.context, output=False)
     assert len(job.objects[0].triangles) == applied // 2
-    expected = ("GPIS object 'Sphere' is disabled in viewports, so Blender does not evaluate it "
-                "there: its modifiers (Twice) are not applied here (F12 applies them); enable it "
-                "in viewports (the Outliner's screen icon) to use them")
+    expected = ("GPIS object 'Sphere' is disabled in viewports (itself or its collection), so "
+                "Blender does not evaluate it there: its modifiers (Twice) are not applied here "
+                "(F12 applies its render modifiers); enable it in viewports (the Outliner's "
+                "screen icon, on the object or its collection) to use them")
     assert job.warnings == [expected]
     bpy.context.view_layer.objects.active = sphere
     assert sample_mesh.read_active_gpis_object(bpy.context).warnings == [expected]
