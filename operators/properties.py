@@ -226,6 +226,24 @@ for _spec in PASS_TABLE:
     GPISRenderSettings.__annotations__[_spec.property_name] = BoolProperty(
         name=_spec.label, description=_spec.description, default=_spec.default)
 
+
+
+def _tag_owner(settings, context):
+    """A changed setting tags its object or scene for the depsgraph: Blender does
+    not for properties defined in Python, so the rendered viewport (which
+    reads the evaluated scene on the next depsgraph update) would not see it."""
+    settings.id_data.update_tag()
+
+
+def _tagging_owner(cls):
+    """Every property of ``cls`` (still deferred) redefined with ``update=_tag_owner``."""
+    for name, prop in cls.__annotations__.items():
+        cls.__annotations__[name] = prop.function(**dict(prop.keywords, update=_tag_owner))
+
+
+_tagging_owner(GPISObjectSettings)
+_tagging_owner(GPISRenderSettings)
+
 CLASSES = (GPISObjectSettings, GPISRenderSettings)
 
 

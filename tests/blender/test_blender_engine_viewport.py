@@ -181,6 +181,36 @@ def test_reading_the_scene_again_rebuilds_only_the_changed_fields(extension, sce
     session.free()
 
 
+def test_a_changed_render_setting_reaches_the_evaluated_scene(extension, scene):
+    """The preview reads the evaluated scene. Blender does not tag a scene for
+    the depsgraph when a property defined in Python changes, so each GPIS
+    setting tags its owner: the next depsgraph update (the next
+    ``view_update``) sees the new samples, method and seed, and an object's
+    new sigma."""
+    viewport = module(extension, "engine_viewport")
+    _, view = preview_job(extension, scene)
+    session = viewport.ViewportSession()
+
+    def update():
+        bpy.context.view_layer.update()
+        session.update(bpy.context.evaluated_depsgraph_get(), view)
+        session.worker.thread.join()
+        return session.job
+
+    first = update()
+    assert first.options.method == "adaptive" and first.options.samples == 3
+    scene.gpis_render.samples = 5
+    scene.gpis_render.method = "UNIFORM"
+    scene.gpis_render.seed = scene.gpis_render.seed + 1
+    second = update()
+    assert (second.options.samples, second.options.method) == (5, "uniform")
+    assert second.options.seed != first.options.seed
+    assert session.status() == "GPIS preview | Sample 5/5"
+    bpy.data.objects["Sphere"].gpis.sigma = 0.07
+    assert update().objects[0].kernel.sigma == pytest.approx(0.07)
+    session.free()
+
+
 def test_a_scene_error_shows_in_the_status_and_stops_the_preview(extension, scene):
     viewport = module(extension, "engine_viewport")
     _, view = preview_job(extension, scene)
