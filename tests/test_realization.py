@@ -255,6 +255,23 @@ def test_memory_refusal_gives_the_needed_size():
         RealizationSampler(FIELD, resolution=16, max_bytes=small.estimated_bytes / 100)
 
 
+@pytest.mark.parametrize("resolution", [10**6, 5 * 10**8, 2**31 - 1])
+def test_a_resolution_whose_node_count_overflows_int64_is_refused(monkeypatch, resolution):
+    """Node counts are exact integers: a grid of more than 2^63 nodes is refused
+    with its true size (an int64 product wrapped around and let it through),
+    before anything is allocated."""
+    import gpis_addon.realization.grid as grid
+
+    def allocates(*args):
+        raise AssertionError("the memory check let the grid through")
+
+    monkeypatch.setattr(grid, "_correlation_range", allocates)
+    with pytest.raises(ValueError, match="more than the memory limit") as info:
+        RealizationSampler(FIELD, resolution=resolution)
+    needed = float(re.search(r"needs ([0-9.e+]+) GiB", str(info.value)).group(1))
+    assert needed >= 32 * (2 * resolution) ** 3 / 2**30 * 0.99
+
+
 @pytest.mark.parametrize("slab_nodes", [1 << 22, 1000])
 def test_slab_by_slab_transforms_equal_the_whole_array_transforms(monkeypatch, slab_nodes):
     """The spectrum and a draw, computed axis by axis in slabs, equal scipy's

@@ -47,6 +47,8 @@ This module never imports bpy.
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 import scipy.fft
 from scipy.stats import norm
@@ -170,7 +172,7 @@ def _correlation_range(kernel, spacing, limit):
 
 
 def _torus_bytes(shape):
-    return TORUS_BYTES_PER_NODE * int(np.prod(np.asarray(shape, dtype=np.int64)))
+    return TORUS_BYTES_PER_NODE * math.prod(int(n) for n in shape)  # Python ints: no overflow
 
 
 def _torus_ladder(shape, correlation_range, budget):
@@ -373,14 +375,15 @@ class RealizationSampler:
         self.spacing = np.full(3, h)
         self.origin = 0.5 * (lo + hi) - 0.5 * h * cells
 
-        grid_bytes = (GRID_BYTES_PER_NODE + 8 * (keep - 1)) * int(np.prod(self.shape, dtype=np.int64))
+        grid_bytes = (GRID_BYTES_PER_NODE + 8 * (keep - 1)) * math.prod(self.shape)
         minimal = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in self.shape)
         needed = grid_bytes + _torus_bytes(minimal)
         if needed > max_bytes:
             raise validation.ArgumentError(
                 f"a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
                 f"on its {minimal[0]}x{minimal[1]}x{minimal[2]} circulant torus needs "
-                f"{needed / 2**30:.2f} GiB, more than the memory limit of {max_bytes / 2**30:.2f} GiB; "
+                f"{needed / 2**30:.{'2f' if needed < 2**50 else '3g'}} GiB, more than the memory "
+                f"limit of {max_bytes / 2**30:.2f} GiB; "
                 f"lower the resolution or lengthen the lengthscale"
             )
         limit = int(np.cbrt((max_bytes - grid_bytes) / TORUS_BYTES_PER_NODE)) + 1
@@ -404,8 +407,8 @@ class RealizationSampler:
         if self._prepared:
             return
         check = _Checkpoints(should_stop, progress)
-        grid_nodes = float(np.prod(self.shape))
-        check.stage(0.0, grid_nodes / (grid_nodes + float(np.prod(self._ladder[0]))))
+        grid_nodes = float(math.prod(self.shape))
+        check.stage(0.0, grid_nodes / (grid_nodes + float(math.prod(int(n) for n in self._ladder[0]))))
         self._mean_grid = self._evaluate_mean(check)
         for step, torus in enumerate(self._ladder):
             if step == 0:
