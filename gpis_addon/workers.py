@@ -474,6 +474,8 @@ def ordered_map(task, pieces, workers, start_method=None, should_stop=None,
             yield from _executor_map(task, pieces, executor, should_stop)
         return
     workers = effective_workers(workers)
+    if hasattr(pieces, "__len__"):  # no more processes than pieces
+        workers = max(1, min(workers, len(pieces)))
     if start_method is None:
         start_method = default_start_method()
     if start_method not in START_METHODS:

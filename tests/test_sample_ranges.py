@@ -375,3 +375,25 @@ def test_scene_fingerprint_survives_pickling_and_tells_scenes_apart():
     assert parts.fingerprint(mesh, camera(9, 6), shading()) != key
     assert parts.fingerprint(sphere(), camera(), None) != parts.fingerprint(
         sphere(radius=1.0 + 1e-12), camera(), None)
+
+
+def test_a_small_render_starts_no_more_processes_than_pieces(monkeypatch):
+    """On 8 processes a one-piece render runs in this process (stoppable inside
+    its march, as a one-process render); a part's settings leave out the stop
+    callback, so parts rendered so and on many processes merge."""
+    from gpis_addon import workers
+    asked = []
+    real = workers.ordered_map
+
+    def recorded(task, pieces, n, **options):
+        asked.append(n)
+        return real(task, pieces, n, **options)
+
+    monkeypatch.setattr(workers, "ordered_map", recorded)
+    one = render((0, 2), workers=8, should_stop=lambda: False)
+    assert asked == [1]
+    other = render((0, 2), workers=1)
+    assert one.sums.identity == other.sums.identity
+    assert "should_stop" not in one.sums.identity["gpis/settings"]
+    for name in PLAIN:
+        np.testing.assert_array_equal(one.passes[name], other.passes[name])

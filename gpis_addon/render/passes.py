@@ -172,8 +172,9 @@ def _checked_sample_range(sample_range, samples):
 
 
 def _settings_text(march_args, holdouts):
-    """The settings of a render as text (what parts of one frame must share)."""
-    return ";".join([f"{k}={march_args[k]!r}" for k in sorted(march_args)]
+    """The settings of a render as text (what parts of one frame must share; not
+    the stop callback a render in one process hands to the marcher)."""
+    return ";".join([f"{k}={march_args[k]!r}" for k in sorted(march_args) if k != "should_stop"]
                     + [f"holdouts={sorted(holdouts)!r}"])
 
 
@@ -564,8 +565,6 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     march_args = dict(method=method, eta=eta, n_steps=n_steps, n_max=n_max,
                       normals="Normal" in names or shading is not None)
     march_args.update(_checked_march_options(march_options))
-    if should_stop is not None and workers == 1 and executor is None:
-        march_args["should_stop"] = should_stop  # stops inside a tile's march, in this process
     extra_counts = shading.count_keys if shading is not None else ()
 
     H, W = camera.height, camera.width
@@ -586,11 +585,15 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
                             _rays_per_batch(max_rays_per_batch, shading is not None, workers)))
     units = [unit for batch in batches for unit in batch]
     batch_ends = set(np.cumsum([len(batch) for batch in batches]) - 1)
+    # No more processes than pieces: a small render on many processes starts few.
+    map_workers = max(1, min(workers, len(batches)))
+    if should_stop is not None and map_workers == 1 and executor is None:
+        march_args["should_stop"] = should_stop  # stops inside a tile's march, in this process
     task = functools.partial(_render_tiles, scene, camera, names, seed, march_args, shading,
                              holdouts)
     pieces = _pieces(camera, seed, batches, tiles, tile_size, _starts_of(camera, fields, march_args))
-    results = workers_module.ordered_map(task, pieces,
-                                         workers, should_stop=should_stop, executor=executor)
+    results = workers_module.ordered_map(task, pieces, map_workers,
+                                         should_stop=should_stop, executor=executor)
     try:
         per_unit = (tile_sums for batch_sums in results for tile_sums in batch_sums)
         for u, ((s, t), tile_sums) in enumerate(zip(units, per_unit)):
