@@ -19,8 +19,10 @@ The exit status is 1 when the operator reports an error.
 GPIS render engine does: the scene is evaluated at each frame and the seed
 is the frame's (``operators.engine_job.frame_seed``), so frame ``N`` equals the
 engine's render of it.  The ``#`` characters of ``--out`` become the frame
-number, zero-padded to their count; a range needs them.  One line is
-printed per frame.
+number, zero-padded to their count (the scene's current frame without
+``--frame``, as F12 names its file); a range needs them.  One line is
+printed per frame.  The scene rendered is the one active when the file was
+saved.
 
 With ``--sample-range START:STOP`` only samples START to STOP - 1 of the
 render are taken (``gpis_addon.render.passes.render_passes(sample_range=...)``)
@@ -51,9 +53,13 @@ from gpis_addon.render.film import PASSES as PASS_NAMES
 from . import source_extension
 
 
-# Blender's integer settings hold 32-bit values; its resolutions are at least 4 pixels.
+# Blender's integer settings hold 32-bit values; its resolutions are 4 to 65536
+# pixels, its percentage at most 32767 and its threads at most 1024 (values
+# beyond would be clamped without a word, so they are refused).
 MAX_BLENDER_INT = 2**31 - 1
-MIN_RESOLUTION = 4
+MIN_RESOLUTION, MAX_RESOLUTION = 4, 65536
+MAX_PERCENTAGE = 32767
+MAX_PROCESSES = 1024
 
 
 def _open_unit(text):
@@ -82,9 +88,9 @@ def _resolution(text):
         width, height = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
-    if width < MIN_RESOLUTION or height < MIN_RESOLUTION:
-        raise argparse.ArgumentTypeError(f"expected sizes of at least {MIN_RESOLUTION} pixels "
-                                         f"(Blender's smallest), got {text!r}")
+    if not (MIN_RESOLUTION <= width <= MAX_RESOLUTION and MIN_RESOLUTION <= height <= MAX_RESOLUTION):
+        raise argparse.ArgumentTypeError(f"expected sizes of {MIN_RESOLUTION} to {MAX_RESOLUTION} "
+                                         f"pixels (Blender's range), got {text!r}")
     return width, height
 
 
@@ -132,17 +138,18 @@ def add_render_overrides(parser):
     parser.add_argument("--n-steps", type=int_at_least(2), help="uniform: points per segment")
     parser.add_argument("--n-max", type=int_at_least(0),
                         help="conditioning window: each value is conditioned on this many "
-                             "previous values of its ray (0 = the default window of 8)")
+                             "previous values of its ray (0 = the default window, 8 to 11 values)")
     parser.add_argument("--seed", type=int_at_least(0, MAX_BLENDER_INT), help="random seed")
     parser.add_argument("--passes", type=_passes,
                         help=f"comma-separated passes among {', '.join(PASS_NAMES)}")
     parser.add_argument("--resolution", type=_resolution,
                         help="render size, WIDTHxHEIGHT, before the scene's resolution percentage "
                              "(see --percentage)")
-    parser.add_argument("--percentage", type=int_at_least(1), help="resolution percentage")
+    parser.add_argument("--percentage", type=int_at_least(1, MAX_PERCENTAGE),
+                        help="resolution percentage")
     parser.add_argument("--sdf-resolution", type=int_at_least(24),
                         help="mesh signed distance grid resolution")
-    parser.add_argument("--processes", type=int_at_least(1),
+    parser.add_argument("--processes", type=int_at_least(1, MAX_PROCESSES),
                         help="worker processes (default: the scene's Performance > Threads)")
 
 
@@ -218,24 +225,44 @@ def extension_module(name):
     return importlib.import_module(f"{source_extension.MODULE_NAME}.{name}")
 
 
+def output_file(path):
+    """The absolute path of the OpenEXR file ``--out`` names (``.exr`` added to a
+    name without it, as the render operator does), or None after an error
+    line when it names no file: empty, or a folder."""
+    if not path.strip():
+        print("error: --out is empty; give the OpenEXR file to write", file=sys.stderr)
+        return None
+    if path.endswith(("/", os.sep)) or os.path.isdir(path):
+        print(f"error: --out {path}: is a folder; give the OpenEXR file to write in it "
+              "(e.g. frame.exr)", file=sys.stderr)
+        return None
+    out = os.path.abspath(path)
+    return out if out.lower().endswith(".exr") else out + ".exr"
+
+
 def render(args):
     blend = os.path.abspath(args.blend)
     if not os.path.isfile(blend):
         print(f"error: {args.blend}: no such file", file=sys.stderr)
         return 1
-    out = os.path.abspath(args.out)
-    if not out.lower().endswith(".exr"):  # as the render operator names its file
-        out += ".exr"
+    out = output_file(args.out)
+    if out is None:
+        return 1
     frames = [args.frame] if args.frame is not None else args.frames
     client = dask_client(args.scheduler) if args.scheduler is not None else None
     bpy, user_resources = start_blender()
     try:
-        with blender_log_silenced(not args.verbose):
-            bpy.ops.wm.open_mainfile(filepath=blend)
+        try:
+            with blender_log_silenced(not args.verbose):
+                bpy.ops.wm.open_mainfile(filepath=blend)
+        except RuntimeError as exc:  # not a .blend file, or a damaged one
+            print(f"error: {args.blend}: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
+            return 1
         scene = bpy.context.scene
         apply_render_overrides(scene, args)
-        if frames is None:
-            return render_frame(bpy, args, scene, out, args.blend, client)
+        if frames is None:  # the scene's current frame, whose number fills any # as F12 does
+            return render_frame(bpy, args, scene, frame_output(out, scene.frame_current),
+                                args.blend, client)
         frame_seed = extension_module("operators.engine_job").frame_seed
         seed = scene.gpis_render.seed
         for frame in frames:
@@ -271,10 +298,15 @@ def render_frame(bpy, args, scene, out, label, client=None):
     else:
         try:
             with blender_log_silenced(not args.verbose):
-                bpy.ops.gpis.render_passes()
+                status = bpy.ops.gpis.render_passes()
         except RuntimeError as exc:
             print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
             return 1
+        except KeyboardInterrupt:  # between Blender's calls
+            status = {"CANCELLED"}
+        if status == {"CANCELLED"}:  # the operator's only warning-level end: Ctrl-C
+            print("error: interrupted", file=sys.stderr)
+            return 130
     elapsed = time.perf_counter() - start
     attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
     settings = scene.gpis_render
@@ -380,7 +412,9 @@ def merge(args):
     except PartError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    out = os.path.abspath(args.out)
+    out = output_file(args.out)
+    if out is None:
+        return 1
     try:
         os.makedirs(os.path.dirname(out), exist_ok=True)
         write_multilayer_exr(out, passes, attributes=attributes)

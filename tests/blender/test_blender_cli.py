@@ -56,7 +56,8 @@ def test_cli_names_the_file_it_writes_when_the_name_is_not_exr(tiny_blend, tmp_p
 
 
 @pytest.mark.parametrize("option, value", [("--seed", 2**40), ("--resolution", "2x2"), ("--eta", "1e-300"),
-                                           ("--eta", "0.99999999")])
+                                           ("--eta", "0.99999999"), ("--resolution", "100000x8"),
+                                           ("--percentage", 40000), ("--processes", 5000)])
 def test_cli_refuses_settings_blender_cannot_hold(tiny_blend, tmp_path, option, value):
     done = run_module("operators.cli", "render", tiny_blend, "--out", tmp_path / "f.exr", option, value)
     assert done.returncode == 2 and "Traceback" not in done.stderr
@@ -81,6 +82,37 @@ def test_cli_reports_errors_with_exit_status_1(tiny_blend, tmp_path):
     assert done.stdout == ""
     assert re.search(r"^error: GPIS render settings: '.*not_a_folder' is not a folder$",
                      done.stderr, re.M), done.stderr
+
+
+@pytest.mark.parametrize("out, message", [
+    ("", "error: --out is empty; give the OpenEXR file to write"),
+    ("{tmp}", "error: --out {tmp}: is a folder; give the OpenEXR file to write in it (e.g. frame.exr)"),
+    ("{tmp}/new/", "error: --out {tmp}/new/: is a folder; give the OpenEXR file to write in it "
+                   "(e.g. frame.exr)"),
+])
+def test_cli_refuses_an_out_that_names_no_file(tiny_blend, tmp_path, out, message):
+    """An empty ``--out`` or a folder used to write ``<folder>.exr`` beside it."""
+    folder = tmp_path / "out"
+    folder.mkdir()
+    done = run_module("operators.cli", "render", tiny_blend, "--out", out.format(tmp=folder))
+    assert done.returncode == 1 and done.stderr.strip() == message.format(tmp=folder)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "tiny.blend"]
+    assert list(folder.iterdir()) == []
+
+
+def test_cli_names_a_file_that_is_not_a_blend_file_in_one_line(tmp_path):
+    fake = tmp_path / "notes.blend"
+    fake.write_text("not a blend file")
+    done = run_module("operators.cli", "render", fake, "--out", tmp_path / "f.exr")
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert done.stderr.startswith(f"error: {fake}: ") and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_cli_fills_the_hashes_of_a_single_frame_with_the_current_frame(tiny_blend, tmp_path):
+    done = run_module("operators.cli", "render", tiny_blend, "--out", tmp_path / "out" / "f_###.exr",
+                      "--samples", 1, "--passes", "Alpha")
+    assert done.returncode == 0, done.stderr
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["f_001.exr"]
 
 
 def test_bench_prints_one_row_per_method(tiny_blend):
