@@ -248,7 +248,8 @@ class GPISRenderEngine(bpy.types.RenderEngine):
     def view_draw(self, context, depsgraph):
 
         if self._viewport is not None:
-            self._texture = engine_viewport.draw(self, self._viewport, self._texture, context)
+            self._texture = engine_viewport.draw(self, self._viewport, self._texture, context,
+                                                 depsgraph)
 
 
 CLASSES = (GPISRenderEngine,)

@@ -26,7 +26,7 @@ from ..gpis_addon.render.passes import RAYS_PER_TILE, render_passes
 from ..gpis_addon.validation import ArgumentError
 from .engine_job import COMBINED, read_engine_job, result_pixels
 from .render_job import BuildStopped
-from .scene_reading import SceneError
+from .scene_reading import SceneError, check_memory
 
 PREVIEW_DIVIDER = 4
 # Sensor width of the cameras made from a projection (any value: the lens follows it).
@@ -50,7 +50,8 @@ def viewport_camera(view_matrix, window_matrix, width, height):
     """
     p = np.array(window_matrix, dtype=np.float64)
     matrix_world = np.linalg.inv(np.array(view_matrix, dtype=np.float64))
-    ycor = p[0, 0] * width / (p[1, 1] * height)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a degenerate view: Camera refuses it
+        ycor = p[0, 0] * width / (p[1, 1] * height)
     common = dict(resolution_x=width, resolution_y=height, resolution_percentage=100,
                   sensor_fit="HORIZONTAL", sensor_width=SENSOR_WIDTH, pixel_aspect_x=1.0,
                   pixel_aspect_y=ycor)
@@ -190,17 +191,27 @@ class ViewportSession:
         self.view = None
         self.error = None
         self.worker = None
+        self._fields = None  # the fields of the last worker, for the next one
+        self._unread = False  # the last read stopped at a bad view, before the scene
 
     def update(self, depsgraph, view):
         """Read the scene again (main thread) and restart, keeping the fields of
         the objects that did not change (``reusable_fields``)."""
         self.view = view
         old_job = self.job
-        old_fields = self.worker.fields if self.worker is not None else None
+        old_fields = self.worker.fields if self.worker is not None else self._fields
         if self.worker is not None:
             self.worker.stop()
+        self._unread = False
         try:
-            self.job = read_engine_job(depsgraph, camera=viewport_camera(*view), workers=1)
+            camera = viewport_camera(*view)
+        except ArgumentError as exc:  # the view's, not the scene's: read at the next good view
+            self.job, self.error, self._unread = None, exc, True
+            self._fields = old_fields
+            self.worker = None
+            return
+        try:
+            self.job = read_engine_job(depsgraph, camera=camera, workers=1)
             self.error = None
         except (SceneError, ArgumentError) as exc:
             self.job, self.error = None, exc
@@ -209,21 +220,35 @@ class ViewportSession:
             fields = reusable_fields(old_job, old_fields, self.job)
         self._start(fields)
 
-    def set_view(self, view):
-        """Follow the view; a changed one restarts the samples (True), keeping the fields."""
+    def set_view(self, view, depsgraph=None):
+        """Follow the view; a changed one restarts the samples (True), keeping the fields.
+
+        A view the camera model or the memory check refuses shows its error
+        and keeps the scene as read, so the next good view renders again;
+        a scene not read for a bad view is read then (from ``depsgraph``)."""
         if view == self.view:
             return False
+        if self.job is None and self._unread and depsgraph is not None:
+            self.update(depsgraph, view)
+            return True
         self.view = view
-        fields = None
         if self.worker is not None:
             self.worker.stop()
-            fields = self.worker.fields
-        if self.job is not None:
-            try:
-                self.job = replace(self.job, camera=viewport_camera(*view))
-            except ArgumentError as exc:
-                self.job, self.error = None, exc
-        self._start(fields)
+            self._fields = self.worker.fields
+            self.worker = None
+        if self.job is None:  # the scene as read has an error: only a new read clears it
+            return True
+        try:
+            camera = viewport_camera(*view)
+            job = self.job
+            check_memory(camera, job.options.passes, job.sdf_resolution, len(job.objects),
+                         job.options.workers, job.options.samples,
+                         job.options.n_steps if job.options.method == "uniform" else None)
+        except (ArgumentError, SceneError) as exc:
+            self.error = exc
+            return True
+        self.job, self.error = replace(self.job, camera=camera), None
+        self._start(self._fields)
         return True
 
     def latest(self):
@@ -276,12 +301,12 @@ class DrawnTexture:
         draw_texture_2d(self.texture, (0, 0), region_width, region_height)
 
 
-def draw(engine, session, texture, context):
+def draw(engine, session, texture, context, depsgraph=None):
     """``view_draw``: follow the view, draw the latest buffer; returns the texture kept."""
     import gpu
 
     region = context.region
-    session.set_view(view_key(region, context.region_data))
+    session.set_view(view_key(region, context.region_data), depsgraph)
     samples_done, pixels, width, height = session.latest()
     engine.update_stats("", session.status())
     if pixels is not None:

@@ -305,7 +305,7 @@ def read_gpis_objects(scene, view_layer, depsgraph):
             continue
         if obj.type != "MESH":
             raise SceneError(f"GPIS object '{obj.name}' is not a mesh "
-                             f"(it is a {obj.type.lower()} object)")
+                             f"(it is {'an' if obj.type[0] in 'AEIOU' else 'a'} {obj.type.lower()} object)")
         settings = obj.gpis
         kernel = read_kernel(obj, settings)
         owner = f"GPIS object '{obj.name}'"

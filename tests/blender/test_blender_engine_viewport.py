@@ -211,6 +211,35 @@ def test_a_changed_render_setting_reaches_the_evaluated_scene(extension, scene):
     session.free()
 
 
+def test_a_bad_view_shows_its_error_and_the_next_good_view_renders(extension, scene):
+    """A view the camera model refuses (a zero projection) shows its error and
+    keeps the scene as read, so the next good view renders again, with the
+    same fields; a first read stopped at a bad view reads the scene at the
+    next good one."""
+    viewport = module(extension, "engine_viewport")
+    _, view = preview_job(extension, scene)
+    bad = (view[0], tuple((0.0,) * 4 for _ in range(4)), *view[2:])
+    session = viewport.ViewportSession()
+    session.update(bpy.context.evaluated_depsgraph_get(), view)
+    session.worker.thread.join()
+    fields = session.worker.fields
+    assert session.set_view(bad) and session.worker is None
+    assert session.status().startswith("GPIS: lens must be a positive finite number")
+    assert session.set_view(view)
+    session.worker.thread.join()
+    assert session.status() == "GPIS preview | Sample 3/3"
+    assert all(a is b for a, b in zip(session.worker.fields, fields))
+    session.free()
+
+    fresh = viewport.ViewportSession()
+    fresh.update(bpy.context.evaluated_depsgraph_get(), bad)
+    assert fresh.job is None and fresh.status().startswith("GPIS: lens must be")
+    assert fresh.set_view(view, bpy.context.evaluated_depsgraph_get())
+    fresh.worker.thread.join()
+    assert fresh.status() == "GPIS preview | Sample 3/3"
+    fresh.free()
+
+
 def test_a_scene_error_shows_in_the_status_and_stops_the_preview(extension, scene):
     viewport = module(extension, "engine_viewport")
     _, view = preview_job(extension, scene)
