@@ -75,7 +75,8 @@ def companion_scene(scene, renderable=lambda obj: True):
     shown = set(gpis_objects(scene, renderable)
                 + [o for o in scene.objects if o.type == "LIGHT" and renderable(o)])
     for obj in list(companion.collection.objects):
-        if obj.type == "MESH" and obj not in shown:  # no longer GPIS, or gone from the scene
+        # no longer GPIS, no longer rendered, or gone from the scene
+        if obj.type in ("MESH", "LIGHT") and obj not in shown:
             companion.collection.objects.unlink(obj)
     linked = set(companion.collection.objects)
     for obj in shown:

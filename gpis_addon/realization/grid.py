@@ -382,7 +382,7 @@ class RealizationSampler:
             raise validation.ArgumentError(
                 f"a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
                 f"on its {minimal[0]}x{minimal[1]}x{minimal[2]} circulant torus needs "
-                f"{needed / 2**30:.{'2f' if needed < 2**50 else '3g'}} GiB, more than the memory "
+                f"{needed / 2**30:.{'2f' if needed < 2**60 else '3g'}} GiB, more than the memory "
                 f"limit of {max_bytes / 2**30:.2f} GiB; "
                 f"lower the resolution or lengthen the lengthscale"
             )
