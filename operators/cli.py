@@ -21,8 +21,8 @@ is the frame's (``operators.engine_job.frame_seed``), so frame ``N`` equals the
 engine's render of it.  The ``#`` characters of ``--out`` become the frame
 number, zero-padded to their count (the scene's current frame without
 ``--frame``, as F12 names its file); a range needs them.  One line is
-printed per frame.  The scene rendered is the one active when the file was
-saved.
+printed per frame.  ``--scene NAME`` renders that scene; by default the one
+active when the file was saved.
 
 With ``--sample-range START:STOP`` only samples START to STOP - 1 of the
 render are taken (``gpis_addon.render.passes.render_passes(sample_range=...)``)
@@ -258,6 +258,14 @@ def render(args):
         except RuntimeError as exc:  # not a .blend file, or a damaged one
             print(f"error: {args.blend}: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
             return 1
+        if args.scene is not None:
+            chosen = bpy.data.scenes.get(args.scene)
+            if chosen is None:
+                names = ", ".join(repr(s.name) for s in bpy.data.scenes)
+                print(f"error: --scene {args.scene}: {args.blend} has no such scene (it has {names})",
+                      file=sys.stderr)
+                return 1
+            bpy.context.window.scene = chosen
         scene = bpy.context.scene
         apply_render_overrides(scene, args)
         if frames is None:  # the scene's current frame, whose number fills any # as F12 does
@@ -375,6 +383,8 @@ def build_parser():
     render_parser = commands.add_parser("render", help="render a .blend file's GPIS passes")
     render_parser.add_argument("blend", help="the .blend file")
     render_parser.add_argument("--out", required=True, help="the multilayer OpenEXR file to write")
+    render_parser.add_argument("--scene", help="the scene to render (default: the one active "
+                                               "when the file was saved)")
     render_parser.add_argument("--verbose", action="store_true",
                                help="show Blender's own log lines and the operator's report")
     frames = render_parser.add_mutually_exclusive_group()

@@ -115,6 +115,31 @@ def test_cli_fills_the_hashes_of_a_single_frame_with_the_current_frame(tiny_blen
     assert [p.name for p in (tmp_path / "out").iterdir()] == ["f_001.exr"]
 
 
+def test_cli_renders_the_scene_it_is_given(tiny_blend, tmp_path):
+    """Without --scene the scene active when the file was saved; with it, the
+    scene named (its own size); an unknown name is refused, listing them."""
+    import bpy
+
+    other = bpy.data.scenes.new("Other")
+    for obj in bpy.context.scene.objects:
+        other.collection.objects.link(obj)
+    other.camera = bpy.context.scene.camera
+    other.render.resolution_x, other.render.resolution_y, other.render.resolution_percentage = 16, 10, 100
+    other.gpis_render.samples, other.gpis_render.sdf_resolution = 1, 32
+    two = tmp_path / "two.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(two))
+    sizes = {}
+    for scene in (None, "Other"):
+        chosen = () if scene is None else ("--scene", scene)
+        done = run_module("operators.cli", "render", two, "--out", tmp_path / "f.exr", *chosen)
+        assert done.returncode == 0, done.stderr
+        sizes[scene] = re.search(r": (\d+x\d+),", done.stdout).group(1)
+    assert sizes == {None: "12x8", "Other": "16x10"}
+    done = run_module("operators.cli", "render", two, "--out", tmp_path / "f.exr", "--scene", "Missing")
+    assert done.returncode == 1
+    assert done.stderr.strip() == f"error: --scene Missing: {two} has no such scene (it has 'Other', 'Scene')"
+
+
 def test_bench_prints_one_row_per_method(tiny_blend):
     done = run_module("operators.bench", "--blend", tiny_blend, "--size", 8, "--samples", 1,
                       "--processes", 1)
