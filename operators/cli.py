@@ -40,6 +40,7 @@ Ctrl-C cancels the cluster's pieces.
 import argparse
 import contextlib
 import importlib
+import io
 import os
 import shutil
 import struct
@@ -225,13 +226,20 @@ def extension_module(name):
     return importlib.import_module(f"{source_extension.MODULE_NAME}.{name}")
 
 
-def output_file(path):
+def output_file(path, blend=None):
     """The absolute path of the OpenEXR file ``--out`` names (``.exr`` added to a
-    name without it, as the render operator does), or None after an error
-    line when it names no file: empty, or a folder."""
+    name without it, as the render operator does; ``//`` is the folder of the
+    ``blend`` file, as in Blender), or None after an error line when it names
+    no file: empty, or a folder."""
     if not path.strip():
         print("error: --out is empty; give the OpenEXR file to write", file=sys.stderr)
         return None
+    if path.startswith("//"):
+        if blend is None:
+            print(f"error: --out {path}: // is the folder of a .blend file, and merge has none",
+                  file=sys.stderr)
+            return None
+        path = os.path.join(os.path.dirname(blend), path[2:])
     if path.endswith(("/", os.sep)) or os.path.isdir(path):
         print(f"error: --out {path}: is a folder; give the OpenEXR file to write in it "
               "(e.g. frame.exr)", file=sys.stderr)
@@ -245,7 +253,7 @@ def render(args):
     if not os.path.isfile(blend):
         print(f"error: {args.blend}: no such file", file=sys.stderr)
         return 1
-    out = output_file(args.out)
+    out = output_file(args.out, blend)
     if out is None:
         return 1
     frames = [args.frame] if args.frame is not None else args.frames
@@ -295,26 +303,21 @@ def render_frame(bpy, args, scene, out, label, client=None):
     scene.gpis_render.output_path = out
     start = time.perf_counter()
     if args.sample_range is not None or client is not None:
-        try:
-            with blender_log_silenced(not args.verbose):
-                result = render_in_process(bpy, args, out, client)
-        except KeyboardInterrupt:
-            print("error: interrupted", file=sys.stderr)
-            return 130
+        with blender_log_silenced(not args.verbose):
+            result = render_in_process(bpy, args, out, client)
         if result is None:
             return 1
     else:
         try:
-            with blender_log_silenced(not args.verbose):
-                status = bpy.ops.gpis.render_passes()
+            # Blender prints an operator's Python traceback before handing it back
+            # as this RuntimeError, whose text holds it: one error line is enough.
+            with blender_log_silenced(not args.verbose), contextlib.redirect_stderr(io.StringIO()):
+                bpy.ops.gpis.render_passes()
         except RuntimeError as exc:
+            if "KeyboardInterrupt" in str(exc):  # Ctrl-C, which Blender hands back as an error
+                raise KeyboardInterrupt from None
             print(f"error: {str(exc).removeprefix('Error: ').strip()}", file=sys.stderr)
             return 1
-        except KeyboardInterrupt:  # between Blender's calls
-            status = {"CANCELLED"}
-        if status == {"CANCELLED"}:  # the operator's only warning-level end: Ctrl-C
-            print("error: interrupted", file=sys.stderr)
-            return 130
     elapsed = time.perf_counter() - start
     attributes = extension_module("gpis_addon.render.exr").read_exr_attributes(out)
     settings = scene.gpis_render
@@ -444,7 +447,11 @@ def main(argv=None):
         return merge(args)
     if args.frames is not None and len(args.frames) > 1 and "#" not in args.out:
         parser.error("--frames needs # in --out for the frame number (e.g. frame_####.exr)")
-    return render(args)
+    try:
+        return render(args)
+    except KeyboardInterrupt:  # Ctrl-C, wherever it comes
+        print("error: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

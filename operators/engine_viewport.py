@@ -192,40 +192,35 @@ class ViewportSession:
         self.error = None
         self.worker = None
         self._fields = None  # the fields of the last worker, for the next one
-        self._unread = False  # the last read stopped at a bad view, before the scene
+        self._fields_job = None  # the job those fields are of, when the last read failed
+        self._unread = False  # the last read failed: read again at the next view
 
     def update(self, depsgraph, view):
         """Read the scene again (main thread) and restart, keeping the fields of
         the objects that did not change (``reusable_fields``)."""
         self.view = view
-        old_job = self.job
+        old_job = self.job if self.job is not None else self._fields_job
         old_fields = self.worker.fields if self.worker is not None else self._fields
         if self.worker is not None:
             self.worker.stop()
-        self._unread = False
-        try:
-            camera = viewport_camera(*view)
-        except ArgumentError as exc:  # the view's, not the scene's: read at the next good view
-            self.job, self.error, self._unread = None, exc, True
-            self._fields = old_fields
             self.worker = None
-            return
         try:
-            self.job = read_engine_job(depsgraph, camera=camera, workers=1)
-            self.error = None
+            self.job = read_engine_job(depsgraph, camera=viewport_camera(*view), workers=1)
+            self.error, self._unread = None, False
         except (SceneError, ArgumentError) as exc:
-            self.job, self.error = None, exc
-        fields = None
-        if self.job is not None:
-            fields = reusable_fields(old_job, old_fields, self.job)
-        self._start(fields)
+            # The view's camera or memory, or the scene: read again at the next view.
+            self.job, self.error, self._unread = None, exc, True
+            self._fields, self._fields_job = old_fields, old_job
+            return
+        self._start(reusable_fields(old_job, old_fields, self.job))
 
     def set_view(self, view, depsgraph=None):
         """Follow the view; a changed one restarts the samples (True), keeping the fields.
 
         A view the camera model or the memory check refuses shows its error
         and keeps the scene as read, so the next good view renders again;
-        a scene not read for a bad view is read then (from ``depsgraph``)."""
+        after a failed read the scene is read again (from ``depsgraph``), with
+        the fields of the last good read kept where they still apply."""
         if view == self.view:
             return False
         if self.job is None and self._unread and depsgraph is not None:
@@ -236,7 +231,7 @@ class ViewportSession:
             self.worker.stop()
             self._fields = self.worker.fields
             self.worker = None
-        if self.job is None:  # the scene as read has an error: only a new read clears it
+        if self.job is None:  # no depsgraph to read the scene again with
             return True
         try:
             camera = viewport_camera(*view)

@@ -232,7 +232,11 @@ def _tag_owner(settings, context):
     """A changed setting tags its object or scene for the depsgraph: Blender does
     not for properties defined in Python, so the rendered viewport (which
     reads the evaluated scene on the next depsgraph update) would not see it."""
-    settings.id_data.update_tag()
+    owner = settings.id_data
+    if isinstance(owner, bpy.types.Object):
+        owner.update_tag(refresh={"OBJECT"})  # not its geometry, which no GPIS setting changes
+    else:
+        owner.update_tag()
 
 
 def _tagging_owner(cls):

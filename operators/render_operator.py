@@ -207,10 +207,9 @@ class JobOperator:
         start = time.perf_counter()
         try:
             result = job.run()
-        except KeyboardInterrupt:  # Ctrl-C in a background script: a stop, not a bug
+        except KeyboardInterrupt:  # Ctrl-C in a background script: clean up, and stop it
             self._on_cancel(job)
-            self.report({"WARNING"}, f"{self.bl_label} interrupted (Ctrl-C): nothing was written")
-            return {"CANCELLED"}
+            raise
         except Exception as exc:  # reported like a worker's error
             return self._failed(job, exc)
         return self._finish(job, result, time.perf_counter() - start)

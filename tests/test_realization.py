@@ -255,7 +255,7 @@ def test_memory_refusal_gives_the_needed_size():
         RealizationSampler(FIELD, resolution=16, max_bytes=small.estimated_bytes / 100)
 
 
-@pytest.mark.parametrize("resolution", [10**6, 5 * 10**8, 2**31 - 1])
+@pytest.mark.parametrize("resolution", [10**6, 5 * 10**8, 2**31 - 1, 10**19])
 def test_a_resolution_whose_node_count_overflows_int64_is_refused(monkeypatch, resolution):
     """Node counts are exact integers: a grid of more than 2^63 nodes is refused
     with its true size (an int64 product wrapped around and let it through),

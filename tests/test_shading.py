@@ -154,8 +154,16 @@ def test_same_seed_same_image_any_batch_size_or_workers_and_no_nan():
     a = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=RAYS_PER_TILE)
     b = render(field, shading, camera, samples=2, seed=5, max_rays_per_batch=65536)
     c = render(field, shading, camera, samples=2, seed=6)
+    # This render is one piece, so it runs in this process whatever the workers.
     others = [b, render(field, shading, camera, samples=2, seed=5, workers=2)]
-    assert others[-1].stats["workers"] == 2
+    assert others[-1].stats["workers"] == 1
+    # One sample per piece of a larger image: two pieces, one per process.
+    large = camera_at(z=2.5, width=130, height=130)
+    one, two = (render(field, shading, large, samples=2, seed=5, workers=w,
+                       max_rays_per_batch=RAYS_PER_TILE) for w in (1, 2))
+    assert (one.stats["workers"], two.stats["workers"]) == (1, 2)
+    for name in ("Combined", "CombinedError"):
+        np.testing.assert_array_equal(one.passes[name], two.passes[name], err_msg=name)
     for other in others:
         for name in ("Combined", "CombinedError"):
             np.testing.assert_array_equal(a.passes[name], other.passes[name])

@@ -370,13 +370,16 @@ class RealizationSampler:
         else:
             lo, hi = _box("bounds", bounds)
         h = _grid_spacing(hi - lo, self.kernel, resolution, spacing)
-        cells = np.ceil((hi - lo) / h - 1e-9).astype(np.int64) + 2
-        self.shape = tuple(int(c) + 1 for c in cells)
+        cells = [math.ceil(c) + 2 for c in (hi - lo) / h - 1e-9]  # exact ints, however many
+        self.shape = tuple(c + 1 for c in cells)
         self.spacing = np.full(3, h)
-        self.origin = 0.5 * (lo + hi) - 0.5 * h * cells
+        self.origin = 0.5 * (lo + hi) - 0.5 * h * np.array(cells, dtype=np.float64)
 
         grid_bytes = (GRID_BYTES_PER_NODE + 8 * (keep - 1)) * math.prod(self.shape)
-        minimal = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in self.shape)
+        try:
+            minimal = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in self.shape)
+        except OverflowError:  # beyond any memory: the torus is at least 2n - 1 per axis
+            minimal = tuple(2 * n - 1 for n in self.shape)
         needed = grid_bytes + _torus_bytes(minimal)
         if needed > max_bytes:
             raise validation.ArgumentError(

@@ -628,7 +628,7 @@ def render_passes(fields, camera, samples=16, passes=("Alpha", "Depth", "Normal"
     stats = dict(total.counts)
     stats.update(discarded_rays=current.counts["rays"], march_calls=march_calls,
                  march_time=march_time,
-                 workers=workers if executor is None else workers_module.executor_slots(executor),
+                 workers=map_workers if executor is None else workers_module.executor_slots(executor),
                  wall_time=time.perf_counter() - start)
     identity = {}
     if given_range:

@@ -100,6 +100,13 @@ def test_cli_refuses_an_out_that_names_no_file(tiny_blend, tmp_path, out, messag
     assert list(folder.iterdir()) == []
 
 
+def test_cli_reads_double_slash_as_the_folder_of_the_blend_file(tiny_blend, tmp_path):
+    done = run_module("operators.cli", "render", tiny_blend, "--out", "//beside.exr",
+                      "--samples", 1, "--passes", "Alpha")
+    assert done.returncode == 0, done.stderr
+    assert (tiny_blend.parent / "beside.exr").is_file()
+
+
 def test_cli_names_a_file_that_is_not_a_blend_file_in_one_line(tmp_path):
     fake = tmp_path / "notes.blend"
     fake.write_text("not a blend file")

@@ -211,7 +211,7 @@ def test_a_changed_render_setting_reaches_the_evaluated_scene(extension, scene):
     session.free()
 
 
-def test_a_bad_view_shows_its_error_and_the_next_good_view_renders(extension, scene):
+def test_a_bad_view_shows_its_error_and_the_next_good_view_renders(extension, scene, monkeypatch):
     """A view the camera model refuses (a zero projection) shows its error and
     keeps the scene as read, so the next good view renders again, with the
     same fields; a first read stopped at a bad view reads the scene at the
@@ -237,6 +237,17 @@ def test_a_bad_view_shows_its_error_and_the_next_good_view_renders(extension, sc
     assert fresh.set_view(view, bpy.context.evaluated_depsgraph_get())
     fresh.worker.thread.join()
     assert fresh.status() == "GPIS preview | Sample 3/3"
+    fields = fresh.worker.fields
+    # A read refused for the view's memory: the next good view reads again,
+    # with the fields of the last good read.
+    reading = importlib.import_module(f"{extension}.operators.scene_reading")
+    monkeypatch.setattr(reading, "MEMORY_LIMIT_BYTES", 200 * 2**20)
+    fresh.update(bpy.context.evaluated_depsgraph_get(), (view[0], view[1], 6000, 4500))
+    assert fresh.job is None and fresh.status().startswith("GPIS: The render needs about")
+    assert fresh.set_view(view, bpy.context.evaluated_depsgraph_get())
+    fresh.worker.thread.join()
+    assert fresh.status() == "GPIS preview | Sample 3/3"
+    assert all(a is b for a, b in zip(fresh.worker.fields, fields))
     fresh.free()
 
 
