@@ -18,7 +18,7 @@ from .scene_reading import (
     _check_mesh,
     _frame_object,
     _world_mesh,
-    check_memory,
+    check_render_memory,
     ignored_effects,
     read_camera,
     read_gpis_objects,
@@ -180,8 +180,7 @@ def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
     objects = read_gpis_objects(scene, view_layer, depsgraph)
     holdouts = read_holdouts(view_layer, depsgraph)
     objects += holdouts
-    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
-                 options.samples, options.n_steps if options.method == "uniform" else None)
+    check_render_memory(camera, options, sdf_resolution, len(objects))
     shading = None
     if settings.pass_combined or settings.pass_combined_error:
         shading = read_shading(scene, view_layer, depsgraph, objects)

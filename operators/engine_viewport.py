@@ -26,7 +26,7 @@ from ..gpis_addon.render.passes import RAYS_PER_TILE, render_passes
 from ..gpis_addon.validation import ArgumentError
 from .engine_job import COMBINED, read_engine_job, result_pixels
 from .render_job import BuildStopped
-from .scene_reading import SceneError, check_memory
+from .scene_reading import SceneError, check_render_memory
 
 PREVIEW_DIVIDER = 4
 # Sensor width of the cameras made from a projection (any value: the lens follows it).
@@ -235,10 +235,8 @@ class ViewportSession:
             return True
         try:
             camera = viewport_camera(*view)
-            job = self.job
-            check_memory(camera, job.options.passes, job.sdf_resolution, len(job.objects),
-                         job.options.workers, job.options.samples,
-                         job.options.n_steps if job.options.method == "uniform" else None)
+            check_render_memory(camera, self.job.options, self.job.sdf_resolution,
+                                len(self.job.objects))
         except (ArgumentError, SceneError) as exc:
             self.error = exc
             return True

@@ -26,7 +26,7 @@ from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
     absolute_path,
-    check_memory,
+    check_render_memory,
     ignored_effects,
     prepare_folder,
     read_camera,
@@ -277,8 +277,7 @@ def read_job(context, output=True):
     sdf_resolution = read_sdf_resolution(settings)
     output_path = read_output_path(settings) if output else None
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
-    check_memory(camera, options.passes, sdf_resolution, len(objects), options.workers,
-                 options.samples, options.n_steps if options.method == "uniform" else None)
+    check_render_memory(camera, options, sdf_resolution, len(objects))
     shading = None
     if any(name in SHADED_PASSES for name in options.passes):
         shading = read_shading(scene, context.view_layer, depsgraph, objects)

@@ -92,7 +92,7 @@ def read_active_gpis_object(context):
         raise SceneError("No active object: select a mesh with GPIS enabled")
     if obj.type != "MESH":
         raise SceneError(f"The active object '{obj.name}' is not a mesh "
-                         f"(it is {'an' if obj.type[0] in 'AEIOU' else 'a'} {obj.type.lower()} object)")
+                         f"(it is {scene_reading.object_kind(obj)} object)")
     settings = obj.gpis
     if not settings.enabled:
         raise SceneError(f"GPIS is not enabled on the active object '{obj.name}' "

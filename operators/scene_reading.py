@@ -264,6 +264,12 @@ def read_material(obj, settings):
         raise SceneError(f"GPIS object '{obj.name}': {exc}") from None
 
 
+def object_kind(obj):
+    """``"a mesh"``, ``"an empty"``, ...: the kind of ``obj`` for a message."""
+    kind = obj.type.lower()
+    return f"{'an' if kind[0] in 'aeiou' else 'a'} {kind}"
+
+
 def _frame_object(obj, depsgraph):
     """``obj`` as it is in the frame of ``depsgraph``: a render's evaluated
     copy holds the frame's animated values (Render visibility, the GPIS
@@ -305,7 +311,7 @@ def read_gpis_objects(scene, view_layer, depsgraph):
             continue
         if obj.type != "MESH":
             raise SceneError(f"GPIS object '{obj.name}' is not a mesh "
-                             f"(it is {'an' if obj.type[0] in 'AEIOU' else 'a'} {obj.type.lower()} object)")
+                             f"(it is {object_kind(obj)} object)")
         settings = obj.gpis
         kernel = read_kernel(obj, settings)
         owner = f"GPIS object '{obj.name}'"
@@ -347,6 +353,13 @@ def read_render_options(settings, workers=1):
                          method=settings.method.lower(), eta=eta,
                          n_steps=int(settings.n_steps), n_max=n_max or None,
                          seed=int(settings.seed), workers=workers)
+
+
+def check_render_memory(camera, options, sdf_resolution, n_objects):
+    """``check_memory`` of a render with ``options`` (``RenderOptions``): their
+    passes, processes and samples, and N with the uniform method."""
+    check_memory(camera, options.passes, sdf_resolution, n_objects, options.workers, options.samples,
+                 options.n_steps if options.method == "uniform" else None)
 
 
 def check_memory(camera, passes, sdf_resolution, n_objects, workers=1, samples=1, n_steps=None):

@@ -45,9 +45,8 @@ variance of every node by the factor ``1 + w / (1 - 2 w)`` for
 This module never imports bpy.
 """
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
