@@ -19,6 +19,7 @@ import pytest
 
 from gpis_addon import GPIS, Matern32, Matern52, PlaneSDF, SphereSDF, SquaredExponential, march
 from gpis_addon.gp import markov
+from gpis_addon.marching import bracket
 from gpis_addon.marching.march import _MarkovHitRecorder
 from gpis_addon.marching.memory import RayMemory, secondary_memory
 from gpis_addon.gp.reference import dense_first_hits
@@ -216,11 +217,21 @@ def test_bridge_draws_have_the_exact_conditional_moments(order):
         sa_sb = np.concatenate([s_a0, m_b + np.linalg.cholesky(c_b) @ rng.standard_normal(p)])
         s_a = np.repeat(sa_sb[:p, None], n, axis=1)
         s_b = np.repeat(sa_sb[p:, None], n, axis=1)
-        s, clamped = markov.bridge_draw(model, s_a, s_b, np.full(n, x1), np.full(n, x2),
-                                        rng.standard_normal((p, n)))
-        assert not np.any(clamped) and np.all(np.isfinite(s))
         mean, cov = conditional(exact, list(range(p)), list(range(p, 3 * p)), sa_sb)
-        assert_standard_normal(whiten(s, mean, cov), f"bridge ({x1}, {x2})")
+        # Legs from the step table where they are on its grid, and computed.
+        for tabled in (True, False):
+            s, clamped = bridge(model, s_a, s_b, np.full(n, x1), np.full(n, x2), rng.standard_normal((p, n)),
+                                tabled)
+            assert not np.any(clamped) and np.all(np.isfinite(s))
+            assert_standard_normal(whiten(s, mean, cov), f"bridge ({x1}, {x2}), table {tabled}")
+
+
+def bridge(model, s_a, s_b, x1, x2, z, tabled=False):
+    """A bridge draw with legs from the step table where they are grid points
+    (``tabled``), or all computed."""
+    table = markov.TABLES[{2: "matern32", 3: "matern52"}[model.order]]
+    index = table.index if tabled else (lambda x: np.full(x.shape, -1))
+    return markov.table_bridge_draw(model, table, s_a, s_b, index(x1), x1, index(x2), x2, z)
 
 
 @pytest.mark.parametrize("name", ["matern32", "matern52"])
@@ -267,11 +278,13 @@ def test_table_draws_equal_the_direct_draws_bit_for_bit(name):
     direct = markov.forward_draw(model, s, x, z)
     tabled = markov.table_draw(model, table, s, k, x, z)
     assert np.array_equal(direct[0], tabled[0]) and np.array_equal(direct[1], tabled[1])
-    x2 = rng.uniform(1e-9, 5.0, n)
-    direct = markov.bridge_draw(model, s, s_b, x, x2, z)
-    for rows in (slice(None), k >= 0):
-        tabled = markov.table_bridge_draw(model, table, s[:, rows], s_b[:, rows], k[rows], x[rows], x2[rows],
-                                          z[:, rows])
+    k2 = rng.integers(0, table.x.size, n)
+    k2[::3] = -1
+    x2 = np.where(k2 >= 0, table.x[np.maximum(k2, 0)], rng.uniform(1e-9, 5.0, n))
+    direct = bridge(model, s, s_b, x, x2, z)
+    for rows in (slice(None), k >= 0, (k >= 0) & (k2 >= 0), (k < 0) & (k2 < 0)):
+        tabled = markov.table_bridge_draw(model, table, s[:, rows], s_b[:, rows], k[rows], x[rows], k2[rows],
+                                          x2[rows], z[:, rows])
         assert np.array_equal(direct[0][:, rows], tabled[0]) and np.array_equal(direct[1][rows], tabled[1])
 
 
@@ -323,10 +336,9 @@ def test_normals_have_the_conditional_gradient_moments(kernel):
     w = np.linalg.solve(s_cov, cross.T).T
     mean, cov = w @ states, g_cov - w @ cross.T
     n = 200_000
-    s_hit, clamped = markov.bridge_draw(model, np.repeat(states[:p, None], n, axis=1),
-                                        np.repeat(states[p:, None], n, axis=1),
-                                        np.full(n, lam * (t_hit - t_lo)), np.full(n, lam * (t_hi - t_hit)),
-                                        rng.standard_normal((p, n)))
+    s_hit, clamped = bridge(model, np.repeat(states[:p, None], n, axis=1), np.repeat(states[p:, None], n, axis=1),
+                            np.full(n, lam * (t_hit - t_lo)), np.full(n, lam * (t_hi - t_hit)),
+                            rng.standard_normal((p, n)))
     field = GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel)
     dd = np.tile(d, (n, 1))
     rec = _MarkovHitRecorder(field, np.zeros((n, 3)), dd, lambda rows: rng.standard_normal((rows.size, 3)),
@@ -597,26 +609,36 @@ def _grid_mismatch(table, k, x):
 @pytest.mark.parametrize("kernel", [Matern32(0.1, 0.2), Matern52(0.1, 0.2)], ids=["matern32", "matern52"])
 def test_table_steps_are_drawn_at_the_positions_the_march_records(kernel, monkeypatch):
     """A forward step or a refinement probe is placed at a grid step of the
-    table (rounded down) and drawn with that step's matrices. Both must be the
-    same grid point: one grid step apart (2^(1/32), 2.2%) the values would be
-    drawn for a place they are not recorded at, which the law tests are too
-    coarse to see. Every call of the march's table draws is recorded, and the
-    grid step it uses is compared with the distance between the positions it
-    draws at; the same comparison one grid step off is the negative control."""
+    table and drawn with that step's matrices; a probe's two legs, to it from
+    the bracket's low end and from it to the high end, are both grid steps.
+    Each must be the grid point the positions are apart: one grid step off
+    (0.8% to 1.6%) the values would be drawn for a place they are not
+    recorded at, which the law tests are too coarse to see. Every table draw
+    is recorded, and the grid step it uses is compared with the distance
+    between the positions it draws at (for probes, the positions the bracket
+    update receives next); the same comparison one grid step off is the
+    negative control."""
     table = markov.TABLES[kernel.name]
-    forward, bridges = [], []
-    table_draw, table_bridge_draw = markov.table_draw, markov.table_bridge_draw
+    forward, bridges, probes = [], [], []
+    table_draw, table_bridge_draw, update = markov.table_draw, markov.table_bridge_draw, bracket.update
 
     def record_forward(model, tab, s, k, x, z):
         forward.append((k.copy(), x.copy()))
         return table_draw(model, tab, s, k, x, z)
 
-    def record_bridge(model, tab, s_a, s_b, k1, x1, x2, z):
-        bridges.append((k1.copy(), x1.copy()))
-        return table_bridge_draw(model, tab, s_a, s_b, k1, x1, x2, z)
+    def record_bridge(model, tab, s_a, s_b, k1, x1, k2, x2, z):
+        bridges.append((k1.copy(), k2.copy()))
+        return table_bridge_draw(model, tab, s_a, s_b, k1, x1, k2, x2, z)
+
+    def record_update(b, crossed, probed, t_cur, f_cur, t_next, f_next):
+        if probed.size:
+            lam, t = b.lam[probed], t_next[probed]
+            probes.append((lam * (t - b.lo_t[probed]), lam * (b.hi_t[probed] - t)))
+        return update(b, crossed, probed, t_cur, f_cur, t_next, f_next)
 
     monkeypatch.setattr(markov, "table_draw", record_forward)
     monkeypatch.setattr(markov, "table_bridge_draw", record_bridge)
+    monkeypatch.setattr(bracket, "update", record_update)
     field = GPIS(SphereSDF([0.0, 0.0, 0.0], 1.0), kernel)
     rng = np.random.default_rng(11)
     n = 2000
@@ -624,11 +646,14 @@ def test_table_steps_are_drawn_at_the_positions_the_march_records(kernel, monkey
     d = np.tile([0.0, 0.0, 1.0], (n, 1))
     res = march(field, o, d, 0.0, 6.0, seed=2)
     assert res.sampler == "markov" and np.any(res.hit)
-    for calls, what in ((forward, "forward steps"), (bridges, "refinement probes")):
-        k = np.concatenate([c[0] for c in calls])
-        x = np.concatenate([c[1] for c in calls])
+    assert len(bridges) == len(probes)
+    legs = {"forward steps": (np.concatenate([k for k, _ in forward]), np.concatenate([x for _, x in forward]))}
+    for leg, what in enumerate(("first legs of probes", "second legs of probes")):
+        legs[what] = (np.concatenate([k[leg] for k in bridges]), np.concatenate([x[leg] for x in probes]))
+    smallest_gap = 1.0 / (2 ** (markov.TABLE_BITS + 1) - 1)
+    for what, (k, x) in legs.items():
         # A march that stepped only on the first grid point would test nothing.
         assert np.count_nonzero(k >= 1) > 1000, what
         assert _grid_mismatch(table, k, x) < 1e-4, what
         off_by_one = np.where(k >= 1, np.minimum(k + 1, table.x.size - 1), k)
-        assert _grid_mismatch(table, off_by_one, x) > 0.01, what
+        assert _grid_mismatch(table, off_by_one, x) > 0.5 * smallest_gap, what

@@ -43,18 +43,26 @@ information form (no subtraction of covariances):
     J    = Q1^{-1} + A2^T Q2^{-1} A2
     mean = A1 s_a + J^{-1} A2^T Q2^{-1} (s_b - A2 A1 s_a),   Cov = J^{-1},
 
-formed from the factors ``Q1 = L1 L1^T``, ``Q2 = L2 L2^T`` as
-``J = W^T W + V^T V`` with ``W = L1^{-1}``, ``V = L2^{-1} A2``.
+formed from the factors ``Q1 = L1 L1^T``, ``Q2 = L2 L2^T``: with ``W_i =
+L_i^{-1}`` and ``V = W_2 A2``, ``Q1^{-1} = W_1^T W_1``, ``A2^T Q2^{-1} A2 =
+V^T V`` and ``A2^T Q2^{-1} = V^T W_2``. Each term belongs to one leg, so a
+leg on the step table's grid takes its terms from the table.
 
 **Step table.** A march step may be shortened at will (a shorter step only
 lowers the chance of stepping over a crossing), so the marcher rounds its
-steps down to the geometric grid ``x_k = TABLE_LOW 2^(k / PER_OCTAVE)``, on
-which ``A(x_k)`` and the Cholesky factor of ``Q(x_k)`` are computed once
-(``StepTable``). A step then costs two gathers instead of the polynomials
-and a factorization per ray, and the draws stay exact; steps are at most
-``1 - 2^(-1 / PER_OCTAVE)`` (2.1%) shorter, so a march takes about 1% more
-forward steps. Steps off the grid (the last one to ``t_max``) are computed
-as before.
+steps down to the grid of the numbers ``x_k = 2^e (1 + j / 2^TABLE_BITS)``
+(``j < 2^TABLE_BITS``) in ``[TABLE_LOW, TABLE_HIGH)``: the float64 values
+whose significand ends after ``TABLE_BITS`` bits. Rounding down to it is
+clearing the other bits, and the grid index is the float's bit pattern
+shifted right (``StepTable.below``), with no logarithm. ``A(x_k)`` and the
+Cholesky factor of ``Q(x_k)`` are computed once (``StepTable``). A step then
+costs one gather instead of the polynomials and a factorization per ray,
+and the draws stay exact; steps are less than ``2^-TABLE_BITS`` (1.6%)
+shorter, so a march takes under 1% more forward steps. A refinement probe
+splits its bracket into two legs that are both on the grid
+(``StepTable.split``), so a bridge gathers its terms too. Steps off the
+grid (the last one to ``t_max``, and the legs of a bracket it opened) are
+computed as before.
 
 Arrays put the state components first and the rays last: states are
 ``(p, R)``, matrices ``(p, p, R)``.
@@ -64,13 +72,12 @@ from fractions import Fraction
 
 import numpy as np
 
-from .sampler import rays_einsum
-
 SERIES_BELOW = 0.1
 SERIES_TERMS = 16
 PIVOT_FLOOR = 1e-14
 BRIDGE_MIN_STEP = 1e-8
-TABLE_LOW, TABLE_HIGH, PER_OCTAVE = 1e-6, 1e3, 32
+TABLE_LOW, TABLE_HIGH, TABLE_BITS = 2.0**-20, 2.0**10, 6
+_TABLE_SHIFT = 52 - TABLE_BITS
 
 
 def _poly_derivative(c):
@@ -238,50 +245,91 @@ def _coefficients(polys):
 
 
 class StepTable:
-    """``A(x_k)`` and ``chol Q(x_k)`` of ``model`` on the grid
-    ``x_k = TABLE_LOW 2^(k / PER_OCTAVE)``, ``x_k <= TABLE_HIGH``
-    (module docstring)."""
+    """Per-step matrices of ``model`` on the grid of the module docstring,
+    ``x_k`` the float64 whose bit pattern is ``(B + k) << (52 - TABLE_BITS)``,
+    ``B`` that of ``TABLE_LOW``: for forward steps ``A(x_k)`` and ``L =
+    chol Q(x_k)``, for the legs of bridges the terms of ``first_leg_terms`` and
+    ``second_leg_terms``.
+    Each group is one ``(m p^2, count)`` array, gathered in one call."""
 
     def __init__(self, model):
         p = self.order = model.order
-        count = int(np.floor(np.log2(TABLE_HIGH / TABLE_LOW) * PER_OCTAVE)) + 1
-        self.x = TABLE_LOW * np.exp2(np.arange(count) / PER_OCTAVE)
+        self._base = _bits(TABLE_LOW) >> _TABLE_SHIFT
+        count = int((_bits(TABLE_HIGH) >> _TABLE_SHIFT) - self._base)
+        self.x = ((self._base + np.arange(count, dtype=np.int64)) << _TABLE_SHIFT).view(np.float64)
         transition, noise = model.step(self.x)
         factor, self.clamped = cholesky(noise)
-        self.transition = transition.reshape(p * p, count)
-        self.factor = factor.reshape(p * p, count)
-        self.inverse_factor = lower_inverse(factor).reshape(p * p, count)
-        self._scale = PER_OCTAVE / np.log(2.0)
-        self._after = np.append(self.x[1:], TABLE_HIGH)
+        precision = first_leg_terms(factor)
+        gain, gram = second_leg_terms(transition, factor)
+        self._forward = np.concatenate([transition, factor]).reshape(2 * p * p, count)
+        self._first = np.concatenate([transition, precision]).reshape(2 * p * p, count)
+        self._second = np.concatenate([transition, gain, gram]).reshape(3 * p * p, count)
 
     def below(self, x):
         """Per step ``x`` (R,) the index of the largest grid point ``<= x``, or
-        -1 where ``x`` lies outside ``[TABLE_LOW, TABLE_HIGH)``."""
-        x = np.asarray(x, dtype=np.float64)
-        with np.errstate(divide="ignore"):
-            k = np.floor(np.log(x * (1.0 / TABLE_LOW)) * self._scale)
-        off = ~((k >= -1) & (k <= self.x.size))
-        k[off] = 0
-        k = k.astype(np.intp)
-        np.clip(k, 0, self.x.size - 1, out=k)
-        # The logarithm's rounding may put x one grid step off either way.
-        k -= np.take(self.x, k) > x
-        k += np.take(self._after, k) <= x
-        k[off | (k < 0) | (k >= self.x.size)] = -1
+        -1 where ``x`` lies outside ``[TABLE_LOW, TABLE_HIGH)`` (or is NaN).
+
+        Positive floats are ordered as their bit patterns, so shifting out
+        the significand's low bits rounds down to the grid; a negative ``x``
+        has a negative pattern, a NaN or an infinity one above the grid."""
+        k = np.asarray(x, dtype=np.float64).view(np.int64) >> _TABLE_SHIFT
+        k -= self._base
+        k[k.view(np.uint64) >= np.uint64(self.x.size)] = -1
         return k
+
+    def index(self, x):
+        """The grid index of each ``x`` that is a grid point, else -1."""
+        k = self.below(x)
+        k[np.take(self.x, k) != x] = -1
+        return k
+
+    def split(self, span, fraction):
+        """Split brackets of ``span`` (R, in ``x``) near ``fraction`` (R, in
+        (0, 1)) into two legs: ``(x1, k1, x2, k2)``, ``x1 + x2 = span`` and
+        ``k`` each leg's grid index (-1 off the grid).
+
+        A span on the grid is ``M 2^q`` with ``2^TABLE_BITS <= M <
+        2^(TABLE_BITS + 1)``; ``x1 = j 2^q`` with ``j`` the integer nearest
+        ``fraction M`` in ``[1, M - 1]`` and ``x2 = (M - j) 2^q`` have at most
+        ``TABLE_BITS + 1`` significant bits, so both are grid points (when
+        ``2^q >= TABLE_LOW``) and both legs come from the table. Other spans
+        (a bracket opened by a step off the grid) take ``x1`` rounded down to
+        the grid and ``x2 = span - x1``, as computed."""
+        span = np.asarray(span, dtype=np.float64)
+        on = self.index(span) >= 0
+        quantum = ((span.view(np.int64) >> 52) << 52).view(np.float64) * 2.0 ** -TABLE_BITS
+        on &= quantum >= TABLE_LOW
+        x1 = fraction * span
+        k1 = self.below(x1)
+        x1 = np.where(k1 >= 0, np.take(self.x, k1), x1)
+        if np.any(on):
+            rows = np.flatnonzero(on)
+            q, m = quantum[rows], span[rows] / quantum[rows]
+            x1[rows] = np.clip(np.rint(fraction[rows] * m), 1.0, m - 1.0) * q
+        x2 = span - x1
+        return x1, self.index(x1), x2, self.index(x2)
 
     def factors(self, k):
         """``(A, L, clamped)`` at grid indices ``k >= 0``: ``(p, p, R)`` twice and (R,)."""
-        return self._gather(self.factor, k)
+        return self._gather(self._forward, k)
 
-    def inverse_factors(self, k):
-        """``(A, L^{-1}, clamped)`` at grid indices ``k >= 0``."""
-        return self._gather(self.inverse_factor, k)
+    def first_legs(self, k):
+        """``(A, Q^{-1}, clamped)`` at grid indices ``k >= 0``: a bridge's leg to its probe."""
+        return self._gather(self._first, k)
 
-    def _gather(self, factor, k):
+    def second_legs(self, k):
+        """``(A, A^T Q^{-1}, A^T Q^{-1} A, clamped)`` at grid indices ``k >= 0``: a leg from the probe."""
+        return self._gather(self._second, k)
+
+    def _gather(self, group, k):
         p = self.order
-        return (np.take(self.transition, k, axis=1).reshape(p, p, -1),
-                np.take(factor, k, axis=1).reshape(p, p, -1), np.take(self.clamped, k))
+        rows = np.take(group, k, axis=1).reshape(-1, p, p, k.shape[0])
+        return tuple(rows) + (np.take(self.clamped, k),)
+
+
+def _bits(value):
+    """The bit pattern of a float64 as an int64."""
+    return int(np.array(value, dtype=np.float64).view(np.int64))
 
 
 MODELS = {"matern32": MaternStateSpace(2), "matern52": MaternStateSpace(3)}
@@ -449,64 +497,97 @@ def table_draw(model, table, s, k, x, z):
     return out, clamped
 
 
-def bridge_draw(model, s_a, s_b, x1, x2, z):
-    """``s(t) | s(a), s(b)`` with ``x1 = lambda (t - a)``, ``x2 = lambda (b - t)`` (R,).
+def first_leg_terms(L):
+    """``Q^{-1} = W^T W`` (``W = L^{-1}``) for steps ``Q = L L^T`` (p, p, R) to a
+    bridge's probe, whose lower triangle the bridge adds to ``J`` (the upper
+    triangle holds the same arrays)."""
+    p = L.shape[0]
+    w = lower_inverse(L)
+    precision = np.empty_like(L)
+    for i in range(p):
+        for j in range(i + 1):
+            acc = w[i, i] * w[i, j]
+            for k in range(i + 1, p):
+                acc += w[k, i] * w[k, j]
+            precision[i, j] = acc
+            precision[j, i] = acc
+    return precision
 
-    Information form of the module docstring; steps shorter than
-    ``BRIDGE_MIN_STEP`` (in ``x``) are lengthened to it so that ``Q1`` and
-    ``Q2`` stay invertible (a shift of at most 1e-8 / lambda along the ray).
+
+def second_leg_terms(A, L):
+    """``(A^T Q^{-1}, A^T Q^{-1} A)`` for steps ``(A, L)``, ``Q = L L^T``, from a
+    bridge's probe: the gain on ``s_b`` and the term added to ``J``, formed
+    from ``W = L^{-1}`` and ``V = W A`` as ``V^T W`` and ``V^T V`` (the
+    latter's lower triangle, mirrored)."""
+    p = L.shape[0]
+    w = lower_inverse(L)
+    v = np.empty_like(A)
+    for i in range(p):
+        for j in range(p):
+            acc = w[i, 0] * A[0, j]
+            for k in range(1, i + 1):
+                acc += w[i, k] * A[k, j]
+            v[i, j] = acc
+    gain, gram = np.empty_like(A), np.empty_like(A)
+    for i in range(p):
+        for j in range(p):
+            acc = v[j, i] * w[j, j]
+            for k in range(j + 1, p):
+                acc += v[k, i] * w[k, j]
+            gain[i, j] = acc
+        for j in range(i + 1):
+            acc = v[0, i] * v[0, j]
+            for k in range(1, p):
+                acc += v[k, i] * v[k, j]
+            gram[i, j] = acc
+            gram[j, i] = acc
+    return gain, gram
+
+
+def table_bridge_draw(model, table, s_a, s_b, k1, x1, k2, x2, z):
+    """``s(t) | s(a), s(b)``, the legs ``x1 = lambda (t - a)`` and ``x2 = lambda
+    (b - t)`` (R,) given by grid indices ``k1``, ``k2`` of ``table``, or where
+    these are -1 by ``x1``, ``x2`` themselves.
+
+    Information form of the module docstring; legs off the grid shorter than
+    ``BRIDGE_MIN_STEP`` are lengthened to it so that ``Q1`` and ``Q2`` stay
+    invertible (a shift of at most 1e-8 / lambda along the ray).
     Returns ``(state, clamped)``, ``clamped`` (R,) as in ``cholesky``.
     """
-    x1 = np.maximum(x1, BRIDGE_MIN_STEP)
-    x2 = np.maximum(x2, BRIDGE_MIN_STEP)
-    n = x1.shape[0]
-    a, q = model.step(np.concatenate([x1, x2]))
-    l12, c12 = cholesky(q)
-    state, cj = _bridge(a[:, :, :n], lower_inverse(l12[:, :, :n]), a[:, :, n:], l12[:, :, n:], s_a, s_b, z)
-    return state, c12[:n] | c12[n:] | cj
-
-
-def table_bridge_draw(model, table, s_a, s_b, k1, x1, x2, z):
-    """``bridge_draw`` whose first steps are given by grid indices ``k1`` of
-    ``table`` (``x1`` where ``k1`` is -1)."""
-    a1, w1, c1 = table.inverse_factors(np.maximum(k1, 0))
+    a1, precision1, c1 = table.first_legs(np.maximum(k1, 0))
+    a2, gain2, gram2, c2 = table.second_legs(np.maximum(k2, 0))
     off = np.flatnonzero(k1 < 0)
-    x2 = np.maximum(x2, BRIDGE_MIN_STEP)
     if off.size:
-        n_off = off.size
-        a, q = model.step(np.concatenate([np.maximum(x1[off], BRIDGE_MIN_STEP), x2]))
-        a2 = a[:, :, n_off:]
-        l12, c12 = cholesky(q)
-        a1[:, :, off] = a[:, :, :n_off]
-        w1[:, :, off] = lower_inverse(l12[:, :, :n_off])
-        c1[off] = c12[:n_off]
-        l2, c2 = l12[:, :, n_off:], c12[n_off:]
-    else:
-        a2, q2 = model.step(x2)
-        l2, c2 = cholesky(q2)
-    state, cj = _bridge(a1, w1, a2, l2, s_a, s_b, z)
+        a1[:, :, off], precision1[:, :, off], c1[off] = _direct_first_legs(model, x1[off])
+    off = np.flatnonzero(k2 < 0)
+    if off.size:
+        a2[:, :, off], gain2[:, :, off], gram2[:, :, off], c2[off] = _direct_second_legs(model, x2[off])
+    state, cj = _bridge(a1, precision1, a2, gain2, gram2, s_a, s_b, z)
     return state, c1 | c2 | cj
 
 
-def _bridge(a1, w1, a2, l2, s_a, s_b, z):
-    """The bridge draw of the module docstring from ``A1``, ``W1 = L1^{-1}``,
-    ``A2`` and ``L2``; returns ``(state, clamped)`` of the factor of ``J``."""
-    p, n = a1.shape[0], a1.shape[2]
-    # With V = L2^{-1} A2: J = W1^T W1 + V^T V (lower triangle).
-    v = solve_lower(l2, a2)
-    j = np.zeros((p, p, n))
-    for r in range(p):
-        for c in range(r + 1):
-            acc = v[0, r] * v[0, c]
-            for k in range(1, p):
-                acc += v[k, r] * v[k, c]
-            for k in range(r, p):
-                acc += w1[k, r] * w1[k, c]
-            j[r, c] = acc
+def _direct_first_legs(model, x):
+    """``(A, Q^{-1}, clamped)`` of steps ``x`` lengthened to ``BRIDGE_MIN_STEP``."""
+    a, q = model.step(np.maximum(x, BRIDGE_MIN_STEP))
+    factor, clamped = cholesky(q)
+    return a, first_leg_terms(factor), clamped
+
+
+def _direct_second_legs(model, x):
+    """``(A, A^T Q^{-1}, A^T Q^{-1} A, clamped)`` of steps ``x`` lengthened to ``BRIDGE_MIN_STEP``."""
+    a, q = model.step(np.maximum(x, BRIDGE_MIN_STEP))
+    factor, clamped = cholesky(q)
+    return (a,) + second_leg_terms(a, factor) + (clamped,)
+
+
+def _bridge(a1, precision1, a2, gain2, gram2, s_a, s_b, z):
+    """The bridge draw of the module docstring: ``J = Q1^{-1} + A2^T Q2^{-1} A2``
+    and the mean ``A1 s_a + J^{-1} A2^T Q2^{-1} (s_b - A2 A1 s_a)``; returns
+    ``(state, clamped)`` of the factor of ``J``."""
+    p = a1.shape[0]
+    lj, cj = cholesky([[precision1[r, c] + gram2[r, c] for c in range(r + 1)] for r in range(p)])
     m1 = matvec(a1, s_a)
-    y = solve_lower(l2, s_b - matvec(a2, m1))
-    gain_in = rays_einsum("krn,kn->rn", v, y)
-    lj, cj = cholesky(j)
+    gain_in = matvec(gain2, s_b - matvec(a2, m1))
     return m1 + solve_upper_t(lj, solve_lower(lj, gain_in) + z), cj
 
 

@@ -377,7 +377,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         crossed = marching & (np.signbit(f_next) != np.signbit(w.f_cur))
         probed = w.alive & w.refining
         converged = bracket.converged(w, probed, f_next, width, w.tol)
-        bracket.update(w, crossed, probed, w.t_cur, w.f_cur, t_next, f_next)
+        bracket.update(w, np.flatnonzero(crossed), np.flatnonzero(probed), w.t_cur, w.f_cur, t_next, f_next)
         w.refining |= crossed
 
         advanced = marching & ~crossed

@@ -3,10 +3,12 @@
 The march is that of ``gpis_addon.marching.adaptive``: the same band
 clipping and mean pre-march, the same step ``max(D_long, D_local, floor)``
 from the bounds of eq. (1)-(2), the same Illinois refinement and the same
-stopping rules, except that march steps and refinement probes (measured from
-the bracket's low end) are rounded down to the grid of exact precomputed
-steps of ``gpis_addon.gp.markov.StepTable``: shorter steps only make a miss
-less likely. Only the draws differ. Along the ray the GP part is
+stopping rules, except that march steps are rounded down to the grid of
+exact precomputed steps of ``gpis_addon.gp.markov.StepTable`` (shorter steps
+only make a miss less likely) and that a refinement probe moves from the
+Illinois point by at most 1/128 of its bracket, so that both its legs lie on
+that grid (``StepTable.split``; any probe inside the bracket chosen from the
+values drawn so far keeps the law exact). Only the draws differ. Along the ray the GP part is
 Gauss-Markov in the state ``(g, g')`` (3/2) or ``(g, g', g'')`` (5/2)
 (``gpis_addon.gp.markov``), so
 
@@ -16,9 +18,12 @@ Gauss-Markov in the state ``(g, g')`` (3/2) or ``(g, g', g'')`` (5/2)
 - a refinement probe inside a bracket ``[t_lo, t_hi]`` is a Gaussian bridge
   between the two bracketing states, which by the Markov property is its law
   given every value drawn on the ray;
-- at the hit ``t*`` a last bridge gives the along-ray derivative ``g'(t*)``
-  for the normal (``gpis_addon.marching.march``); these are drawn for all
-  hits of the batch at once, at its end.
+- the hit is the end of the final bracket with the smaller ``|f|``
+  (``bracket.nearer_ends``): within the refinement tolerance of the crossing
+  as the interpolated point of the other marchers is, and its state was
+  drawn, so the along-ray derivative ``g'`` for the normal
+  (``gpis_addon.marching.march``) is the state's own, exact given the ray
+  with no further draw.
 
 A ray may start from a known state: ``StartState`` holds the value (renewal
 memory) and the along-ray slope (renewal+) observed at a point of the ray
@@ -34,7 +39,7 @@ from .adaptive import (BatchResult, RayArrays, band_start, compaction_due, cross
                        march_step, retire, settle, start_slopes, step_constants, track_slopes)
 from .memory import MAX_POINTS
 from ..workers import Stopped
-from .streams import BACKWARD, BRIDGES, HIT_BRIDGE, START, START_KNOWN, VALUES
+from .streams import BACKWARD, BRIDGES, START, START_KNOWN, VALUES
 from ..validation import ArgumentError
 
 ON_RAY_TOLERANCE = 1e-9
@@ -130,8 +135,9 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     Arguments as ``march_adaptive`` (``should_stop()`` is asked before every
     step; True raises ``gpis_addon.workers.Stopped``); ``start`` a
     ``StartState`` or None.
-    ``on_hit(indices, along, slots, n)`` receives, for rays that hit, the
-    GP's along-ray derivative ``g'(t*)`` drawn at the hit given the ray and,
+    ``on_hit(indices, along, slots, n)`` receives, once for the batch's hits,
+    the GP's along-ray derivative ``g'`` at each hit (from the state drawn
+    there) and,
     with ``keep_values``, the last ``MAX_POINTS`` drawn values as slots
     ``t``/``y`` (``y = f - mu``) with their count ``n``.
     """
@@ -164,7 +170,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     w = RayArrays(index=idx, o=o, d=d, t_max=t_max[idx], lam=rate[idx], floor=ray_floor, tol=ray_tol,
                   band=band[idx], sqrt_m=sqrt_m[idx], t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
                   count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
-                  alive=np.ones(idx.size, dtype=bool), **bracket.new_brackets(t_cur, f_cur))
+                  alive=np.ones(idx.size, dtype=bool), span=np.zeros(idx.size),
+                  **bracket.new_brackets(t_cur, f_cur))
     local = start_slopes(mean, w, x_cur, ceta * w.sqrt_m)
     hits = []
     # The states (p, R) have the rays on their last axis, so they are kept beside ``w``.
@@ -195,6 +202,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         w.count += behind
         w.refining = behind & (np.signbit(f_back) == np.signbit(mu_before[idx]))
         bracket.open_behind(w, w.refining, t_back, f_back)
+        w.span[w.refining] = (w.lam * (t_cur - t_back))[w.refining]
         back_lo = w.refining[rows]
         s_lo[:, rows[back_lo]] = s_back[:, back_lo]
         if keep_values:
@@ -211,15 +219,14 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         grid = table.below(w.lam * step)
         grid[t_march >= w.t_max] = -1
         on_grid = grid >= 0
-        t_march = np.minimum(np.where(on_grid, w.t_cur + np.take(table.x, grid) / w.lam, t_march), w.t_max)
-        probe, width = bracket.probe_points(w)
+        x_grid = np.take(table.x, grid)
+        t_next = np.minimum(np.where(on_grid, w.t_cur + x_grid / w.lam, t_march), w.t_max)
+        width = w.hi_t - w.lo_t
         br = np.flatnonzero(w.refining)
         if br.size:
-            # Probes rounded down to a grid step from the bracket's low end.
-            lam_br, lo_br = w.lam[br], w.lo_t[br]
-            grid_br = table.below(lam_br * (probe[br] - lo_br))
-            probe[br] = np.where(grid_br >= 0, lo_br + np.take(table.x, grid_br) / lam_br, probe[br])
-        t_next = np.where(w.refining, probe, t_march)
+            # Probes split each bracket into two legs on the table's grid (``StepTable.split``).
+            x1, k1, x2, k2 = table.split(w.span[br], bracket.probe_fractions(w, br))
+            t_next[br] = w.lo_t[br] + x1 / w.lam[br]
         x_next = w.o + t_next[:, None] * w.d
         mu_next = mean.value(x_next)
         # While most rows march, every row steps forward (rows that refine or
@@ -243,9 +250,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                     streams.normal(w.index[stepping], w.count[stepping], VALUES, p))
                 determined += int(np.count_nonzero(c))
         if br.size:
-            s_next[:, br], c = markov.table_bridge_draw(
-                model, table, s_lo[:, br], s_hi[:, br], grid_br, lam_br * (t_next[br] - lo_br),
-                lam_br * (w.hi_t[br] - t_next[br]), streams.normal(w.index[br], w.count[br], BRIDGES, p))
+            s_next[:, br], c = markov.table_bridge_draw(model, table, s_lo[:, br], s_hi[:, br], k1, x1, k2, x2,
+                                                        streams.normal(w.index[br], w.count[br], BRIDGES, p))
             determined += int(np.count_nonzero(c))
         f_next = mu_next + sigma * s_next[0]
         if keep_values:
@@ -258,9 +264,15 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         crossed = w.alive & ~w.refining & (np.signbit(f_next) != np.signbit(w.f_cur))
         probed = w.alive & w.refining
         converged = bracket.converged(w, probed, f_next, width, w.tol)
-        move_lo, move_hi = bracket.update(w, crossed, probed, w.t_cur, w.f_cur, t_next, f_next)
-        s_lo = np.where(crossed, s_cur, np.where(move_lo, s_next, s_lo))
-        s_hi = np.where(crossed | move_hi, s_next, s_hi)
+        opened = np.flatnonzero(crossed)
+        # A bracket's span in ``x``: the step that opened it, then the leg it keeps.
+        w.span[opened] = np.where(grid[opened] >= 0, x_grid[opened],
+                                  w.lam[opened] * (t_next[opened] - w.t_cur[opened]))
+        move_lo, move_hi, lower = bracket.update(w, opened, br, w.t_cur, w.f_cur, t_next, f_next)
+        if br.size:
+            w.span[br] = np.where(lower, x2, x1)
+        s_lo[:, opened], s_hi[:, opened] = s_cur[:, opened], s_next[:, opened]
+        s_lo[:, move_lo], s_hi[:, move_hi] = s_next[:, move_lo], s_next[:, move_hi]
         w.refining |= crossed
 
         advanced = w.alive & ~w.refining
@@ -273,12 +285,10 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
             hit_rows = np.flatnonzero(hit)
             if hit_rows.size:
                 g = w.index[hit_rows]
-                out.t[g], out.slope[g], frac = bracket.hits(w, hit_rows)
+                out.t[g], out.slope[g], low = bracket.nearer_ends(w, hit_rows)
                 if on_hit is not None:
-                    lh = w.lam[hit_rows]
-                    span = w.hi_t[hit_rows] - w.lo_t[hit_rows]
-                    hit = {"index": g, "lo": s_lo[:, hit_rows], "hi": s_hi[:, hit_rows], "lam": lh,
-                           "x1": lh * frac * span, "x2": lh * (1.0 - frac) * span}
+                    s_end = np.where(low, s_lo[:, hit_rows], s_hi[:, hit_rows])
+                    hit = {"index": g, "along": sigma * w.lam[hit_rows] * s_end[1]}
                     if keep_values:
                         hit.update(t=w.ring_t[hit_rows], y=w.ring_y[hit_rows],
                                    kept=np.minimum(w.count[hit_rows], MAX_POINTS))
@@ -290,21 +300,9 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
         s_cur, s_lo, s_hi = (np.take(s, keep, axis=1) for s in (s_cur, s_lo, s_hi))
         w.take(keep)
     if hits:
-        determined += _draw_hit_slopes(model, sigma, streams, hits, keep_values, on_hit)
+        # One call for the batch's hits: memory recorders store them together.
+        hit = {key: np.concatenate([h[key] for h in hits]) for key in hits[0]}
+        slots, kept = ({"t": hit["t"], "y": hit["y"]}, hit["kept"]) if keep_values else (None, None)
+        on_hit(hit["index"], hit["along"], slots, kept)
     out.determined = determined
     return out
-
-
-def _draw_hit_slopes(model, sigma, streams, hits, keep_values, on_hit):
-    """The along-ray derivative ``g'(t*)`` of every hit of the batch, drawn as
-    bridges in one call (elementwise, so a ray's draw does not depend on the
-    others), handed to ``on_hit``; returns the count of clamped pivots."""
-    hit = {key: np.concatenate([h[key] for h in hits], axis=-1 if key in ("lo", "hi") else 0)
-           for key in hits[0]}
-    s_hit, clamped = markov.bridge_draw(model, hit["lo"], hit["hi"], hit["x1"], hit["x2"],
-                                        streams.normal(hit["index"], 0, HIT_BRIDGE, model.order))
-    slots, kept = None, None
-    if keep_values:
-        slots, kept = {"t": hit["t"], "y": hit["y"]}, hit["kept"]
-    on_hit(hit["index"], sigma * hit["lam"] * s_hit[1], slots, kept)
-    return int(np.count_nonzero(clamped))

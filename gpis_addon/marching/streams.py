@@ -15,10 +15,13 @@ random 64-bit keys has probability below ``rays^2 * words / 2^64``.
 
 Standard normals are made from pairs of words by Box-Muller: with ``u1``
 in (0, 1] and ``u2`` in [0, 1) taken from the top 53 bits, ``r = sqrt(-2 ln
-u1)`` and ``theta = 2 pi u2``, ``r cos theta`` and ``r sin theta`` are two
-independent exact N(0, 1) for uniform ``u1``, ``u2`` (tails reach 8.6 sigma
-at 53 bits); they are formed from ``t = tan(theta / 2)`` as
-``cos theta = (1 - t^2) / (1 + t^2)``, ``sin theta = 2 t / (1 + t^2)``.
+u1)`` and ``theta = 2 pi u2 - pi``, ``r cos theta`` and ``r sin theta`` are
+two independent exact N(0, 1) for uniform ``u1``, ``u2`` (tails reach 8.6
+sigma at 53 bits). ``u1 = (k + 1) 2^-53`` is exact, so ``ln`` needs no
+``log1p``. The cosine and sine come from ``t = tan(theta / 4)``, whose
+argument stays in [-pi/4, pi/4) (no range reduction): with ``a = 1 - t^2``
+and ``b = 2 t``, ``cos theta = (a^2 - b^2) / (1 + t^2)^2`` and ``sin theta =
+2 a b / (1 + t^2)^2`` (the half-angle formulas twice).
 
 Words are addressed by ``(stream, counter, j)``: ``stream`` (< 256) names
 what the normal is for (a marcher's value draws, its bridge draws, the
@@ -40,7 +43,7 @@ _STREAM_SHIFT = np.uint64(56)
 with np.errstate(over="ignore"):
     _WORD_OFFSETS = [np.uint64(j + 1) * _GOLDEN for j in range(8)]
 
-VALUES, BRIDGES, START, START_KNOWN, HIT_BRIDGE, GRADIENT, BACKWARD = range(7)
+VALUES, BRIDGES, START, START_KNOWN, GRADIENT, BACKWARD = range(6)
 
 
 def _mix(x):
@@ -93,16 +96,27 @@ class RayStreams:
         _mix(words)
         words >>= _S11
         u = words.view(np.int64).astype(np.float64)
-        u *= 2.0**-53
-        radius = np.sqrt(-2.0 * np.log1p(-u[:pairs]))
-        # cos and sin of theta = 2 phi from t = tan(phi), phi = pi u2 (numpy's
-        # float64 tan is vectorised, its cos and sin are not).
-        t = np.tan(np.pi * u[pairs:])
-        t2 = t * t
-        radius /= 1.0 + t2
+        u1 = u[:pairs]
+        u1 += 1.0
+        u1 *= 2.0**-53
+        radius = np.log(u1)
+        radius *= -2.0
+        np.sqrt(radius, out=radius)
+        u2 = u[pairs:]
+        u2 *= 0.5 * np.pi * 2.0**-53
+        u2 -= 0.25 * np.pi
+        t = np.tan(u2)
+        b = t + t
+        t *= t
+        a = 1.0 - t
+        t += 1.0
+        t *= t
+        radius /= t
         if p is None:
-            return radius[0] * (1.0 - t2[0])
+            return radius[0] * (a[0] - b[0]) * (a[0] + b[0])
         z = np.empty((2 * pairs,) + keys.shape)
-        np.multiply(radius, 1.0 - t2, out=z[:pairs])
-        np.multiply(radius, 2.0 * t, out=z[pairs:])
+        np.multiply(a - b, a + b, out=z[:pairs])
+        z[:pairs] *= radius
+        np.multiply(a, b, out=z[pairs:])
+        z[pairs:] *= 2.0 * radius
         return z[:width]
