@@ -518,6 +518,28 @@ def test_markov_march_with_an_anisotropic_kernel_matches_dense_reference():
     assert p > ALPHA, f"KS p-value {p:.2e}; hit rate {res.hit.mean():.3f} vs {np.isfinite(ref).mean():.3f}"
 
 
+@pytest.mark.parametrize("kernel", [Matern32(0.1, 0.3), Matern52(0.1, 0.3)], ids=["matern32", "matern52"])
+def test_global_memory_of_a_state_space_hit_holds_its_point_once(kernel):
+    """A state-space hit is a bracket end whose value was drawn and kept. Memory
+    records the hit as ``f = 0`` there, so the drawn value at the same point
+    is left out: with both, ``global`` memory held two values at one point (a
+    duplicate observation that contradicts itself), and secondary rays started
+    from the drawn side, half of them just past the surface."""
+    n = 4000
+    rng = np.random.default_rng(5)
+    o = np.column_stack([rng.uniform(-1.0, 1.0, (n, 2)), np.full(n, 2.0)])
+    d = np.tile([0.0, 0.0, -1.0], (n, 1))
+    first = march(GPIS(PlaneSDF([0.0, 0.0, 1.0], 0.0), kernel), o, d, seed=3, keep_memory=True)
+    assert first.sampler == "markov" and first.n_hits > 0.9 * n
+    rows = np.flatnonzero(first.hit)
+    glob = secondary_memory(first, rows, first.normal[rows], "global")
+    values = ~glob.is_derivative & (np.arange(glob.size)[None, :] < glob.count[:, None])
+    gap = np.linalg.norm(glob.points - first.position[rows][:, None, :], axis=2)
+    # The hit's own observation (f = 0) is the one value slot at distance 0.
+    at_hit = np.count_nonzero(values & (gap == 0.0), axis=1)
+    assert np.all(at_hit == 1), np.bincount(at_hit)
+
+
 def test_each_secondary_ray_gets_the_sampler_its_own_memory_allows():
     """``markov_startable`` decides per ray, and a shaded stage groups rays by it: a
     ray that carries no memory on an object, or on-ray (renewal+) memory, keeps the

@@ -5,10 +5,11 @@ clipping and mean pre-march, the same step ``max(D_long, D_local, floor)``
 from the bounds of eq. (1)-(2), the same Illinois refinement and the same
 stopping rules, except that march steps are rounded down to the grid of
 exact precomputed steps of ``gpis_addon.gp.markov.StepTable`` (shorter steps
-only make a miss less likely) and that a refinement probe moves from the
-Illinois point by at most 1/128 of its bracket, so that both its legs lie on
-that grid (``StepTable.split``; any probe inside the bracket chosen from the
-values drawn so far keeps the law exact). Only the draws differ. Along the ray the GP part is
+only make a miss less likely) and that a refinement probe of a bracket
+opened by a grid step moves from the Illinois point by at most 1/128 of the
+bracket, so that both its legs lie on that grid (``StepTable.split``; other
+brackets round the probe down to the grid). Any probe inside the bracket
+chosen from the values drawn so far keeps the law exact. Only the draws differ. Along the ray the GP part is
 Gauss-Markov in the state ``(g, g')`` (3/2) or ``(g, g', g'')`` (5/2)
 (``gpis_addon.gp.markov``), so
 
@@ -139,7 +140,9 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     the GP's along-ray derivative ``g'`` at each hit (from the state drawn
     there) and,
     with ``keep_values``, the last ``MAX_POINTS`` drawn values as slots
-    ``t``/``y`` (``y = f - mu``) with their count ``n``.
+    ``t``/``y`` (``y = f - mu``) with their count ``n``, and ``skip`` marking
+    the hit's own slot (the bracket end it is at), which memory leaves out:
+    it records the hit as ``f = 0`` there.
     """
     kernel, mean = field.kernel, field.mean
     model = markov.model_for(kernel)
@@ -290,8 +293,11 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                     s_end = np.where(low, s_lo[:, hit_rows], s_hi[:, hit_rows])
                     hit = {"index": g, "along": sigma * w.lam[hit_rows] * s_end[1]}
                     if keep_values:
-                        hit.update(t=w.ring_t[hit_rows], y=w.ring_y[hit_rows],
-                                   kept=np.minimum(w.count[hit_rows], MAX_POINTS))
+                        ring_t = w.ring_t[hit_rows]
+                        kept = np.minimum(w.count[hit_rows], MAX_POINTS)
+                        # The hit's own value: memory records the hit as f = 0 there instead.
+                        own = (ring_t == out.t[g][:, None]) & (np.arange(MAX_POINTS)[None, :] < kept[:, None])
+                        hit.update(t=ring_t, y=w.ring_y[hit_rows], kept=kept, own=own)
                     hits.append(hit)
             retire(out, w, rows, capped, done)
         if not compaction_due(w):
@@ -302,7 +308,9 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     if hits:
         # One call for the batch's hits: memory recorders store them together.
         hit = {key: np.concatenate([h[key] for h in hits]) for key in hits[0]}
-        slots, kept = ({"t": hit["t"], "y": hit["y"]}, hit["kept"]) if keep_values else (None, None)
+        slots, kept = None, None
+        if keep_values:
+            slots, kept = {"t": hit["t"], "y": hit["y"], "skip": hit["own"]}, hit["kept"]
         on_hit(hit["index"], hit["along"], slots, kept)
     out.determined = determined
     return out

@@ -73,10 +73,14 @@ class HitMemory:
         self.gp_gradient = np.zeros((n_rays, 3))
 
     def store(self, index, origins, directions, slots, n):
-        """Record the value slots of rays ``index`` (slot arrays of those rays)."""
+        """Record the value slots of rays ``index`` (slot arrays of those rays),
+        except derivative slots (``deriv``) and slots marked ``skip``."""
         t = slots["t"]
-        if "deriv" in slots:
-            valid = (np.arange(t.shape[1])[None, :] < n[:, None]) & ~slots["deriv"]
+        if "deriv" in slots or "skip" in slots:
+            valid = np.arange(t.shape[1])[None, :] < n[:, None]
+            for excluded in ("deriv", "skip"):
+                if excluded in slots:
+                    valid &= ~slots[excluded]
             # The value slots first, in order.
             order = np.argsort(~valid, axis=1, kind="stable")
             count = valid.sum(axis=1)
