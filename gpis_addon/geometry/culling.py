@@ -12,21 +12,28 @@ import numpy as np
 
 
 def ray_box_interval(origins, directions, lo, hi):
-    """Entry and exit distances of rays through the box ``[lo, hi]`` (slab method)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / directions
-        t1 = (lo - origins) * inv
-        t2 = (hi - origins) * inv
-    tn = np.minimum(t1, t2)
-    tf = np.maximum(t1, t2)
-    parallel = directions == 0.0
-    if parallel.any():
-        inside = (origins >= lo) & (origins <= hi)
-        tn = np.where(parallel, np.where(inside, -np.inf, np.inf), tn)
-        tf = np.where(parallel, np.where(inside, np.inf, -np.inf), tf)
-    # Over the three axes one by one: numpy reduces a short last axis slowly.
-    return (np.maximum(np.maximum(tn[:, 0], tn[:, 1]), tn[:, 2]),
-            np.minimum(np.minimum(tf[:, 0], tf[:, 1]), tf[:, 2]))
+    """Entry and exit distances of rays through the box ``[lo, hi]`` (slab method).
+
+    Axis by axis on the coordinate columns: numpy broadcasts over a short
+    last axis slowly. A ray parallel to a slab is inside it everywhere or
+    nowhere. ``lo`` and ``hi`` are (3,), or (R, 3) for a box per ray."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    enter = leave = None
+    for i in range(3):
+        o, d, lo_i, hi_i = origins[:, i], directions[:, i], lo[..., i], hi[..., i]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / d
+            a = (lo_i - o) * inv
+            b = (hi_i - o) * inv
+        near, far = np.minimum(a, b), np.maximum(a, b)
+        parallel = d == 0.0
+        if parallel.any():
+            inside = ((o >= lo_i) & (o <= hi_i))[parallel]
+            near[parallel] = np.where(inside, -np.inf, np.inf)
+            far[parallel] = np.where(inside, np.inf, -np.inf)
+        enter = near if enter is None else np.maximum(enter, near, out=enter)
+        leave = far if leave is None else np.minimum(leave, far, out=leave)
+    return enter, leave
 
 
 def clip_to_band(mean, origins, directions, t_min, t_max, band):
