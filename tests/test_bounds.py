@@ -44,7 +44,9 @@ def test_eta_outside_the_unit_interval_is_refused(eta):
 
 def test_step_is_the_larger_safe_step_for_either_sign():
     q, ceta = 4.0, 5.0
-    d = bounds.step_length(np.array([0.3, -0.3, 0.01]), np.array([2.0, -2.0, 0.02]), 0.1, 0.5, 1.0, q, ceta)
+    sigma, sqrt_m, lip = 0.1, 0.5, 1.0
+    d = bounds.step_length(np.array([0.3, -0.3, 0.01]), np.array([2.0, -2.0, 0.02]), q * sigma, lip,
+                           lip + ceta * sqrt_m)
     assert d[0] == pytest.approx(max(2.0 - 0.4, 0.3 / 3.5))
     assert d[1] == pytest.approx(d[0])
     assert d[2] == pytest.approx(0.01 / 3.5)

@@ -104,15 +104,15 @@ def _golden_section(eta, alpha, iterations):
     return h(0.5 * (a + b))
 
 
-def step_length(f_i, mu_i, sigma, sqrt_m, lipschitz, q, ceta):
+def step_length(f_i, mu_i, band, lipschitz, local_rate):
     """The larger of the long-range and local safe steps of eq. (1).
 
-    With ``s = sign(f_i)``:
-    ``D_long = (s mu_i - Q_eta sigma) / Lambda_mu`` and
-    ``D_local = |f_i| / (Lambda_mu + C_eta sqrt(M))``; negative values mean
-    that bound gives no step. Arrays broadcast.
+    With ``s = sign(f_i)``, ``band = Q_eta sigma`` and ``local_rate =
+    Lambda_mu + C_eta sqrt(M)``: ``D_long = (s mu_i - Q_eta sigma) /
+    Lambda_mu`` and ``D_local = |f_i| / (Lambda_mu + C_eta sqrt(M))``;
+    negative values mean that bound gives no step. Arrays broadcast.
     """
-    s = np.where(f_i >= 0.0, 1.0, -1.0)
-    d_long = (s * mu_i - q * sigma) / lipschitz
-    d_local = np.abs(f_i) / (lipschitz + ceta * sqrt_m)
-    return np.maximum(d_long, d_local)
+    signed_mu = np.where(f_i >= 0.0, mu_i, -mu_i)
+    signed_mu -= band
+    signed_mu /= lipschitz
+    return np.maximum(signed_mu, np.abs(f_i) / local_rate)

@@ -362,9 +362,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         if should_stop is not None and should_stop():
             raise Stopped("march stopped on request")
         w = rays
-        # Eq. (1) for f(t_i) of either sign: the long-range step uses sign(f) mu.
-        signed_mu = np.where(w.f_cur >= 0.0, w.mu_cur, -w.mu_cur)
-        step = np.maximum((signed_mu - w.band) / lip, np.abs(w.f_cur) / w.local_rate)
+        step = bounds.step_length(w.f_cur, w.mu_cur, w.band, lip, w.local_rate)
         t_march = np.minimum(w.t_cur + march_step(w, step, local, unbounded), w.t_max)
         probe, width = bracket.probe_points(w)
         t_next = np.where(w.refining, probe, t_march)

@@ -170,12 +170,13 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
                                        t_cur, streams, idx)
     f_cur = mu_cur + sigma * s_cur[0]
     ray_floor, ray_tol, unbounded = floors_over(floor[idx], tol[idx], t_min[idx], t_max[idx])
+    gp_rate = ceta * sqrt_m[idx]
     w = RayArrays(index=idx, o=o, d=d, t_max=t_max[idx], lam=rate[idx], floor=ray_floor, tol=ray_tol,
-                  band=band[idx], sqrt_m=sqrt_m[idx], t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
+                  band=band[idx], local_rate=lip + gp_rate, t_cur=t_cur, f_cur=f_cur, mu_cur=mu_cur,
                   count=np.ones(idx.size, dtype=np.int64), refining=np.zeros(idx.size, dtype=bool),
                   alive=np.ones(idx.size, dtype=bool), span=np.zeros(idx.size),
                   **bracket.new_brackets(t_cur, f_cur))
-    local = start_slopes(mean, w, x_cur, ceta * w.sqrt_m)
+    local = start_slopes(mean, w, x_cur, gp_rate)
     hits = []
     # The states (p, R) have the rays on their last axis, so they are kept beside ``w``.
     s_lo, s_hi = s_cur.copy(), s_cur.copy()
@@ -215,8 +216,7 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     while w.index.size:
         if should_stop is not None and should_stop():
             raise Stopped("march stopped on request")
-        step = march_step(w, bounds.step_length(w.f_cur, w.mu_cur, sigma, w.sqrt_m, lip, w.band / sigma, ceta),
-                          local, unbounded)
+        step = march_step(w, bounds.step_length(w.f_cur, w.mu_cur, w.band, lip, w.local_rate), local, unbounded)
         # Steps rounded down to the table's grid; the last one, to t_max, is not.
         t_march = w.t_cur + step
         grid = table.below(w.lam * step)
