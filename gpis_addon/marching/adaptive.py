@@ -387,7 +387,7 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
             hit_rows = np.flatnonzero(hit)
             if hit_rows.size:
                 g = w.index[hit_rows]
-                out.t[g], out.slope[g], _ = bracket.hits(w, hit_rows)
+                out.t[g], out.slope[g] = bracket.hits(w, hit_rows)
                 pending.append(hit_rows)
             out.pruned[w.index[rows]] = sampler.pruned[rows]
             # Finished rays stay in the arrays until the next compaction: their

@@ -70,17 +70,16 @@ def open_behind(b, rows, t_before, f_before):
 
 def hits(b, rows):
     """The crossing inside the final brackets of ``rows`` (linear interpolation) and
-    the slope there: ``(t, slope, fraction of the bracket below t)``."""
+    the slope there: ``(t, slope)``."""
     lo_t, lo_f, hi_t, hi_f = b.lo_t[rows], b.lo_f[rows], b.hi_t[rows], b.hi_f[rows]
-    frac = lo_f / (lo_f - hi_f)
     span = hi_t - lo_t
-    return lo_t + frac * span, (hi_f - lo_f) / span, frac
+    return lo_t + lo_f / (lo_f - hi_f) * span, (hi_f - lo_f) / span
 
 
 def nearer_ends(b, rows):
     """The end of the final brackets of ``rows`` with the smaller ``|f|`` (by the
-    secant, the nearer one to the crossing), the slope there: ``(t, slope,
-    low)``, ``low`` where it is the low end."""
+    secant, the nearer one to the crossing) and the bracket's slope: ``(t,
+    slope, low)``, ``low`` where it is the low end."""
     lo_t, lo_f, hi_t, hi_f = b.lo_t[rows], b.lo_f[rows], b.hi_t[rows], b.hi_f[rows]
     low = np.abs(lo_f) <= np.abs(hi_f)
     return np.where(low, lo_t, hi_t), (hi_f - lo_f) / (hi_t - lo_t), low

@@ -9,9 +9,9 @@ only make a miss less likely) and that a refinement probe of a bracket
 opened by a grid step moves from the Illinois point by at most 1/128 of the
 bracket, so that both its legs lie on that grid (``StepTable.split``; other
 brackets round the probe down to the grid). Any probe inside the bracket
-chosen from the values drawn so far keeps the law exact. Only the draws differ. Along the ray the GP part is
-Gauss-Markov in the state ``(g, g')`` (3/2) or ``(g, g', g'')`` (5/2)
-(``gpis_addon.gp.markov``), so
+chosen from the values drawn so far keeps the law exact. Only the draws
+differ. Along the ray the GP part is Gauss-Markov in the state ``(g, g')``
+(3/2) or ``(g, g', g'')`` (5/2) (``gpis_addon.gp.markov``), so
 
 - a march step from ``t_i`` to ``t_{i+1}`` draws the next state from
   ``N(A s_i, Q)``: exact given everything drawn before on the ray, O(1) per
@@ -138,11 +138,10 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
     ``StartState`` or None.
     ``on_hit(indices, along, slots, n)`` receives, once for the batch's hits,
     the GP's along-ray derivative ``g'`` at each hit (from the state drawn
-    there) and,
-    with ``keep_values``, the last ``MAX_POINTS`` drawn values as slots
-    ``t``/``y`` (``y = f - mu``) with their count ``n``, and ``skip`` marking
-    the hit's own slot (the bracket end it is at), which memory leaves out:
-    it records the hit as ``f = 0`` there.
+    there) and, with ``keep_values``, the last ``MAX_POINTS`` drawn values as
+    slots ``t``/``y`` (``y = f - mu``) with their count ``n``, and ``skip``
+    marking the hit's own slot (the bracket end it is at), which memory
+    leaves out: it records the hit as ``f = 0`` there.
     """
     kernel, mean = field.kernel, field.mean
     model = markov.model_for(kernel)
