@@ -499,8 +499,8 @@ def table_draw(model, table, s, k, x, z):
 
 def first_leg_terms(L):
     """``Q^{-1} = W^T W`` (``W = L^{-1}``) for steps ``Q = L L^T`` (p, p, R) to a
-    bridge's probe, whose lower triangle the bridge adds to ``J`` (the upper
-    triangle holds the same arrays)."""
+    bridge's probe, whose lower triangle the bridge adds to ``J`` (mirrored
+    into the upper triangle)."""
     p = L.shape[0]
     w = lower_inverse(L)
     precision = np.empty_like(L)
