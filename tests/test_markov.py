@@ -672,10 +672,9 @@ def test_table_steps_are_drawn_at_the_positions_the_march_records(kernel, monkey
     legs = {"forward steps": (np.concatenate([k for k, _ in forward]), np.concatenate([x for _, x in forward]))}
     for leg, what in enumerate(("first legs of probes", "second legs of probes")):
         legs[what] = (np.concatenate([k[leg] for k in bridges]), np.concatenate([x[leg] for x in probes]))
-    smallest_gap = 1.0 / (2 ** (markov.TABLE_BITS + 1) - 1)
     for what, (k, x) in legs.items():
         # A march that stepped only on the first grid point would test nothing.
         assert np.count_nonzero(k >= 1) > 1000, what
         assert _grid_mismatch(table, k, x) < 1e-4, what
         off_by_one = np.where(k >= 1, np.minimum(k + 1, table.x.size - 1), k)
-        assert _grid_mismatch(table, off_by_one, x) > 0.5 * smallest_gap, what
+        assert _grid_mismatch(table, off_by_one, x) > 0.01, what
