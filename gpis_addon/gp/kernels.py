@@ -95,6 +95,12 @@ class Kernel(Immutable):
     def d2phi_q(self, r):
         """``(1/r) d/dr (phi'(r)/r)``."""
 
+    def lag_covariance(self, lag, a, sqrt_a):
+        """``k_d(tau) = sigma^2 phi(|tau| sqrt(a))`` at lags ``tau = lag`` along
+        rays of direction scales ``a`` (``sqrt_a`` its root), broadcast
+        together; ``lag`` may be overwritten."""
+        return self.variance * self.phi(np.abs(lag) * sqrt_a)
+
     def __call__(self, delta):
         """``k(delta)`` for displacements of shape (..., 3)."""
         delta = np.asarray(delta, dtype=np.float64)
@@ -138,6 +144,14 @@ class SquaredExponential(Kernel):
 
     def phi(self, r):
         return np.exp(-0.5 * r * r)
+
+    def lag_covariance(self, lag, a, sqrt_a):
+        """``sigma^2 exp(-a tau^2 / 2)``, in place on ``lag``: no root or absolute value."""
+        np.multiply(lag, lag, out=lag)
+        lag *= -0.5 * a
+        np.exp(lag, out=lag)
+        lag *= self.variance
+        return lag
 
     def dphi_over_r(self, r):
         return -np.exp(-0.5 * r * r)

@@ -224,29 +224,30 @@ class OnlineSampler:
     def state(self, rows, m):
         """Slots, factor, residuals and counts of ``rows``, rays first, leading ``m`` slots (copies)."""
         slots = {name: np.moveaxis(np.take(values[:m], rows, axis=1), 0, 1) for name, values in self.slots.items()}
-        chol = np.moveaxis(np.take(self.factor[:m, :m], rows, axis=2), 2, 0)
-        return slots, chol, np.take(self.whitened[:m], rows, axis=1).T, self.n[rows]
+        chol = np.zeros((m, m, len(rows)))
+        for j in range(m):
+            np.take(self.factor[j, :j + 1], rows, axis=1, out=chol[j, :j + 1])
+        return slots, np.moveaxis(chol, 2, 0), np.take(self.whitened[:m], rows, axis=1).T, self.n[rows]
 
-    def _resize(self, new_cap, rows=None):
-        """Keep the rays ``rows`` (an index, default all) and make the capacity ``new_cap``.
+    def _resize(self, new_cap):
+        """Make the capacity ``new_cap``.
 
         Only the leading ``m x m`` block (``m`` the largest count) holds data;
         the rest of a factor is the identity. So the new arrays are allocated
-        as zeros with a unit diagonal and only that block is copied: a
-        compaction costs O(m^2) per kept ray, whatever the capacity was.
+        as zeros with a unit diagonal and only that block is copied: growth
+        costs O(m^2) per ray, whatever the capacity was.
         """
         m = int(self.n.max(initial=0))
         r = self.n_rays
-        pick = (lambda a: a[:m]) if rows is None else (lambda a: np.take(a[:m], rows, axis=1))
         for name, old in self.slots.items():
             new = np.zeros((new_cap, r) + old.shape[2:], dtype=old.dtype)
-            new[:m] = pick(old)
+            new[:m] = old[:m]
             self.slots[name] = new
         factor = np.zeros((new_cap, new_cap, r))
         factor[np.arange(new_cap), np.arange(new_cap)] = 1.0
-        factor[:m, :m] = self.factor[:m, :m] if rows is None else np.take(self.factor[:m, :m], rows, axis=2)
+        factor[:m, :m] = self.factor[:m, :m]
         w = np.zeros((new_cap, r))
-        w[:m] = pick(self.whitened)
+        w[:m] = self.whitened[:m]
         self.factor, self.whitened = factor, w
 
     def keep(self, mask):
@@ -264,7 +265,10 @@ class OnlineSampler:
         for name, values in self.slots.items():
             values[:m, :k] = np.take(values[:m], rows, axis=1)
             self.slots[name] = values[:, :k]
-        self.factor[:m, :m, :k] = np.take(self.factor[:m, :m], rows, axis=2)
+        # Row by row and only on and below the diagonal (above it every factor is
+        # zero): four times faster than one ``np.take`` of the (m, m, R) block.
+        for j in range(m):
+            self.factor[j, :j + 1, :k] = np.take(self.factor[j, :j + 1], rows, axis=1)
         self.factor = self.factor[:, :, :k]
         self.whitened[:m, :k] = np.take(self.whitened[:m], rows, axis=1)
         self.whitened = self.whitened[:, :k]
@@ -277,7 +281,7 @@ class OnlineSampler:
         m = self.capacity if m is None else m
         lag = self.slots["t"][:m] - t_new
         if not self.memory:
-            k = self.variance * self.phi(np.abs(lag) * self.sqrt_a)
+            k = self.kernel.lag_covariance(lag, self.a, self.sqrt_a)
         else:
             sl = {name: values[:m] for name, values in self.slots.items()}
             r = np.sqrt(np.maximum(self.a * lag * lag + 2.0 * lag * sl["b"] + sl["c"], 0.0))
@@ -287,7 +291,7 @@ class OnlineSampler:
                 rr = r[cols, rows]
                 k[cols, rows] = (self.variance * self.kernel.dphi_over_r(rr)
                                  * (lag[cols, rows] * sl["p"][cols, rows] + sl["q"][cols, rows]))
-        k[np.arange(m)[:, None] >= self.n] = 0.0
+        np.multiply(k, np.arange(m)[:, None] < self.n, out=k)
         return k
 
     def conditional(self, t_new, mu_new):
@@ -460,17 +464,15 @@ than them.
         pick = np.maximum(n - keep, 0) + np.arange(keep)[:, None]
         t = np.take_along_axis(self.slots["t"][:m, cols], pick, axis=0)
         y = np.take_along_axis(self.slots["y"][:m, cols], pick, axis=0)
-        sqrt_a = self.sqrt_a[cols]
         # K below the diagonal, k(t_i - t_j) for i > j, column after column,
         # in one pass (column j holds rows j + 1 .. keep - 1).
         below, right, start = _lower_pairs(keep)
         k_low = t[below]
         k_low -= t[right]
-        np.abs(k_low, out=k_low)
-        k_low *= sqrt_a
-        k_low = self.phi(k_low)
-        k_low *= self.variance
-        chol = np.zeros((keep, keep, r))
+        k_low = self.kernel.lag_covariance(k_low, self.a[cols], self.sqrt_a[cols])
+        # Only the lower triangle is computed, read and copied: above the
+        # diagonal every factor is zero.
+        chol = np.empty((keep, keep, r))
         # The first column has no earlier columns to subtract.
         chol[0, 0] = np.sqrt(self.variance * (1.0 + self.nugget))
         chol[1:, 0] = k_low[:start[1]] / chol[0, 0]
@@ -490,7 +492,8 @@ than them.
         if whole:
             cut = np.zeros(self.n_rays, dtype=bool)
             cut[rows] = True
-            np.copyto(self.factor[:keep, :keep], chol, where=cut)
+            for j in range(keep):
+                np.copyto(self.factor[j, :j + 1], chol[j, :j + 1], where=cut)
             np.copyto(self.factor[keep:m, :m], rest, where=cut)
             for name, values in new:
                 target = self.whitened if name == "whitened" else self.slots[name]
@@ -500,7 +503,8 @@ than them.
                 values = self.slots[name][:m]
                 np.copyto(values, np.zeros((), values.dtype), where=cut if values.ndim == 2 else cut[:, None])
         else:
-            self.factor[:keep, :keep, rows] = chol
+            for j in range(keep):
+                self.factor[j, :j + 1, rows] = chol[j, :j + 1].T
             self.factor[keep:m, :m, rows] = rest
             for name, values in new:
                 target = self.whitened if name == "whitened" else self.slots[name]
