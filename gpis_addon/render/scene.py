@@ -14,8 +14,6 @@ import numpy as np
 from ..field import GPIS
 from ..marching.march import MarchResult, march
 from ..marching.memory import HitMemory
-from ..gp.sampler import window_slack
-from ..marching.adaptive import DEFAULT_N_MAX
 from ..marching.streams import ray_keys
 from ..validation import ArgumentError
 
@@ -119,25 +117,6 @@ class Hits:
                     self.position[rows], self.normal[rows], self.inconsistent[rows])
 
 
-# Most and fewest rays per batch of the adaptive marcher in a render, and the
-# bytes a batch's Cholesky factors may take (C x C float64 per ray at capacity
-# C): 29127 rays at the default window; with exact conditioning (C = 97) the
-# fewest, 1024 rays, whose factors take 77 MiB.
-ADAPTIVE_BATCH = 32768
-RAYS_PER_BATCH_MIN = 1024
-FACTOR_BYTES = 2**25
-
-
-def adaptive_batch(n_max=None, max_points=96):
-    """Rays per adaptive batch for ``march``'s ``n_max`` and ``max_points``: at most
-    ``ADAPTIVE_BATCH``, at least ``RAYS_PER_BATCH_MIN``, and factors within
-    ``FACTOR_BYTES`` where that minimum allows."""
-    if n_max is None:
-        n_max = DEFAULT_N_MAX
-    capacity = max_points + 1 if n_max == 0 else n_max + window_slack(n_max)
-    return int(min(ADAPTIVE_BATCH, max(RAYS_PER_BATCH_MIN, FACTOR_BYTES // (8 * capacity ** 2))))
-
-
 class Scene:
     """The GPIS objects ``fields`` (a list of ``GPIS``) of a render."""
 
@@ -154,8 +133,9 @@ class Scene:
         object ``k`` draws from the seed ``seed_of(k, i)``, so that the result
         does not depend on how callers group their ranges. The adaptive
         marcher takes every range in one call, each ray with its own stream
-        key (``march(keys=...)``), in batches of ``adaptive_batch`` rays: the
-        per-step cost of a batch is then shared by more rays. The uniform
+        key (``march(keys=...)``), in ``march``'s batches (``march.cholesky_batch``
+        rays with the Cholesky sampler): the per-step cost of a batch is then
+        shared by more rays. The uniform
         marcher marches range by range. ``starts`` (None, or one (R,) array
         per object) raises each ray's ``t_min`` for that object
         (``gpis_addon.render.pixel_cones``). ``march_args`` go to every
@@ -173,10 +153,7 @@ class Scene:
             if adaptive:
                 keys = np.concatenate([ray_keys(seed_of(k, i), hi - lo)
                                        for i, (lo, hi) in enumerate(bounds)])
-                args = dict(march_args)
-                args.setdefault("batch_size", adaptive_batch(march_args.get("n_max"),
-                                                             march_args.get("max_points", 96)))
-                r = march(f, origins, directions, t_min=t_min_k, t_max=t_max, keys=keys, **args)
+                r = march(f, origins, directions, t_min=t_min_k, t_max=t_max, keys=keys, **march_args)
             else:
                 parts = [march(f, origins[lo:hi], directions[lo:hi], t_min=t_min_k[lo:hi],
                                t_max=t_max[lo:hi], seed=seed_of(k, i), **march_args)
