@@ -41,7 +41,9 @@ CHOLESKY_BATCH_MIN = 1024
 FACTOR_BYTES = 2**25
 # The step floor as a fraction of the smaller of a lengthscale and the band's width.
 DEFAULT_FLOOR_FRACTION = 0.1
-MARKOV_BATCH = 32768
+# Rays per batch of the state-space sampler (a few vectors per ray): 65536
+# drew 4-11% more samples per second than 32768 on the canonical cases.
+MARKOV_BATCH = 65536
 # Bytes of one (rays, N + 1, N + 1) covariance array of the uniform marcher.
 # Above glibc's largest mmap threshold (32 MiB) every such temporary is a
 # fresh mapping whose pages the kernel zeroes: with 128 MiB, uniform N = 32 on
