@@ -1,13 +1,17 @@
 """Band culling and the mean pre-march against per-ray references."""
 
+import warnings
+
 import numpy as np
 import pytest
 
+from gpis_addon.field import GPIS
 from gpis_addon.geometry.culling import ray_box_interval
-from gpis_addon.geometry.means import PlaneSDF, SphereSDF
+from gpis_addon.geometry.means import AffineMean, PlaneSDF, SphereSDF
 from gpis_addon.gp import bounds
 from gpis_addon.gp.kernels import Matern52, SquaredExponential
 from gpis_addon.marching.adaptive import floor_at, pre_march
+from gpis_addon.marching.march import march
 
 
 def _box_reference(o, d, lo, hi):
@@ -113,3 +117,45 @@ def test_pre_march_matches_a_ray_by_ray_march(max_iterations):
             assert np.allclose(got[k], want, rtol=1e-12, atol=1e-12), name
         culled = got[3]
         assert culled.any() and (~culled).any()
+
+
+def test_plane_band_interval_is_the_slab_where_the_mean_is_in_the_band():
+    rng = np.random.default_rng(5)
+    plane = PlaneSDF([0.3, -0.2, 1.0], 0.4)
+    o = rng.uniform(-2, 2, (500, 3))
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    width = rng.uniform(0.05, 0.5, 500)
+    enter, leave = plane.band_interval(o, d, width)
+    assert np.all(enter < leave)
+    assert np.allclose(np.abs(plane.value(o + enter[:, None] * d)), width, rtol=1e-9)
+    assert np.allclose(np.abs(plane.value(o + leave[:, None] * d)), width, rtol=1e-9)
+    # Between the faces the mean is inside the band; a little outside, it is not.
+    for s, expect in ((0.5, True), (-1e-3, False), (1.001, False)):
+        t = enter + s * (leave - enter)
+        assert np.all((np.abs(plane.value(o + t[:, None] * d)) <= width) == expect)
+    # A ray parallel to the plane is inside the slab everywhere or nowhere.
+    flat = PlaneSDF([0.0, 0.0, 1.0], 0.0)
+    o = np.array([[0.0, 0.0, 0.1], [1.0, 2.0, -0.3], [0.0, 0.0, 0.5]])
+    enter, leave = flat.band_interval(o, np.tile([0.6, 0.8, 0.0], (3, 1)), np.array([0.2, 0.4, 0.2]))
+    assert np.array_equal(enter, [-np.inf, -np.inf, np.inf]) and np.array_equal(leave, [np.inf, np.inf, -np.inf])
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential(0.1, 0.1), Matern52(0.1, 0.1)], ids=lambda k: k.name)
+@pytest.mark.parametrize("mean", [PlaneSDF([0, 0, 1]), AffineMean(PlaneSDF([0, 0, 1]), 2.0, 0.05)],
+                         ids=["plane", "affine plane"])
+def test_rays_leaving_a_plane_without_a_far_end_stop_at_the_band(kernel, mean):
+    """With ``t_max = inf`` a ray that leaves a plane without crossing used to
+    take ever longer steps until ``t`` overflowed and then ``max_samples``
+    steps; now it stops as a miss where it leaves the band's slab."""
+    rng = np.random.default_rng(2)
+    n = 200
+    o = np.column_stack([rng.uniform(-1, 1, (n, 2)), np.full(n, 0.01)])
+    d = np.tile([0.3, 0.0, np.sqrt(1 - 0.09)], (n, 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = march(GPIS(mean, kernel), o, d, 0.0, np.inf, seed=1, max_samples=20000)
+    assert 0 < result.n_hits < n
+    assert result.n_truncated == 0
+    assert result.n_samples.max() < 200
+    assert np.all(np.isfinite(result.t[result.hit]))

@@ -106,8 +106,11 @@ def fine_steps(kernel, mean_name):
     """Uniform N giving spacing <= l/20 on the band interval the baseline marches."""
     mean, o, d, (t0, t1), _, _ = case(mean_name, kernel)
     b = band(kernel, 1e-3)
-    box = mean.band_box(b)
-    span = t1 - t0 if box is None else min(t1, 3.0 + 1.0 + b) - max(t0, 3.0 - 1.0 - b)
+    if mean.band_box(b) is None:
+        enter, leave = mean.band_interval(o[None], d[None], b)
+        span = min(t1, leave[0]) - max(t0, enter[0])
+    else:
+        span = min(t1, 3.0 + 1.0 + b) - max(t0, 3.0 - 1.0 - b)
     return int(np.ceil(span / (kernel.lengthscale[0] / 20.0)))
 
 
@@ -127,10 +130,10 @@ def test_fine_uniform_matches_dense_reference(regime, kname, mean_name):
 
 
 def test_coarse_uniform_baseline_is_biased_on_fine_fuzz():
-    """N = 32 (the baseline's default) over a band 30 lengthscales deep."""
+    """N = 16 over the plane's band, 21 lengthscales deep: points 1.3 lengthscales apart."""
     kernel = SquaredExponential(0.05, 0.02)
     ref = reference(kernel, "plane")
-    res = marched(kernel, "plane", method="uniform", n_steps=32)
+    res = marched(kernel, "plane", method="uniform", n_steps=16)
     p = ks_pvalue(res.t, ref)
     assert p < ALPHA
     # Coarse grids miss thin excursions across zero: their hits come late.

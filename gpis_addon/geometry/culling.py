@@ -3,9 +3,10 @@
 The band is ``|mu| <= Q_eta sigma``: outside it ``f`` keeps the sign of
 ``mu`` on a whole step with probability >= 1 - eta (the long-range bound of
 eq. (1)). Each ray is clipped to the mean's band box (outside that box
-``|mu|`` exceeds the band and ``f`` stays positive), and culled when the box
-is missed or when the mean's exact range on the clipped segment stays out of
-the band.
+``|mu|`` exceeds the band and ``f`` stays positive), or for an unbounded
+band to the mean's ``band_interval`` (a plane's slab), and culled when the
+box is missed or when the mean's exact range on the clipped segment stays
+out of the band.
 """
 
 import numpy as np
@@ -44,6 +45,10 @@ def clip_to_band(mean, origins, directions, t_min, t_max, band):
     box = mean.band_box(width) if np.isfinite(width) else None
     if box is not None:
         enter, leave = ray_box_interval(origins, directions, box[0], box[1])
+    else:
+        interval = mean.band_interval(origins, directions, band) if np.isfinite(width) else None
+        enter, leave = (None, None) if interval is None else interval
+    if enter is not None:
         t0 = np.maximum(t0, enter)
         t1 = np.minimum(t1, leave)
     culled = ~(t0 < t1)

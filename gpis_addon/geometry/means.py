@@ -19,9 +19,14 @@ a tenth, at a look-up cost as large as the saving.
 
 ``band_box(width)`` returns an axis-aligned box ``(lo, hi)`` that contains
 every point with ``|mu(x)| <= width`` (or ``None`` when that set is
-unbounded): both marchers limit their rays to it. ``segment_range(o, d,
-t0, t1)`` optionally returns exact ``(min, max)`` of ``mu`` on each ray
-segment (or ``None``), which culls rays of unbounded means such as planes.
+unbounded): both marchers limit their rays to it. A mean whose band is
+unbounded may give ``band_interval(o, d, width)`` instead: per ray, the
+``(enter, leave)`` of the ray's parameters outside which ``|mu| > width``
+(or ``None``); for the plane it is the slab ``|mu| <= width``, so that a
+ray leaving the plane ends at the slab's face, not after ``max_samples``
+ever longer steps. ``segment_range(o, d, t0, t1)`` optionally returns
+exact ``(min, max)`` of ``mu`` on each ray segment (or ``None``), which
+culls rays of unbounded means such as planes.
 """
 
 import numpy as np
@@ -52,6 +57,9 @@ class Mean(Immutable):
         raise NotImplementedError
 
     def band_box(self, width):
+        return None
+
+    def band_interval(self, origins, directions, width):
         return None
 
     def segment_range(self, origins, directions, t0, t1):
@@ -122,6 +130,21 @@ class PlaneSDF(Mean):
     def local_slope(self, x, directions):
         """Exact everywhere: ``|d . n|``."""
         return np.abs(directions @ self.normal), np.inf
+
+    def band_interval(self, origins, directions, width):
+        """Exact: ``|a + b t| <= width`` for ``a = mu(o)``, ``b = d . n``; a ray
+        parallel to the plane is inside the slab everywhere or nowhere."""
+        a = origins @ self.normal - self.offset
+        b = directions @ self.normal
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo, hi = (-width - a) / b, (width - a) / b
+        enter, leave = np.minimum(lo, hi), np.maximum(lo, hi)
+        parallel = b == 0.0
+        if parallel.any():
+            inside = (np.abs(a) <= width)[parallel]
+            enter[parallel] = np.where(inside, -np.inf, np.inf)
+            leave[parallel] = np.where(inside, np.inf, -np.inf)
+        return enter, leave
 
     def segment_range(self, origins, directions, t0, t1):
         """Exact: ``mu`` is affine along a ray."""
@@ -198,6 +221,11 @@ class AffineMean(Mean):
 
     def band_box(self, width):
         return self.inner.band_box((width + abs(self.offset)) / self.scale)
+
+    def band_interval(self, origins, directions, width):
+        """The inner mean's interval for ``(width + |b|) / a``, which holds every
+        point of ``|a inner + b| <= width``."""
+        return self.inner.band_interval(origins, directions, (width + abs(self.offset)) / self.scale)
 
     def segment_range(self, origins, directions, t0, t1):
         inner = self.inner.segment_range(origins, directions, t0, t1)
