@@ -119,7 +119,7 @@ def test_pre_march_matches_a_ray_by_ray_march(max_iterations):
         assert culled.any() and (~culled).any()
 
 
-def test_plane_band_interval_is_the_slab_where_the_mean_is_in_the_band():
+def test_plane_band_interval_is_where_the_mean_is_below_the_band_top():
     rng = np.random.default_rng(5)
     plane = PlaneSDF([0.3, -0.2, 1.0], 0.4)
     o = rng.uniform(-2, 2, (500, 3))
@@ -127,16 +127,17 @@ def test_plane_band_interval_is_the_slab_where_the_mean_is_in_the_band():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     width = rng.uniform(0.05, 0.5, 500)
     enter, leave = plane.band_interval(o, d, width)
-    assert np.all(enter < leave)
-    assert np.allclose(np.abs(plane.value(o + enter[:, None] * d)), width, rtol=1e-9)
-    assert np.allclose(np.abs(plane.value(o + leave[:, None] * d)), width, rtol=1e-9)
-    # Between the faces the mean is inside the band; a little outside, it is not.
-    for s, expect in ((0.5, True), (-1e-3, False), (1.001, False)):
-        t = enter + s * (leave - enter)
-        assert np.all((np.abs(plane.value(o + t[:, None] * d)) <= width) == expect)
-    # A ray parallel to the plane is inside the slab everywhere or nowhere.
+    down = d @ plane.normal < 0.0
+    # One end is the band's outer face, the other open: the inside is kept.
+    assert np.all(np.isinf(leave[down])) and np.all(np.isinf(enter[~down]))
+    face = np.where(down, enter, leave)
+    assert np.allclose(plane.value(o + face[:, None] * d), width, rtol=1e-9)
+    for shift, expect in ((-1.0, False), (1.0, True)):
+        t = face + shift * np.where(down, 1e-3, -1e-3)
+        assert np.all((plane.value(o + t[:, None] * d) <= width) == expect)
+    # A ray parallel to the plane is inside everywhere or nowhere.
     flat = PlaneSDF([0.0, 0.0, 1.0], 0.0)
-    o = np.array([[0.0, 0.0, 0.1], [1.0, 2.0, -0.3], [0.0, 0.0, 0.5]])
+    o = np.array([[0.0, 0.0, 0.1], [1.0, 2.0, -3.0], [0.0, 0.0, 0.5]])
     enter, leave = flat.band_interval(o, np.tile([0.6, 0.8, 0.0], (3, 1)), np.array([0.2, 0.4, 0.2]))
     assert np.array_equal(enter, [-np.inf, -np.inf, np.inf]) and np.array_equal(leave, [np.inf, np.inf, -np.inf])
 
@@ -147,7 +148,7 @@ def test_plane_band_interval_is_the_slab_where_the_mean_is_in_the_band():
 def test_rays_leaving_a_plane_without_a_far_end_stop_at_the_band(kernel, mean):
     """With ``t_max = inf`` a ray that leaves a plane without crossing used to
     take ever longer steps until ``t`` overflowed and then ``max_samples``
-    steps; now it stops as a miss where it leaves the band's slab."""
+    steps; now it stops as a miss where it leaves the band."""
     rng = np.random.default_rng(2)
     n = 200
     o = np.column_stack([rng.uniform(-1, 1, (n, 2)), np.full(n, 0.01)])

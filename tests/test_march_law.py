@@ -130,10 +130,10 @@ def test_fine_uniform_matches_dense_reference(regime, kname, mean_name):
 
 
 def test_coarse_uniform_baseline_is_biased_on_fine_fuzz():
-    """N = 16 over the plane's band, 21 lengthscales deep: points 1.3 lengthscales apart."""
+    """N = 32 (the baseline's default) over a band 30 lengthscales deep."""
     kernel = SquaredExponential(0.05, 0.02)
     ref = reference(kernel, "plane")
-    res = marched(kernel, "plane", method="uniform", n_steps=16)
+    res = marched(kernel, "plane", method="uniform", n_steps=32)
     p = ks_pvalue(res.t, ref)
     assert p < ALPHA
     # Coarse grids miss thin excursions across zero: their hits come late.

@@ -16,19 +16,17 @@ def surface_hits(method="adaptive"):
     o = np.column_stack([rng.uniform(-5, 5, N), rng.uniform(-5, 5, N), np.full(N, 2.0)])
     d = np.tile([0.3, 0.0, -1.0], (N, 1))
     res = march(field, o, d, 0.0, 10.0, method=method, seed=1, keep_memory=True)
-    # Every ray crosses the plane; the march may miss it only where a step
-    # misses a crossing, with probability at most eta = 1e-3 per step.
-    assert N - res.n_hits <= 1e-3 * res.total_samples
+    assert res.n_hits == N
     return field, res
 
 
 def shadow_fraction(field, res, model, method="adaptive"):
-    idx = np.flatnonzero(res.hit)
-    sun = np.tile(np.array([0.5, 0.2, 0.8]) / np.linalg.norm([0.5, 0.2, 0.8]), (idx.size, 1))
+    sun = np.tile(np.array([0.5, 0.2, 0.8]) / np.linalg.norm([0.5, 0.2, 0.8]), (N, 1))
+    idx = np.arange(N)
     mem = secondary_memory(res, idx, sun, model)
     l = field.kernel.min_lengthscale
     # Uniform needs a grid fine enough to see the thin negative region at the start.
-    shadow = march(field, res.position[idx], sun, START_OFFSET * l, 1.0, method=method, n_steps=200, seed=2,
+    shadow = march(field, res.position, sun, START_OFFSET * l, 1.0, method=method, n_steps=200, seed=2,
                    memory=mem, normals=False)
     return shadow.hit.mean()
 

@@ -4,9 +4,9 @@ The band is ``|mu| <= Q_eta sigma``: outside it ``f`` keeps the sign of
 ``mu`` on a whole step with probability >= 1 - eta (the long-range bound of
 eq. (1)). Each ray is clipped to the mean's band box (outside that box
 ``|mu|`` exceeds the band and ``f`` stays positive), or for an unbounded
-band to the mean's ``band_interval`` (a plane's slab), and culled when the
-box is missed or when the mean's exact range on the clipped segment stays
-out of the band.
+band to the mean's ``band_interval`` (a plane's band and the inside below
+it), and culled when the box is missed or when the mean's exact range on
+the clipped segment stays out of the band.
 """
 
 import numpy as np

@@ -21,10 +21,10 @@ a tenth, at a look-up cost as large as the saving.
 every point with ``|mu(x)| <= width`` (or ``None`` when that set is
 unbounded): both marchers limit their rays to it. A mean whose band is
 unbounded may give ``band_interval(o, d, width)`` instead: per ray, the
-``(enter, leave)`` of the ray's parameters outside which ``|mu| > width``
-(or ``None``); for the plane it is the slab ``|mu| <= width``, so that a
-ray leaving the plane ends at the slab's face, not after ``max_samples``
-ever longer steps. ``segment_range(o, d, t0, t1)`` optionally returns
+``(enter, leave)`` of the ray's parameters outside which ``mu > width``
+(or ``None``); for the plane it is the half-space ``mu <= width``, so that
+a ray leaving the plane ends at the band's outer face, not after
+``max_samples`` ever longer steps. ``segment_range(o, d, t0, t1)`` optionally returns
 exact ``(min, max)`` of ``mu`` on each ray segment (or ``None``), which
 culls rays of unbounded means such as planes.
 """
@@ -132,16 +132,19 @@ class PlaneSDF(Mean):
         return np.abs(directions @ self.normal), np.inf
 
     def band_interval(self, origins, directions, width):
-        """Exact: ``|a + b t| <= width`` for ``a = mu(o)``, ``b = d . n``; a ray
-        parallel to the plane is inside the slab everywhere or nowhere."""
+        """Exact: where ``a + b t <= width`` (``a = mu(o)``, ``b = d . n``), the band
+        and the inside below it, as a bounded mean's box holds its inside: a ray
+        that has not crossed by the inner face of the band crosses beyond it.
+        A ray parallel to the plane is there everywhere or nowhere."""
         a = origins @ self.normal - self.offset
         b = directions @ self.normal
         with np.errstate(divide="ignore", invalid="ignore"):
-            lo, hi = (-width - a) / b, (width - a) / b
-        enter, leave = np.minimum(lo, hi), np.maximum(lo, hi)
+            face = (width - a) / b
+        enter = np.where(b < 0.0, face, -np.inf)
+        leave = np.where(b > 0.0, face, np.inf)
         parallel = b == 0.0
         if parallel.any():
-            inside = (np.abs(a) <= width)[parallel]
+            inside = (a <= width)[parallel]
             enter[parallel] = np.where(inside, -np.inf, np.inf)
             leave[parallel] = np.where(inside, np.inf, -np.inf)
         return enter, leave
@@ -224,7 +227,7 @@ class AffineMean(Mean):
 
     def band_interval(self, origins, directions, width):
         """The inner mean's interval for ``(width + |b|) / a``, which holds every
-        point of ``|a inner + b| <= width``."""
+        point of ``a inner + b <= width``."""
         return self.inner.band_interval(origins, directions, (width + abs(self.offset)) / self.scale)
 
     def segment_range(self, origins, directions, t0, t1):

@@ -154,6 +154,10 @@ def estimate_render_cost(fields, camera, samples, method="adaptive", eta=1e-3, n
             # The band's own width makes up most of the box: sigma is large.
             wide |= bool(np.all(np.asarray(box[1]) - np.asarray(box[0])
                                 < 4 * float(np.max(band)) / lip))
+        else:
+            interval = mean.band_interval(origins, directions, band)
+            if interval is not None:
+                t0, t1 = np.maximum(t0, interval[0]), np.minimum(t1, interval[1])
         live = np.flatnonzero(t0 < t1)
         fraction = live.size / t0.size
         if live.size == 0:
