@@ -37,20 +37,27 @@ def ray_box_interval(origins, directions, lo, hi):
     return enter, leave
 
 
+def band_limits(mean, origins, directions, band):
+    """``(enter, leave)`` per ray, outside which it cannot meet the band ``|mu| <= band``:
+    the mean's band box, or its ``band_interval`` where the band is unbounded;
+    None when the mean gives neither. An infinite band (paths without a
+    derivative: no long-range bound) limits nothing."""
+    width = float(np.max(band))
+    if not np.isfinite(width):
+        return None
+    box = mean.band_box(width)
+    if box is not None:
+        return ray_box_interval(origins, directions, box[0], box[1])
+    return mean.band_interval(origins, directions, band)
+
+
 def clip_to_band(mean, origins, directions, t_min, t_max, band):
     """``(t0, t1, culled)``: the part of each ray that can meet the band ``|mu| <= band``."""
     t0, t1 = t_min.copy(), t_max.copy()
-    width = float(np.max(band))
-    # An infinite band (paths without a derivative: no long-range bound) clips nothing.
-    box = mean.band_box(width) if np.isfinite(width) else None
-    if box is not None:
-        enter, leave = ray_box_interval(origins, directions, box[0], box[1])
-    else:
-        interval = mean.band_interval(origins, directions, band) if np.isfinite(width) else None
-        enter, leave = (None, None) if interval is None else interval
-    if enter is not None:
-        t0 = np.maximum(t0, enter)
-        t1 = np.minimum(t1, leave)
+    limits = band_limits(mean, origins, directions, band)
+    if limits is not None:
+        t0 = np.maximum(t0, limits[0])
+        t1 = np.minimum(t1, limits[1])
     culled = ~(t0 < t1)
     live = np.flatnonzero(~culled)
     if live.size:

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validation
-from ..geometry.culling import ray_box_interval
+from ..geometry.culling import band_limits
 from ..gp import bounds
 from .camera import Camera
 
@@ -147,17 +147,14 @@ def estimate_render_cost(fields, camera, samples, method="adaptive", eta=1e-3, n
         sqrt_m = np.sqrt(kernel.derivative_bound(directions))
         band = bounds.q_eta(eta, bounds.C1 * sqrt_m / lip) * kernel.sigma
         t0, t1 = t_min.copy(), t_max.copy()
+        limits = band_limits(mean, origins, directions, band)
+        if limits is not None:
+            t0, t1 = np.maximum(t0, limits[0]), np.minimum(t1, limits[1])
         box = mean.band_box(float(np.max(band)))
         if box is not None:
-            enter, leave = ray_box_interval(origins, directions, box[0], box[1])
-            t0, t1 = np.maximum(t0, enter), np.minimum(t1, leave)
             # The band's own width makes up most of the box: sigma is large.
             wide |= bool(np.all(np.asarray(box[1]) - np.asarray(box[0])
                                 < 4 * float(np.max(band)) / lip))
-        else:
-            interval = mean.band_interval(origins, directions, band)
-            if interval is not None:
-                t0, t1 = np.maximum(t0, interval[0]), np.minimum(t1, interval[1])
         live = np.flatnonzero(t0 < t1)
         fraction = live.size / t0.size
         if live.size == 0:
