@@ -14,6 +14,13 @@ from gpis_addon.marching.adaptive import floor_at, pre_march
 from gpis_addon.marching.march import march
 
 
+def _random_rays(rng, n, half_width):
+    """``n`` origins uniform in the cube ``[-half_width, half_width]^3`` and unit directions."""
+    o = rng.uniform(-half_width, half_width, (n, 3))
+    d = rng.normal(size=(n, 3))
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 def _box_reference(o, d, lo, hi):
     """Entry and exit of one ray, axis by axis (a parallel axis either holds the ray or not)."""
     enter, leave = -np.inf, np.inf
@@ -29,9 +36,7 @@ def _box_reference(o, d, lo, hi):
 
 def test_ray_box_interval_matches_the_slabs_one_ray_at_a_time():
     rng = np.random.default_rng(3)
-    o = rng.uniform(-3, 3, (400, 3))
-    d = rng.normal(size=(400, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = _random_rays(rng, 400, 3.0)
     # Rays parallel to one or two axes, inside and outside those slabs.
     d[::7, 0] = 0.0
     d[::11, 1:] = 0.0
@@ -48,9 +53,7 @@ def test_ray_box_interval_matches_the_slabs_one_ray_at_a_time():
 def test_sphere_segment_range_is_the_exact_range_of_the_mean():
     rng = np.random.default_rng(4)
     sphere = SphereSDF([0.2, -0.1, 0.3], 0.8)
-    o = rng.uniform(-2, 2, (200, 3))
-    d = rng.normal(size=(200, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = _random_rays(rng, 200, 2.0)
     t0, t1 = rng.uniform(0, 1, 200), rng.uniform(1, 4, 200)
     lo, hi = sphere.segment_range(o, d, t0, t1)
     s = np.linspace(0, 1, 4001)
@@ -100,9 +103,7 @@ def _pre_march_reference(mean, o, d, t, t_max, band, floor, lip, max_iterations)
 def test_pre_march_matches_a_ray_by_ray_march(max_iterations):
     rng = np.random.default_rng(6)
     n = 300
-    o = rng.uniform(-3, 3, (n, 3))
-    d = rng.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = _random_rays(rng, n, 3.0)
     t = np.zeros(n)
     t[::13] = 9.0  # already past t_max: never marched
     t_max = np.full(n, 6.0)
@@ -122,9 +123,7 @@ def test_pre_march_matches_a_ray_by_ray_march(max_iterations):
 def test_plane_band_interval_is_where_the_mean_is_below_the_band_top():
     rng = np.random.default_rng(5)
     plane = PlaneSDF([0.3, -0.2, 1.0], 0.4)
-    o = rng.uniform(-2, 2, (500, 3))
-    d = rng.normal(size=(500, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = _random_rays(rng, 500, 2.0)
     width = rng.uniform(0.05, 0.5, 500)
     enter, leave = plane.band_interval(o, d, width)
     down = d @ plane.normal < 0.0
