@@ -159,3 +159,27 @@ def test_rays_leaving_a_plane_without_a_far_end_stop_at_the_band(kernel, mean):
     assert result.n_truncated == 0
     assert result.n_samples.max() < 200
     assert np.all(np.isfinite(result.t[result.hit]))
+
+
+@pytest.mark.parametrize("kernel", [SquaredExponential(0.1, 0.1), Matern52(0.1, 0.1)], ids=lambda k: k.name)
+@pytest.mark.parametrize("mean", [PlaneSDF([0, 0, 1]), AffineMean(PlaneSDF([0, 0, 1]), 2.0, 0.05)],
+                         ids=["plane", "affine plane"])
+def test_rays_heading_into_a_plane_without_a_far_end_stop_below_the_band(kernel, mean):
+    """A ray that starts inside a plane (``f < 0``) and heads further in has no
+    end in the plane's band interval; with ``t_max = inf`` it used to march
+    until ``t`` overflowed. It now ends once the rest of the ray lies below
+    the band, with the hits (bit for bit) of the same rays ended far below it."""
+    rng = np.random.default_rng(2)
+    n = 500
+    o = np.column_stack([rng.uniform(-1, 1, (n, 2)), np.full(n, -0.01)])
+    d = np.tile([0.3, 0.0, -np.sqrt(1 - 0.09)], (n, 1))
+    field = GPIS(mean, kernel)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = march(field, o, d, 0.0, np.inf, seed=1, max_samples=20000)
+    far = march(field, o, d, 0.0, 5.0, seed=1)
+    assert 0 < result.n_hits < n
+    assert result.n_truncated == 0
+    assert result.n_samples.max() < 200
+    assert np.array_equal(result.hit, far.hit)
+    assert np.array_equal(result.t[result.hit], far.t[far.hit])

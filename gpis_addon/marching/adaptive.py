@@ -254,11 +254,29 @@ def crossed_before_start(t_before, t_start, f_start, mu_before):
     return (t_before < t_start) & (np.signbit(f_start) != np.signbit(mu_before))
 
 
-def settle(w, advanced, t_next, f_next, mu_next, converged, max_samples):
+def left_band(mean, w, advanced):
+    """The ``advanced`` rays of ``w`` without a far end (``t_max = inf``) that have
+    left the band for good: the mean's range on the rest of the ray,
+    ``[t_cur, inf)``, lies outside the band ``|mu| <= Q_eta sigma`` on the side
+    of ``f``'s sign. As for a ray culled before its march (``clip_to_band``),
+    ``f`` keeps that sign there (eq. (1)). This ends a ray that starts inside
+    a plane and heads further in, which the plane's band interval (the band
+    and the inside below it) does not bound."""
+    gone = np.zeros(advanced.shape, dtype=bool)
+    rows = np.flatnonzero(advanced & np.isinf(w.t_max))
+    if rows.size:
+        lo, hi = mean.segment_range(w.o[rows], w.d[rows], w.t_cur[rows], w.t_max[rows])
+        band, f = w.band[rows], w.f_cur[rows]
+        gone[rows] = ((lo > band) & (f > 0.0)) | ((hi < -band) & (f < 0.0))
+    return gone
+
+
+def settle(w, advanced, t_next, f_next, mu_next, converged, max_samples, mean=None):
     """Move the ``advanced`` rays of the working set ``w`` to ``t_next`` and sort out
     which rays are done. Returns ``(hit, capped, done)``: rays whose bracket
     converged (or is shorter than ``tol``), rays that reached ``max_samples``,
-    and every finished ray (those, and rays past ``t_max``)."""
+    and every finished ray (those, and rays past ``t_max``, or with ``mean``
+    given (some interval is unbounded) rays that have ``left_band``)."""
     w.t_cur = np.where(advanced, t_next, w.t_cur)
     w.f_cur = np.where(advanced, f_next, w.f_cur)
     w.mu_cur = np.where(advanced, mu_next, w.mu_cur)
@@ -266,6 +284,8 @@ def settle(w, advanced, t_next, f_next, mu_next, converged, max_samples):
     # cannot be probed inside any more.
     hit = w.refining & w.alive & (converged | (w.hi_t - w.lo_t <= w.tol))
     missed = advanced & (w.t_cur >= w.t_max)
+    if mean is not None:
+        missed |= left_band(mean, w, advanced)
     capped = w.alive & ~hit & ~missed & (w.count >= max_samples)
     return hit, capped, hit | missed | capped
 
@@ -379,7 +399,8 @@ def march_adaptive(field, origins, directions, t_min, t_max, eta, streams, n_max
         w.refining |= crossed
 
         advanced = marching & ~crossed
-        hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples)
+        hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples,
+                                  mean if unbounded else None)
         if local:
             track_slopes(mean, w, x_next, advanced)
         if np.any(done):

@@ -279,7 +279,8 @@ def march_markov(field, origins, directions, t_min, t_max, eta, streams, floor_f
 
         advanced = w.alive & ~w.refining
         s_cur = np.where(advanced, s_next, s_cur)
-        hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples)
+        hit, capped, done = settle(w, advanced, t_next, f_next, mu_next, converged, max_samples,
+                                  mean if unbounded else None)
         if local:
             track_slopes(mean, w, x_next, advanced)
         if np.any(done):
