@@ -70,7 +70,7 @@ from .pixel_cones import pixel_starts
 from .parts import PART_FORMAT, BlockStack, PartSums, fingerprint, fold, max_blocks
 from ..gp.sampler import window_slack
 from ..marching.adaptive import DEFAULT_N_MAX
-from ..marching.march import CHOLESKY_BATCH, DEFAULT_FLOOR_FRACTION, check_adaptive_kernel, uniform_batch_bytes
+from ..marching.march import DEFAULT_FLOOR_FRACTION, check_adaptive_kernel, cholesky_batch, uniform_batch_bytes
 from ..marching.memory import MAX_OBSERVATIONS
 from .scene import Scene, checked_fields
 
@@ -263,8 +263,8 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     camera rays, and of at most the render's rays): the rays and one march result per
     object, and with a shaded pass the path state and the kept memories of
     its runs of tiles, and the adaptive marcher's working set of
-    ``march.CHOLESKY_BATCH`` rays (its factors and their refactoring: about
-    three ``(C, C)`` float64 blocks per ray at the default window's
+    ``march.cholesky_batch`` rays at the default window (its factors and
+    their refactoring: about three ``(C, C)`` float64 blocks per ray at the default window's
     capacity ``C``), or instead with the uniform method's ``n_steps = N``
     its batch of ``(N + 1, N + 1)`` covariances (``march.uniform_batch_bytes``:
     4 MiB each up to N = 180, then 16 rays' worth, 10 GiB at N = 4096; with a
@@ -290,7 +290,7 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     per_piece = 8 * _VALUES_PER_TILE_RAY * piece_rays * (1 + n_objects)
     if n_steps is None:
         window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
-        per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(CHOLESKY_BATCH, piece_rays)
+        per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(cholesky_batch(DEFAULT_N_MAX), piece_rays)
     else:
         per_piece += uniform_batch_bytes(validation.positive_int("n_steps", n_steps), piece_rays,
                                          MAX_OBSERVATIONS if shaded else 0)
