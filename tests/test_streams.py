@@ -40,6 +40,15 @@ def test_a_ray_draws_the_same_normal_whatever_rows_share_the_call():
     assert np.array_equal(RayStreams(keys[rows]).normal(slice(None), counters[rows]), full[rows])
 
 
+def test_a_scalar_draw_is_the_first_value_of_a_one_vector_draw_bit_for_bit():
+    s = RayStreams(ray_keys(4, 1000))
+    counters = np.arange(1000) % 7
+    for stream in (VALUES, GRADIENT):
+        scalar = s.normal(slice(None), counters, stream)
+        assert np.array_equal(scalar, s.normal(slice(None), counters, stream, p=1)[0])
+        assert np.array_equal(scalar, s.normal(slice(None), counters, stream, p=2)[0])
+
+
 def _rays(n, seed=0):
     rng = np.random.default_rng(seed)
     o = np.tile([0.0, 0.0, -4.0], (n, 1)) + rng.normal(scale=0.01, size=(n, 3))

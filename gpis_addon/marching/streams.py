@@ -113,7 +113,9 @@ class RayStreams:
         t *= t
         radius /= t
         if p is None:
-            return radius[0] * (a[0] - b[0]) * (a[0] + b[0])
+            z = (a[0] - b[0]) * (a[0] + b[0])
+            z *= radius[0]
+            return z
         z = np.empty((2 * pairs,) + keys.shape)
         np.multiply(a - b, a + b, out=z[:pairs])
         z[:pairs] *= radius
