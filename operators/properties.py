@@ -159,7 +159,7 @@ class GPISRenderSettings(bpy.types.PropertyGroup):
         name="Eta",
         description="Adaptive marching: allowed probability of stepping over a "
                     "crossing per step (smaller is safer and slower)",
-        default=1e-3, min=0.0, max=1.0, soft_min=1e-8, soft_max=0.1, precision=6, step=0.01,
+        default=1e-3, min=1e-12, max=0.5, soft_min=1e-8, soft_max=0.1, precision=6, step=0.01,
     )
     n_steps: IntProperty(
         name="N",

@@ -94,6 +94,23 @@ def test_render_stops_inside_a_long_tile():
     assert elapsed < STOP_BOUND
 
 
+def test_uniform_render_stops_inside_its_march():
+    """The uniform method with N = 1000 draws each batch of rays in one joint
+    factorization; a 24 x 24 image is one piece, marched in this process, which ran to the end (10 s here) before
+    the marcher asked ``should_stop`` (it was asked only between tiles). A
+    stop requested 1 s in now ends it within a segment's draw."""
+    field = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.05, 0.3))
+    stop = StopLater(1.0)
+    started = time.perf_counter()
+    result = render_passes([field], camera(24, 24), samples=1, should_stop=stop, method="uniform",
+                           n_steps=1000)
+    elapsed = stop.seconds_since_request()
+    print(f"uniform march stopped {elapsed:.2f} s after the request "
+          f"({time.perf_counter() - started:.2f} s in)")
+    assert result.cancelled and result.samples_done == 0
+    assert elapsed < STOP_BOUND
+
+
 class SlowSphere(SphereSDF):
     """A sphere's mean that takes 0.5 s per call, as a large mesh grid would."""
 

@@ -273,7 +273,8 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
     the exact state-space sampler (module docstring; ``n_max`` and
     ``max_points`` do not apply to it: it needs no conditioning window);
     ``result.sampler`` says which sampler drew the values.
-    ``should_stop()`` (adaptive, either sampler) is asked before every step; True raises
+    ``should_stop()`` is asked before every step (adaptive, either sampler) or
+    before every segment's joint draw (uniform); True raises
     ``gpis_addon.workers.Stopped``. ``band_clip=False`` (uniform only, with a
     ``segment_length``) is the published baseline: segments from ``t_min``
     along the whole ray, no culling to the band.
@@ -325,7 +326,7 @@ def march(field, origins, directions, t_min=0.0, t_max=np.inf, method="adaptive"
                                   should_stop)
         else:
             _march_uniform_batch(field, o[sl], d[sl], tmin[sl], tmax[sl], n_steps, eta, rng, want_normals,
-                                 segment_length, result, sl, mem, band_clip, max_samples)
+                                 segment_length, result, sl, mem, band_clip, max_samples, should_stop)
     if keep_memory and not normals:
         result.normal[:] = 0.0
         result.inconsistent[:] = False
@@ -427,9 +428,10 @@ def _march_adaptive_batch(field, o, d, tmin, tmax, eta, streams, n_max, want_nor
 
 
 def _march_uniform_batch(field, o, d, tmin, tmax, n_steps, eta, rng, want_normals, segment_length,
-                         result, sl, memory, band_clip=True, max_samples=None):
+                         result, sl, memory, band_clip=True, max_samples=None, should_stop=None):
     recorder = _HitRecorder(field, o, d, lambda indices: rng.standard_normal((indices.size, 3)),
                             want_normals, result.memory, sl.start)
     out = march_uniform(field, o, d, tmin, tmax, n_steps, eta, rng, segment_length=segment_length,
-                        on_hit=recorder, memory=memory, band_clip=band_clip, max_samples=max_samples)
+                        on_hit=recorder, memory=memory, band_clip=band_clip, max_samples=max_samples,
+                        should_stop=should_stop)
     _store_batch(result, sl, out, recorder)

@@ -29,6 +29,7 @@ from ..geometry.culling import clip_to_band
 from ..gp.sampler import OnlineSampler
 from .adaptive import BatchResult
 from ..validation import ArgumentError
+from ..workers import Stopped
 
 # Lengthscales between the points of a one-segment grid beyond which a kernel
 # without a band is refused: the grid would step over most crossings.
@@ -48,8 +49,12 @@ def joint_factor(cov, nugget, variance):
 
 def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
                   segment_length=None, on_hit=None, memory=None, nugget=1e-10, band_clip=True,
-                  max_samples=None):
+                  max_samples=None, should_stop=None):
     """March one batch of rays on uniform grids. Returns a ``BatchResult``.
+
+    ``should_stop()`` is asked before every segment's joint draw (the
+    longest piece of work: at ``N = 1000`` a batch's factorization takes
+    about a second); True raises ``gpis_addon.workers.Stopped``.
 
     A ``segment_length`` that would cut a ray into more than ``max_samples``
     GP samples (segments times ``n_steps``; None for no limit) is refused
@@ -122,6 +127,8 @@ def march_uniform(field, origins, directions, t_min, t_max, n_steps, eta, rng,
         rows = np.flatnonzero(pending & (seg < n_segments))
         if rows.size == 0:
             break
+        if should_stop is not None and should_stop():
+            raise Stopped("march stopped on request")
         g = live[rows]
         h = seg_len[rows] / n_steps
         start = t0[g] + seg * seg_len[rows]
