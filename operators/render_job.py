@@ -12,9 +12,13 @@ import os
 import threading
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from ..gpis_addon.field import GPIS
 from ..gpis_addon.geometry.means import AffineMean
+from ..gpis_addon.geometry.mesh_checks import mean_thickness
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
+from ..gpis_addon.geometry.narrow_band import grid_layout
 from ..gpis_addon.geometry.sdf_cache import SDFCache
 from ..gpis_addon.marching.march import MAX_SAMPLES
 from ..gpis_addon.render.cost import check_render_cost, estimate_render_cost
@@ -75,6 +79,33 @@ def read_sdf_resolution(settings):
         raise SceneError(f"GPIS render settings: SDF Resolution must be between "
                          f"{MIN_RESOLUTION} and {MAX_SDF_RESOLUTION}, got {sdf_resolution}")
     return sdf_resolution
+
+
+# A closed mesh thinner on average than this many cells of its SDF grid is warned about.
+THIN_CELLS = 2.0
+
+
+def thin_mesh_warning(obj, sdf_resolution, band):
+    """Warning text when the closed mesh of ``obj`` (a ``GPISObject``) is thinner on
+    average (``mean_thickness``) than ``THIN_CELLS`` cells of the SDF grid it gets
+    at ``sdf_resolution`` with truncation ``band``, else None. The grid's nodes
+    then lie mostly outside it, and its interpolant loses it in part or whole:
+    a 100 x 100 x 0.1 slab at resolution 128 (cells of 0.84) renders empty."""
+    if obj.boundary_edges:
+        return None
+    used = obj.vertices[np.unique(obj.triangles)]
+    extent = float(np.max(np.ptp(used, axis=0)))
+    cell = grid_layout(extent, sdf_resolution, band)[0]
+    thickness = mean_thickness(obj.vertices, obj.triangles)
+    if thickness >= THIN_CELLS * cell:
+        return None
+    needed = next((r for r in range(sdf_resolution + 1, MAX_SDF_RESOLUTION + 1)
+                   if THIN_CELLS * grid_layout(extent, r, band)[0] <= thickness), None)
+    advice = f"raise SDF Resolution to {needed}, or " if needed is not None else ""
+    return (f"GPIS object '{obj.name}' is {thickness:.3g} thick on average, less than "
+            f"{THIN_CELLS:g} cells of its signed distance grid ({cell:.3g} each at SDF Resolution "
+            f"{sdf_resolution}): it may render with holes or not at all; {advice}make it at least "
+            f"{THIN_CELLS * cell:.3g} thick (Solidify)")
 
 
 def sdf_band(obj):
@@ -169,6 +200,8 @@ class RenderJob(StatusText):
         """The user's warnings about the scene (open meshes, effects not rendered),
         reported when the job starts."""
         warnings = [text for obj in self.objects for text in obj.warnings]
+        warnings += [text for obj in self.objects
+                     if (text := thin_mesh_warning(obj, self.sdf_resolution, sdf_band(obj))) is not None]
         warnings += self.ignored
         if self.ignored_scheduler:
             warnings.append(f"Scheduler '{self.ignored_scheduler}' ignored: the distributed "

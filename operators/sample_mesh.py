@@ -46,7 +46,7 @@ from ..gpis_addon.validation import ArgumentError
 from ..gpis_addon.workers import Stopped
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
-from .render_job import BAND_SIGMAS, SDF_GRIDS, StatusText, read_sdf_resolution
+from .render_job import BAND_SIGMAS, SDF_GRIDS, StatusText, read_sdf_resolution, thin_mesh_warning
 from .render_operator import JobOperator
 from .scene_reading import SceneError
 
@@ -141,7 +141,8 @@ class BakeJob(StatusText):
     @property
     def warnings(self):
         """The user's warnings about the source mesh, reported when the bake starts."""
-        return self.source.warnings
+        thin = thin_mesh_warning(self.source, self.sdf_resolution, realization_band(self.source))
+        return self.source.warnings + ([thin] if thin is not None else [])
 
     @property
     def keep_volume(self):

@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from gpis_addon.geometry.means import BoxSDF
+from gpis_addon.geometry.mesh_checks import mean_thickness
 from gpis_addon.geometry.mesh_sdf import MeshSDF
+from gpis_addon.geometry.narrow_band import grid_layout
 from meshes import notched_cube, open_hemisphere, torus, uv_sphere
 from tests.processes import StopRequest, assert_no_worker_left
 
@@ -761,3 +763,26 @@ def test_grid_built_in_small_slabs_equals_the_grid_built_in_one(monkeypatch, sig
     after_scatter = [f for f in many if f >= narrow_band._SCATTER_DONE]
     assert len(after_scatter) > 100 + len([f for f in few if f >= narrow_band._SCATTER_DONE])
     assert many == sorted(many) and many[-1] == 1.0
+
+
+def test_mean_thickness_is_twice_the_volume_over_the_area():
+    """``2 V / S``: of a 100 x 100 x 0.1 box exactly 2000 / 20040, the same far
+    from the origin and with the winding reversed; of a UV sphere of radius 2,
+    within its polygon's shortfall of two thirds of the radius."""
+    corners = np.array([(x, y, z) for x in (-50.0, 50.0) for y in (-50.0, 50.0) for z in (-0.05, 0.05)])
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    faces = np.array([tri for q in quads for tri in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))])
+    assert mean_thickness(corners, faces) == pytest.approx(2000.0 / 20040.0, rel=1e-12)
+    # Coordinates of 3e6 carry rounding of 5e-10, 1e-8 of the 0.1 thickness.
+    assert mean_thickness(corners + [1e6, -2e6, 3e6], faces) == pytest.approx(2000.0 / 20040.0, rel=1e-7)
+    assert mean_thickness(corners, faces[:, ::-1]) == pytest.approx(2000.0 / 20040.0, rel=1e-12)
+    v, t = uv_sphere(radius=2.0, n_u=64, n_v=32)
+    assert 4.0 / 3.0 * 0.99 < mean_thickness(v, t) < 4.0 / 3.0
+
+
+def test_grid_layout_is_the_grid_a_mesh_sdf_builds():
+    v, t = torus()
+    extent = float((v.max(axis=0) - v.min(axis=0)).max())
+    for resolution, band in ((32, None), (48, 0.05), (40, 3.0)):
+        sdf = MeshSDF(v, t, resolution=resolution, band=band)
+        assert grid_layout(extent, resolution, band) == (sdf.spacing, sdf.band, sdf.reach)

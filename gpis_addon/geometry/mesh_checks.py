@@ -14,6 +14,11 @@ the corners around every vertex form a single fan (no two sheets pinched at
 a vertex). It is the condition under which the pseudonormal sign rule of
 Baerentzen and Aanaes holds (``mesh_sdf``). Self-intersections are not
 detected.
+
+``mean_thickness`` is ``2 V / S`` (volume over half the area): a slab's
+thickness, two thirds of a sphere's radius. A grid of spacing ``h`` samples
+the distance to a part thinner than about ``h`` on nodes that are all
+outside it, and its interpolant loses that part.
 """
 
 import numpy as np
@@ -89,3 +94,20 @@ def is_closed_manifold(t, n_vertices):
     n_fans, _ = connected_components(graph, directed=False)
     return n_fans == len(np.unique(t))
 
+
+
+def mean_thickness(vertices, triangles):
+    """``2 |V| / S`` of a closed mesh: ``V`` the volume it encloses (the sum of the
+    signed volumes ``a . (b x c) / 6`` of its triangles' tetrahedra with the
+    origin, by the divergence theorem) and ``S`` its area. 0 for a mesh of
+    zero area."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    a, b, c = (v[t[:, k]] for k in range(3))
+    # Corners relative to one vertex: the volume of a mesh far from the origin
+    # then does not cancel large terms.
+    a, b, c = (x - v[t[0, 0]] for x in (a, b, c))
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * float(np.linalg.norm(cross, axis=1).sum())
+    volume = abs(float(np.einsum("ij,ij->", a, np.cross(b, c)))) / 6.0
+    return 2.0 * volume / area if area > 0.0 else 0.0

@@ -80,6 +80,25 @@ _SCATTER_BUDGET = 1 << 18
 _LIPSCHITZ_SLAB = 16
 
 
+def grid_layout(extent, resolution, band=None):
+    """``(h, B, R)`` of the grid of a mesh whose bounding box's longest side is
+    ``extent``: the spacing ``h``, the truncation band ``B`` (``band``, or
+    ``DEFAULT_BAND_CELLS h`` when None, and never below ``MIN_BAND_CELLS h``) and
+    the reach ``R`` beyond the mesh's box, so that ``resolution`` nodes span
+    the longest side, the reach and ``MARGIN_CELLS`` more cells each side."""
+    free = resolution - 1 - 2 * MARGIN_CELLS
+    if band is None:
+        h = extent / (free - 2 * DEFAULT_BAND_CELLS)
+        band = reach = DEFAULT_BAND_CELLS * h
+    else:
+        reach = min(band, FAR_FIELD_EXTENTS * extent)
+        h = (extent + 2 * reach) / free
+        if band < MIN_BAND_CELLS * h:
+            h = extent / (free - 2 * MIN_BAND_CELLS)
+            band = reach = MIN_BAND_CELLS * h
+    return h, float(band), float(reach)
+
+
 def _rescaled(progress, lo, hi):
     """``progress`` with the fractions ``[_FAR_DONE, 1]`` of a phase mapped onto ``[lo, hi]``."""
     if progress is None:
@@ -91,18 +110,8 @@ class NarrowBandGrid:
     """Layout of the grid and the sampled, truncated signed distance on it."""
 
     def _layout_grid(self, resolution, band):
-        extent = float((self.hi - self.lo).max())
-        free = resolution - 1 - 2 * MARGIN_CELLS
-        if band is None:
-            h = extent / (free - 2 * DEFAULT_BAND_CELLS)
-            band = reach = DEFAULT_BAND_CELLS * h
-        else:
-            reach = min(band, FAR_FIELD_EXTENTS * extent)
-            h = (extent + 2 * reach) / free
-            if band < MIN_BAND_CELLS * h:
-                h = extent / (free - 2 * MIN_BAND_CELLS)
-                band = reach = MIN_BAND_CELLS * h
-        self.spacing, self.band, self.reach = h, float(band), float(reach)
+        h, band, reach = grid_layout(float((self.hi - self.lo).max()), resolution, band)
+        self.spacing, self.band, self.reach = h, band, reach
         self.exact_band = min(self.band, EXACT_BAND_CELLS * h)
         self.margin = self.reach + MARGIN_CELLS * h
         size = (self.hi - self.lo) + 2 * self.margin

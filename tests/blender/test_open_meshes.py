@@ -1,4 +1,5 @@
-"""Open and flat meshes: a warning naming the open object, a refusal for a flat one.
+"""Open, flat and thin meshes: a warning naming the open object, a refusal for a
+flat one, a warning for one thinner than its signed distance grid's cells.
 
 An open mesh (edges used by one face only) has no well-defined inside: the
 render signs it by its generalized winding number, and the report and the
@@ -145,6 +146,37 @@ def test_two_sided_quad_is_refused_as_flat(scene):
         bpy.ops.gpis.render_passes()
 
 
-def test_thin_but_not_flat_box_renders(scene):
+def test_thin_but_not_flat_box_renders_and_warns_that_it_is_thinner_than_the_grid(scene, capfd):
+    """A 2 x 2 x 0.002 slab is not flat, but all the SDF grid's nodes (cells of
+    0.087 at SDF Resolution 32) lie outside it: the interpolated mean has no
+    inside and the render is empty. The report says so and what to change."""
     _gpis_mesh("Slab", [(x, y, 1e-3 * z) for x, y, z in CUBE], CUBE_FACES)
+    capfd.readouterr()
     assert bpy.ops.gpis.render_passes() == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert ("Warning: GPIS object 'Slab' is 0.002 thick on average, less than 2 cells of its "
+            "signed distance grid (0.087 each at SDF Resolution 32)") in out
+    assert "make it at least 0.174 thick (Solidify)" in out
+    alpha = np.empty(8 * 6 * 4, dtype=np.float32)
+    bpy.data.images["GPIS Alpha"].pixels.foreach_get(alpha)
+    assert alpha.reshape(-1, 4)[:, 0].max() == 0.0
+
+
+def test_thin_box_warning_suggests_the_resolution_that_ends_it(scene, capfd):
+    """A 2 x 2 x 0.15 slab (mean thickness 2 V / S = 0.13) at SDF Resolution 32
+    is warned about with the smallest resolution whose cells are at most half
+    that: 40 (39 still warns). A 0.25 slab (0.2) is not warned about at 32."""
+    _gpis_mesh("Slab", [(x, y, 0.075 * z) for x, y, z in CUBE], CUBE_FACES)
+    for resolution, warned in ((32, True), (39, True), (40, False)):
+        scene.gpis_render.sdf_resolution = resolution
+        capfd.readouterr()
+        assert bpy.ops.gpis.render_passes() == {"FINISHED"}
+        out = capfd.readouterr().out
+        assert ("Warning: GPIS object 'Slab' is 0.13 thick on average" in out) == warned
+        assert ("raise SDF Resolution to 40, or make it at least" in out) == warned
+    bpy.data.objects.remove(bpy.data.objects["Slab"])
+    _gpis_mesh("Slab", [(x, y, 0.125 * z) for x, y, z in CUBE], CUBE_FACES)
+    scene.gpis_render.sdf_resolution = 32
+    capfd.readouterr()
+    assert bpy.ops.gpis.render_passes() == {"FINISHED"}
+    assert "thick on average" not in capfd.readouterr().out
