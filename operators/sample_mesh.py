@@ -329,14 +329,19 @@ def _mesh_from_volume(volume_object, matrix_world, name):
 
 
 def bake_objects(job, baked):
-    """Create one mesh object per baked grid next to the source; returns them.
+    """Create one mesh object per baked grid with a surface next to the source.
+    Returns ``(objects, empty)``: the mesh objects and the numbers (from 1) of
+    the realizations without a surface on their grid (``f`` keeps one sign
+    there: a legitimate draw of a wide prior), which get no mesh object.
 
-    Runs on the main thread. On failure everything created here is removed.
+    Runs on the main thread. On failure, or when no realization has a
+    surface (SceneError), everything created here is removed.
     """
     source = bpy.data.objects.get(job.source.name)
     if source is None:
         raise SceneError(f"GPIS object '{job.source.name}' was removed while baking")
     created = []
+    empty = []
     try:
         for grid in baked:
             label = f"{source.name} realization {grid.index + 1} (seed {job.seed})"
@@ -347,10 +352,15 @@ def bake_objects(job, baked):
             created.append(volume_object)
             _link_like(volume_object, source)
             mesh = _mesh_from_volume(volume_object, source.matrix_world, label)
-            created.append(mesh)
             if len(mesh.polygons) == 0:
-                raise SceneError(f"GPIS object '{source.name}': realization {grid.index + 1} has no "
-                                 "surface on its grid (f does not change sign)")
+                empty.append(grid.index + 1)
+                bpy.data.meshes.remove(mesh)
+                if not job.keep_volume:
+                    for datablock in (volume_object, volume):
+                        created.remove(datablock)
+                        _remove(datablock)
+                continue
+            created.append(mesh)
             if source.matrix_world.to_3x3().determinant() < 0.0:
                 # The faces come wound outwards in world space; in the local space
                 # of a mirroring matrix that winding faces inwards, and Blender
@@ -370,11 +380,21 @@ def bake_objects(job, baked):
                 bpy.data.volumes.remove(volume)
                 created.remove(volume_object)
                 created.remove(volume)
+        if baked and len(empty) == len(baked):
+            raise SceneError(f"GPIS object '{source.name}': {_realizations(empty)} no surface on "
+                             "its grid (f does not change sign)")
     except BaseException:
         for datablock in reversed(created):
             _remove(datablock)
         raise
-    return [d for d in created if isinstance(d, bpy.types.Object) and d.type == "MESH"]
+    return [d for d in created if isinstance(d, bpy.types.Object) and d.type == "MESH"], empty
+
+
+def _realizations(numbers):
+    """``realization 4 has`` or ``realizations 2, 5 have``."""
+    if len(numbers) == 1:
+        return f"realization {numbers[0]} has"
+    return f"realizations {', '.join(map(str, numbers))} have"
 
 
 def _remove(datablock):
@@ -459,10 +479,14 @@ class GPIS_OT_sample_mesh(JobOperator, bpy.types.Operator):
     def _finish(self, job, baked, elapsed):
         stopped = len(baked) < job.count
         try:
-            bake_objects(job, baked)
+            _, empty = bake_objects(job, baked)
         except Exception as exc:  # reported, with the files of this run removed
             return self._failed(job, exc)
         job.discard_files(keep=job.keep_volume and bool(baked))
+        if empty:
+            self.report({"WARNING"}, f"GPIS object '{job.source.name}': {_realizations(empty)} no "
+                                     "surface on its grid (f does not change sign): no mesh object "
+                                     f"made for {'it' if len(empty) == 1 else 'them'}")
         level, text = summary(job, baked, stopped)
         self.report({level}, text)
         return {"FINISHED"} if baked else {"CANCELLED"}

@@ -231,7 +231,8 @@ def test_worker_thread_stops_inside_a_realization_keeping_the_finished_ones(gpis
     assert fractions == sorted(fractions) and 0.0 <= fractions[0] and fractions[-1] <= 1.0
     statuses = [status for _, status in calls]
     assert statuses[0].startswith("signed distance") and "realization 1/3" in statuses
-    (baked,) = sample_mesh.bake_objects(job, worker.result)
+    (baked,), empty = sample_mesh.bake_objects(job, worker.result)
+    assert empty == []
     _check_clean_and_closed(baked)
     level, text = sample_mesh.summary(job, worker.result, stopped=True)
     assert level == "WARNING" and "1/3" in text and "stopped early" in text
@@ -262,7 +263,7 @@ def test_escape_while_building_stops_at_once_and_creates_nothing(gpis_sphere, ex
     ((escaped, _),) = [call for call in calls if call[1].startswith(phase)]
     parts = settings.count + 2
     assert part / parts <= escaped < (part + 1) / parts, "before the end of the phase"
-    assert sample_mesh.bake_objects(job, worker.result) == []
+    assert sample_mesh.bake_objects(job, worker.result) == ([], [])
     job.discard_files(keep=False)
     assert _counts() == before and not _baked("Sphere")
     assert not folder.exists() and _temporary_folders() == folders
@@ -327,6 +328,35 @@ def _activate_an_empty(sphere):
 
 def _disable(sphere):
     sphere.gpis.enabled = False
+
+
+@pytest.mark.parametrize("keep_volume", [False, True])
+def test_a_realization_without_a_surface_is_skipped_with_a_warning(gpis_sphere, extension, monkeypatch,
+                                                                   capfd, tmp_path, keep_volume):
+    """A wide prior can draw a realization whose ``f`` keeps one sign on its grid
+    (the sphere vanishes): it gets no mesh object and a warning, and the other
+    realizations are kept (they used to be thrown away with it). Here the
+    second realization's mesh is emptied as Volume to Mesh leaves it then."""
+    sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
+    mesh_from_volume = sample_mesh._mesh_from_volume
+
+    def second_empty(volume_object, matrix_world, name):
+        mesh = mesh_from_volume(volume_object, matrix_world, name)
+        if " realization 2 " in name:
+            mesh.clear_geometry()
+        return mesh
+
+    monkeypatch.setattr(sample_mesh, "_mesh_from_volume", second_empty)
+    meshes, volumes = len(bpy.data.meshes), len(bpy.data.volumes)
+    capfd.readouterr()
+    assert bpy.ops.gpis.sample_mesh(count=3, resolution=12, seed=0, keep_volume=keep_volume,
+                                    volume_directory=str(tmp_path / "v")) == {"FINISHED"}
+    assert [obj.name for obj in _baked("Sphere")] == ["Sphere realization 1 (seed 0)",
+                                                      "Sphere realization 3 (seed 0)"]
+    assert len(bpy.data.meshes) == meshes + 2
+    assert len(bpy.data.volumes) == volumes + (3 if keep_volume else 0)
+    assert ("Warning: GPIS object 'Sphere': realization 2 has no surface on its grid (f does not "
+            "change sign): no mesh object made for it") in capfd.readouterr().out
 
 
 def _set(name, value):
