@@ -1,6 +1,7 @@
 """Render properties > GPIS > Estimate Cost: the estimate for the current settings,
 drawn in the panel, with no file written and nothing else in the scene changed."""
 
+import importlib
 import sys
 
 import bpy
@@ -92,3 +93,38 @@ def test_f12_renders_a_frame_estimated_above_an_hour_and_warns(sphere_scene, ext
     monkeypatch.setattr(engine, "MAX_RENDER_SECONDS", render_job.MAX_RENDER_SECONDS)
     bpy.ops.render.render()
     assert "this frame needs" not in capfd.readouterr().out
+
+
+def test_grids_too_large_to_keep_add_their_build_to_the_estimate(sphere_scene, extension, monkeypatch):
+    """A grid larger than the cache is built again by every render: the estimate
+    says so and adds its build time (it read about 0 s after an 87 s build)."""
+    render_job = importlib.import_module(extension + ".operators.render_job")
+    render_job.SDF_GRIDS.clear()
+    bpy.ops.gpis.estimate_cost()
+    assert "built again" not in bpy.context.scene["gpis_cost_estimate"]
+    monkeypatch.setattr(render_job.SDF_GRIDS, "max_bytes", 1024)
+    bpy.context.scene.gpis_render.sdf_resolution = 33
+    bpy.ops.gpis.estimate_cost()
+    text = bpy.context.scene["gpis_cost_estimate"]
+    assert "its signed distance grids, too large to keep between renders, are built again by each " \
+           "render: " in text and text.endswith(" s more")
+
+
+def test_escape_during_the_grid_build_stops_the_estimate(sphere_scene, extension):
+    """The estimate runs as a job in a worker thread (its modal path), so Esc
+    during the grid build stops it there; nothing is stored."""
+    cost_estimate = importlib.import_module(extension + ".operators.cost_estimate")
+    render_job = importlib.import_module(extension + ".operators.render_job")
+    render_job.SDF_GRIDS.clear()
+    bpy.context.scene.gpis_render.sdf_resolution = 96
+    job = cost_estimate.EstimateJob(render_job.read_job(bpy.context, output=False), bpy.context.scene.name)
+    calls = []
+
+    def progress(fraction):
+        calls.append(job.get_status())
+        return len(calls) < 2
+
+    with pytest.raises(render_job.BuildStopped):
+        job.run(progress=progress)
+    assert calls and all(status.startswith("signed distance") for status in calls)
+    assert "gpis_cost_estimate" not in bpy.context.scene
