@@ -250,9 +250,26 @@ def test_memory_refusal_gives_the_needed_size():
     assert needed > sampler_limit
     n = 3000 + 3
     assert needed >= 32 * (2 * n - 1) ** 3 / 2**30 * 0.99
+    assert str(info.value).endswith("; lower the resolution")
     small = RealizationSampler(FIELD, resolution=16)
     with pytest.raises(ValueError, match="more than the memory limit"):
         RealizationSampler(FIELD, resolution=16, max_bytes=small.estimated_bytes / 100)
+
+
+def test_memory_refusal_of_a_grid_set_by_the_lengthscale_names_what_sizes_it():
+    """With the spacing at its finest (a fourth of the lengthscale) any resolution
+    gives the same grid: the refusal names the lengthscale and the band box
+    (sigma and the mean's slope), not the resolution."""
+    fine = GPIS(SphereSDF((0.0, 0.0, 0.0), 1.0), SquaredExponential(0.5, 1e-3))
+    messages = set()
+    for resolution in (2, 64):
+        with pytest.raises(ValueError, match="more than the memory limit") as info:
+            RealizationSampler(fine, resolution=resolution)
+        messages.add(str(info.value))
+    (message,) = messages
+    assert ("the spacing is 1/4 of the lengthscale, so a lower resolution does not help: lengthen "
+            "the lengthscale, or shrink the band box (") in message
+    assert "with a smaller sigma or a steeper mean" in message
 
 
 @pytest.mark.parametrize("resolution", [10**6, 5 * 10**8, 2**31 - 1, 10**19])

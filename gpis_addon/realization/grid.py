@@ -381,12 +381,18 @@ class RealizationSampler:
             minimal = tuple(2 * n - 1 for n in self.shape)
         needed = grid_bytes + _torus_bytes(minimal)
         if needed > max_bytes:
+            by_lengthscale = h >= self.kernel.min_lengthscale / NODES_PER_LENGTHSCALE * (1.0 - 1e-12)
+            box = "x".join(f"{side:.3g}" for side in hi - lo)
+            advice = (f"the spacing is 1/{NODES_PER_LENGTHSCALE} of the lengthscale, so a lower "
+                      "resolution does not help: lengthen the lengthscale, or shrink the band box "
+                      f"({box}, where |mean| <= {self.band_width:.3g}) with a smaller sigma or a "
+                      "steeper mean" if by_lengthscale and spacing is None else
+                      "lower the resolution" if spacing is None else "give a larger spacing")
             raise validation.ArgumentError(
                 f"a {self.shape[0]}x{self.shape[1]}x{self.shape[2]} grid (spacing {h:g}) "
                 f"on its {minimal[0]}x{minimal[1]}x{minimal[2]} circulant torus needs "
                 f"{needed / 2**30:.{'2f' if needed < 2**60 else '3g'}} GiB, more than the memory "
-                f"limit of {max_bytes / 2**30:.2f} GiB; "
-                f"lower the resolution or lengthen the lengthscale"
+                f"limit of {max_bytes / 2**30:.2f} GiB; {advice}"
             )
         limit = int(np.cbrt((max_bytes - grid_bytes) / TORUS_BYTES_PER_NODE)) + 1
         correlation_range = _correlation_range(self.kernel, h, limit)
