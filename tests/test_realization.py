@@ -17,7 +17,7 @@ from scipy.stats import norm
 
 from gpis_addon.field import GPIS
 from gpis_addon.gp.kernels import Matern52, SquaredExponential
-from gpis_addon.geometry.means import PlaneSDF, SphereSDF
+from gpis_addon.geometry.means import AffineMean, PlaneSDF, SphereSDF
 from gpis_addon.realization.grid import (
     DEFAULT_RESOLUTION,
     NODES_PER_LENGTHSCALE,
@@ -270,6 +270,18 @@ def test_memory_refusal_of_a_grid_set_by_the_lengthscale_names_what_sizes_it():
     assert ("the spacing is 1/4 of the lengthscale, so a lower resolution does not help: lengthen "
             "the lengthscale, or shrink the band box (") in message
     assert "with a smaller sigma or a steeper mean" in message
+
+
+def test_a_mean_outside_the_band_on_its_whole_band_box_is_refused_before_the_torus():
+    """``mu = sdf + 1.5`` is at least 0.5 on every node of its (conservative)
+    band box, 50 sigma above the band: no realization can have a surface,
+    and the refusal comes before the torus's spectrum is computed. Bounds
+    given by the caller are drawn as asked (an empty mesh, below)."""
+    field = GPIS(AffineMean(SphereSDF((0.0, 0.0, 0.0), 1.0), 1.0, 1.5), SquaredExponential(0.01, 0.3))
+    sampler = RealizationSampler(field, resolution=16)
+    with pytest.raises(ValueError, match=r"^the mean stays above the band .* \(its value nearest zero: 0.5\)"):
+        sampler.prepare()
+    assert not hasattr(sampler, "_sqrt_lam")
 
 
 @pytest.mark.parametrize("resolution", [10**6, 5 * 10**8, 2**31 - 1, 10**19])

@@ -361,6 +361,7 @@ class RealizationSampler:
         max_bytes = validation.positive_scalar("max_bytes", max_bytes)
         keep = validation.positive_int("keep", keep)
         self.band_width = float(norm.isf(tolerance)) * self.kernel.sigma
+        self._band_box = bounds is None
         if bounds is None:
             box = self.mean.band_box(self.band_width)
             if box is None:
@@ -418,6 +419,8 @@ class RealizationSampler:
         grid_nodes = float(math.prod(self.shape))
         check.stage(0.0, grid_nodes / (grid_nodes + float(math.prod(int(n) for n in self._ladder[0]))))
         self._mean_grid = self._evaluate_mean(check)
+        if self._band_box:
+            self._check_band_reached()
         for step, torus in enumerate(self._ladder):
             if step == 0:
                 check.stage(check.hi, 1.0)
@@ -431,6 +434,20 @@ class RealizationSampler:
         self.torus_shape = torus
         self.clipped_weight = clipped_weight
         self._prepared = True
+
+    def _check_band_reached(self):
+        """ArgumentError when the mean stays outside the band ``|mu| <= band_width``
+        on the whole grid of its band box (a conservative box, such as that of
+        an ``AffineMean`` with a large offset, can miss the band): every realization then keeps the mean's sign at
+        every node but with the pointwise probability ``tolerance`` (the band's
+        own bound), so none has a surface, and the costly torus is not built."""
+        low, high = float(self._mean_grid.min()), float(self._mean_grid.max())
+        if low > self.band_width or high < -self.band_width:
+            side, value = ("above", low) if low > self.band_width else ("below", high)
+            raise validation.ArgumentError(
+                f"the mean stays {side} the band |mean| <= {self.band_width:.3g} on the whole grid "
+                f"(its value nearest zero: {value:.3g}), so no realization has a surface there; "
+                "move the mean's zero level (its offset) back onto the mesh or raise sigma")
 
     def _evaluate_mean(self, check):
         nx, ny, nz = self.shape

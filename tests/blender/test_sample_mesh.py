@@ -359,6 +359,23 @@ def test_a_realization_without_a_surface_is_skipped_with_a_warning(gpis_sphere, 
             "change sign): no mesh object made for it") in capfd.readouterr().out
 
 
+def test_when_no_realization_has_a_surface_nothing_is_created(gpis_sphere, extension, monkeypatch):
+    sample_mesh = importlib.import_module(extension + ".operators.sample_mesh")
+    mesh_from_volume = sample_mesh._mesh_from_volume
+
+    def empty(volume_object, matrix_world, name):
+        mesh = mesh_from_volume(volume_object, matrix_world, name)
+        mesh.clear_geometry()
+        return mesh
+
+    monkeypatch.setattr(sample_mesh, "_mesh_from_volume", empty)
+    before = _counts()
+    with pytest.raises(RuntimeError, match=r"^Error: GPIS object 'Sphere': realizations 1, 2 have no "
+                                           r"surface on its grid \(f does not change sign\)"):
+        bpy.ops.gpis.sample_mesh(count=2, resolution=12, seed=0)
+    assert _counts() == before
+
+
 def _set(name, value):
     def apply(sphere):
         setattr(sphere.gpis, name, value)
@@ -383,7 +400,8 @@ CASES = {
     "huge resolution": (None, {"resolution": 20000}, r"'Sphere': a [0-9x]+ grid .* needs [0-9.]+ GiB, more than the memory limit"),
     "relative folder, unsaved file": (None, {"keep_volume": True, "volume_directory": "//v"},
                                       r"not saved yet"),
-    "no surface": (_shrink_to_nothing, {"resolution": 8}, r"has no surface on its grid"),
+    "no surface": (_shrink_to_nothing, {"resolution": 8},
+                   r"the mean stays above the band .* so no realization has a surface there"),
 }
 
 
