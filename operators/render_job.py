@@ -200,8 +200,8 @@ class RenderJob(StatusText):
         """The user's warnings about the scene (open meshes, effects not rendered),
         reported when the job starts."""
         warnings = [text for obj in self.objects for text in obj.warnings]
-        warnings += [text for obj in self.objects
-                     if (text := thin_mesh_warning(obj, self.sdf_resolution, sdf_band(obj))) is not None]
+        thin = (thin_mesh_warning(obj, self.sdf_resolution, sdf_band(obj)) for obj in self.objects)
+        warnings += [text for text in thin if text is not None]
         warnings += self.ignored
         if self.ignored_scheduler:
             warnings.append(f"Scheduler '{self.ignored_scheduler}' ignored: the distributed "

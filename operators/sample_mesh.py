@@ -381,8 +381,8 @@ def bake_objects(job, baked):
                 created.remove(volume_object)
                 created.remove(volume)
         if baked and len(empty) == len(baked):
-            raise SceneError(f"GPIS object '{source.name}': {_realizations(empty)} no surface on "
-                             "its grid (f does not change sign)")
+            raise SceneError(f"GPIS object '{source.name}': {_no_surface(empty)} "
+                             "(f does not change sign)")
     except BaseException:
         for datablock in reversed(created):
             _remove(datablock)
@@ -390,11 +390,12 @@ def bake_objects(job, baked):
     return [d for d in created if isinstance(d, bpy.types.Object) and d.type == "MESH"], empty
 
 
-def _realizations(numbers):
-    """``realization 4 has`` or ``realizations 2, 5 have``."""
+def _no_surface(numbers):
+    """``realization 4 has no surface on its grid`` or ``realizations 2, 5 have no
+    surface on their grids``."""
     if len(numbers) == 1:
-        return f"realization {numbers[0]} has"
-    return f"realizations {', '.join(map(str, numbers))} have"
+        return f"realization {numbers[0]} has no surface on its grid"
+    return f"realizations {', '.join(map(str, numbers))} have no surface on their grids"
 
 
 def _remove(datablock):
@@ -484,9 +485,9 @@ class GPIS_OT_sample_mesh(JobOperator, bpy.types.Operator):
             return self._failed(job, exc)
         job.discard_files(keep=job.keep_volume and bool(baked))
         if empty:
-            self.report({"WARNING"}, f"GPIS object '{job.source.name}': {_realizations(empty)} no "
-                                     "surface on its grid (f does not change sign): no mesh object "
-                                     f"made for {'it' if len(empty) == 1 else 'them'}")
+            self.report({"WARNING"}, f"GPIS object '{job.source.name}': {_no_surface(empty)} (f does "
+                                     "not change sign): no mesh object made for "
+                                     f"{'it' if len(empty) == 1 else 'them'}")
         level, text = summary(job, baked, stopped)
         self.report({level}, text)
         return {"FINISHED"} if baked else {"CANCELLED"}

@@ -95,7 +95,6 @@ def is_closed_manifold(t, n_vertices):
     return n_fans == len(np.unique(t))
 
 
-
 def mean_thickness(vertices, triangles):
     """``2 |V| / S`` of a closed mesh: ``V`` the volume it encloses (the sum of the
     signed volumes ``a . (b x c) / 6`` of its triangles' tetrahedra with the

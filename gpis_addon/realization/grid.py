@@ -438,9 +438,10 @@ class RealizationSampler:
     def _check_band_reached(self):
         """ArgumentError when the mean stays outside the band ``|mu| <= band_width``
         on the whole grid of its band box (a conservative box, such as that of
-        an ``AffineMean`` with a large offset, can miss the band): every realization then keeps the mean's sign at
-        every node but with the pointwise probability ``tolerance`` (the band's
-        own bound), so none has a surface, and the costly torus is not built."""
+        an ``AffineMean`` with a large offset, can miss the band): every
+        realization then keeps the mean's sign at every node but with the
+        pointwise probability ``tolerance`` (the band's own bound), so none has
+        a surface, and the costly torus is not built."""
         low, high = float(self._mean_grid.min()), float(self._mean_grid.max())
         if low > self.band_width or high < -self.band_width:
             side, value = ("above", low) if low > self.band_width else ("below", high)

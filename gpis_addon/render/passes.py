@@ -264,8 +264,8 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     object, and with a shaded pass the path state and the kept memories of
     its runs of tiles, and the adaptive marcher's working set of
     ``march.cholesky_batch`` rays at the default window (its factors and
-    their refactoring: about three ``(C, C)`` float64 blocks per ray at the default window's
-    capacity ``C``), or instead with the uniform method's ``n_steps = N``
+    their refactoring: about three ``(C, C)`` float64 blocks per ray at the
+    window's capacity ``C``), or instead with the uniform method's ``n_steps = N``
     its batch of ``(N + 1, N + 1)`` covariances (``march.uniform_batch_bytes``:
     4 MiB each up to N = 180, then 16 rays' worth, 10 GiB at N = 4096; with a
     shaded pass, for secondary rays whose memory holds up to
@@ -290,7 +290,8 @@ def estimated_memory(camera, passes, n_objects=1, workers=1, samples=1, max_rays
     per_piece = 8 * _VALUES_PER_TILE_RAY * piece_rays * (1 + n_objects)
     if n_steps is None:
         window = DEFAULT_N_MAX + window_slack(DEFAULT_N_MAX)
-        per_piece += 8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY) * min(cholesky_batch(DEFAULT_N_MAX), piece_rays)
+        per_piece += (8 * (3 * window ** 2 + _VALUES_PER_TILE_RAY)
+                      * min(cholesky_batch(DEFAULT_N_MAX), piece_rays))
     else:
         per_piece += uniform_batch_bytes(validation.positive_int("n_steps", n_steps), piece_rays,
                                          MAX_OBSERVATIONS if shaded else 0)

@@ -371,7 +371,7 @@ def test_when_no_realization_has_a_surface_nothing_is_created(gpis_sphere, exten
     monkeypatch.setattr(sample_mesh, "_mesh_from_volume", empty)
     before = _counts()
     with pytest.raises(RuntimeError, match=r"^Error: GPIS object 'Sphere': realizations 1, 2 have no "
-                                           r"surface on its grid \(f does not change sign\)"):
+                                           r"surface on their grids \(f does not change sign\)"):
         bpy.ops.gpis.sample_mesh(count=2, resolution=12, seed=0)
     assert _counts() == before
 
