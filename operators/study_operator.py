@@ -251,7 +251,7 @@ class GPIS_OT_error_report(JobOperator, bpy.types.Operator):
         default=16, min=1)
     reference_eta: FloatProperty(
         name="Reference Eta", description="Eta of the reference's adaptive marcher",
-        default=1e-6, min=0.0, max=1.0, precision=8)
+        default=1e-6, min=1e-12, max=0.5, precision=8)
     reference_method: EnumProperty(
         name="Reference Marcher", description="Conservative marcher of the reference; the "
         "other one checks it on a crop",

@@ -147,7 +147,6 @@ CASES = {
                         r"'Sphere': Mean Scale must be a positive"),
     "mean offset NaN": (_set_object("mean_offset", math.nan),
                         r"'Sphere': Mean Offset must be finite"),
-    "eta one": (_set_render("eta", 1.0), r"Eta must lie strictly between 0 and 1"),
     "eta NaN": (_set_render("eta", math.nan), r"Eta must be finite"),
     "max conditioning one": (_set_render("n_max", 1), r"Max Conditioning must be 0"),
     "no pass": (_set_no_pass, r"no pass is selected"),
@@ -172,6 +171,18 @@ def test_bad_input_is_reported_and_changes_nothing(valid_scene, case):
     assert not any(image.name.startswith("GPIS ") for image in bpy.data.images)
     assert not output.exists()
     assert not output.parent.exists()
+
+
+@pytest.mark.parametrize("asked, kept", [(0.0, 1e-12), (1.0, 0.5)])
+def test_eta_at_the_ends_of_its_range_is_clamped_to_a_value_that_renders(valid_scene, asked, kept):
+    """Eta's limits are inside the open interval (0, 1) the render needs: setting
+    it to 0 or 1 keeps the nearest limit, which renders (both used to be
+    accepted by the property and refused by the render)."""
+    sphere, output = valid_scene
+    bpy.context.scene.gpis_render.eta = asked
+    assert bpy.context.scene.gpis_render.eta == pytest.approx(kept, rel=1e-6)
+    assert bpy.ops.gpis.render_passes() == {"FINISHED"}
+    assert output.exists()
 
 
 def test_the_valid_scene_renders(valid_scene):

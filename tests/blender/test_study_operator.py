@@ -7,6 +7,7 @@ the ``Worker`` the modal loop uses (Blender runs no modal handler here).
 import csv
 import importlib
 import importlib.util
+import math
 import os
 import types
 
@@ -151,7 +152,7 @@ def _no_gpis_object(tmp_path):
     (lambda p: dict(etas="0.1,2"), r"Eta Values \(value 2\) must lie strictly between 0 and 1"),
     (lambda p: dict(n_steps="1"), r"N Values \(value 1\) must be an integer >= 2"),
     (lambda p: dict(etas="", n_steps=""), "Eta Values and N Values are both empty"),
-    (lambda p: dict(reference_eta=0.0), "Reference Eta must lie strictly between 0 and 1"),
+    (lambda p: dict(reference_eta=math.nan), "Reference Eta must be finite"),
     (lambda p: dict(resolution=4), r"Resolution 4 gives 4 x \d pixels; the study needs at least 16"),
     (_unsaved_relative, "relative to the .blend file, which is not saved yet"),
     (_output_is_a_file, "is a file"),
