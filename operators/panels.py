@@ -7,13 +7,18 @@ an engine listed in their ``COMPAT_ENGINES``: ``register_extras`` adds GPIS
 to those of the panels that apply to it (``engine_panels``).
 """
 
-import bpy
+import math
 
+import bpy
+import numpy as np
+
+from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
 from ..gpis_addon.workers import dask_installed
 from .cost_estimate import stored_estimate
 from .engine_job import ENGINE_ID
 from .properties import PASS_PROPERTIES
-from .scene_reading import boundary_edge_count
+from .render_job import BAND_SIGMAS, MAX_SDF_RESOLUTION, THIN_CELLS, thinness
+from .scene_reading import SceneError, _check_mesh, _world_mesh, boundary_edge_count
 
 # Evaluated mesh (pointer, loop and edge counts) -> its boundary edges: panels
 # redraw often, the count changes only with the mesh.
@@ -29,6 +34,45 @@ def evaluated_boundary_edges(obj):
             _BOUNDARY_EDGES.clear()
         _BOUNDARY_EDGES[key] = boundary_edge_count(mesh)
     return _BOUNDARY_EDGES[key]
+
+# (evaluated mesh and its vertices' coordinates, its transform, the settings of
+# its grid) -> render_job.thinness: an edit that moves vertices keeps the mesh
+# and its counts.
+_THINNESS = {}
+
+
+def evaluated_thinness(obj, scene):
+    """``render_job.thinness`` of ``obj``'s evaluated mesh in world space, at the
+    scene's SDF Resolution and with the render's truncation band, or None: an
+    open, flat or degenerate mesh, or settings the render refuses (it says
+    so itself when it starts)."""
+    settings = obj.gpis
+    sigma, scale, offset = settings.sigma, settings.mean_scale, settings.mean_offset
+    resolution = scene.gpis_render.sdf_resolution
+    if not (math.isfinite(sigma) and sigma > 0.0 and math.isfinite(scale) and scale > 0.0
+            and math.isfinite(offset) and MIN_RESOLUTION <= resolution <= MAX_SDF_RESOLUTION):
+        return None
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.data
+    coordinates = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    mesh.vertices.foreach_get("co", coordinates)
+    key = (mesh.as_pointer(), len(mesh.loops), len(mesh.edges), hash(coordinates.tobytes()),
+           tuple(value for row in evaluated.matrix_world for value in row), resolution, sigma, scale, offset)
+    if key not in _THINNESS:
+        if len(_THINNESS) > 64:
+            _THINNESS.clear()
+        vertices, triangles, boundary_edges = _world_mesh(obj, depsgraph)
+        thin = None
+        if boundary_edges == 0:
+            try:
+                _check_mesh(obj.name, vertices, triangles)
+                thin = thinness(vertices, triangles, resolution, (BAND_SIGMAS * sigma + abs(offset)) / scale)
+            except SceneError:
+                pass
+        _THINNESS[key] = thin
+    return _THINNESS[key]
+
 
 # Blender panels open to its own renderer (BLENDER_RENDER) that do not apply
 # to GPIS, by name prefix: materials and textures (GPIS has its own colour and
@@ -105,6 +149,14 @@ class OBJECT_PT_gpis(bpy.types.Panel):
             col.label(text=f"Not closed: {boundary_edges} boundary "
                            f"edge{'s' if boundary_edges != 1 else ''}", icon="ERROR")
             col.label(text="its inside is only approximately defined")
+        thin = evaluated_thinness(context.object, context.scene)
+        if thin is not None:
+            thickness, cell, needed = thin
+            col = layout.column()
+            col.label(text=f"Thin: {thickness:.3g} on average, under {THIN_CELLS:g} SDF cells "
+                           f"({cell:.3g} each)", icon="ERROR")
+            col.label(text=f"may render with holes: SDF Resolution {needed} or thicker"
+                      if needed is not None else "may render with holes: make it thicker")
 
         col = layout.column()
         col.prop(settings, "kernel")

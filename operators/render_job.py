@@ -85,22 +85,33 @@ def read_sdf_resolution(settings):
 THIN_CELLS = 2.0
 
 
-def thin_mesh_warning(obj, sdf_resolution, band):
-    """Warning text when the closed mesh of ``obj`` (a ``GPISObject``) is thinner on
-    average (``mean_thickness``) than ``THIN_CELLS`` cells of the SDF grid it gets
-    at ``sdf_resolution`` with truncation ``band``, else None. The grid's nodes
-    then lie mostly outside it, and its interpolant loses it in part or whole:
-    a 100 x 100 x 0.1 slab at resolution 128 (cells of 0.84) renders empty."""
-    if obj.boundary_edges:
-        return None
-    used = obj.vertices[np.unique(obj.triangles)]
+def thinness(vertices, triangles, sdf_resolution, band):
+    """``(thickness, cell, needed)`` when the closed mesh is thinner on average
+    (``mean_thickness``) than ``THIN_CELLS`` cells of the SDF grid it gets at
+    ``sdf_resolution`` with truncation ``band``, else None: its mean
+    thickness, the grid's cell, and the smallest SDF Resolution (up to
+    ``MAX_SDF_RESOLUTION``, else None) whose cells are thin enough. The
+    grid's nodes then lie mostly outside the mesh, and its interpolant loses
+    it in part or whole: a 100 x 100 x 0.1 slab at resolution 128 (cells of
+    0.84) renders empty."""
+    used = vertices[np.unique(triangles)]
     extent = float(np.max(np.ptp(used, axis=0)))
     cell = grid_layout(extent, sdf_resolution, band)[0]
-    thickness = mean_thickness(obj.vertices, obj.triangles)
+    thickness = mean_thickness(vertices, triangles)
     if thickness >= THIN_CELLS * cell:
         return None
     needed = next((r for r in range(sdf_resolution + 1, MAX_SDF_RESOLUTION + 1)
                    if THIN_CELLS * grid_layout(extent, r, band)[0] <= thickness), None)
+    return thickness, cell, needed
+
+
+def thin_mesh_warning(obj, sdf_resolution, band):
+    """The user's warning when the closed mesh of ``obj`` (a ``GPISObject``) is
+    too thin for its SDF grid (``thinness``), else None."""
+    thin = None if obj.boundary_edges else thinness(obj.vertices, obj.triangles, sdf_resolution, band)
+    if thin is None:
+        return None
+    thickness, cell, needed = thin
     advice = f"raise SDF Resolution to {needed}, or " if needed is not None else ""
     return (f"GPIS object '{obj.name}' is {thickness:.3g} thick on average, less than "
             f"{THIN_CELLS:g} cells of its signed distance grid ({cell:.3g} each at SDF Resolution "

@@ -117,7 +117,7 @@ def test_closed_mesh_does_not_warn(scene, extension, capfd):
     capfd.readouterr()
     bpy.ops.gpis.render_passes()
     assert "Warning" not in capfd.readouterr().out
-    assert not any("Not closed" in label for label in _panel_labels(extension, cube))
+    assert not any(label.startswith(("Not closed", "Thin")) for label in _panel_labels(extension, cube))
 
 
 def test_sample_mesh_warns_about_an_open_source(scene, capfd):
@@ -146,7 +146,7 @@ def test_two_sided_quad_is_refused_as_flat(scene):
         bpy.ops.gpis.render_passes()
 
 
-def test_thin_but_not_flat_box_renders_and_warns_that_it_is_thinner_than_the_grid(scene, capfd):
+def test_thin_but_not_flat_box_renders_and_warns_that_it_is_thinner_than_the_grid(scene, extension, capfd):
     """A 2 x 2 x 0.002 slab is not flat, but all the SDF grid's nodes (cells of
     0.087 at SDF Resolution 32) lie outside it: the interpolated mean has no
     inside and the render is empty. The report says so and what to change."""
@@ -160,9 +160,21 @@ def test_thin_but_not_flat_box_renders_and_warns_that_it_is_thinner_than_the_gri
     alpha = np.empty(8 * 6 * 4, dtype=np.float32)
     bpy.data.images["GPIS Alpha"].pixels.foreach_get(alpha)
     assert alpha.reshape(-1, 4)[:, 0].max() == 0.0
+    slab = bpy.data.objects["Slab"]
+    labels = _panel_labels(extension, slab)
+    assert "Thin: 0.002 on average, under 2 SDF cells (0.087 each)" in labels
+    assert "may render with holes: make it thicker" in labels
+    # An edit that moves the vertices (the same mesh, the same counts) updates the panel.
+    co = np.empty(3 * len(slab.data.vertices), dtype=np.float32)
+    slab.data.vertices.foreach_get("co", co)
+    co[2::3] *= 200.0
+    slab.data.vertices.foreach_set("co", co)
+    slab.data.update()
+    bpy.context.view_layer.update()
+    assert not any(label.startswith("Thin") for label in _panel_labels(extension, slab))
 
 
-def test_thin_box_warning_suggests_the_resolution_that_ends_it(scene, capfd):
+def test_thin_box_warning_suggests_the_resolution_that_ends_it(scene, extension, capfd):
     """A 2 x 2 x 0.15 slab (mean thickness 2 V / S = 0.13) at SDF Resolution 32
     is warned about with the smallest resolution whose cells are at most half
     that: 40 (39 still warns). A 0.25 slab (0.2) is not warned about at 32."""
@@ -174,6 +186,8 @@ def test_thin_box_warning_suggests_the_resolution_that_ends_it(scene, capfd):
         out = capfd.readouterr().out
         assert ("Warning: GPIS object 'Slab' is 0.13 thick on average" in out) == warned
         assert ("raise SDF Resolution to 40, or make it at least" in out) == warned
+        labels = _panel_labels(extension, bpy.data.objects["Slab"])
+        assert ("may render with holes: SDF Resolution 40 or thicker" in labels) == warned
     bpy.data.objects.remove(bpy.data.objects["Slab"])
     _gpis_mesh("Slab", [(x, y, 0.125 * z) for x, y, z in CUBE], CUBE_FACES)
     scene.gpis_render.sdf_resolution = 32
