@@ -10,7 +10,6 @@ to those of the panels that apply to it (``engine_panels``).
 import math
 
 import bpy
-import numpy as np
 
 from ..gpis_addon.geometry.mesh_sdf import MIN_RESOLUTION
 from ..gpis_addon.workers import dask_installed
@@ -35,9 +34,10 @@ def evaluated_boundary_edges(obj):
         _BOUNDARY_EDGES[key] = boundary_edge_count(mesh)
     return _BOUNDARY_EDGES[key]
 
-# (evaluated mesh and its vertices' coordinates, its transform, the settings of
-# its grid) -> render_job.thinness: an edit that moves vertices keeps the mesh
-# and its counts.
+# (evaluated mesh, its counts and bounding box, its transform, the settings of
+# its grid) -> render_job.thinness. The bounding box tells apart meshes of
+# the same counts at one address (a mesh freed and another made); reading
+# every vertex on each redraw would take 70 ms for a million vertices.
 _THINNESS = {}
 
 
@@ -55,9 +55,8 @@ def evaluated_thinness(obj, scene):
     depsgraph = bpy.context.evaluated_depsgraph_get()
     evaluated = obj.evaluated_get(depsgraph)
     mesh = evaluated.data
-    coordinates = np.empty(3 * len(mesh.vertices), dtype=np.float32)
-    mesh.vertices.foreach_get("co", coordinates)
-    key = (mesh.as_pointer(), len(mesh.loops), len(mesh.edges), hash(coordinates.tobytes()),
+    key = (mesh.as_pointer(), len(mesh.loops), len(mesh.edges),
+           tuple(value for corner in evaluated.bound_box for value in corner),
            tuple(value for row in evaluated.matrix_world for value in row), resolution, sigma, scale, offset)
     if key not in _THINNESS:
         if len(_THINNESS) > 64:

@@ -164,7 +164,7 @@ def test_thin_but_not_flat_box_renders_and_warns_that_it_is_thinner_than_the_gri
     labels = _panel_labels(extension, slab)
     assert "Thin: 0.002 on average, under 2 SDF cells (0.087 each)" in labels
     assert "may render with holes: make it thicker" in labels
-    # An edit that moves the vertices (the same mesh, the same counts) updates the panel.
+    # An edit that moves the vertices (the same counts, another bounding box) updates the panel.
     co = np.empty(3 * len(slab.data.vertices), dtype=np.float32)
     slab.data.vertices.foreach_get("co", co)
     co[2::3] *= 200.0
