@@ -86,6 +86,11 @@ class FrameRender:
 
     def _run(self):
         job = self.job
+        if not job.objects:
+            camera = job.camera
+            self.write(empty_passes(job.options.passes, camera.height, camera.width))
+            self._show_stats("Done")
+            return None
         fields = []
         for k, obj in enumerate(job.objects):
             if not self._sdf_progress(k):
@@ -221,7 +226,7 @@ class GPISRenderEngine(bpy.types.RenderEngine):
             if scene.render.use_border:
                 raise SceneError("GPIS renders whole frames: turn off Output properties > "
                                  "Format > Render Region")
-            job = read_engine_job(depsgraph, cluster=True)
+            job = read_engine_job(depsgraph, cluster=True, allow_empty=True)
             for warning in job.warnings:
                 self.report({"WARNING"}, warning)
             if (job.camera.width, job.camera.height) != (self.resolution_x, self.resolution_y):

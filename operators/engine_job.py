@@ -157,7 +157,7 @@ def read_holdouts(view_layer, depsgraph):
     return holdouts
 
 
-def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
+def read_engine_job(depsgraph, camera=None, workers=None, cluster=False, allow_empty=False):
     """The ``EngineJob`` of the frame and view layer of ``depsgraph`` (SceneError on a
     problem): the readers of ``render_job.read_job`` on the evaluated scene, with the
     passes of the view layer, the seed of the frame, no output file, and the
@@ -165,7 +165,9 @@ def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
     ``camera`` (a core ``Camera``) and ``workers`` replace the scene camera and
     its Performance > Threads when given (the viewport's view, one process).
     With ``cluster`` the job runs on the scene's Dask Scheduler when it has one
-    (``render_job.read_scheduler``)."""
+    (``render_job.read_scheduler``). With ``allow_empty`` a frame without a
+    renderable GPIS object (its checkbox or visibility keyframed off in an
+    animation) is a job of no objects, with a warning, instead of SceneError."""
     scene = depsgraph.scene_eval
     view_layer = depsgraph.view_layer
     settings = scene.gpis_render
@@ -173,11 +175,15 @@ def read_engine_job(depsgraph, camera=None, workers=None, cluster=False):
     if camera is None:
         camera = read_camera(scene, depsgraph)
         ignored = tuple(ignored_effects(scene, depsgraph))
-    options = read_render_options(settings, read_workers(scene) if workers is None else workers)
-    options = replace(options, passes=core_passes(settings, view_layer),
-                      seed=frame_seed(options.seed, scene.frame_current))
+    options = read_render_options(settings, read_workers(scene) if workers is None else workers,
+                                  passes=core_passes(settings, view_layer))
+    options = replace(options, seed=frame_seed(options.seed, scene.frame_current))
     sdf_resolution = read_sdf_resolution(settings)
-    objects = read_gpis_objects(scene, view_layer, depsgraph)
+    objects = read_gpis_objects(scene, view_layer, depsgraph, allow_none=allow_empty)
+    if not objects:
+        empty = (f"Frame {scene.frame_current}: scene '{scene.name}' has no renderable object with "
+                 "GPIS enabled; the frame is empty (transparent)")
+        return EngineJob(camera, [], options, sdf_resolution, None, None, ignored=ignored + (empty,))
     holdouts = read_holdouts(view_layer, depsgraph)
     objects += holdouts
     check_render_memory(camera, options, sdf_resolution, len(objects))

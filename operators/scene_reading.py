@@ -298,9 +298,9 @@ def renderable_objects(view_layer, depsgraph):
     return renderable
 
 
-def read_gpis_objects(scene, view_layer, depsgraph):
+def read_gpis_objects(scene, view_layer, depsgraph, allow_none=False):
     """Every renderable object with GPIS enabled (in the frame of ``depsgraph``),
-    as :class:`GPISObject`."""
+    as :class:`GPISObject`; SceneError when there is none, unless ``allow_none``."""
     objects = []
     renderable = renderable_objects(view_layer, depsgraph)
     for obj in scene.objects:
@@ -322,7 +322,7 @@ def read_gpis_objects(scene, view_layer, depsgraph):
         objects.append(GPISObject(obj.name, vertices, triangles, kernel, mean_scale, mean_offset,
                                   read_material(obj, settings), boundary_edges,
                                   unapplied_modifiers(obj, depsgraph)))
-    if not objects:
+    if not objects and not allow_none:
         raise SceneError(f"Scene '{scene.name}' has no renderable object with GPIS enabled "
                          "(Object properties > GPIS)")
     return objects
@@ -333,15 +333,17 @@ def read_workers(scene):
     return max(int(scene.render.threads), 1)
 
 
-def read_render_options(settings, workers=1):
+def read_render_options(settings, workers=1, passes=None):
     """``render_passes`` options from ``Scene.gpis_render``, with ``workers``
-    processes (``read_workers``)."""
+    processes (``read_workers``); ``passes`` replaces the operator's pass
+    toggles (F12 renders the view layer's passes)."""
     owner = "GPIS render settings"
     try:  # the adaptive step bounds; the culling band of both methods
         eta = validation.open_unit_interval("Eta", settings.eta)
     except ArgumentError as exc:
         raise SceneError(f"{owner}: {exc}") from None
-    passes = settings.enabled_passes()
+    if passes is None:
+        passes = settings.enabled_passes()
     if not passes:
         raise SceneError(f"{owner}: no pass is selected "
                          f"(choose from {', '.join(name for name, _ in PASS_PROPERTIES)})")

@@ -214,10 +214,23 @@ def test_scene_errors_are_reported(scene):
     with pytest.raises(RuntimeError, match="GPIS renders whole frames"):
         bpy.ops.render.render(write_still=True)
     scene.render.use_border = False
+    scene.gpis_render.eta = float("nan")
+    with pytest.raises(RuntimeError, match="Eta must be finite"):
+        bpy.ops.render.render(write_still=True)
+
+
+def test_a_frame_without_gpis_objects_renders_empty_with_a_warning(scene, tmp_path, capfd):
+    """Like Cycles with nothing in view, F12 writes an empty frame (an animation
+    goes on past a frame whose GPIS objects are all keyframed off)."""
     for obj in scene.objects:
         obj.gpis.enabled = False
-    with pytest.raises(RuntimeError, match="no renderable object with GPIS enabled"):
-        bpy.ops.render.render(write_still=True)
+    use_multilayer_exr(scene.render.image_settings)
+    scene.render.filepath = str(tmp_path / "empty.exr")
+    capfd.readouterr()
+    bpy.ops.render.render(write_still=True)
+    assert "has no renderable object with GPIS enabled; the frame is empty" in capfd.readouterr().out
+    written = read_exr(tmp_path / "empty.exr")
+    assert not written["Combined"].any() and not written["Normal"].any()
 
 
 @pytest.fixture
@@ -388,3 +401,20 @@ def test_f12_refuses_a_uniform_n_whose_covariances_do_not_fit(extension, scene, 
                                                  r"its percentage, the SDF resolution, N or the Processes"):
         reading.check_memory(job.camera, job.options.passes, job.sdf_resolution, len(job.objects),
                              2, job.options.samples, 32)
+
+
+def test_f12_renders_with_every_baked_pass_toggle_off(scene, tmp_path):
+    """The panel's Baked Passes are the Render GPIS Passes operator's; F12 renders
+    the view layer's passes whatever they are (it refused, finding no pass)."""
+    settings = scene.gpis_render
+    toggles = [p.identifier for p in settings.bl_rna.properties
+               if p.identifier.startswith("pass_") and not p.identifier.startswith("pass_combined")]
+    assert len(toggles) >= 5
+    for name in toggles:
+        setattr(settings, name, False)
+    use_multilayer_exr(scene.render.image_settings)
+    scene.render.filepath = str(tmp_path / "f12.exr")
+    bpy.ops.render.render(write_still=True)
+    written = read_exr(tmp_path / "f12.exr")
+    assert {"Combined", "Depth", "Normal", "Position"} <= set(written)
+    assert written["Combined"][..., 3].any()

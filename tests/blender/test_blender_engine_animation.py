@@ -129,3 +129,24 @@ def test_render_animation_follows_keyframed_visibility(animated, tmp_path):
     for alpha, on in ((first, True), (second, False)):
         for columns in (slice(0, 2), slice(14, 16)):
             assert (alpha[:, columns].sum() > 1.0) == on, (on, columns, alpha[:, columns].sum())
+
+
+def test_a_frame_without_any_gpis_object_is_written_empty(animated, tmp_path, capfd):
+    """The only GPIS object's checkbox keyframed off at frame 2: Render Animation
+    writes an empty (transparent) frame 2 with a warning, and goes on to frame
+    3 (it used to stop at frame 2 with an error, losing frames 2 and 3)."""
+    scene, sphere = animated
+    for frame, on in ((1, True), (2, False), (3, True)):
+        sphere.gpis.enabled = on
+        sphere.keyframe_insert("gpis.enabled", frame=frame)
+    scene.render.filepath = str(tmp_path / "anim" / "frame_###")
+    capfd.readouterr()
+    bpy.ops.render.render(animation=True)
+    assert ("Warning: Frame 2: scene 'Scene' has no renderable object with GPIS enabled; the frame "
+            "is empty (transparent)") in capfd.readouterr().out
+    written = sorted(p.name for p in (tmp_path / "anim").iterdir())
+    assert written == ["frame_001.exr", "frame_002.exr", "frame_003.exr"]
+    frames = [read_exr(tmp_path / "anim" / name) for name in written]
+    assert frames[0]["Combined"][..., 3].sum() > 1.0 and frames[2]["Combined"][..., 3].sum() > 1.0
+    assert not frames[1]["Combined"].any() and not frames[1]["Normal"].any()
+    assert np.all(frames[1]["Depth"] == frames[1]["Depth"].flat[0]) and frames[1]["Depth"].flat[0] > 1e9
