@@ -49,7 +49,7 @@ class EstimateJob:
 
     def run(self, progress=None):
         job = self.render_job
-        fields = job.build_fields(None if progress is None else (lambda fraction: progress(0.0)))
+        fields = job.build_fields(progress)
         rebuilt = sum(f.mean.inner.build_seconds for f in fields
                       if grid_bytes(f.mean.inner) > SDF_GRIDS.max_bytes)
         options = job.options

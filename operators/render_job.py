@@ -252,13 +252,16 @@ class RenderJob(StatusText):
 
     def build_fields(self, progress=None):
         """One ``GPIS`` per object; a mesh the SDF cannot use raises SceneError,
-        and so does a stop (``progress(fraction) -> False``) during a build."""
+        and so does a stop (``progress(fraction) -> False``, the fraction of
+        all the objects' builds) during a build."""
         fields = []
+        n = len(self.objects)
         for k, obj in enumerate(self.objects):
-            self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{len(self.objects)})")
+            self.set_status(f"signed distance of '{obj.name}' ({k + 1}/{n})")
+            part = None if progress is None else (lambda fraction, k=k: progress((k + fraction) / n))
             try:
                 sdf = SDF_GRIDS.get(obj.vertices, obj.triangles, resolution=self.sdf_resolution,
-                                    band=sdf_band(obj), workers=self.workers, progress=progress,
+                                    band=sdf_band(obj), workers=self.workers, progress=part,
                                     executor=self.executor)
             except ArgumentError as exc:
                 raise SceneError(f"GPIS object '{obj.name}': {exc}") from None

@@ -121,10 +121,12 @@ def test_escape_during_the_grid_build_stops_the_estimate(sphere_scene, extension
     calls = []
 
     def progress(fraction):
-        calls.append(job.get_status())
-        return len(calls) < 2
+        calls.append((fraction, job.get_status()))
+        return fraction < 0.3
 
     with pytest.raises(render_job.BuildStopped):
         job.run(progress=progress)
-    assert calls and all(status.startswith("signed distance") for status in calls)
+    assert all(status.startswith("signed distance") for _, status in calls)
+    fractions = [fraction for fraction, _ in calls]
+    assert fractions == sorted(fractions) and 0.3 <= fractions[-1] < 1.0, "the bar moves with the build"
     assert "gpis_cost_estimate" not in bpy.context.scene
