@@ -161,7 +161,17 @@ def read_study_job(context, props):
     sdf_resolution = read_sdf_resolution(scene.gpis_render)
     objects = read_gpis_objects(scene, context.view_layer, depsgraph)
     shading = read_study_shading(scene, context.view_layer, depsgraph, objects, props.passes)
-    check_memory(camera, study.study_passes(shading is not None), sdf_resolution, len(objects))
+    passes = study.study_passes(shading is not None)
+    check_memory(camera, passes, sdf_resolution, len(objects))
+    if options.n_steps:
+        # The uniform rows' covariances grow as N^2: the largest N is refused
+        # here, naming the option, rather than after the rows before it.
+        largest = max(options.n_steps)
+        try:
+            check_memory(camera, passes, sdf_resolution, len(objects), n_steps=largest)
+        except SceneError as exc:
+            reason = str(exc).removeprefix("GPIS render settings: ")
+            raise SceneError(f"{OWNER}: N Values (value {largest}): {reason}") from None
     title = (f"{os.path.basename(bpy.data.filepath) or scene.name}: "
              f"{', '.join(o.name for o in objects)}, {camera.width} x {camera.height}")
     created = prepare_folder(OWNER, output_dir)  # last: nothing is created on another error

@@ -152,6 +152,8 @@ def _no_gpis_object(tmp_path):
     (lambda p: dict(etas="0.1,2"), r"Eta Values \(value 2\) must lie strictly between 0 and 1"),
     (lambda p: dict(n_steps="1"), r"N Values \(value 1\) must be an integer >= 2"),
     (lambda p: dict(etas="", n_steps=""), "Eta Values and N Values are both empty"),
+    (lambda p: dict(n_steps="8,16,5000"),
+     r"N Values \(value 5000\): N: the uniform method's covariances need about [0-9.]+ GiB at N = 5000"),
     (lambda p: dict(reference_eta=math.nan), "Reference Eta must be finite"),
     (lambda p: dict(resolution=4), r"Resolution 4 gives 4 x \d pixels; the study needs at least 16"),
     (_unsaved_relative, "relative to the .blend file, which is not saved yet"),
