@@ -26,6 +26,7 @@ from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
 from ..gpis_addon.workers import (SchedulerError, Stopped, connect_scheduler, dask_installed,
                                   executor_slots)
 from ..gpis_addon.validation import ArgumentError
+from . import scene_reading
 from .scene_lighting import read_shading
 from .scene_reading import (
     SceneError,
@@ -90,7 +91,7 @@ def thinness(vertices, triangles, sdf_resolution, band):
     (``mean_thickness``) than ``THIN_CELLS`` cells of the SDF grid it gets at
     ``sdf_resolution`` with truncation ``band``, else None: its mean
     thickness, the grid's cell, and the smallest SDF Resolution (up to
-    ``MAX_SDF_RESOLUTION``, else None) whose cells are thin enough. The
+    ``max_sdf_resolution()``, else None) whose cells are thin enough. The
     grid's nodes then lie mostly outside the mesh, and its interpolant loses
     it in part or whole: a 100 x 100 x 0.1 slab at resolution 128 (cells of
     0.84) renders empty."""
@@ -100,9 +101,18 @@ def thinness(vertices, triangles, sdf_resolution, band):
     thickness = mean_thickness(vertices, triangles)
     if thickness >= THIN_CELLS * cell:
         return None
-    needed = next((r for r in range(sdf_resolution + 1, MAX_SDF_RESOLUTION + 1)
+    needed = next((r for r in range(sdf_resolution + 1, max_sdf_resolution() + 1)
                    if THIN_CELLS * grid_layout(extent, r, band)[0] <= thickness), None)
     return thickness, cell, needed
+
+
+def max_sdf_resolution():
+    """The largest SDF Resolution whose grid the memory check lets one object have:
+    it counts ``(resolution + 1)^3`` nodes, whatever the mesh's shape."""
+    fits = int(round((scene_reading.MEMORY_LIMIT_BYTES / scene_reading.BYTES_PER_SDF_NODE) ** (1 / 3))) - 1
+    while (fits + 1) ** 3 * scene_reading.BYTES_PER_SDF_NODE > scene_reading.MEMORY_LIMIT_BYTES:
+        fits -= 1
+    return min(MAX_SDF_RESOLUTION, fits)
 
 
 def thin_mesh_warning(obj, sdf_resolution, band):

@@ -194,3 +194,16 @@ def test_thin_box_warning_suggests_the_resolution_that_ends_it(scene, extension,
     capfd.readouterr()
     assert bpy.ops.gpis.render_passes() == {"FINISHED"}
     assert "thick on average" not in capfd.readouterr().out
+
+
+def test_thin_box_warning_suggests_no_resolution_the_memory_check_would_refuse(scene, extension, capfd):
+    """A 2 x 2 x 0.0056 slab would need SDF Resolution 810, above the 644 whose
+    grid (counted as a cube) the memory check allows: the advice is the
+    thickness alone."""
+    _gpis_mesh("Slab", [(x, y, 0.0028 * z) for x, y, z in CUBE], CUBE_FACES)
+    capfd.readouterr()
+    assert bpy.ops.gpis.render_passes() == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "Warning: GPIS object 'Slab' is 0.00557 thick on average" in out
+    assert "it may render with holes or not at all; make it at least 0.174 thick (Solidify)" in out
+    assert "may render with holes: make it thicker" in _panel_labels(extension, bpy.data.objects["Slab"])
