@@ -149,7 +149,7 @@ def read_holdouts(view_layer, depsgraph):
                 continue
             seen.add(obj.name)
             vertices, triangles, boundary_edges = _world_mesh(obj, depsgraph)
-            _check_mesh(obj.name, vertices, triangles)
+            _check_mesh(obj.name, vertices, triangles, kind="Holdout")
             extent = float(np.max(np.ptp(vertices, axis=0)))
             kernel = SquaredExponential(HOLDOUT_SIGMA * extent, HOLDOUT_LENGTHSCALE * extent)
             holdouts.append(GPISObject(obj.name, vertices, triangles, kernel, 1.0, 0.0,

@@ -115,15 +115,16 @@ def max_sdf_resolution():
     return min(MAX_SDF_RESOLUTION, fits)
 
 
-def thin_mesh_warning(obj, sdf_resolution, band):
-    """The user's warning when the closed mesh of ``obj`` (a ``GPISObject``) is
-    too thin for its SDF grid (``thinness``), else None."""
+def thin_mesh_warning(obj, sdf_resolution, band, kind="GPIS object"):
+    """The user's warning when the closed mesh of ``obj`` (a ``GPISObject``: a GPIS
+    object or a holdout, ``kind``) is too thin for its SDF grid (``thinness``),
+    else None."""
     thin = None if obj.boundary_edges else thinness(obj.vertices, obj.triangles, sdf_resolution, band)
     if thin is None:
         return None
     thickness, cell, needed = thin
     advice = f"raise SDF Resolution to {needed}, or " if needed is not None else ""
-    return (f"GPIS object '{obj.name}' is {thickness:.3g} thick on average, less than "
+    return (f"{kind} '{obj.name}' is {thickness:.3g} thick on average, less than "
             f"{THIN_CELLS:g} cells of its signed distance grid ({cell:.3g} each at SDF Resolution "
             f"{sdf_resolution}): it may render with holes or not at all; {advice}make it at least "
             f"{THIN_CELLS * cell:.3g} thick (Solidify)")
@@ -221,7 +222,10 @@ class RenderJob(StatusText):
         """The user's warnings about the scene (open meshes, effects not rendered),
         reported when the job starts."""
         warnings = [text for obj in self.objects for text in obj.warnings]
-        thin = (thin_mesh_warning(obj, self.sdf_resolution, sdf_band(obj)) for obj in self.objects)
+        holdouts = getattr(self, "holdouts", frozenset())
+        thin = (thin_mesh_warning(obj, self.sdf_resolution, sdf_band(obj),
+                                  "Holdout" if k in holdouts else "GPIS object")
+                for k, obj in enumerate(self.objects))
         warnings += [text for text in thin if text is not None]
         warnings += self.ignored
         if self.ignored_scheduler:

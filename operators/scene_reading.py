@@ -197,16 +197,18 @@ def _world_mesh(obj, depsgraph):
     return vertices, triangles, boundary_edges
 
 
-def _check_mesh(name, vertices, triangles):
+def _check_mesh(name, vertices, triangles, kind="GPIS object"):
+    """SceneError naming the ``kind`` of object (a GPIS object, a holdout) when its
+    world-space mesh has no faces, non-finite vertices, no area, or no volume."""
     if len(triangles) == 0:
-        raise SceneError(f"GPIS object '{name}': the mesh has no faces")
+        raise SceneError(f"{kind} '{name}': the mesh has no faces")
     if not np.all(np.isfinite(vertices)):
-        raise SceneError(f"GPIS object '{name}': the mesh has non-finite vertex coordinates")
+        raise SceneError(f"{kind} '{name}': the mesh has non-finite vertex coordinates")
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     extent = float(np.max(np.ptp(vertices[np.unique(triangles)], axis=0)))
     if not extent > 0.0 or not np.max(area) > 1e-12 * extent**2:
-        raise SceneError(f"GPIS object '{name}': the mesh is degenerate (all faces have zero area)")
+        raise SceneError(f"{kind} '{name}': the mesh is degenerate (all faces have zero area)")
     # Flat: every vertex within float32 rounding (FLAT_TOLERANCE of the extent)
     # of the least-squares plane, the eigenvector of the smallest eigenvalue of
     # the vertices' scatter matrix.  Such a mesh encloses no volume.
@@ -214,8 +216,9 @@ def _check_mesh(name, vertices, triangles):
     centred = used - used.mean(axis=0)
     normal = np.linalg.eigh(centred.T @ centred)[1][:, 0]
     if np.max(np.abs(centred @ normal)) <= FLAT_TOLERANCE * extent:
-        raise SceneError(f"GPIS object '{name}': the mesh is flat (all its vertices lie in one "
-                         "plane), so it encloses no volume; give it thickness (Solidify)")
+        raise SceneError(f"{kind} '{name}': the mesh is flat (all its vertices lie in one "
+                         "plane), so it encloses no volume; give it thickness (Solidify)"
+                         + (" or take it out of the Holdout collection" if kind == "Holdout" else ""))
 
 
 def _rotation(obj):

@@ -207,3 +207,20 @@ def test_thin_box_warning_suggests_no_resolution_the_memory_check_would_refuse(s
     assert "Warning: GPIS object 'Slab' is 0.00557 thick on average" in out
     assert "it may render with holes or not at all; make it at least 0.174 thick (Solidify)" in out
     assert "may render with holes: make it thicker" in _panel_labels(extension, bpy.data.objects["Slab"])
+
+
+def test_a_flat_holdout_is_refused_as_a_holdout(scene):
+    """A plane in a Holdout collection (a floor, a wall) encloses no volume: F12
+    refuses it by name as a holdout, not as a GPIS object."""
+    _gpis_mesh("Box", CUBE, CUBE_FACES)
+    floor = _gpis_mesh("Floor", [(-3, -3, -1.5), (3, -3, -1.5), (3, 3, -1.5), (-3, 3, -1.5)], [(0, 1, 2, 3)])
+    floor.gpis.enabled = False
+    walls = bpy.data.collections.new("Walls")
+    scene.collection.children.link(walls)
+    scene.collection.objects.unlink(floor)
+    walls.objects.link(floor)
+    bpy.context.view_layer.layer_collection.children["Walls"].holdout = True
+    scene.render.engine = "GPIS"
+    with pytest.raises(RuntimeError, match=r"Holdout 'Floor': the mesh is flat .* give it thickness "
+                                           r"\(Solidify\) or take it out of the Holdout collection"):
+        bpy.ops.render.render()
