@@ -16,7 +16,7 @@ from ..gpis_addon.workers import dask_installed
 from .cost_estimate import stored_estimate
 from .engine_job import ENGINE_ID
 from .properties import PASS_PROPERTIES
-from .render_job import BAND_SIGMAS, MAX_SDF_RESOLUTION, THIN_CELLS, thinness
+from .render_job import MAX_SDF_RESOLUTION, THIN_CELLS, thinness, truncation_band
 from .scene_reading import SceneError, _check_mesh, _world_mesh, boundary_edge_count
 
 # Evaluated mesh (pointer, loop and edge counts) -> its boundary edges: panels
@@ -66,7 +66,7 @@ def evaluated_thinness(obj, scene):
         if boundary_edges == 0:
             try:
                 _check_mesh(obj.name, vertices, triangles)
-                thin = thinness(vertices, triangles, resolution, (BAND_SIGMAS * sigma + abs(offset)) / scale)
+                thin = thinness(vertices, triangles, resolution, truncation_band(sigma, offset, scale))
             except SceneError:
                 pass
         _THINNESS[key] = thin

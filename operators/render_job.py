@@ -26,9 +26,10 @@ from ..gpis_addon.render.passes import SHADED_PASSES, render_passes
 from ..gpis_addon.workers import (SchedulerError, Stopped, connect_scheduler, dask_installed,
                                   executor_slots)
 from ..gpis_addon.validation import ArgumentError
-from . import scene_reading
 from .scene_lighting import read_shading
 from .scene_reading import (
+    BYTES_PER_SDF_NODE,
+    MEMORY_LIMIT_BYTES,
     SceneError,
     absolute_path,
     check_render_memory,
@@ -109,8 +110,8 @@ def thinness(vertices, triangles, sdf_resolution, band):
 def max_sdf_resolution():
     """The largest SDF Resolution whose grid the memory check lets one object have:
     it counts ``(resolution + 1)^3`` nodes, whatever the mesh's shape."""
-    fits = int(round((scene_reading.MEMORY_LIMIT_BYTES / scene_reading.BYTES_PER_SDF_NODE) ** (1 / 3))) - 1
-    while (fits + 1) ** 3 * scene_reading.BYTES_PER_SDF_NODE > scene_reading.MEMORY_LIMIT_BYTES:
+    fits = int(round((MEMORY_LIMIT_BYTES / BYTES_PER_SDF_NODE) ** (1 / 3))) - 1
+    while (fits + 1) ** 3 * BYTES_PER_SDF_NODE > MEMORY_LIMIT_BYTES:
         fits -= 1
     return min(MAX_SDF_RESOLUTION, fits)
 
@@ -130,16 +131,21 @@ def thin_mesh_warning(obj, sdf_resolution, band, kind="GPIS object"):
             f"{THIN_CELLS * cell:.3g} thick (Solidify)")
 
 
-def sdf_band(obj):
-    """Truncation half-width ``B = (BAND_SIGMAS sigma + |b|) / a`` of an object's
-    SDF grid, for its mean ``a * sdf + b``.
+def truncation_band(sigma, mean_offset, mean_scale):
+    """Truncation half-width ``B = (BAND_SIGMAS sigma + |b|) / a`` of the SDF grid
+    of an object with kernel sigma ``sigma`` and mean ``a * sdf + b``.
 
     The grid must be exact wherever ``|a * sdf + b| <= BAND_SIGMAS sigma``, that
     is for ``sdf`` in ``[(-BAND_SIGMAS sigma - b) / a, (BAND_SIGMAS sigma - b) / a]``;
     ``B`` is the larger of the two ends' magnitudes, so the clamped mean
     ``b +- a B`` is at least ``BAND_SIGMAS sigma`` from zero on both sides.
     """
-    return (BAND_SIGMAS * obj.kernel.sigma + abs(obj.mean_offset)) / obj.mean_scale
+    return (BAND_SIGMAS * sigma + abs(mean_offset)) / mean_scale
+
+
+def sdf_band(obj):
+    """``truncation_band`` of a ``GPISObject``."""
+    return truncation_band(obj.kernel.sigma, obj.mean_offset, obj.mean_scale)
 
 
 def result_warnings(result):

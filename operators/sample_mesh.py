@@ -46,7 +46,7 @@ from ..gpis_addon.validation import ArgumentError
 from ..gpis_addon.workers import Stopped
 from . import scene_reading
 from .properties import _BLEND_RELATIVE_PATH
-from .render_job import BAND_SIGMAS, SDF_GRIDS, StatusText, read_sdf_resolution, thin_mesh_warning
+from .render_job import SDF_GRIDS, StatusText, read_sdf_resolution, thin_mesh_warning, truncation_band
 from .render_operator import JobOperator
 from .scene_reading import SceneError
 
@@ -267,7 +267,7 @@ def realization_band(source):
     away from zero, beyond the sampler's band ``|mu| <= Phi^-1(1 - 1e-6) sigma``
     (4.75 sigma), so inside that band the mean is the untruncated one.
     """
-    return (BAND_SIGMAS * source.kernel.sigma + abs(source.mean_offset)) / source.mean_scale
+    return truncation_band(source.kernel.sigma, source.mean_offset, source.mean_scale)
 
 
 def read_job(context, operator):
