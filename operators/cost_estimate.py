@@ -71,20 +71,10 @@ class GPIS_OT_estimate_cost(JobOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     _running = False
-
-    @classmethod
-    def poll(cls, context):
-        if cls._running:
-            cls.poll_message_set("A GPIS cost estimate is already running")
-            return False
-        return context.scene is not None
+    _busy_message = "A GPIS cost estimate is already running"
 
     def _read(self, context):
-        try:
-            return EstimateJob(read_job(context, output=False), context.scene.name)
-        except SceneError as exc:
-            self.report({"ERROR"}, str(exc))
-            return None
+        return EstimateJob(read_job(context, output=False), context.scene.name)
 
     def _failed(self, job, error):
         if isinstance(error, BuildStopped):

@@ -179,11 +179,25 @@ class JobOperator:
     Not an operator itself: Blender loses track of a registered operator
     class once a subclass of it is registered too, so operators combine this
     mixin with ``bpy.types.Operator`` and define ``_read(context)`` (the checked
-    job, or None after reporting) and ``_finish(job, result, elapsed)``; they
-    may refine ``_failed(job, error)`` and ``_on_cancel(job)``.
+    job; a SceneError is reported as the operator's error) and
+    ``_finish(job, result, elapsed)``; they may refine ``_failed(job, error)``
+    and ``_on_cancel(job)``. ``poll`` refuses a second job of the same kind
+    while one runs (``_busy``, with ``_busy_message``).
     """
 
     _running = False  # one job of each kind at a time
+    _busy_message = "A GPIS job is already running"
+
+    @classmethod
+    def _busy(cls):
+        return cls._running
+
+    @classmethod
+    def poll(cls, context):
+        if cls._busy():
+            cls.poll_message_set(cls._busy_message)
+            return False
+        return context.scene is not None
 
     def _failed(self, job, error):
         remove_created(getattr(job, "created_folders", ()))
@@ -195,7 +209,11 @@ class JobOperator:
         remove_created(getattr(job, "created_folders", ()))
 
     def _read_and_warn(self, context):
-        job = self._read(context)
+        try:
+            job = self._read(context)
+        except SceneError as exc:
+            self.report({"ERROR"}, str(exc))
+            return None
         for warning in getattr(job, "warnings", ()):
             self.report({"WARNING"}, warning)
         return job
@@ -280,20 +298,10 @@ class GPIS_OT_render_passes(JobOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     _running = False
-
-    @classmethod
-    def poll(cls, context):
-        if cls._running:
-            cls.poll_message_set("A GPIS render is already running")
-            return False
-        return context.scene is not None
+    _busy_message = "A GPIS render is already running"
 
     def _read(self, context):
-        try:
-            return read_job(context)
-        except SceneError as exc:
-            self.report({"ERROR"}, str(exc))
-            return None
+        return read_job(context)
 
     def _finish(self, job, result, elapsed):
         try:

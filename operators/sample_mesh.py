@@ -462,20 +462,10 @@ class GPIS_OT_sample_mesh(JobOperator, bpy.types.Operator):
     )
 
     _running = False  # one bake at a time
-
-    @classmethod
-    def poll(cls, context):
-        if cls._running:
-            cls.poll_message_set("A GPIS bake is already running")
-            return False
-        return context.scene is not None
+    _busy_message = "A GPIS bake is already running"
 
     def _read(self, context):
-        try:
-            return read_job(context, self)
-        except SceneError as exc:
-            self.report({"ERROR"}, str(exc))
-            return None
+        return read_job(context, self)
 
     def _finish(self, job, baked, elapsed):
         stopped = len(baked) < job.count

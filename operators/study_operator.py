@@ -286,20 +286,15 @@ class GPIS_OT_error_report(JobOperator, bpy.types.Operator):
         default="AUTO")
     seed: IntProperty(name="Seed", description="Random seed of the study", default=0, min=0)
 
+    _busy_message = "A GPIS render or error report is already running"
+
     @classmethod
-    def poll(cls, context):
-        if cls._running or GPIS_OT_render_passes._running:
-            cls.poll_message_set("A GPIS render or error report is already running")
-            return False
-        return context.scene is not None
+    def _busy(cls):
+        return cls._running or GPIS_OT_render_passes._running
 
     def _read(self, context):
         self._scene = context.scene
-        try:
-            return read_study_job(context, self)
-        except SceneError as exc:
-            self.report({"ERROR"}, str(exc))
-            return None
+        return read_study_job(context, self)
 
     def _finish(self, job, outcome, elapsed):
         level, message = store_report(self._scene, outcome, elapsed)
